@@ -1,0 +1,173 @@
+"""The ``fdrl`` command: the only place that prints (rich progress bars, tables, one-line errors)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+from fdrl.errors import FdrlError
+
+DEFAULT_OUT = Path("runs/default")
+
+
+class RichProgress:
+    """Renders library progress calls as rich progress bars and status lines."""
+
+    def __init__(self, console) -> None:
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        self.console = console
+        self.bars = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                             TimeElapsedColumn(), console=console, transient=False)
+        self.tasks: dict[str, int] = {}
+
+    def __enter__(self) -> RichProgress:
+        self.bars.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.bars.stop()
+
+    def start(self, name: str, total: int | None) -> None:
+        if name in self.tasks:
+            self.bars.reset(self.tasks[name], total=total)
+        else:
+            self.tasks[name] = self.bars.add_task(name, total=total)
+
+    def advance(self, name: str, n: int = 1) -> None:
+        if name not in self.tasks:
+            self.start(name, None)
+        self.bars.advance(self.tasks[name], n)
+
+    def info(self, message: str) -> None:
+        self.bars.console.print(message)
+
+
+def _add_config_options(parser: argparse.ArgumentParser, with_out: bool = True) -> None:
+    parser.add_argument("--preset", help="configs/<NAME>.toml: smoke, demo or paper")
+    parser.add_argument("--config", type=Path, help="a TOML config file instead of a preset")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override one config key, e.g. --set rl.total_steps=50000 (repeatable)")
+    if with_out:
+        parser.add_argument("--out", type=Path, default=None, help=f"run directory (default {DEFAULT_OUT})")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="fdrl", description="F-DRL: federated dynamics-aware representation "
+                                     "learning for robust multi-task RL on MetaWorld")
+    parser.add_argument("--debug", action="store_true", help="show full tracebacks")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("collect", help="collect offline random + expert datasets (Minari) per client")
+    _add_config_options(p)
+
+    p = sub.add_parser("pretrain", help="federated representation pretraining (fdrl, fedavg, centralized)")
+    _add_config_options(p)
+    p.add_argument("--method", default="fdrl", help="fdrl, fedavg or centralized")
+    p.add_argument("--engine", choices=("embedded", "flower"), default=None,
+                   help="embedded (in-process, default) or flower (Flower simulation engine)")
+
+    p = sub.add_parser("train", help="downstream TD3 with frozen embeddings (Algorithm 2)")
+    _add_config_options(p)
+    p.add_argument("--method", default=None, help="one method (default: every method in run.methods)")
+    p.add_argument("--device", default=None, help="cpu, cuda or auto")
+
+    p = sub.add_parser("report", help="Table 2, Fig. 4 and Fig. 5 from a run directory")
+    p.add_argument("run_dir", type=Path, nargs="?", default=None)
+    p.add_argument("--out", type=Path, default=None, help="same as RUN_DIR")
+
+    p = sub.add_parser("run", help="every stage for every method, skipping what is complete")
+    _add_config_options(p)
+    p.add_argument("--device", default=None, help="cpu, cuda or auto")
+    return parser
+
+
+def _resolve(args: argparse.Namespace):
+    from fdrl.config import load_config
+    from fdrl.pipeline import open_run_dir, prepare_run_dir
+
+    out = args.out or DEFAULT_OUT
+    extra = list(args.overrides)
+    if getattr(args, "engine", None):
+        extra.append(f"federation.engine={args.engine}")
+    if getattr(args, "device", None):
+        extra.append(f"run.device={args.device}")
+    if args.preset is None and args.config is None and not extra and (out / "config.toml").is_file():
+        return open_run_dir(out)
+    config = load_config(args.preset, extra, file=args.config)
+    return config, prepare_run_dir(config, out)
+
+
+def _main(args: argparse.Namespace, console) -> int:
+    from fdrl import pipeline
+
+    if args.command == "report":
+        run_dir = args.run_dir or args.out or DEFAULT_OUT
+        config, layout = pipeline.open_run_dir(run_dir)
+        with RichProgress(console) as progress:
+            path = pipeline.report(config, layout, progress)
+        console.print(f"report written: {path}")
+        return 0
+
+    config, layout = _resolve(args)
+    _set_threads(config.run.torch_threads)
+    start = time.perf_counter()
+    with RichProgress(console) as progress:
+        if args.command == "collect":
+            done = pipeline.collect(config, layout, progress)
+            console.print(f"collected {len(done)} dataset(s) in {layout.data}" if done
+                          else f"nothing to do: every dataset in {layout.data} is complete")
+        elif args.command == "pretrain":
+            pipeline.collect(config, layout, progress)
+            did = pipeline.pretrain(config, layout, args.method, progress)
+            console.print(f"pretrained {args.method} in {layout.pretrain(args.method)}" if did
+                          else f"nothing to do: {args.method} pretraining is complete")
+        elif args.command == "train":
+            methods = [args.method] if args.method else config.run.methods
+            for method in methods:
+                did = pipeline.train(config, layout, method, progress)
+                console.print(f"trained {method}" if did else f"nothing to do: {method} training is complete")
+        elif args.command == "run":
+            from fdrl.pipeline import run_all
+
+            summary = run_all(config, layout, progress)
+            console.print(summary)
+    console.print(f"done in {time.perf_counter() - start:.1f} s; run directory {layout.root}")
+    return 0
+
+
+def _set_threads(threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(threads if threads > 0 else max(os.cpu_count() or 1, 1))
+
+
+def main(argv: list[str] | None = None) -> int:
+    from rich.console import Console
+
+    args = build_parser().parse_args(argv)
+    console = Console(stderr=False)
+    error_console = Console(stderr=True)
+    try:
+        return _main(args, console)
+    except FdrlError as exc:
+        if args.debug:
+            raise
+        error_console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+        return 2
+    except KeyboardInterrupt:
+        error_console.print("interrupted; rerun the same command to resume")
+        return 130
+    except ModuleNotFoundError as exc:
+        if args.debug or not (exc.name or "").startswith("fdrl"):
+            raise
+        error_console.print(f"[bold red]error:[/] stage `{args.command}` is not built yet ({exc.name} is missing)",
+                            soft_wrap=True)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,443 @@
+"""Typed configuration of every stage, in one place.
+
+Each field is one documented meaning with its default beside it. ``source`` says where the default
+comes from: ``paper`` (a value the F-DRL paper gives), ``literature`` (with a citation in ``help``)
+or ``ours`` (a value the paper leaves open, with the reason in ``help``). ``docs/hyperparameters.md``
+is generated from these fields (``python -m fdrl.config`` prints it) and a test keeps it in sync.
+
+Presets live in ``configs/<name>.toml`` and override the defaults; ``--set section.key=value``
+overrides a preset. Unknown keys, wrong types and out-of-range values are one-line ``ConfigError``s.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from fdrl.errors import ConfigError
+
+TASKS: tuple[str, ...] = (
+    "button-press-topdown-v3",
+    "door-open-v3",
+    "drawer-open-v3",
+    "drawer-close-v3",
+    "reach-v3",
+    "window-open-v3",
+    "window-close-v3",
+)
+"""The paper's seven MetaWorld v3 tasks (section 4.1), one federated client each."""
+
+PRETRAIN_METHODS: tuple[str, ...] = ("fdrl", "fedavg", "centralized")
+"""Methods with a federated/pooled representation pretraining stage (section 4.2)."""
+
+METHODS: tuple[str, ...] = (*PRETRAIN_METHODS, "local", "raw")
+"""All five compared methods: three pretrained encoders, local end-to-end, raw states."""
+
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
+
+
+def param(
+    default: Any,
+    help: str,
+    *,
+    source: str = "ours",
+    min: float | None = None,
+    max: float | None = None,
+    choices: tuple[Any, ...] | None = None,
+) -> Any:
+    """A config field: its default, a one-line meaning, where the default comes from, its range."""
+    meta = {"help": help, "source": source, "min": min, "max": max, "choices": choices}
+    if isinstance(default, (list, dict)):
+        return field(default_factory=lambda: type(default)(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass
+class RunSection:
+    """What to run: tasks, methods, seeds, device."""
+
+    tasks: list[str] = param(list(TASKS), "MetaWorld v3 tasks, one federated client each", source="paper")
+    methods: list[str] = param(list(METHODS), "methods compared downstream (section 4.2)", source="paper")
+    seed: int = param(0, "master seed: datasets, pretraining and the first RL seed derive from it", min=0)
+    device: str = param("auto", "torch device for training: auto (cuda if available), cpu or cuda",
+                        choices=("auto", "cpu", "cuda"))
+    episode_steps: int = param(500, "steps per episode in collection, RL and evaluation (MetaWorld truncates at 500)",
+                               source="paper", min=1, max=500)
+    torch_threads: int = param(0, "torch intra-op threads; 0 = all cores of this machine", min=0)
+
+
+@dataclass
+class CollectSection:
+    """Offline trajectories per client (section 3.4.1: a mixture of random and expert data)."""
+
+    random_episodes: int = param(20, "uniform-random-action episodes per client (state-action coverage)", min=0)
+    expert_episodes: int = param(20, "noisy scripted-expert episodes per client (metaworld.policies)", min=0)
+    expert_action_noise: float = param(
+        0.3, "std of Gaussian noise added to the expert's actions (clipped to [-1, 1]) for coverage; "
+        "0.3 keeps the expert's success high while visiting off-path states", min=0.0)
+    validation_fraction: float = param(
+        0.2, "fraction of each client's episodes (whole episodes) held out for validation and fingerprints",
+        min=0.0, max=0.9)
+
+
+@dataclass
+class RepresentationSection:
+    """Local representation learning (section 3.4.1, 4.1): E_theta, F_phi and their losses (eq 1-8)."""
+
+    latent_dim: int = param(16, "dimension D of z(s) and z(s,a)", source="paper", min=1)
+    encoder_hidden: list[int] = param([64, 64], "hidden layers of the state encoder E_theta (ReLU)", source="paper")
+    dynamics_hidden: list[int] = param([64, 64], "hidden layers of the action-conditioned module F_phi (ReLU)",
+                                       source="paper")
+    dynamics_form: str = param("paper", "F_phi output: paper = MLP([z, a]); residual = z + MLP([z, a])",
+                               choices=("paper", "residual"))
+    learning_rate: float = param(1e-4, "Adam learning rate of E_theta and F_phi", source="paper", min=0.0)
+    batch_size: int = param(128, "minibatch size of local representation learning", source="paper", min=2)
+    local_epochs: int = param(20, "passes over the client's training split per federated round", source="paper", min=1)
+    temporal_alpha: float = param(2.0, "alpha in eq 1's action kernel exp(-alpha ||a||_1) (Botteghi et al. 2021)",
+                                  source="literature", min=0.0)
+    action_beta: float = param(10.0, "beta in eq 2-4's action kernel exp(-beta ||a1-a2||^2) (Botteghi et al. 2021)",
+                               source="literature", min=0.0)
+    weight_temporal: float = param(1.0, "w_temp in eq 5 (Botteghi et al. 2021)", source="literature", min=0.0)
+    weight_causality: float = param(2.0, "w_caus in eq 5 (Botteghi et al. 2021)", source="literature", min=0.0)
+    weight_proportionality: float = param(1.0, "w_prop in eq 5 (Botteghi et al. 2021)", source="literature", min=0.0)
+    weight_repeatability: float = param(1.0, "w_rep in eq 5 (Botteghi et al. 2021)", source="literature", min=0.0)
+    weight_variance: float = param(1.0, "w_var in eq 5 (VICReg, Bardes et al. 2022: equal weight)", source="literature",
+                                   min=0.0)
+    variance_gamma: float = param(1.0, "VICReg target std gamma of each latent dimension (Bardes et al. 2022)",
+                                  source="literature", min=0.0)
+    variance_eps: float = param(1e-4, "VICReg epsilon inside sqrt(var + eps) (Bardes et al. 2022)",
+                                source="literature", min=0.0)
+    pair_sampling: str = param(
+        "independent", "how (t1, t2) pairs of eq 2-4 are drawn: independent = a second sampled batch "
+        "(Botteghi et al. 2021); permutation = a within-batch permutation", source="literature",
+        choices=("independent", "permutation"))
+    causality_variant: str = param(
+        "paper", "eq 4 as written (paper) or only over pairs with different rewards "
+        "(reward_masked, Jonschkowski & Brock 2015)", source="paper", choices=("paper", "reward_masked"))
+    weight_dynamics: float = param(1.0, "w_dyn in eq 8", min=0.0)
+    weight_wrong_action: float = param(1.0, "w_wa in eq 8", min=0.0)
+    contrastive_temperature: float = param(0.1, "temperature T of the wrong-action loss (eq 7)", min=1e-8)
+    contrastive_eps: float = param(1e-6, "epsilon inside the log of eq 7 for numerical stability", min=0.0)
+    observation_std_floor: float = param(
+        0.0, "if > 0, standardise observations per client with std floored at this value; 0 = raw "
+        "observations as in the paper (a floor avoids amplifying near-constant dims)", min=0.0)
+    fingerprint_batches: int = param(50, "validation batches averaged into summary e_i", source="paper", min=1)
+    fingerprint_batch_size: int = param(64, "size of each fingerprint batch", source="paper", min=1)
+
+
+@dataclass
+class FederationSection:
+    """Federated aggregation (section 3.4.2, eq 9-14) and the engines that run it."""
+
+    rounds: int = param(100, "federated rounds R", source="paper", min=1)
+    similarity_temperature: float = param(
+        0.01, "T of eq 12's softmax over similarity scores; summaries are nearly collinear (cosines "
+        "0.98-0.999), so T >= 0.1 gives uniform weights: 0.01 keeps them selective (measured)", min=1e-8)
+    uniform_mix: float = param(0.5, "alpha of eq 12: weight of the similarity softmax vs the uniform prior 1/N",
+                               min=0.0, max=1.0)
+    global_mix: float = param(1.0, "alpha of eq 14: 1 = overwrite local theta by the global one (FedAvg), "
+                              "0 = keep local", min=0.0, max=1.0)
+    share_dynamics: bool = param(False, "also aggregate F_phi (the paper shares only the state encoder theta)",
+                                 source="paper")
+    engine: str = param("embedded", "embedded (in-process, fast) or flower (Flower simulation engine)",
+                        choices=("embedded", "flower"))
+    client_timeout_s: float = param(600.0, "seconds the server waits for a client's reply in a round", min=1.0)
+    update_norm_bound: float = param(0.0, "if > 0, reject a client update whose L2 distance from the last "
+                                     "global encoder exceeds this bound; 0 = no bound", min=0.0)
+
+
+@dataclass
+class RLSection:
+    """Downstream TD3 with frozen embeddings (section 3.5, 4.1, Algorithm 2)."""
+
+    total_steps: int = param(200_000, "environment steps per (method, task, seed)", source="paper", min=1)
+    seeds: int = param(3, "independent RL seeds per (method, task)", source="paper", min=1)
+    hidden: list[int] = param([256, 256], "hidden layers of the actor and each critic", source="paper")
+    gamma: float = param(0.99, "discount factor", source="paper", min=0.0, max=1.0)
+    tau: float = param(0.005, "Polyak coefficient of the target networks", source="paper", min=0.0, max=1.0)
+    policy_delay: int = param(2, "critic updates per actor and target update", source="paper", min=1)
+    batch_size: int = param(256, "TD3 minibatch size", source="paper", min=1)
+    exploration_noise: float = param(0.2, "std of Gaussian exploration noise on actions", source="paper", min=0.0)
+    target_noise: float = param(0.2, "std of target policy smoothing noise (Fujimoto et al. 2018)",
+                                source="literature", min=0.0)
+    target_noise_clip: float = param(0.5, "clip of the target smoothing noise (Fujimoto et al. 2018)",
+                                     source="literature", min=0.0)
+    learning_rate: float = param(3e-4, "Adam learning rate of actor and critics (Fujimoto et al. 2018)",
+                                 source="literature", min=0.0)
+    learning_starts: int = param(5_000, "uniform-random warm-up steps before the policy acts and updates", min=0)
+    buffer_size: int = param(1_000_000, "replay buffer capacity (Fujimoto et al. 2018)", source="literature", min=1)
+    reward_scale: float = param(1.0, "multiplier on rewards stored in the replay buffer", min=0.0)
+    eval_every: int = param(5_000, "steps between evaluations (40 checkpoints in 200k, as Table 2 implies)",
+                            source="paper", min=1)
+    eval_episodes: int = param(10, "episodes of the deterministic policy per evaluation", min=1)
+    checkpoint_every: int = param(20_000, "steps between checkpoints of agents, optimisers, buffers and RNGs", min=1)
+    precision: str = param("fp32", "matmul precision of TD3 updates: fp32 or bf16 (autocast)",
+                           choices=("fp32", "bf16"))
+
+
+@dataclass
+class ReportSection:
+    """Evaluation and report (section 4.3-4.5)."""
+
+    stability_window: float = param(0.7, "fraction of checkpoints in the stability window (section 4.4)",
+                                    source="paper", min=0.0, max=1.0)
+    std_ddof: int = param(0, "delta degrees of freedom of the std across seeds", min=0, max=1)
+    ci_method: str = param("t", "95% CI of the mean curve: t (Student) or bootstrap", choices=("t", "bootstrap"))
+    saturation_threshold: float = param(95.0, "a task is saturated when every method reaches this success (%) "
+                                        "within the first quarter of checkpoints", min=0.0, max=100.0)
+
+
+@dataclass
+class Config:
+    """The whole configuration of one run."""
+
+    run: RunSection = field(default_factory=RunSection)
+    collect: CollectSection = field(default_factory=CollectSection)
+    representation: RepresentationSection = field(default_factory=RepresentationSection)
+    federation: FederationSection = field(default_factory=FederationSection)
+    rl: RLSection = field(default_factory=RLSection)
+    report: ReportSection = field(default_factory=ReportSection)
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+def _sections() -> dict[str, type]:
+    return {f.name: f.type if isinstance(f.type, type) else _resolve(f.type) for f in dataclasses.fields(Config)}
+
+
+def _resolve(name: str) -> type:
+    return globals()[name]
+
+
+def _field_types(section_cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(section_cls)
+
+
+def _coerce(value: Any, annotation: Any, key: str) -> Any:
+    origin = typing.get_origin(annotation)
+    if origin is list:
+        (item_type,) = typing.get_args(annotation)
+        if isinstance(value, str):
+            value = [v.strip() for v in value.split(",") if v.strip()]
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"config key {key} must be a list of {item_type.__name__}, got {value!r}; "
+                              f"write e.g. {key}=a,b")
+        return [_coerce(v, item_type, key) for v in value]
+    if origin in (typing.Union, types.UnionType):
+        raise ConfigError(f"internal: union type for {key}")
+    if annotation is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
+            return value.lower() in ("true", "1", "yes")
+        raise ConfigError(f"config key {key} must be true or false, got {value!r}")
+    if annotation is int:
+        if isinstance(value, bool):
+            raise ConfigError(f"config key {key} must be an integer, got {value!r}")
+        if isinstance(value, int):
+            return value
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+        if isinstance(value, str):
+            try:
+                return int(value.replace("_", ""))
+            except ValueError:
+                pass
+        raise ConfigError(f"config key {key} must be an integer, got {value!r}")
+    if annotation is float:
+        if isinstance(value, bool):
+            raise ConfigError(f"config key {key} must be a number, got {value!r}")
+        if isinstance(value, (int, float)):
+            return float(value)
+        if isinstance(value, str):
+            try:
+                return float(value)
+            except ValueError:
+                pass
+        raise ConfigError(f"config key {key} must be a number, got {value!r}")
+    if annotation is str:
+        if isinstance(value, str):
+            return value
+        raise ConfigError(f"config key {key} must be a string, got {value!r}")
+    raise ConfigError(f"internal: unsupported type {annotation} for {key}")
+
+
+def _check_range(value: Any, meta: dict[str, Any], key: str) -> None:
+    values = value if isinstance(value, list) else [value]
+    for v in values:
+        if meta["choices"] is not None and v not in meta["choices"]:
+            nearest = difflib.get_close_matches(str(v), [str(c) for c in meta["choices"]], n=1)
+            hint = f" (did you mean {nearest[0]}?)" if nearest else ""
+            raise ConfigError(f"config key {key} = {v!r} is not one of {', '.join(map(str, meta['choices']))}{hint}")
+        if meta["min"] is not None and v < meta["min"]:
+            raise ConfigError(f"config key {key} = {v!r} is below its minimum {meta['min']}")
+        if meta["max"] is not None and v > meta["max"]:
+            raise ConfigError(f"config key {key} = {v!r} is above its maximum {meta['max']}")
+
+
+def valid_keys() -> list[str]:
+    """Every ``section.key`` a config accepts."""
+    keys = []
+    for section, cls in _sections().items():
+        keys += [f"{section}.{f.name}" for f in dataclasses.fields(cls)]
+    return keys
+
+
+def _unknown_key(key: str) -> ConfigError:
+    nearest = difflib.get_close_matches(key, valid_keys(), n=1, cutoff=0.5)
+    hint = f"; did you mean {nearest[0]}?" if nearest else "; see docs/hyperparameters.md for valid keys"
+    return ConfigError(f"unknown config key {key}{hint}")
+
+
+def set_value(config: Config, key: str, value: Any) -> None:
+    """Set ``section.key`` to ``value`` (coerced to the field's type and range-checked)."""
+    section_name, _, name = key.partition(".")
+    sections = _sections()
+    if section_name not in sections or not name:
+        raise _unknown_key(key)
+    section = getattr(config, section_name)
+    fields = {f.name: f for f in dataclasses.fields(section)}
+    if name not in fields:
+        raise _unknown_key(key)
+    coerced = _coerce(value, _field_types(type(section))[name], key)
+    _check_range(coerced, dict(fields[name].metadata), key)
+    setattr(section, name, coerced)
+
+
+def _apply_mapping(config: Config, mapping: dict[str, Any], origin: str) -> None:
+    for section_name, body in mapping.items():
+        if not isinstance(body, dict):
+            raise ConfigError(f"{origin}: top-level key {section_name} must be a [section] table; "
+                              f"valid sections: {', '.join(_sections())}")
+        for name, value in body.items():
+            set_value(config, f"{section_name}.{name}", value)
+
+
+def _check_consistency(config: Config) -> None:
+    for task in config.run.tasks:
+        if task not in TASKS:
+            nearest = difflib.get_close_matches(task, TASKS, n=1)
+            hint = f" (did you mean {nearest[0]}?)" if nearest else ""
+            raise ConfigError(f"unknown task {task!r}{hint}; valid tasks: {', '.join(TASKS)}")
+    if not config.run.tasks:
+        raise ConfigError("run.tasks is empty; choose at least one of: " + ", ".join(TASKS))
+    if len(set(config.run.tasks)) != len(config.run.tasks):
+        raise ConfigError("run.tasks lists a task twice; each task is one client")
+    for method in config.run.methods:
+        if method not in METHODS:
+            nearest = difflib.get_close_matches(method, METHODS, n=1)
+            hint = f" (did you mean {nearest[0]}?)" if nearest else ""
+            raise ConfigError(f"unknown method {method!r}{hint}; valid methods: {', '.join(METHODS)}")
+    if config.collect.random_episodes + config.collect.expert_episodes < 2:
+        raise ConfigError("collect.random_episodes + collect.expert_episodes must be at least 2 "
+                          "(one training and one validation episode)")
+
+
+def available_presets() -> list[str]:
+    return sorted(p.stem for p in CONFIG_DIR.glob("*.toml"))
+
+
+def load_config(
+    preset: str | None = None,
+    overrides: list[str] | tuple[str, ...] = (),
+    file: Path | None = None,
+) -> Config:
+    """Defaults, then a preset (``configs/<preset>.toml``) or a config file, then ``key=value`` overrides."""
+    config = Config()
+    if preset is not None:
+        path = CONFIG_DIR / f"{preset}.toml"
+        if not path.is_file():
+            presets = available_presets()
+            nearest = difflib.get_close_matches(preset, presets, n=1)
+            hint = f" (did you mean {nearest[0]}?)" if nearest else ""
+            raise ConfigError(f"unknown preset {preset!r}{hint}; valid presets: {', '.join(presets)}")
+        file = path
+    if file is not None:
+        _apply_mapping(config, read_toml(file), str(file))
+    for item in overrides:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ConfigError(f"override {item!r} is not key=value; write e.g. --set rl.total_steps=50000")
+        set_value(config, key.strip(), _parse_scalar(value.strip()))
+    _check_consistency(config)
+    return config
+
+
+def read_toml(path: Path) -> dict[str, Any]:
+    """Read a TOML file, turning a syntax error into a one-line ``ConfigError``."""
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"config file {path} does not exist") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config file {path} is not valid TOML ({exc}); fix the syntax") from None
+
+
+def _parse_scalar(text: str) -> Any:
+    """Parse a command-line value as TOML when it is a TOML literal, else keep it as a string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def to_dict(config: Config) -> dict[str, dict[str, Any]]:
+    return dataclasses.asdict(config)
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(value)
+
+
+def to_toml(config: Config) -> str:
+    """The resolved config as TOML text (what ``config.toml`` in the run directory holds)."""
+    lines = []
+    for section, body in to_dict(config).items():
+        lines.append(f"[{section}]")
+        lines += [f"{key} = {_toml_value(value)}" for key, value in body.items()]
+        lines.append("")
+    return "\n".join(lines)
+
+
+def hyperparameters_markdown() -> str:
+    """The table of every config key, default, source and meaning (``docs/hyperparameters.md``)."""
+    out = [
+        "# Hyperparameters",
+        "",
+        "Generated from `src/fdrl/config.py` by `python -m fdrl.config > docs/hyperparameters.md`;",
+        "a test keeps the two in sync. Source: **paper** = a value the F-DRL paper gives; **literature** =",
+        "from the cited work; **ours** = the paper leaves it open, the reason is in the meaning column.",
+        "Override any key with `--set section.key=value`; presets in `configs/` change some of them.",
+        "",
+    ]
+    for section, cls in _sections().items():
+        out += [f"## `{section}`", "", (cls.__doc__ or "").strip(), "",
+                "| key | default | source | meaning |", "|---|---|---|---|"]
+        for f in dataclasses.fields(cls):
+            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+            meaning = f.metadata["help"].replace("|", "\\|")
+            out.append(f"| `{section}.{f.name}` | `{_toml_value(default)}` | {f.metadata['source']} | {meaning} |")
+        out.append("")
+    return "\n".join(out)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    import sys
+
+    sys.stdout.write(hyperparameters_markdown())

@@ -1,0 +1,333 @@
+"""Offline data of one client: collection (random + noisy expert), Minari storage, minibatches.
+
+Each client's data is two Minari datasets (arrow format) split by whole episodes,
+``data/<task>/train`` and ``data/<task>/validation``, plus ``data/<task>/manifest.json`` (counts,
+seeds, success rates, package versions). In memory a split is a flat ``Transitions`` table.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass, fields
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+
+from fdrl.config import CollectSection
+from fdrl.envs import ACTION_DIM, EPISODE_STEPS, OBS_DIM, check_task, expert_policy, make_env
+from fdrl.errors import DataError
+from fdrl.io import read_json, write_json
+from fdrl.progress import NULL_PROGRESS, Progress
+
+SPLITS = ("train", "validation")
+
+
+@dataclass
+class Transitions:
+    """A flat table of transitions (s, a, r, s') with per-row episode bookkeeping."""
+
+    observations: np.ndarray  # [T, 39] float32
+    actions: np.ndarray  # [T, 4] float32
+    rewards: np.ndarray  # [T] float32
+    next_observations: np.ndarray  # [T, 39] float32
+    terminations: np.ndarray  # [T] bool
+    truncations: np.ndarray  # [T] bool
+    episode_ids: np.ndarray  # [T] int64, the episode's index within the client's collection
+    expert: np.ndarray  # [T] bool, whether the row comes from an expert episode
+
+    def __len__(self) -> int:
+        return len(self.rewards)
+
+    def take(self, index: np.ndarray) -> Transitions:
+        """The rows at ``index`` as a new table."""
+        return Transitions(**{f.name: getattr(self, f.name)[index] for f in fields(self)})
+
+    @staticmethod
+    def concatenate(parts: list[Transitions]) -> Transitions:
+        return Transitions(**{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(Transitions)})
+
+
+@dataclass
+class Episode:
+    """One collected episode: observations has one row more than actions."""
+
+    observations: np.ndarray  # [T+1, 39] float64
+    actions: np.ndarray  # [T, 4] float32
+    rewards: np.ndarray  # [T] float64
+    terminations: np.ndarray  # [T] bool
+    truncations: np.ndarray  # [T] bool
+    success: bool
+    expert: bool
+    seed: int
+
+
+@dataclass
+class ClientData:
+    """One client's offline data, split by whole episodes."""
+
+    task: str
+    train: Transitions
+    validation: Transitions
+
+
+# ----------------------------------------------------------------------------- collection
+
+
+def _rollout(env, act, steps: int, expert: bool, seed: int) -> Episode:
+    obs, _ = env.reset()
+    observations, actions, rewards, terms, truncs = [obs], [], [], [], []
+    success = False
+    for _ in range(steps):
+        action = np.clip(act(obs), -1.0, 1.0).astype(np.float32)
+        obs, reward, terminated, truncated, info = env.step(action)
+        observations.append(obs)
+        actions.append(action)
+        rewards.append(reward)
+        terms.append(terminated)
+        success = success or bool(info.get("success", 0.0))
+        truncated = truncated or len(actions) == steps
+        truncs.append(truncated)
+        if terminated or truncated:
+            break
+    return Episode(np.asarray(observations, dtype=np.float64), np.asarray(actions, dtype=np.float32),
+                   np.asarray(rewards, dtype=np.float64), np.asarray(terms, dtype=bool),
+                   np.asarray(truncs, dtype=bool), success, expert, seed)
+
+
+def client_seed(seed: int, task: str) -> int:
+    """A per-client seed derived from the run seed and the task name (stable across task subsets)."""
+    return int(np.random.SeedSequence([seed, *check_task(task).encode()]).generate_state(1)[0])
+
+
+def collect_episodes(task: str, cfg: CollectSection, seed: int, episode_steps: int = EPISODE_STEPS,
+                     progress: Progress = NULL_PROGRESS) -> list[Episode]:
+    """Roll out ``cfg.random_episodes`` random and ``cfg.expert_episodes`` noisy-expert episodes.
+
+    The same ``(task, cfg, seed)`` gives identical arrays: the environment is seeded through
+    ``gym.make(..., seed=)`` and actions and noise come from one ``numpy`` generator.
+    """
+    env_seed = client_seed(seed, task)
+    env = make_env(task, env_seed, episode_steps)
+    rng = np.random.default_rng(env_seed)
+    expert = expert_policy(task)
+
+    def random_act(obs: np.ndarray) -> np.ndarray:
+        return rng.uniform(-1.0, 1.0, ACTION_DIM).astype(np.float32)
+
+    def noisy_expert_act(obs: np.ndarray) -> np.ndarray:
+        return expert(obs) + rng.normal(0.0, cfg.expert_action_noise, ACTION_DIM).astype(np.float32)
+
+    episodes = []
+    progress.start(f"collect {task}", cfg.random_episodes + cfg.expert_episodes)
+    for kind, count, act in (("random", cfg.random_episodes, random_act), ("expert", cfg.expert_episodes,
+                                                                           noisy_expert_act)):
+        for _ in range(count):
+            episodes.append(_rollout(env, act, episode_steps, kind == "expert", env_seed))
+            progress.advance(f"collect {task}")
+    env.close()
+    return episodes
+
+
+def split_episodes(episodes: list[Episode], validation_fraction: float, seed: int) -> dict[str, list[int]]:
+    """Episode indices per split: whole episodes, stratified so both kinds appear in each split."""
+    rng = np.random.default_rng(seed)
+    splits: dict[str, list[int]] = {"train": [], "validation": []}
+    for is_expert in (False, True):
+        ids = np.array([i for i, ep in enumerate(episodes) if ep.expert == is_expert])
+        if len(ids) == 0:
+            continue
+        ids = rng.permutation(ids)
+        n_val = int(round(validation_fraction * len(ids)))
+        if validation_fraction > 0 and len(episodes) >= 2:
+            n_val = min(max(n_val, 1), len(ids) - 1) if len(ids) > 1 else n_val
+        splits["validation"] += sorted(ids[:n_val].tolist())
+        splits["train"] += sorted(ids[n_val:].tolist())
+    if not splits["train"] or (validation_fraction > 0 and not splits["validation"]):
+        raise DataError("too few episodes to split into train and validation; collect more episodes")
+    return {k: sorted(v) for k, v in splits.items()}
+
+
+# ----------------------------------------------------------------------------- Minari storage
+
+
+def _spaces():
+    import gymnasium as gym
+
+    observation_space = gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float64)
+    action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
+    return observation_space, action_space
+
+
+def _write_minari(episodes: list[Episode], ids: list[int], dataset_name: str, destination: Path) -> None:
+    import minari
+    from minari.data_collector import EpisodeBuffer
+
+    observation_space, action_space = _spaces()
+    buffers = [
+        EpisodeBuffer(id=k, seed=episodes[i].seed, observations=list(episodes[i].observations),
+                      actions=list(episodes[i].actions), rewards=list(episodes[i].rewards),
+                      terminations=list(episodes[i].terminations), truncations=list(episodes[i].truncations))
+        for k, i in enumerate(ids)
+    ]
+    with tempfile.TemporaryDirectory(dir=destination.parent, prefix=".minari-") as tmp:
+        previous = os.environ.get("MINARI_DATASETS_PATH")
+        os.environ["MINARI_DATASETS_PATH"] = tmp
+        try:
+            minari.create_dataset_from_buffers(
+                dataset_id=f"fdrl/{dataset_name}-v0", buffer=buffers, algorithm_name="random+noisy-expert",
+                observation_space=observation_space, action_space=action_space, data_format="arrow",
+                author="fdrl", description="F-DRL offline trajectories (random + noisy scripted expert)",
+            )
+        finally:
+            if previous is None:
+                os.environ.pop("MINARI_DATASETS_PATH", None)
+            else:
+                os.environ["MINARI_DATASETS_PATH"] = previous
+        created = Path(tmp) / "fdrl" / f"{dataset_name}-v0" / "data"
+        if destination.exists():
+            shutil.rmtree(destination)
+        os.replace(created, destination)
+
+
+def _package_versions() -> dict[str, str]:
+    versions = {}
+    for name in ("fdrl", "metaworld", "mujoco", "gymnasium", "minari", "numpy", "torch"):
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = "not installed"
+    return versions
+
+
+def write_client_dataset(task: str, episodes: list[Episode], cfg: CollectSection, seed: int,
+                         directory: Path) -> dict:
+    """Write one client's train/validation Minari datasets and manifest into ``directory``, atomically.
+
+    Everything is built in a hidden sibling folder and renamed onto ``directory`` at the end, so a
+    killed collection never leaves a half-written dataset that looks complete.
+    """
+    directory = Path(directory)
+    directory.parent.mkdir(parents=True, exist_ok=True)
+    splits = split_episodes(episodes, cfg.validation_fraction, client_seed(seed, task) + 1)
+    staging = Path(tempfile.mkdtemp(dir=directory.parent, prefix=f".{directory.name}-"))
+    try:
+        short = task.removesuffix("-v3")
+        for split, ids in splits.items():
+            if ids:
+                _write_minari(episodes, ids, f"{short}-{split}", staging / split)
+
+        def rate(expert: bool) -> float | None:
+            eps = [e for e in episodes if e.expert == expert]
+            return 100.0 * float(np.mean([e.success for e in eps])) if eps else None
+
+        manifest = {
+            "task": task, "seed": seed, "env_seed": client_seed(seed, task),
+            "random_episodes": cfg.random_episodes, "expert_episodes": cfg.expert_episodes,
+            "expert_action_noise": cfg.expert_action_noise, "episode_steps": max(len(e.actions) for e in episodes),
+            "splits": {k: {"episodes": v, "transitions": int(sum(len(episodes[i].actions) for i in v))}
+                       for k, v in splits.items()},
+            "expert_episodes_ids": [i for i, e in enumerate(episodes) if e.expert],
+            "success_rate": {"random": rate(False), "expert": rate(True)},
+            "observation_shape": [OBS_DIM], "action_shape": [ACTION_DIM], "format": "minari-arrow",
+            "versions": _package_versions(),
+        }
+        write_json(staging / "manifest.json", manifest)
+        if directory.exists():
+            shutil.rmtree(directory)
+        os.replace(staging, directory)
+    finally:
+        if staging.exists():
+            shutil.rmtree(staging)
+    return manifest
+
+
+def dataset_complete(directory: Path) -> bool:
+    """A client dataset is complete when its manifest exists (it is renamed into place last)."""
+    return (Path(directory) / "manifest.json").is_file()
+
+
+def _read_split(path: Path, task: str, episode_ids: list[int], expert_ids: set[int]) -> Transitions:
+    from minari import MinariDataset
+
+    if not path.is_dir():
+        raise DataError(f"dataset split {path} is missing; rerun `fdrl collect` for {task}")
+    try:
+        dataset = MinariDataset(str(path))
+        parts = []
+        if dataset.total_episodes != len(episode_ids):
+            raise DataError(f"dataset {path} holds {dataset.total_episodes} episodes but its manifest lists "
+                            f"{len(episode_ids)}; delete {path.parent} and rerun `fdrl collect`")
+        for k, episode in enumerate(dataset.iterate_episodes()):
+            obs = np.asarray(episode.observations, dtype=np.float32)
+            actions = np.asarray(episode.actions, dtype=np.float32)
+            if obs.ndim != 2 or obs.shape[1] != OBS_DIM or actions.ndim != 2 or actions.shape[1] != ACTION_DIM:
+                raise DataError(
+                    f"dataset {path} has observations of shape {obs.shape[1:]} and actions of shape "
+                    f"{actions.shape[1:]}, but {task} needs ({OBS_DIM},) and ({ACTION_DIM},); "
+                    f"delete it and rerun `fdrl collect`")
+            T = len(actions)
+            parts.append(Transitions(
+                observations=obs[:-1], actions=actions, rewards=np.asarray(episode.rewards, dtype=np.float32),
+                next_observations=obs[1:], terminations=np.asarray(episode.terminations, dtype=bool),
+                truncations=np.asarray(episode.truncations, dtype=bool),
+                episode_ids=np.full(T, episode_ids[k], dtype=np.int64),
+                expert=np.full(T, episode_ids[k] in expert_ids)))
+    except DataError:
+        raise
+    except Exception as exc:
+        raise DataError(f"dataset {path} is truncated or corrupt ({type(exc).__name__}: {exc}); "
+                        f"delete {path.parent} and rerun `fdrl collect`") from None
+    if not parts:
+        raise DataError(f"dataset {path} holds no episodes; delete {path.parent} and rerun `fdrl collect`")
+    table = Transitions.concatenate(parts)
+    if not (np.isfinite(table.observations).all() and np.isfinite(table.actions).all()):
+        raise DataError(f"dataset {path} holds NaN or inf values; delete {path.parent} and rerun `fdrl collect`")
+    return table
+
+
+def load_client_data(directory: Path, task: str) -> ClientData:
+    """Read one client's train and validation splits written by ``write_client_dataset``."""
+    directory = Path(directory)
+    if not dataset_complete(directory):
+        raise DataError(f"no complete dataset for {task} in {directory}; run `fdrl collect` first")
+    manifest = read_json(directory / "manifest.json")
+    if manifest.get("task") != task:
+        raise DataError(f"dataset {directory} was collected for {manifest.get('task')!r}, not {task!r}; "
+                        f"rerun `fdrl collect`")
+    expert_ids = set(manifest["expert_episodes_ids"])
+    return ClientData(task, *(_read_split(directory / split, task, manifest["splits"][split]["episodes"], expert_ids)
+                              for split in SPLITS))
+
+
+def collect_client(task: str, cfg: CollectSection, seed: int, directory: Path, episode_steps: int = EPISODE_STEPS,
+                   progress: Progress = NULL_PROGRESS) -> dict:
+    """Collect and write one client's dataset; returns its manifest."""
+    episodes = collect_episodes(task, cfg, seed, episode_steps, progress)
+    return write_client_dataset(task, episodes, cfg, seed, directory)
+
+
+def episodes_to_transitions(episodes: list[Episode], ids: list[int] | None = None) -> Transitions:
+    """Flatten episodes into one ``Transitions`` table (in memory, without Minari)."""
+    ids = list(range(len(episodes))) if ids is None else ids
+    parts = []
+    for i in ids:
+        ep = episodes[i]
+        T = len(ep.actions)
+        parts.append(Transitions(
+            ep.observations[:-1].astype(np.float32), ep.actions, ep.rewards.astype(np.float32),
+            ep.observations[1:].astype(np.float32), ep.terminations, ep.truncations,
+            np.full(T, i, dtype=np.int64), np.full(T, ep.expert)))
+    return Transitions.concatenate(parts)
+
+
+# ----------------------------------------------------------------------------- batching
+
+
+def minibatch_indices(n: int, batch_size: int, rng: np.random.Generator) -> list[np.ndarray]:
+    """One epoch: a random permutation of ``range(n)`` cut into batches (the last one dropped if short)."""
+    order = rng.permutation(n)
+    count = max(n // batch_size, 1)
+    return [order[i * batch_size:(i + 1) * batch_size] for i in range(count)]

@@ -1,0 +1,37 @@
+"""Errors that the CLI turns into one clear line (no traceback unless ``--debug``).
+
+Every error a user can cause (bad config, unknown task, corrupt file, NaN loss) is an
+``FdrlError`` whose message names the problem, the file or key, and the fix.
+"""
+
+from __future__ import annotations
+
+
+class FdrlError(Exception):
+    """Base class: a user-facing error with a one-line message."""
+
+
+class ConfigError(FdrlError):
+    """An unknown, mistyped or out-of-range configuration value."""
+
+
+class DataError(FdrlError):
+    """A missing, truncated, corrupt or mismatched dataset or checkpoint."""
+
+
+class TrainingError(FdrlError):
+    """A training run that cannot go on (e.g. a NaN or inf loss)."""
+
+
+class FederationError(FdrlError):
+    """A federated round that cannot complete (e.g. no client replied)."""
+
+
+def check_finite(value: float, *, what: str, where: str) -> float:
+    """Raise ``TrainingError`` naming ``what`` and ``where`` if ``value`` is NaN or inf."""
+    if value != value or value in (float("inf"), float("-inf")):
+        raise TrainingError(
+            f"{what} became {value} at {where}; the last good checkpoint is kept. "
+            "Lower the learning rate or check the data, then rerun the same command to resume."
+        )
+    return value

@@ -1,0 +1,60 @@
+"""The run directory: one documented layout that every stage reads and writes.
+
+```
+RUN_DIR/
+  config.toml                     the resolved config of the run
+  data/<task>/                    Minari dataset of one client (+ manifest.json)
+  pretrain/<method>/              encoders.safetensors per client, rounds/round_XXXX.json, losses
+  rl/<method>/<task>/seed<k>/     results.csv (method, task, seed, step, success, return), checkpoint
+  report/                         index.md, index.html, figures/*.png, tables/*.csv|md
+  tensorboard/                    event files for `tensorboard --logdir RUN_DIR`
+  stages/<stage>.done             completion markers written atomically at the end of each stage
+```
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+
+@dataclass(frozen=True)
+class RunLayout:
+    """Paths inside one run directory."""
+
+    root: Path
+
+    @property
+    def config(self) -> Path:
+        return self.root / "config.toml"
+
+    @property
+    def data(self) -> Path:
+        return self.root / "data"
+
+    def dataset(self, task: str) -> Path:
+        return self.data / task
+
+    def pretrain(self, method: str) -> Path:
+        return self.root / "pretrain" / method
+
+    def rounds(self, method: str) -> Path:
+        return self.pretrain(method) / "rounds"
+
+    def encoder(self, method: str, task: str) -> Path:
+        """Frozen encoders (E_theta and F_phi) that ``task``'s agents use for ``method``."""
+        return self.pretrain(method) / "encoders" / f"{task}.safetensors"
+
+    def rl(self, method: str, task: str, seed: int) -> Path:
+        return self.root / "rl" / method / task / f"seed{seed}"
+
+    @property
+    def report(self) -> Path:
+        return self.root / "report"
+
+    @property
+    def tensorboard(self) -> Path:
+        return self.root / "tensorboard"
+
+    def stage_marker(self, stage: str) -> Path:
+        return self.root / "stages" / f"{stage}.done"

@@ -1,0 +1,102 @@
+"""Stage orchestration over one run directory: collect -> pretrain -> train -> report.
+
+Each stage reads and writes only files in the run directory (``fdrl.layout``), skips work that is
+already complete and resumes what was interrupted. The CLI calls these functions; they never print.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from fdrl.config import PRETRAIN_METHODS, Config, load_config, read_toml, to_toml
+from fdrl.data import collect_client, dataset_complete
+from fdrl.errors import ConfigError, DataError
+from fdrl.io import read_json, write_json, write_text
+from fdrl.layout import RunLayout
+from fdrl.progress import NULL_PROGRESS, Progress
+
+
+def prepare_run_dir(config: Config, out: Path) -> RunLayout:
+    """Create ``out`` (if needed) and save the resolved config; refuse a run dir made with another config."""
+    layout = RunLayout(Path(out))
+    text = to_toml(config)
+    if layout.config.is_file():
+        if layout.config.read_text() != text:
+            raise ConfigError(f"run directory {out} was created with a different config; rerun with the same "
+                              f"options to resume, or choose a new --out")
+    else:
+        write_text(layout.config, text)
+    return layout
+
+
+def open_run_dir(out: Path) -> tuple[Config, RunLayout]:
+    """The config and layout of an existing run directory (for stages run on their own)."""
+    layout = RunLayout(Path(out))
+    if not layout.config.is_file():
+        raise DataError(f"{out} is not a run directory (no config.toml); create it with `fdrl collect` or `fdrl run`")
+    read_toml(layout.config)
+    return load_config(file=layout.config), layout
+
+
+def record_stage_time(layout: RunLayout, stage: str, seconds: float) -> None:
+    """Accumulate the wall time of a stage in ``stages/timing.json`` (the report shows it)."""
+    path = layout.root / "stages" / "timing.json"
+    timing = read_json(path) if path.is_file() else {}
+    timing[stage] = timing.get(stage, 0.0) + seconds
+    write_json(path, timing)
+
+
+def collect(config: Config, layout: RunLayout, progress: Progress = NULL_PROGRESS) -> list[str]:
+    """Collect every task's dataset that is not complete yet; returns the tasks collected now."""
+    done_now = []
+    start = time.perf_counter()
+    for task in config.run.tasks:
+        directory = layout.dataset(task)
+        if dataset_complete(directory):
+            continue
+        collect_client(task, config.collect, config.run.seed, directory, config.run.episode_steps, progress)
+        done_now.append(task)
+    if done_now:
+        record_stage_time(layout, "collect", time.perf_counter() - start)
+    return done_now
+
+
+def pretrain(config: Config, layout: RunLayout, method: str, progress: Progress = NULL_PROGRESS) -> bool:
+    """Federated (or pooled) representation pretraining for ``method``; returns False if already complete."""
+    if method not in PRETRAIN_METHODS:
+        raise ConfigError(f"method {method!r} has no pretraining stage; choose one of {', '.join(PRETRAIN_METHODS)}")
+    from fdrl.federation import stage
+
+    return stage.pretrain(config, layout, method, progress)
+
+
+def train(config: Config, layout: RunLayout, method: str, progress: Progress = NULL_PROGRESS) -> bool:
+    """Downstream TD3 for every (task, seed) of ``method``; returns False if already complete."""
+    from fdrl.rl import stage
+
+    return stage.train(config, layout, method, progress)
+
+
+def report(config: Config, layout: RunLayout, progress: Progress = NULL_PROGRESS) -> Path:
+    """Write ``report/index.md`` and ``report/index.html`` from whatever the run directory holds."""
+    from fdrl.evaluation import report as report_module
+
+    return report_module.write_report(config, layout, progress)
+
+
+def run_all(config: Config, layout: RunLayout, progress: Progress = NULL_PROGRESS) -> str:
+    """Every stage for every method in ``config.run.methods``, skipping what is complete."""
+    done = []
+    if collect(config, layout, progress):
+        done.append("collect")
+    for method in config.run.methods:
+        if method in PRETRAIN_METHODS and pretrain(config, layout, method, progress):
+            done.append(f"pretrain {method}")
+    for method in config.run.methods:
+        if train(config, layout, method, progress):
+            done.append(f"train {method}")
+    path = report(config, layout, progress)
+    if not done:
+        return f"nothing to do: every stage is complete; report at {path}"
+    return f"ran {', '.join(done)}; report at {path}"
