@@ -76,8 +76,8 @@ class RunSection:
 class CollectSection:
     """Offline trajectories per client (section 3.4.1: a mixture of random and expert data)."""
 
-    random_episodes: int = param(20, "uniform-random-action episodes per client (state-action coverage)", min=0)
-    expert_episodes: int = param(20, "noisy scripted-expert episodes per client (metaworld.policies)", min=0)
+    random_episodes: int = param(10, "uniform-random-action episodes per client (state-action coverage)", min=0)
+    expert_episodes: int = param(10, "noisy scripted-expert episodes per client (metaworld.policies)", min=0)
     expert_action_noise: float = param(
         0.3, "std of Gaussian noise added to the expert's actions (clipped to [-1, 1]) for coverage; "
         "0.3 keeps the expert's success high while visiting off-path states", min=0.0)
