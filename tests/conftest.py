@@ -1,0 +1,32 @@
+"""Shared fixtures: small real MetaWorld datasets, made once per test session."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="session")
+def small_collect_cfg():
+    from fdrl.config import CollectSection
+
+    return CollectSection(random_episodes=2, expert_episodes=2, validation_fraction=0.5)
+
+
+@pytest.fixture(scope="session")
+def small_datasets(tmp_path_factory, small_collect_cfg):
+    """Minari datasets of two tasks (2 random + 2 expert episodes of 150 steps) in a real run directory."""
+    from fdrl.data import collect_client
+    from fdrl.layout import RunLayout
+
+    layout = RunLayout(tmp_path_factory.mktemp("run"))
+    manifests = {}
+    for task in ("reach-v3", "drawer-close-v3"):
+        manifests[task] = collect_client(task, small_collect_cfg, 0, layout.dataset(task), episode_steps=150)
+    return layout, manifests
