@@ -209,7 +209,7 @@ def write_client_dataset(task: str, episodes: list[Episode], cfg: CollectSection
     Everything is built in a hidden sibling folder and renamed onto ``directory`` at the end, so a
     killed collection never leaves a half-written dataset that looks complete.
     """
-    directory = Path(directory)
+    directory = Path(directory).absolute()  # Minari resolves relative paths against its own root
     directory.parent.mkdir(parents=True, exist_ok=True)
     splits = split_episodes(episodes, cfg.validation_fraction, client_seed(seed, task) + 1)
     staging = Path(tempfile.mkdtemp(dir=directory.parent, prefix=f".{directory.name}-"))
