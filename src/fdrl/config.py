@@ -192,8 +192,8 @@ class ReportSection:
     saturation_threshold: float = param(95.0, "a task is saturated when every method reaches this success (%) "
                                         "within the first quarter of checkpoints", min=0.0, max=100.0)
     bootstrap_samples: int = param(2000, "bootstrap resamples for report.ci_method=bootstrap and for rliable's "
-                                   "stratified-bootstrap IQM intervals (rliable's 50000 default is slower, "
-                                   "the same to about 0.5 points)", min=100)
+                                   "stratified-bootstrap IQM intervals (rliable defaults to 50000; fewer keeps "
+                                   "the report fast)", min=100)
 
 
 @dataclass
