@@ -1,0 +1,207 @@
+"""Evaluation metrics as pure numpy functions (section 4.3-4.5 of the paper).
+
+- ``stability``: Table 2's stability metrics over the first 70% of checkpoints (section 4.4).
+- ``mean_ci``: mean learning curve over seeds with a 95% confidence interval (Fig. 4's bands).
+- ``aggregate_across_tasks``: interquartile mean (IQM) and mean across tasks with ``rliable``'s
+  stratified-bootstrap intervals (Agarwal et al. 2021), an addition the paper does not have.
+- ``weight_matrix``, ``effective_clients``, ``similarity_spread``: the aggregation weight analysis of
+  section 4.5 (Fig. 5).
+
+Success rates are in percent. Curves are arrays ``[seeds, checkpoints]``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from fdrl.errors import DataError
+
+
+@dataclass(frozen=True)
+class Stability:
+    """Table 2's numbers for one (method, task)."""
+
+    final_success: float
+    """mean over seeds of the success at the last checkpoint (%)."""
+    mean_seed_std: float
+    """std across seeds at each checkpoint, averaged over the window (%)."""
+    auc_of_std: float
+    """sum over the window of the per-checkpoint std across seeds: Table 2's "AUC Std" (= 28 x mean_seed_std)."""
+    std_of_auc: float
+    """std across seeds of each seed's area under its curve over the window: the text's definition."""
+    window_checkpoints: int
+    """how many checkpoints the window holds."""
+
+
+def window_length(n_checkpoints: int, window: float) -> int:
+    """Checkpoints in the first ``window`` fraction of ``n_checkpoints`` (28 of 40 at 0.7); at least one."""
+    if n_checkpoints < 1:
+        raise DataError("a learning curve needs at least one checkpoint; run `fdrl train` first")
+    return int(min(max(np.floor(window * n_checkpoints + 1e-9), 1), n_checkpoints))
+
+
+def _as_curves(success: np.ndarray) -> np.ndarray:
+    curves = np.asarray(success, dtype=np.float64)
+    if curves.ndim != 2 or curves.shape[0] < 1 or curves.shape[1] < 1:
+        raise DataError(f"success curves must be [seeds, checkpoints], got shape {curves.shape}")
+    return curves
+
+
+def stability(success: np.ndarray, window: float = 0.7, ddof: int = 0) -> Stability:
+    """Table 2's stability metrics of ``success`` [seeds, checkpoints] in percent (section 4.4).
+
+    Over the first ``window`` fraction of checkpoints (the paper's 70%): ``mean_seed_std`` is the
+    across-seed std (``ddof``: 0 = population std, our documented default; 1 = sample std) at each
+    checkpoint averaged over the window; ``auc_of_std`` is its sum over the window (the number Table 2
+    prints as "AUC Std": 28.0 x Mean Seed Std in every row); ``std_of_auc`` is the across-seed std of each
+    seed's area under its curve (sum of success over the window, the same units), which is what the
+    text defines. ``final_success`` is the seed mean at the last checkpoint of the whole curve.
+    With one seed every std is 0 (ddof=0) or NaN (ddof=1).
+    """
+    curves = _as_curves(success)
+    n = window_length(curves.shape[1], window)
+    head = curves[:, :n]
+    per_checkpoint_std = _std(head, ddof)
+    per_seed_auc = head.sum(axis=1)
+    return Stability(
+        final_success=float(curves[:, -1].mean()),
+        mean_seed_std=float(per_checkpoint_std.mean()),
+        auc_of_std=float(per_checkpoint_std.sum()),
+        std_of_auc=float(_std(per_seed_auc[:, None], ddof)[0]),
+        window_checkpoints=n,
+    )
+
+
+def _std(values: np.ndarray, ddof: int) -> np.ndarray:
+    """Std over axis 0; NaN where fewer than ddof + 1 rows (instead of numpy's warning)."""
+    if values.shape[0] <= ddof:
+        return np.full(values.shape[1:], np.nan)
+    return values.std(axis=0, ddof=ddof)
+
+
+def mean_ci(
+    success: np.ndarray,
+    method: str = "t",
+    confidence: float = 0.95,
+    bootstrap_samples: int = 2000,
+    seed: int = 0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean curve over seeds and its ``confidence`` interval per checkpoint: ``(mean, low, high)``.
+
+    ``t``: mean +- t_{(1+c)/2, n-1} s / sqrt(n) with the sample std s (Fig. 4's "95% confidence
+    intervals" over three seeds). ``bootstrap``: percentile interval of the seed mean over
+    ``bootstrap_samples`` resamples of the seeds. With one seed the interval is undefined (NaN).
+    """
+    from scipy import stats
+
+    curves = _as_curves(success)
+    n = curves.shape[0]
+    mean = curves.mean(axis=0)
+    if n < 2:
+        nan = np.full_like(mean, np.nan)
+        return mean, nan, nan.copy()
+    if method == "t":
+        half = stats.t.ppf((1 + confidence) / 2, df=n - 1) * curves.std(axis=0, ddof=1) / np.sqrt(n)
+        return mean, mean - half, mean + half
+    if method == "bootstrap":
+        rng = np.random.default_rng(seed)
+        idx = rng.integers(0, n, size=(bootstrap_samples, n))
+        means = curves[idx].mean(axis=1)
+        tail = (1 - confidence) / 2 * 100
+        low, high = np.percentile(means, [tail, 100 - tail], axis=0)
+        return mean, np.minimum(low, mean), np.maximum(high, mean)
+    raise DataError(f"unknown CI method {method!r}; set report.ci_method to t or bootstrap")
+
+
+@dataclass(frozen=True)
+class Aggregate:
+    """Across-task aggregate of one method's scores with stratified-bootstrap 95% intervals."""
+
+    iqm: float
+    iqm_low: float
+    iqm_high: float
+    mean: float
+    mean_low: float
+    mean_high: float
+    runs: int
+    tasks: int
+
+
+def aggregate_across_tasks(
+    scores: dict[str, np.ndarray], reps: int = 2000, seed: int = 0, confidence: float = 0.95
+) -> dict[str, Aggregate]:
+    """IQM and mean across tasks per method with ``rliable``'s stratified bootstrap (Agarwal et al. 2021).
+
+    ``scores[method]`` is ``[runs, tasks]`` (e.g. final success per seed and task). The bootstrap resamples
+    runs within each task. rliable draws from numpy's global RNG, so it is seeded here and restored.
+    """
+    from rliable import library, metrics
+
+    def both(x: np.ndarray) -> np.ndarray:
+        return np.array([metrics.aggregate_iqm(x), metrics.aggregate_mean(x)])
+
+    clean = {m: np.asarray(s, dtype=np.float64) for m, s in scores.items() if np.asarray(s).size}
+    state = np.random.get_state()
+    try:
+        np.random.seed(seed)
+        points, intervals = library.get_interval_estimates(clean, both, reps=reps,
+                                                           confidence_interval_size=confidence)
+    finally:
+        np.random.set_state(state)
+    out = {}
+    for m, s in clean.items():
+        p, ci = points[m], intervals[m]
+        out[m] = Aggregate(iqm=float(p[0]), iqm_low=float(ci[0, 0]), iqm_high=float(ci[1, 0]),
+                           mean=float(p[1]), mean_low=float(ci[0, 1]), mean_high=float(ci[1, 1]),
+                           runs=s.shape[0], tasks=s.shape[1])
+    return out
+
+
+def weight_matrix(weights: np.ndarray, clients: list[str]) -> tuple[np.ndarray, list[str]]:
+    """Fig. 5's matrix: ``weights`` [rounds, clients] -> [clients, rounds], each round normalised to sum 1,
+    rows sorted by mean weight over rounds, descending (section 4.5). Returns the matrix and row labels."""
+    W = np.asarray(weights, dtype=np.float64)
+    if W.ndim != 2 or W.shape[1] != len(clients):
+        raise DataError(f"weights must be [rounds, {len(clients)} clients], got shape {W.shape}")
+    totals = W.sum(axis=1, keepdims=True)
+    if np.any(totals <= 0) or np.any(W < 0):
+        raise DataError("aggregation weights must be non-negative with a positive sum in every round")
+    W = W / totals
+    order = np.argsort(-W.mean(axis=0), kind="stable")
+    return W[:, order].T, [clients[i] for i in order]
+
+
+def effective_clients(weights: np.ndarray) -> np.ndarray:
+    """Effective number of clients 1 / sum_i w_i^2 per round of ``weights`` [rounds, clients] (normalised first):
+    N for uniform weights, 1 when one client gets all the weight."""
+    W = np.asarray(weights, dtype=np.float64)
+    W = W / W.sum(axis=1, keepdims=True)
+    return 1.0 / np.square(W).sum(axis=1)
+
+
+def similarity_spread(similarity: np.ndarray) -> np.ndarray:
+    """Spread max_i sim_i - min_i sim_i of the similarity scores (eq 11) per round of ``similarity`` [rounds, N]."""
+    S = np.asarray(similarity, dtype=np.float64)
+    return S.max(axis=1) - S.min(axis=1)
+
+
+def relative_change(value: float, reference: float) -> float:
+    """(value - reference) / |reference| in percent; NaN when the reference is 0."""
+    if not np.isfinite(reference) or reference == 0:
+        return float("nan")
+    return 100.0 * (value - reference) / abs(reference)
+
+
+def saturated(curves: dict[str, np.ndarray], threshold: float = 95.0, early: float = 0.25) -> bool:
+    """A task is saturated when every method's seed-mean success reaches ``threshold`` % within the first
+    ``early`` fraction of checkpoints (the paper omits such tasks from Table 2: variance is uninformative)."""
+    if not curves:
+        return False
+    for success in curves.values():
+        mean = _as_curves(success).mean(axis=0)
+        n = max(int(np.ceil(early * mean.size)), 1)
+        if mean[:n].max() < threshold:
+            return False
+    return True

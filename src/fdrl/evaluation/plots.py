@@ -1,0 +1,159 @@
+"""Figures (matplotlib, Agg): Fig. 4 learning curves, Fig. 5 weight heat map, pretraining losses.
+
+Each function returns a ``Figure``; ``save_png`` writes it atomically. Every method has one colour in
+every figure (``METHOD_COLORS``).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+
+from fdrl.evaluation.metrics import effective_clients, mean_ci, similarity_spread, weight_matrix  # noqa: E402
+from fdrl.evaluation.results import Curves, Rounds  # noqa: E402
+from fdrl.evaluation.tables import label  # noqa: E402
+from fdrl.io import atomic_path  # noqa: E402
+
+METHOD_COLORS = {"fdrl": "#d62728", "fedavg": "#1f77b4", "centralized": "#2ca02c", "local": "#ff7f0e",
+                 "raw": "#7f7f7f"}
+"""One colour per method across all figures (ours in red, as the paper's Fig. 4)."""
+
+
+def color(method: str) -> str:
+    return METHOD_COLORS.get(method, "#9467bd")
+
+
+def save_png(fig: Figure, path: Path, dpi: int = 110) -> None:
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=dpi, bbox_inches="tight")
+    plt.close(fig)
+
+
+def _grid(n: int, ncols: int) -> tuple[int, int]:
+    ncols = max(1, min(ncols, n))
+    return math.ceil(n / ncols), ncols
+
+
+def learning_curves(curves: dict[tuple[str, str], Curves], methods: list[str], tasks: list[str],
+                    ci_method: str = "t", bootstrap_samples: int = 2000) -> Figure:
+    """Fig. 4 analogue: one panel per task, success (%) vs environment steps, seed mean and 95% CI band."""
+    shown = [t for t in tasks if any((m, t) in curves for m in methods)] or list(tasks)
+    nrows, ncols = _grid(len(shown), 4)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(3.6 * ncols, 2.9 * nrows), squeeze=False, sharey=True)
+    for ax, (letter, task) in zip(axes.flat, zip("abcdefghijklmnop", shown, strict=False), strict=False):
+        for method in methods:
+            c = curves.get((method, task))
+            if c is None:
+                continue
+            mean, low, high = mean_ci(c.success, ci_method, bootstrap_samples=bootstrap_samples)
+            ax.plot(c.steps, mean, color=color(method), lw=1.6, marker="o" if c.steps.size < 12 else None,
+                    ms=3, label=f"{label(method)} (n={len(c.seeds)})")
+            if np.all(np.isfinite(low)):
+                ax.fill_between(c.steps, np.clip(low, 0, 100), np.clip(high, 0, 100), color=color(method),
+                                alpha=0.18, lw=0)
+        ax.set_title(f"({letter}) {task}", fontsize=9)
+        ax.set_ylim(-3, 103)
+        ax.grid(alpha=0.3)
+        ax.set_xlabel("environment steps", fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.xaxis.get_offset_text().set_fontsize(7)
+    for ax in axes[:, 0]:
+        ax.set_ylabel("success rate (%)", fontsize=8)
+    for ax in list(axes.flat)[len(shown):]:
+        ax.axis("off")
+    handles = {}
+    for ax in axes.flat:
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+            handles.setdefault(lab.split(" (n=")[0], h)
+    if handles:
+        fig.legend(handles.values(), handles.keys(), loc="lower center", ncol=len(handles), fontsize=8,
+                   frameon=False, bbox_to_anchor=(0.5, -0.02))
+    fig.suptitle(f"Downstream TD3 success (mean over seeds, 95% CI: {ci_method})", fontsize=10)
+    fig.tight_layout(rect=(0, 0.04, 1, 0.97))
+    return fig
+
+
+def weight_heatmap(rounds: list[Rounds]) -> Figure:
+    """Fig. 5 analogue: W (rows = clients sorted by mean weight, columns = rounds, each round sums to 1) per
+    method, beside the effective number of clients 1/sum(w^2) and the spread of sim_i per round."""
+    rounds = [r for r in rounds if r.weights is not None]
+    fig, axes = plt.subplots(max(len(rounds), 1), 2, figsize=(11, 0.45 * 7 + 1.6) if len(rounds) < 2
+                             else (11, 2.9 * len(rounds)), squeeze=False, gridspec_kw={"width_ratios": [3, 2]})
+    if not rounds:
+        axes[0, 0].text(0.5, 0.5, "no aggregation rounds logged yet", ha="center", va="center")
+        for ax in axes.flat:
+            ax.axis("off")
+        return fig
+    vmax = max(float(weight_matrix(r.weights, r.clients)[0].max()) for r in rounds)
+    for (ax_w, ax_n), r in zip(axes, rounds, strict=True):
+        W, rows = weight_matrix(r.weights, r.clients)
+        n = len(r.clients)
+        image = ax_w.imshow(W, aspect="auto", cmap="viridis", vmin=0.0, vmax=vmax, interpolation="nearest",
+                            extent=(r.rounds[0] - 0.5, r.rounds[-1] + 0.5, n - 0.5, -0.5))
+        ax_w.set_yticks(range(n), rows, fontsize=7)
+        ax_w.set_xlabel("federated round", fontsize=8)
+        ax_w.set_title(f"{label(r.method)}: aggregation weights W (uniform = {1 / n:.3f})", fontsize=9)
+        ax_w.tick_params(labelsize=7)
+        fig.colorbar(image, ax=ax_w, fraction=0.04, pad=0.02).ax.tick_params(labelsize=7)
+        ax_n.plot(r.rounds, effective_clients(r.weights), color=color(r.method), lw=1.6, marker="o", ms=2.5,
+                  label="effective clients 1/Σw²")
+        ax_n.axhline(n, color="k", lw=0.8, ls=":", label=f"N = {n} (uniform)")
+        ax_n.set_ylim(0, n + 0.5)
+        ax_n.set_xlabel("federated round", fontsize=8)
+        ax_n.set_ylabel("effective clients", fontsize=8)
+        ax_n.tick_params(labelsize=7)
+        ax_n.grid(alpha=0.3)
+        lines = ax_n.get_legend_handles_labels()
+        if r.similarity is not None:
+            twin = ax_n.twinx()
+            twin.plot(r.rounds, similarity_spread(r.similarity), color="#555555", lw=1.2, ls="--",
+                      label="sim spread max−min")
+            twin.set_ylabel("similarity spread", fontsize=8)
+            twin.tick_params(labelsize=7)
+            more = twin.get_legend_handles_labels()
+            lines = (lines[0] + more[0], lines[1] + more[1])
+        ax_n.legend(*lines, fontsize=7, loc="lower left")
+    fig.tight_layout()
+    return fig
+
+
+def pretraining_losses(rounds: Rounds) -> Figure:
+    """Each loss term of one pretraining method, one line per client, over federated rounds (mean over the
+    round's local epochs). Log scale where a term is positive throughout: the terms differ by orders."""
+    terms = sorted({t for per_client in rounds.losses.values() for t in per_client})
+    nrows, ncols = _grid(max(len(terms), 1), 4)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(3.4 * ncols, 2.6 * nrows), squeeze=False)
+    palette = plt.get_cmap("tab10")
+    clients = list(rounds.losses)
+    for ax, term in zip(axes.flat, terms, strict=False):
+        values = []
+        for i, client in enumerate(clients):
+            y = rounds.losses[client].get(term)
+            if y is None:
+                continue
+            ax.plot(rounds.rounds[: y.size], y, color=palette(i % 10), lw=1.3, label=client)
+            values.append(y)
+        if values and all(np.all(v > 0) for v in values):
+            ax.set_yscale("log")
+        ax.set_title(term, fontsize=9)
+        ax.set_xlabel("federated round", fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.grid(alpha=0.3)
+    for ax in list(axes.flat)[len(terms):]:
+        ax.axis("off")
+    if not terms:
+        axes[0, 0].text(0.5, 0.5, "no losses logged yet", ha="center", va="center")
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    if handles:
+        fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 4), fontsize=7, frameon=False,
+                   bbox_to_anchor=(0.5, -0.04))
+    fig.suptitle(f"{label(rounds.method)}: pretraining losses per client", fontsize=10)
+    fig.tight_layout(rect=(0, 0.05, 1, 0.96))
+    return fig

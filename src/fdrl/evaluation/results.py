@@ -1,0 +1,126 @@
+"""Read what the stages wrote into a run directory: RL learning curves and pretraining round logs.
+
+Everything here tolerates a partial run (a stage still going, a method not run yet): missing files give
+empty results, never errors; corrupt files are one-line ``DataError``s naming the file.
+"""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from fdrl.errors import DataError
+from fdrl.io import read_json
+from fdrl.layout import RunLayout
+
+RESULT_COLUMNS = ("method", "task", "seed", "step", "success", "return")
+
+
+@dataclass(frozen=True)
+class Curves:
+    """Learning curves of one (method, task): ``success``/``returns`` [seeds, checkpoints] at ``steps``."""
+
+    method: str
+    task: str
+    seeds: list[int]
+    steps: np.ndarray
+    success: np.ndarray
+    returns: np.ndarray
+
+
+def read_results_csv(path: Path) -> list[dict]:
+    """Rows of one ``results.csv`` (method, task, seed, step, success, return) with typed values."""
+    try:
+        with open(path, newline="") as fh:
+            reader = csv.DictReader(fh)
+            missing = [c for c in RESULT_COLUMNS if c not in (reader.fieldnames or [])]
+            if missing:
+                raise DataError(f"{path} lacks column(s) {', '.join(missing)}; delete it and rerun `fdrl train`")
+            return [{"method": r["method"], "task": r["task"], "seed": int(r["seed"]), "step": int(r["step"]),
+                     "success": float(r["success"]), "return": float(r["return"])} for r in reader]
+    except (ValueError, TypeError, KeyError) as exc:
+        raise DataError(f"{path} has a malformed row ({exc}); delete it and rerun `fdrl train`") from None
+
+
+def load_curves(layout: RunLayout, methods: list[str], tasks: list[str]) -> dict[tuple[str, str], Curves]:
+    """Every (method, task) with at least one evaluated seed. Seeds are aligned on the checkpoints all of
+    them have reached (a seed still training shortens the curve rather than leaving holes)."""
+    out = {}
+    for method in methods:
+        for task in tasks:
+            per_seed = {}
+            for path in sorted((layout.root / "rl" / method / task).glob("seed*/results.csv")):
+                rows = read_results_csv(path)
+                if rows:
+                    per_seed[rows[0]["seed"]] = {r["step"]: (r["success"], r["return"]) for r in rows}
+            if not per_seed:
+                continue
+            common = sorted(set.intersection(*(set(d) for d in per_seed.values())))
+            if not common:
+                continue
+            seeds = sorted(per_seed)
+            values = np.array([[per_seed[s][step] for step in common] for s in seeds], dtype=np.float64)
+            out[(method, task)] = Curves(method, task, seeds, np.array(common), values[..., 0], values[..., 1])
+    return out
+
+
+@dataclass
+class Rounds:
+    """The server's per-round log of one pretraining method (section 4.5): one file per round."""
+
+    method: str
+    rounds: list[int] = field(default_factory=list)
+    clients: list[str] = field(default_factory=list)
+    weights: np.ndarray | None = None
+    """[rounds, clients] aggregation weights w_i^(r)."""
+    similarity: np.ndarray | None = None
+    """[rounds, clients] similarity scores sim_i (eq 11), when logged."""
+    losses: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
+    """client -> loss term -> [rounds] (the mean over the round's local epochs)."""
+
+
+def _round_losses(entry: object) -> dict[str, float]:
+    """One client's loss terms in one round: the mean over its per-epoch dicts (or a single dict)."""
+    epochs = entry if isinstance(entry, list) else [entry]
+    terms: dict[str, list[float]] = {}
+    for epoch in epochs:
+        if isinstance(epoch, dict):
+            for key, value in epoch.items():
+                if isinstance(value, (int, float)) and not isinstance(value, bool):
+                    terms.setdefault(key, []).append(float(value))
+    return {k: float(np.mean(v)) for k, v in terms.items()}
+
+
+def load_rounds(layout: RunLayout, method: str) -> Rounds:
+    """Stack ``rounds/round_XXXX.json`` of ``method`` into arrays; an empty ``Rounds`` if none exist yet."""
+    paths = sorted(layout.rounds(method).glob("round_*.json"))
+    result = Rounds(method)
+    logs = [read_json(p) for p in paths]
+    if not logs:
+        return result
+    clients = list(logs[0].get("clients") or [])
+    weights, similarity = [], []
+    for path, log in zip(paths, logs, strict=True):
+        if list(log.get("clients") or []) != clients:
+            raise DataError(f"{path} lists other clients than {paths[0].name}; delete the pretraining of {method} "
+                            f"and rerun `fdrl pretrain --method {method}`")
+        result.rounds.append(int(log.get("round", len(result.rounds) + 1)))
+        if log.get("weights") is not None:
+            weights.append(np.asarray(log["weights"], dtype=np.float64))
+        if log.get("similarity") is not None:
+            similarity.append(np.asarray(log["similarity"], dtype=np.float64))
+        for client, entry in (log.get("losses") or {}).items():
+            for term, value in _round_losses(entry).items():
+                result.losses.setdefault(client, {}).setdefault(term, []).append(value)
+    result.clients = clients
+    n = len(result.rounds)
+    if len(weights) == n and clients and all(w.shape == (len(clients),) for w in weights):
+        result.weights = np.stack(weights)
+    if len(similarity) == n and clients and all(s.shape == (len(clients),) for s in similarity):
+        result.similarity = np.stack(similarity)
+    result.losses = {c: {t: np.asarray(v) for t, v in terms.items() if len(v) == n}
+                     for c, terms in result.losses.items()}
+    return result
