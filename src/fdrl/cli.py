@@ -8,7 +8,7 @@ import sys
 import time
 from pathlib import Path
 
-from fdrl.errors import FdrlError
+from fdrl.errors import DataError, FdrlError
 
 DEFAULT_OUT = Path("runs/default")
 
@@ -97,12 +97,16 @@ def _resolve(args: argparse.Namespace):
         extra.append(f"run.device={args.device}")
     if args.preset is None and args.config is None and not extra and (out / "config.toml").is_file():
         return open_run_dir(out)
+    if args.command == "train" and args.preset is None and args.config is None and not (out / "config.toml").is_file():
+        raise DataError(f"{out} is not a run directory (no config.toml); check --out, or create it with "
+                        f"`fdrl pretrain` / `fdrl run` (or pass --preset to train raw/local from scratch)")
     config = load_config(args.preset, extra, file=args.config)
     return config, prepare_run_dir(config, out)
 
 
 def _main(args: argparse.Namespace, console) -> int:
     from fdrl import pipeline
+    from fdrl.config import METHODS, PRETRAIN_METHODS
 
     if args.command == "report":
         run_dir = args.run_dir or args.out or DEFAULT_OUT
@@ -121,12 +125,13 @@ def _main(args: argparse.Namespace, console) -> int:
             console.print(f"collected {len(done)} dataset(s) in {layout.data}" if done
                           else f"nothing to do: every dataset in {layout.data} is complete")
         elif args.command == "pretrain":
+            pipeline.check_method(args.method, PRETRAIN_METHODS, "pretraining")  # before any collection
             pipeline.collect(config, layout, progress)
             did = pipeline.pretrain(config, layout, args.method, progress)
             console.print(f"pretrained {args.method} in {layout.pretrain(args.method)}" if did
                           else f"nothing to do: {args.method} pretraining is complete")
         elif args.command == "train":
-            methods = [args.method] if args.method else config.run.methods
+            methods = [pipeline.check_method(args.method, METHODS, "training")] if args.method else config.run.methods
             for method in methods:
                 did = pipeline.train(config, layout, method, progress)
                 console.print(f"trained {method}" if did else f"nothing to do: {method} training is complete")
@@ -147,6 +152,7 @@ def _set_threads(threads: int) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     from rich.console import Console
+    from rich.markup import escape
 
     args = build_parser().parse_args(argv)
     console = Console(stderr=False)
@@ -156,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
     except FdrlError as exc:
         if args.debug:
             raise
-        error_console.print(f"[bold red]error:[/] {exc}", highlight=False, soft_wrap=True)
+        error_console.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
         return 2
     except KeyboardInterrupt:
         error_console.print("interrupted; rerun the same command to resume")

@@ -6,10 +6,11 @@ already complete and resumes what was interrupted. The CLI calls these functions
 
 from __future__ import annotations
 
+import difflib
 import time
 from pathlib import Path
 
-from fdrl.config import PRETRAIN_METHODS, Config, load_config, read_toml, to_toml
+from fdrl.config import METHODS, PRETRAIN_METHODS, Config, load_config, read_toml, to_toml
 from fdrl.data import collect_client, dataset_complete
 from fdrl.errors import ConfigError, DataError
 from fdrl.io import read_json, write_json, write_text
@@ -62,10 +63,18 @@ def collect(config: Config, layout: RunLayout, progress: Progress = NULL_PROGRES
     return done_now
 
 
+def check_method(method: str, allowed: tuple[str, ...], stage: str) -> str:
+    """``method`` if ``stage`` knows it, else a one-line ``ConfigError`` naming the nearest valid one."""
+    if method not in allowed:
+        nearest = difflib.get_close_matches(method, allowed, n=1)
+        hint = f" (did you mean {nearest[0]}?)" if nearest else ""
+        raise ConfigError(f"method {method!r} has no {stage} stage{hint}; choose one of {', '.join(allowed)}")
+    return method
+
+
 def pretrain(config: Config, layout: RunLayout, method: str, progress: Progress = NULL_PROGRESS) -> bool:
     """Federated (or pooled) representation pretraining for ``method``; returns False if already complete."""
-    if method not in PRETRAIN_METHODS:
-        raise ConfigError(f"method {method!r} has no pretraining stage; choose one of {', '.join(PRETRAIN_METHODS)}")
+    check_method(method, PRETRAIN_METHODS, "pretraining")
     from fdrl.federation import stage
 
     return stage.pretrain(config, layout, method, progress)
@@ -73,6 +82,7 @@ def pretrain(config: Config, layout: RunLayout, method: str, progress: Progress 
 
 def train(config: Config, layout: RunLayout, method: str, progress: Progress = NULL_PROGRESS) -> bool:
     """Downstream TD3 for every (task, seed) of ``method``; returns False if already complete."""
+    check_method(method, METHODS, "training")
     from fdrl.rl import stage
 
     return stage.train(config, layout, method, progress)

@@ -1,0 +1,263 @@
+"""Bad input through the real ``fdrl`` command: one clear line, a non-zero exit, nothing damaged.
+
+Every case asserts (1) exit status 2, (2) exactly one line on stderr, starting with ``error:``,
+naming the problem and the fix, (3) no traceback (unless ``--debug``) and (4) that the files an
+earlier command wrote are byte-identical afterwards (or, for a new ``--out``, that nothing was
+created). The stage-level cases (missing/corrupt datasets, checkpoints) are in the same file and
+run once the stage they go through exists.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fdrl.cli import main
+from fdrl.errors import DataError
+
+REPO = Path(__file__).resolve().parents[1]
+FDRL = Path(sys.executable).with_name("fdrl")
+TASK = "reach-v3"
+# A run small enough to collect in a few seconds (one client, 2 + 2 episodes of 60 steps).
+SMALL = ["--preset", "smoke", "--set", f"run.tasks={TASK}", "--set", "run.episode_steps=60"]
+
+
+def fdrl(capsys, *args: str) -> tuple[int, str, str]:
+    """Run ``fdrl ARGS`` in-process; returns (exit status, stdout, stderr)."""
+    rc = main([str(a) for a in args])
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+def assert_one_line_error(rc: int, err: str, *needles: str) -> str:
+    """Exit 2, stderr exactly one ``error:`` line holding every needle, no traceback."""
+    assert rc == 2, err
+    assert "Traceback" not in err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1, err
+    assert lines[0].startswith("error: "), lines[0]
+    for needle in needles:
+        assert needle in lines[0], (needle, lines[0])
+    return lines[0]
+
+
+def snapshot(root: Path) -> dict[str, str]:
+    """sha256 of every file under ``root`` (relative path -> digest)."""
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def collected_run(tmp_path_factory) -> Path:
+    """A run directory made by ``fdrl collect`` (through the CLI), never modified by the tests."""
+    root = tmp_path_factory.mktemp("bad-input") / "run"
+    assert main(["collect", *SMALL, "--out", str(root)]) == 0
+    assert (root / "data" / TASK / "manifest.json").is_file()
+    return root
+
+
+@pytest.fixture
+def run_copy(collected_run, tmp_path) -> Path:
+    """A private copy of the collected run that a test may damage."""
+    root = tmp_path / "run"
+    shutil.copytree(collected_run, root)
+    return root
+
+
+# ----------------------------------------------------------------------------- config errors
+
+
+CONFIG_CASES = [
+    # (extra CLI arguments, text the one-line message must hold)
+    (["--preset", "smok"], ["unknown preset 'smok'", "did you mean smoke?", "valid presets:"]),
+    (["--preset", "smoke", "--set", "run.tasks=reach-v2"], ["unknown task 'reach-v2'", "did you mean reach-v3?"]),
+    (["--preset", "smoke", "--set", "run.methods=fdrl,fedavgg"], ["unknown method 'fedavgg'", "did you mean fedavg?"]),
+    (["--preset", "smoke", "--set", "rl.total_step=5"], ["unknown config key rl.total_step",
+                                                         "did you mean rl.total_steps?"]),
+    (["--preset", "smoke", "--set", "federation.round=5"], ["did you mean federation.rounds?"]),
+    (["--preset", "smoke", "--set", "rl.total_steps=abc"], ["rl.total_steps must be an integer", "'abc'"]),
+    (["--preset", "smoke", "--set", "federation.share_dynamics=maybe"], ["federation.share_dynamics must be true or "
+                                                                         "false"]),
+    (["--preset", "smoke", "--set", "rl.gamma=2"], ["rl.gamma = 2.0 is above its maximum 1.0"]),
+    (["--preset", "smoke", "--set", "representation.learning_rate=-1"], ["representation.learning_rate",
+                                                                         "below its minimum 0.0"]),
+    (["--preset", "smoke", "--set", "run.device=gpu"], ["run.device = 'gpu' is not one of auto, cpu, cuda"]),
+    (["--preset", "smoke", "--set", "rl.gamma"], ["is not key=value", "--set rl.total_steps=50000"]),
+]
+
+
+@pytest.mark.parametrize(("extra", "needles"), CONFIG_CASES, ids=[" ".join(c[0][-1:]) for c in CONFIG_CASES])
+def test_config_error_is_one_line_and_creates_nothing(capsys, tmp_path, extra, needles):
+    out = tmp_path / "new-run"
+    rc, _, err = fdrl(capsys, "collect", *extra, "--out", out)
+    assert_one_line_error(rc, err, *needles)
+    assert not out.exists(), "a rejected config must not create the run directory"
+
+
+def test_unknown_pretrain_method_is_rejected_before_any_work(capsys, tmp_path):
+    out = tmp_path / "new-run"
+    rc, _, err = fdrl(capsys, "pretrain", *SMALL, "--method", "fedav", "--out", out)
+    assert_one_line_error(rc, err, "method 'fedav'", "fdrl, fedavg, centralized")
+    assert not (out / "data").exists(), "nothing may be collected for a method that does not exist"
+
+
+def test_unknown_train_method_is_rejected(capsys, run_copy):
+    before = snapshot(run_copy)
+    rc, _, err = fdrl(capsys, "train", "--method", "rawx", "--out", run_copy)
+    assert_one_line_error(rc, err, "method 'rawx'", "did you mean raw?")
+    assert snapshot(run_copy) == before
+
+
+def test_bad_config_files(capsys, tmp_path):
+    broken = tmp_path / "broken.toml"
+    broken.write_text("[rl]\ntotal_steps = = 3\n")
+    rc, _, err = fdrl(capsys, "collect", "--config", broken, "--out", tmp_path / "a")
+    assert_one_line_error(rc, err, str(broken), "is not valid TOML", "fix the syntax")
+
+    rc, _, err = fdrl(capsys, "collect", "--config", tmp_path / "absent.toml", "--out", tmp_path / "a")
+    assert_one_line_error(rc, err, "absent.toml does not exist")
+
+    unknown = tmp_path / "unknown.toml"
+    unknown.write_text("[rl]\nlearning_rat = 0.1\n")
+    rc, _, err = fdrl(capsys, "collect", "--config", unknown, "--out", tmp_path / "a")
+    assert_one_line_error(rc, err, "unknown config key rl.learning_rat", "did you mean rl.learning_rate?")
+
+    flat = tmp_path / "flat.toml"
+    flat.write_text("rounds = 3\n")
+    rc, _, err = fdrl(capsys, "collect", "--config", flat, "--out", tmp_path / "a")
+    assert_one_line_error(rc, err, "top-level key rounds must be a [section] table")
+    assert not (tmp_path / "a").exists()
+
+
+def test_other_config_on_an_existing_run_dir_damages_nothing(capsys, run_copy):
+    before = snapshot(run_copy)
+    rc, _, err = fdrl(capsys, "collect", *SMALL, "--set", "rl.seeds=2", "--out", run_copy)
+    assert_one_line_error(rc, err, "was created with a different config", "choose a new --out")
+    assert snapshot(run_copy) == before
+
+
+def test_rerun_without_options_reuses_the_run_config(capsys, run_copy):
+    """Not an error: the same command again finds everything complete and changes nothing."""
+    before = snapshot(run_copy)
+    rc, out, _ = fdrl(capsys, "collect", "--out", run_copy)
+    assert rc == 0 and "nothing to do" in out
+    assert snapshot(run_copy) == before
+
+
+def test_corrupt_run_config(capsys, run_copy):
+    (run_copy / "config.toml").write_text("[run\n")
+    rc, _, err = fdrl(capsys, "collect", "--out", run_copy)
+    assert_one_line_error(rc, err, "config.toml is not valid TOML")
+
+
+# ----------------------------------------------------------------------------- missing run directory
+
+
+def test_report_on_missing_run_directory(capsys, tmp_path):
+    rc, _, err = fdrl(capsys, "report", tmp_path / "nowhere")
+    assert_one_line_error(rc, err, "nowhere is not a run directory", "fdrl run")
+    assert not (tmp_path / "nowhere").exists()
+
+
+def test_train_on_missing_run_directory(capsys, tmp_path):
+    """A mistyped --out must not start a default (paper-sized) run in a new directory."""
+    rc, _, err = fdrl(capsys, "train", "--out", tmp_path / "nowhere")
+    assert_one_line_error(rc, err, "nowhere is not a run directory")
+    assert not (tmp_path / "nowhere").exists()
+
+
+# ----------------------------------------------------------------------------- datasets (load_client_data)
+
+
+def _truncate(path: Path, keep: int) -> None:
+    path.write_bytes(path.read_bytes()[:keep])
+
+
+DATASET_DAMAGE = {
+    "truncated-arrow": lambda d: _truncate(d / "train" / "0" / "part-0.arrow", 1000),
+    "empty-arrow": lambda d: _truncate(d / "train" / "0" / "part-0.arrow", 0),
+    "garbage-arrow": lambda d: (d / "train" / "1" / "part-0.arrow").write_bytes(os.urandom(4096)),
+    "truncated-minari-metadata": lambda d: _truncate(d / "train" / "metadata.json", 50),
+    "episode-missing": lambda d: shutil.rmtree(d / "train" / "1"),
+    "split-missing": lambda d: shutil.rmtree(d / "validation"),
+    "truncated-manifest": lambda d: _truncate(d / "manifest.json", 40),
+}
+
+
+@pytest.mark.parametrize("damage", sorted(DATASET_DAMAGE))
+def test_damaged_dataset_is_a_one_line_data_error(run_copy, damage):
+    directory = run_copy / "data" / TASK
+    DATASET_DAMAGE[damage](directory)
+    from fdrl.data import load_client_data
+
+    with pytest.raises(DataError) as info:
+        load_client_data(directory, TASK)
+    message = str(info.value)
+    assert "\n" not in message
+    assert str(directory) in message and ("rerun" in message or "delete" in message)
+
+
+def write_minari_split(destination: Path, obs_dim: int, action_dim: int, episodes: int = 2, steps: int = 5) -> None:
+    """A real Minari (arrow) dataset with the given observation and action sizes."""
+    import gymnasium as gym
+    import minari
+    from minari.data_collector import EpisodeBuffer
+
+    rng = np.random.default_rng(0)
+    buffers = [EpisodeBuffer(id=k, observations=list(rng.normal(size=(steps + 1, obs_dim))),
+                             actions=list(rng.uniform(-1, 1, (steps, action_dim)).astype(np.float32)),
+                             rewards=list(rng.normal(size=steps)), terminations=[False] * steps,
+                             truncations=[False] * (steps - 1) + [True])
+               for k in range(episodes)]
+    staging = destination.parent / f".{destination.name}-minari"
+    old = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(staging.absolute())
+    try:
+        minari.create_dataset_from_buffers(
+            dataset_id="test/shape-v0", buffer=buffers, data_format="arrow",
+            observation_space=gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float64),
+            action_space=gym.spaces.Box(-1.0, 1.0, (action_dim,), np.float32))
+    finally:
+        if old is None:
+            os.environ.pop("MINARI_DATASETS_PATH", None)
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = old
+    shutil.rmtree(destination)
+    shutil.move(staging / "test" / "shape-v0" / "data", destination)
+    shutil.rmtree(staging)
+
+
+@pytest.mark.parametrize(("obs_dim", "action_dim"), [(38, 4), (39, 3)])
+def test_dataset_with_wrong_shape_names_the_shapes(run_copy, obs_dim, action_dim):
+    from fdrl.data import load_client_data
+
+    directory = run_copy / "data" / TASK
+    write_minari_split(directory / "train", obs_dim, action_dim, episodes=2)
+    with pytest.raises(DataError, match=r"needs \(39,\) and \(4,\)") as info:
+        load_client_data(directory, TASK)
+    assert f"({obs_dim},)" in str(info.value) and f"({action_dim},)" in str(info.value)
+
+
+# ----------------------------------------------------------------------------- the real entry point
+
+
+def test_real_command_exit_status_and_debug_traceback(tmp_path):
+    env = {**os.environ, "COLUMNS": "60"}  # a narrow terminal must not wrap the message
+    result = subprocess.run([str(FDRL), "collect", "--preset", "smok", "--out", str(tmp_path / "r")],
+                            capture_output=True, text=True, env=env, timeout=120)
+    assert result.returncode == 2
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: unknown preset 'smok'"), result.stderr
+    assert "Traceback" not in result.stderr
+
+    result = subprocess.run([str(FDRL), "--debug", "collect", "--preset", "smok", "--out", str(tmp_path / "r")],
+                            capture_output=True, text=True, env=env, timeout=120)
+    assert result.returncode != 0
+    assert "Traceback" in result.stderr and "ConfigError" in result.stderr
