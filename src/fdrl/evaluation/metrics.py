@@ -182,9 +182,10 @@ def effective_clients(weights: np.ndarray) -> np.ndarray:
 
 
 def similarity_spread(similarity: np.ndarray) -> np.ndarray:
-    """Spread max_i sim_i - min_i sim_i of the similarity scores (eq 11) per round of ``similarity`` [rounds, N]."""
+    """Spread max_i sim_i - min_i sim_i of the similarity scores (eq 11) per round of ``similarity`` [rounds, N];
+    NaN entries (clients excluded from a round) are ignored."""
     S = np.asarray(similarity, dtype=np.float64)
-    return S.max(axis=1) - S.min(axis=1)
+    return np.nanmax(S, axis=1) - np.nanmin(S, axis=1)
 
 
 def relative_change(value: float, reference: float) -> float:

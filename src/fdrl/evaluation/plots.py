@@ -140,11 +140,11 @@ def pretraining_losses(rounds: Rounds) -> Figure:
                 continue
             ax.plot(rounds.rounds[: y.size], y, color=palette(i % 10), lw=1.3, label=client)
             values.append(y)
-        if values and all(np.all(v > 0) for v in values):
+        if values and all(np.all(v[np.isfinite(v)] > 0) for v in values):
             ax.set_yscale("log")
         ax.set_title(term, fontsize=9)
         ax.set_xlabel("federated round", fontsize=8)
-        ax.tick_params(labelsize=7)
+        ax.tick_params(which="both", labelsize=7)
         ax.grid(alpha=0.3)
     for ax in list(axes.flat)[len(terms):]:
         ax.axis("off")

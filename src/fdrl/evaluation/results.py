@@ -79,7 +79,8 @@ class Rounds:
     similarity: np.ndarray | None = None
     """[rounds, clients] similarity scores sim_i (eq 11), when logged."""
     losses: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
-    """client -> loss term -> [rounds] (the mean over the round's local epochs)."""
+    """client -> loss term -> [rounds] (the mean over the round's local epochs; NaN where the client's reply
+    was excluded from a round)."""
 
 
 def _round_losses(entry: object) -> dict[str, float]:
@@ -111,16 +112,17 @@ def load_rounds(layout: RunLayout, method: str) -> Rounds:
         if log.get("weights") is not None:
             weights.append(np.asarray(log["weights"], dtype=np.float64))
         if log.get("similarity") is not None:
-            similarity.append(np.asarray(log["similarity"], dtype=np.float64))
+            similarity.append(np.array(log["similarity"], dtype=np.float64))  # None (excluded) -> NaN
+        k = len(result.rounds) - 1
         for client, entry in (log.get("losses") or {}).items():
             for term, value in _round_losses(entry).items():
-                result.losses.setdefault(client, {}).setdefault(term, []).append(value)
+                result.losses.setdefault(client, {}).setdefault(term, {})[k] = value
     result.clients = clients
     n = len(result.rounds)
     if len(weights) == n and clients and all(w.shape == (len(clients),) for w in weights):
         result.weights = np.stack(weights)
     if len(similarity) == n and clients and all(s.shape == (len(clients),) for s in similarity):
         result.similarity = np.stack(similarity)
-    result.losses = {c: {t: np.asarray(v) for t, v in terms.items() if len(v) == n}
+    result.losses = {c: {t: np.array([v.get(k, np.nan) for k in range(n)]) for t, v in terms.items()}
                      for c, terms in result.losses.items()}
     return result

@@ -1,0 +1,151 @@
+"""The report on hand-made run directories in the stages' file formats (results.csv, round_XXXX.json)."""
+
+import csv
+import math
+
+import numpy as np
+import pytest
+
+from fdrl.config import load_config
+from fdrl.errors import DataError
+from fdrl.evaluation.report import write_report
+from fdrl.evaluation.results import load_curves, load_rounds
+from fdrl.io import write_json
+from fdrl.layout import RunLayout
+
+TASKS = ["reach-v3", "drawer-open-v3", "window-open-v3"]
+METHODS = ["fdrl", "fedavg", "centralized", "local", "raw"]
+
+
+def write_results(layout: RunLayout, method: str, task: str, seed: int, success: list[float], every: int = 1000):
+    path = layout.rl(method, task, seed) / "results.csv"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["method", "task", "seed", "step", "success", "return"])
+        for k, s in enumerate(success):
+            w.writerow([method, task, seed, (k + 1) * every, s, 10 * s])
+
+
+def write_rounds(layout: RunLayout, method: str, clients: list[str], rounds: int, rng: np.random.Generator,
+                 excluded_round: int | None = None):
+    for r in range(1, rounds + 1):
+        raw = rng.uniform(0.5, 1.5, size=len(clients)) if method == "fdrl" else np.ones(len(clients))
+        weights = raw / raw.sum()
+        similarity = list(rng.uniform(0.97, 1.0, size=len(clients)))
+        losses = {c: [{"temporal": 1.0 / r, "causality": 2.0 / r, "variance": 0.5 ** r, "total": 3.5 / r}] * 2
+                  for c in clients}
+        if r == excluded_round:
+            weights[0], similarity[0] = 0.0, None
+            weights = weights / weights.sum()
+            losses.pop(clients[0])
+        write_json(layout.rounds(method) / f"round_{r:04d}.json",
+                   {"round": r, "method": method, "clients": clients, "weights": list(weights),
+                    "similarity": similarity, "losses": losses})
+
+
+def read_csv(path):
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def make_run(tmp_path, checkpoints: int = 10, seeds: int = 3):
+    config = load_config("smoke", [f"run.tasks={','.join(TASKS)}", f"rl.seeds={seeds}"])
+    layout = RunLayout(tmp_path)
+    rng = np.random.default_rng(0)
+    ramp = np.linspace(0, 100, checkpoints)
+    for method in METHODS:
+        for task in TASKS:
+            for seed in range(seeds):
+                noise = rng.normal(0, 5 if method == "fdrl" else 15, checkpoints)
+                curve = 100.0 * np.ones(checkpoints) if task == "reach-v3" else np.clip(ramp + noise, 0, 100)
+                write_results(layout, method, task, seed, list(curve))
+    for method in ("fdrl", "fedavg"):
+        write_rounds(layout, method, TASKS, 6, rng, excluded_round=3)
+    write_rounds(layout, "centralized", ["pooled"], 6, rng)
+    write_json(tmp_path / "stages" / "timing.json", {"collect": 1.5, "pretrain/fdrl": 3.25})
+    return config, layout
+
+
+def test_report_writes_every_file_with_real_numbers(tmp_path):
+    config, layout = make_run(tmp_path)
+    path = write_report(config, layout)
+    out = layout.report
+    assert path == out / "index.html"
+    for name in ["index.md", "index.html", "summary.json", "figures/learning_curves.png",
+                 "figures/aggregation_weights.png", "figures/pretraining_losses_fdrl.png",
+                 "figures/pretraining_losses_fedavg.png", "figures/pretraining_losses_centralized.png",
+                 "tables/stability.csv", "tables/stability.md", "tables/aggregate.csv", "tables/aggregate.md",
+                 "tables/aggregation.csv", "tables/aggregation.md"]:
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    html = (out / "index.html").read_text()
+    assert html.count("data:image/png;base64,") == 5  # self-contained: every figure embedded
+    assert "src='figures" not in html
+    md = (out / "index.md").read_text()
+    assert "](figures/learning_curves.png)" in md
+    assert "pretrain/fdrl" in md and "3.2" in md  # wall time per stage
+    assert "metaworld" in md and "[federation]" in md  # versions and config
+    rows = read_csv(out / "tables" / "stability.csv")
+    assert len(rows) == len(TASKS) * len(METHODS)
+    reach = [r for r in rows if r["task"] == "reach-v3"]
+    assert all(r["saturated"] == "True" and float(r["final_success"]) == 100.0 for r in reach)
+    drawer_fdrl = next(r for r in rows if r["task"] == "drawer-open-v3" and r["method"] == "fdrl")
+    assert drawer_fdrl["saturated"] == "False"
+    assert float(drawer_fdrl["d_mean_seed_std_vs_fedavg"]) < 0  # fdrl was made less noisy than fedavg
+    assert all(r["d_auc_of_std_vs_fedavg"] == "" for r in rows if r["method"] != "fdrl")
+    # Table 2's identity: auc_of_std = window x mean_seed_std (window = 7 of 10 checkpoints)
+    for r in rows:
+        assert int(r["window"]) == 7
+        assert float(r["auc_of_std"]) == pytest.approx(7 * float(r["mean_seed_std"]), rel=1e-4)
+    aggregate = read_csv(out / "tables" / "aggregate.csv")
+    assert [r["method"] for r in aggregate] == METHODS
+    assert all(float(r["iqm_low"]) <= float(r["iqm"]) <= float(r["iqm_high"]) for r in aggregate)
+    weights = {r["method"]: r for r in read_csv(out / "tables" / "aggregation.csv")}
+    assert float(weights["fedavg"]["min_effective_clients"]) == pytest.approx(2.0)  # round 3 excluded one of 3
+    assert float(weights["fedavg"]["max_weight"]) == pytest.approx(0.5)
+
+
+def test_report_on_an_empty_run_says_so(tmp_path):
+    config = load_config("smoke")
+    layout = RunLayout(tmp_path)
+    write_report(config, layout)
+    md = (layout.report / "index.md").read_text()
+    assert "no RL results yet" in md
+    assert "No pretraining round logs yet" in md
+    assert (layout.report / "figures" / "learning_curves.png").is_file()
+
+
+def test_partial_run_aligns_seeds_on_common_checkpoints(tmp_path):
+    layout = RunLayout(tmp_path)
+    write_results(layout, "fdrl", "reach-v3", 0, [10, 20, 30, 40])
+    write_results(layout, "fdrl", "reach-v3", 1, [0, 40])  # still training
+    curves = load_curves(layout, ["fdrl", "raw"], ["reach-v3"])
+    assert list(curves) == [("fdrl", "reach-v3")]
+    c = curves[("fdrl", "reach-v3")]
+    assert c.seeds == [0, 1]
+    np.testing.assert_array_equal(c.steps, [1000, 2000])
+    np.testing.assert_array_equal(c.success, [[10, 20], [0, 40]])
+    np.testing.assert_array_equal(c.returns, [[100, 200], [0, 400]])
+
+
+def test_round_logs_stack_into_arrays_with_nan_for_excluded_clients(tmp_path):
+    layout = RunLayout(tmp_path)
+    write_rounds(layout, "fdrl", TASKS, 4, np.random.default_rng(0), excluded_round=2)
+    r = load_rounds(layout, "fdrl")
+    assert r.rounds == [1, 2, 3, 4] and r.clients == TASKS
+    assert r.weights.shape == (4, 3) and r.similarity.shape == (4, 3)
+    np.testing.assert_allclose(r.weights.sum(axis=1), 1.0)
+    assert math.isnan(r.similarity[1, 0])
+    assert r.losses["reach-v3"]["temporal"][0] == pytest.approx(1.0)
+    assert math.isnan(r.losses["reach-v3"]["temporal"][1])
+    assert r.losses["drawer-open-v3"]["causality"][3] == pytest.approx(0.5)
+    assert load_rounds(layout, "fedavg").weights is None
+
+
+def test_malformed_results_csv_is_a_one_line_data_error(tmp_path):
+    layout = RunLayout(tmp_path)
+    path = layout.rl("fdrl", "reach-v3", 0) / "results.csv"
+    path.parent.mkdir(parents=True)
+    path.write_text("method,task,seed,step,success\nfdrl,reach-v3,0,1000,50\n")
+    with pytest.raises(DataError, match="lacks column"):
+        load_curves(layout, ["fdrl"], ["reach-v3"])
