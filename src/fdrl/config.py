@@ -179,6 +179,8 @@ class RLSection:
     checkpoint_every: int = param(20_000, "steps between checkpoints of agents, optimisers, buffers and RNGs", min=1)
     precision: str = param("fp32", "matmul precision of TD3 updates: fp32 or bf16 (autocast)",
                            choices=("fp32", "bf16"))
+    terminate_on_success: bool = param(False, "end a training episode at its first success and treat it as "
+                                       "terminal in the TD target (MetaWorld's optional termination)")
 
 
 @dataclass

@@ -1,0 +1,63 @@
+"""Replay buffers of K agents stepping in lockstep, stored as stacked tensors ``[K, capacity, ...]``.
+
+All agents add one transition per step, so they share the fill level and write position; each agent
+samples its own indices from its own generator. ``dones`` holds terminations only: a time-limit
+truncation is not terminal in the TD target (the next state is real and stored).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+FIELDS = ("observations", "actions", "rewards", "next_observations", "dones")
+
+
+class Batch(NamedTuple):
+    """A minibatch of every agent: observations [K, B, 39], actions [K, B, 4], rewards and dones [K, B]."""
+
+    observations: torch.Tensor
+    actions: torch.Tensor
+    rewards: torch.Tensor
+    next_observations: torch.Tensor
+    dones: torch.Tensor
+
+
+class StackedReplayBuffer:
+    """A ring buffer per agent; ``add`` writes row ``position`` of every agent at once."""
+
+    def __init__(self, agents: int, capacity: int, obs_dim: int, action_dim: int, device: torch.device | str):
+        self.agents, self.capacity, self.device = agents, capacity, torch.device(device)
+        shapes = {"observations": (obs_dim,), "actions": (action_dim,), "rewards": (), "next_observations": (obs_dim,),
+                  "dones": ()}
+        self.data = {k: torch.zeros((agents, capacity, *shapes[k]), dtype=torch.float32, device=self.device)
+                     for k in FIELDS}
+        self.position = 0
+        self.size = 0
+        self._rows = torch.arange(agents, device=self.device)[:, None]
+
+    def add(self, observations: np.ndarray, actions: np.ndarray, rewards: np.ndarray, next_observations: np.ndarray,
+            dones: np.ndarray) -> None:
+        """Store one transition per agent (arrays with leading dimension K)."""
+        for key, value in zip(FIELDS, (observations, actions, rewards, next_observations, dones), strict=True):
+            self.data[key][:, self.position] = torch.as_tensor(np.asarray(value, dtype=np.float32), device=self.device)
+        self.position = (self.position + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def sample(self, indices: np.ndarray) -> Batch:
+        """The rows ``indices [K, B]`` (agent k's row indices in ``indices[k]``)."""
+        idx = torch.as_tensor(indices, device=self.device)
+        return Batch(*(self.data[k][self._rows, idx] for k in FIELDS))
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """The filled rows, in storage order, and the write position (for checkpoints)."""
+        state = {f"buffer.{k}": v[:, : self.size] for k, v in self.data.items()}
+        state["buffer.position"] = torch.tensor([self.position, self.size], dtype=torch.int64)
+        return state
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        self.position, self.size = (int(v) for v in state["buffer.position"])
+        for k in FIELDS:
+            self.data[k][:, : self.size] = state[f"buffer.{k}"].to(self.device)

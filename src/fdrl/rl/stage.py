@@ -1,0 +1,82 @@
+"""The ``train`` stage: every (task, seed) agent of one method as ONE batched TD3 trainer.
+
+Writes ``layout.rl(method, task, seed)/results.csv`` per agent, a checkpoint of the whole batch in
+``rl/<method>/checkpoint.safetensors`` every ``rl.checkpoint_every`` steps (a killed run resumes from
+it), TensorBoard scalars under ``tensorboard/rl/<method>/<task>/seed<k>`` and the marker
+``stages/train_<method>.done`` when complete.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from fdrl.config import METHODS, PRETRAIN_METHODS, Config
+from fdrl.errors import ConfigError, DataError
+from fdrl.io import write_text
+from fdrl.layout import RunLayout
+from fdrl.progress import NULL_PROGRESS, Progress
+from fdrl.rl.embeddings import StackedRepresentation, load_frozen
+from fdrl.rl.networks import agent_generators
+from fdrl.rl.td3 import BatchedTD3
+from fdrl.rl.train import AgentSpec, BatchedTrainer, agent_seed
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` = cuda when available, else cpu; ``cuda`` without a GPU is a one-line ``ConfigError``."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("run.device = cuda but torch sees no CUDA GPU; use --device cpu or auto")
+    return torch.device(name)
+
+
+def make_agents(config: Config, layout: RunLayout, method: str) -> list[AgentSpec]:
+    """The agents of ``method``: every task of the run times ``rl.seeds`` seeds."""
+    return [AgentSpec(method, task, k, agent_seed(config.run.seed, task, k), layout.rl(method, task, k),
+                      layout.tensorboard / "rl" / f"{method}/{task}/seed{k}")
+            for task in config.run.tasks for k in range(config.rl.seeds)]
+
+
+def build_td3(config: Config, layout: RunLayout | None, method: str, agents: list[AgentSpec],
+              device: torch.device) -> BatchedTD3:
+    """The batched TD3 of ``method``: frozen pretrained encoders, a trainable local one, or raw states."""
+    seeds = [a.seed for a in agents]
+    if method == "raw":
+        return BatchedTD3(seeds, config.rl, None, device)
+    if method == "local":
+        from fdrl.rl.local import representation_loss
+
+        rep = StackedRepresentation(agent_generators(seeds, 4), config.representation).to(device)
+        return BatchedTD3(seeds, config.rl, rep, device, representation_loss(rep, config.representation))
+    if method in PRETRAIN_METHODS:
+        paths = [layout.encoder(method, a.task) for a in agents]
+        missing = [p for p in paths if not Path(p).is_file()]
+        if missing:
+            raise DataError(f"encoder file {missing[0]} does not exist; run `fdrl pretrain --method {method}` first")
+        return BatchedTD3(seeds, config.rl, load_frozen(paths, device), device)
+    raise ConfigError(f"unknown method {method!r}; valid methods: {', '.join(METHODS)}")
+
+
+def checkpoint_path(layout: RunLayout, method: str) -> Path:
+    return layout.root / "rl" / method / "checkpoint.safetensors"
+
+
+def train(config: Config, layout: RunLayout, method: str, progress: Progress = NULL_PROGRESS) -> bool:
+    """Train (or resume) every agent of ``method``; returns False if the method was already complete."""
+    marker = layout.stage_marker(f"train_{method}")
+    if marker.is_file():
+        return False
+    device = resolve_device(config.run.device)
+    agents = make_agents(config, layout, method)
+    td3 = build_td3(config, layout, method, agents, device)
+    checkpoint = checkpoint_path(layout, method)
+    trainer = BatchedTrainer(agents, config.rl, td3, config.run.episode_steps, checkpoint,
+                             config.rl.terminate_on_success)
+    if checkpoint.is_file():
+        trainer.load_checkpoint(checkpoint)
+        progress.info(f"train {method}: resuming {len(agents)} agents at step {trainer.step}")
+    trainer.run(progress, name=f"train {method}")
+    write_text(marker, f"{len(agents)} agents x {config.rl.total_steps} steps\n")
+    return True

@@ -1,0 +1,186 @@
+"""TD3 (Fujimoto et al. 2018) with frozen dynamics-aware embeddings (F-DRL Algorithm 2), batched over K agents.
+
+Section 4.1: actor 2x256 on [s, z(s)] with a tanh output; twin critics 2x256 on [s, a, z(s), z(s, a)];
+gamma 0.99, tau 0.005, policy delay 2, batch 256, target smoothing noise 0.2 clipped at 0.5. Every
+network is stacked over agents (``fdrl.rl.networks``); the losses below are each agent's mean over its
+minibatch, summed over agents, so agent k's gradients (and Adam steps) are exactly those of agent k alone.
+
+Per update, z(s) and z(s') are computed once. The critic target uses z(s', a~) with the smoothed target
+action a~ (Algorithm 2 line 17); the actor loss uses z(s, pi(s)) (line 20), so the actor's gradient flows
+through the frozen F_phi into the action while F_phi's own parameters stay constant.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+from collections.abc import Callable, Sequence
+
+import torch
+
+from fdrl.config import RLSection
+from fdrl.envs import ACTION_DIM, OBS_DIM
+from fdrl.rl.buffer import Batch
+from fdrl.rl.embeddings import StackedRepresentation
+from fdrl.rl.networks import StackedMLP, TwinCritic, agent_generators
+
+AuxiliaryLoss = Callable[[Batch, torch.Tensor], torch.Tensor]
+"""``(batch, z(s)) -> per-agent loss [K]`` added to the critic loss (the ``local`` baseline's representation loss)."""
+
+
+def smoothed_target_action(next_action: torch.Tensor, noise: torch.Tensor, noise_clip: float) -> torch.Tensor:
+    """a~ = clip(pi'(s') + clip(eps, -c, c), -1, 1), TD3's target policy smoothing (Algorithm 2 line 15)."""
+    return (next_action + noise.clamp(-noise_clip, noise_clip)).clamp(-1.0, 1.0)
+
+
+def td3_target(rewards: torch.Tensor, dones: torch.Tensor, q1_next: torch.Tensor, q2_next: torch.Tensor,
+               gamma: float) -> torch.Tensor:
+    """y = r + gamma (1 - done) min(Q1'(s', a~), Q2'(s', a~)), the clipped double-Q target (line 17).
+
+    ``dones`` are terminations only; a time-limit truncation bootstraps like any other step.
+    """
+    return rewards + gamma * (1.0 - dones) * torch.minimum(q1_next, q2_next)
+
+
+@torch.no_grad()
+def polyak_update(params: Sequence[torch.Tensor], target_params: Sequence[torch.Tensor], tau: float) -> None:
+    """theta' <- tau theta + (1 - tau) theta' for every pair (line 21)."""
+    torch._foreach_lerp_(list(target_params), list(params), tau)
+
+
+def per_agent_mse(prediction: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Mean squared error over the minibatch of each agent: ``[K, B], [K, B] -> [K]``."""
+    return (prediction - target).pow(2).mean(dim=1)
+
+
+class BatchedTD3:
+    """K TD3 agents; agent k is initialised from ``seeds[k]`` exactly as it would be alone.
+
+    ``representation`` is None for raw states (the ``raw`` method). It is frozen for pretrained
+    encoders; with ``auxiliary_loss`` it is trained by that loss plus the critic's TD loss (``local``).
+    """
+
+    def __init__(self, seeds: Sequence[int], cfg: RLSection, representation: StackedRepresentation | None,
+                 device: torch.device | str, auxiliary_loss: AuxiliaryLoss | None = None) -> None:
+        self.cfg, self.device, self.agents = cfg, torch.device(device), len(seeds)
+        self.representation = representation
+        self.auxiliary_loss = auxiliary_loss
+        D = representation.latent_dim if representation is not None else 0
+        self.actor = StackedMLP(agent_generators(seeds, 1), [OBS_DIM + D, *cfg.hidden, ACTION_DIM], "tanh")
+        self.critic = TwinCritic(agent_generators(seeds, 2), agent_generators(seeds, 3),
+                                 OBS_DIM + ACTION_DIM + 2 * D, cfg.hidden)
+        self.actor.to(self.device)
+        self.critic.to(self.device)
+        self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        critic_params = list(self.critic.parameters())
+        if representation is not None and auxiliary_loss is not None:
+            critic_params += [p for p in representation.parameters() if p.requires_grad]
+        fused = {"fused": True} if self.device.type in ("cpu", "cuda") else {}
+        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=cfg.learning_rate, **fused)
+        self.critic_optimizer = torch.optim.Adam(critic_params, lr=cfg.learning_rate, **fused)
+        self.updates = 0
+
+    # ------------------------------------------------------------------ inputs of the networks
+
+    def _autocast(self):
+        if self.cfg.precision == "bf16":
+            return torch.autocast(self.device.type, dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    def actor_input(self, s: torch.Tensor, z: torch.Tensor | None) -> torch.Tensor:
+        """[s, z(s)] (or s for raw states)."""
+        return s if z is None else torch.cat([s, z], dim=-1)
+
+    def critic_input(self, s: torch.Tensor, a: torch.Tensor, z: torch.Tensor | None) -> torch.Tensor:
+        """[s, a, z(s), z(s, a)] (or [s, a] for raw states)."""
+        if z is None:
+            return torch.cat([s, a], dim=-1)
+        return torch.cat([s, a, z, self.representation.z_sa(z, a)], dim=-1)
+
+    def embed(self, s: torch.Tensor) -> torch.Tensor | None:
+        return None if self.representation is None else self.representation.z(s)
+
+    @torch.no_grad()
+    def act(self, observations: torch.Tensor) -> torch.Tensor:
+        """The deterministic action pi(s, z(s)) of each agent for ``observations [K, N, 39] -> [K, N, 4]``."""
+        with self._autocast():
+            return self.actor(self.actor_input(observations, self.embed(observations))).float()
+
+    # ------------------------------------------------------------------ one TD3 update of every agent
+
+    def update(self, batch: Batch, target_noise: torch.Tensor) -> dict[str, torch.Tensor]:
+        """One critic update, and every ``policy_delay``-th call an actor and target update (lines 12-22).
+
+        ``target_noise [K, B, 4]`` is each agent's unclipped N(0, target_noise^2) draw. Returns the
+        per-agent losses ``[K]`` (``actor_loss`` only on delayed updates).
+        """
+        cfg = self.cfg
+        s, a, r, s_next, done = batch
+        with self._autocast():
+            # z(s) and z(s') once per update; with a frozen representation no graph is built for them
+            trains_rep = self.auxiliary_loss is not None
+            with torch.set_grad_enabled(trains_rep):
+                z = self.embed(s)
+            with torch.no_grad():
+                z_next = self.embed(s_next)
+                a_next = smoothed_target_action(self.actor_target(self.actor_input(s_next, z_next)), target_noise,
+                                                cfg.target_noise_clip)
+                q1_next, q2_next = self.critic_target(self.critic_input(s_next, a_next, z_next))
+                y = td3_target(r, done, q1_next.float(), q2_next.float(), cfg.gamma)
+
+            q1, q2 = self.critic(self.critic_input(s, a, z))
+            critic_loss = per_agent_mse(q1.float(), y) + per_agent_mse(q2.float(), y)
+            total = critic_loss
+            if trains_rep:
+                total = total + self.auxiliary_loss(batch, z)
+        self.critic_optimizer.zero_grad(set_to_none=True)
+        total.sum().backward()
+        self.critic_optimizer.step()
+        losses = {"critic_loss": critic_loss.detach()}
+
+        self.updates += 1
+        if self.updates % cfg.policy_delay == 0:
+            with self._autocast():
+                z_actor = None if z is None else z.detach()
+                pi = self.actor(self.actor_input(s, z_actor))
+                actor_loss = -self.critic.q1(self.critic_input(s, pi, z_actor)).float().mean(dim=1)
+            self.actor_optimizer.zero_grad(set_to_none=True)
+            actor_loss.sum().backward()
+            self.actor_optimizer.step()
+            polyak_update(list(self.actor.parameters()), list(self.actor_target.parameters()), cfg.tau)
+            polyak_update(list(self.critic.parameters()), list(self.critic_target.parameters()), cfg.tau)
+            losses["actor_loss"] = actor_loss.detach()
+        return losses
+
+    # ------------------------------------------------------------------ checkpoints
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """Every tensor of the agents: networks, targets, representation, Adam moments and steps."""
+        state = {}
+        for name, module in self._modules().items():
+            state.update({f"{name}.{k}": v for k, v in module.state_dict().items()})
+        for name, opt in (("actor_optimizer", self.actor_optimizer), ("critic_optimizer", self.critic_optimizer)):
+            for i, param_state in opt.state_dict()["state"].items():
+                state.update({f"{name}.{i}.{k}": v for k, v in param_state.items()})
+        state["updates"] = torch.tensor([self.updates], dtype=torch.int64)
+        return state
+
+    def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        for name, module in self._modules().items():
+            prefix = f"{name}."
+            module.load_state_dict({k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)})
+        for name, opt in (("actor_optimizer", self.actor_optimizer), ("critic_optimizer", self.critic_optimizer)):
+            saved = opt.state_dict()
+            for i in range(len(saved["param_groups"][0]["params"])):
+                keys = [k for k in state if k.startswith(f"{name}.{i}.")]
+                saved["state"][i] = {k.rsplit(".", 1)[1]: state[k].to(self.device) for k in keys}
+            opt.load_state_dict(saved)
+        self.updates = int(state["updates"][0])
+
+    def _modules(self) -> dict[str, torch.nn.Module]:
+        modules = {"actor": self.actor, "critic": self.critic, "actor_target": self.actor_target,
+                   "critic_target": self.critic_target}
+        if self.representation is not None:
+            modules["representation"] = self.representation
+        return modules
