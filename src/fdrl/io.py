@@ -17,6 +17,9 @@ import numpy as np
 
 from fdrl.errors import DataError
 
+_UMASK = os.umask(0o022)  # read the process umask once, at import (setting it back at once)
+os.umask(_UMASK)
+
 
 @contextmanager
 def atomic_path(path: Path | str) -> Iterator[Path]:
@@ -24,6 +27,7 @@ def atomic_path(path: Path | str) -> Iterator[Path]:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.fchmod(fd, 0o666 & ~_UMASK)  # mkstemp makes 0600; artifacts get the permissions open() would give
     os.close(fd)
     tmp_path = Path(tmp)
     try:
