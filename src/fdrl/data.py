@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import shutil
 import tempfile
+import warnings
 from dataclasses import dataclass, fields
 from importlib import metadata
 from pathlib import Path
@@ -76,25 +77,28 @@ class ClientData:
 # ----------------------------------------------------------------------------- collection
 
 
-def _rollout(env, act, steps: int, expert: bool, seed: int) -> Episode:
+def _rollout(env, act, noise: np.ndarray, expert: bool, seed: int) -> Episode:
+    """One episode of ``act(obs) + noise[t]`` (clipped to [-1, 1]); ``len(noise)`` is the step budget."""
     obs, _ = env.reset()
-    observations, actions, rewards, terms, truncs = [obs], [], [], [], []
+    steps = len(noise)
+    observations = np.empty((steps + 1, OBS_DIM))
+    actions = np.empty((steps, ACTION_DIM), dtype=np.float32)
+    rewards = np.empty(steps)
+    terms = np.zeros(steps, dtype=bool)
+    truncs = np.zeros(steps, dtype=bool)
+    observations[0] = obs
     success = False
-    for _ in range(steps):
-        action = np.clip(act(obs), -1.0, 1.0).astype(np.float32)
-        obs, reward, terminated, truncated, info = env.step(action)
-        observations.append(obs)
-        actions.append(action)
-        rewards.append(reward)
-        terms.append(terminated)
-        success = success or bool(info.get("success", 0.0))
-        truncated = truncated or len(actions) == steps
-        truncs.append(truncated)
-        if terminated or truncated:
+    t = 0
+    while t < steps:
+        action = np.clip(act(obs) + noise[t], -1.0, 1.0)
+        obs, rewards[t], terms[t], truncated, info = env.step(action)
+        observations[t + 1], actions[t] = obs, action
+        success = success or bool(info["success"])
+        t += 1
+        if terms[t - 1] or truncated:
             break
-    return Episode(np.asarray(observations, dtype=np.float64), np.asarray(actions, dtype=np.float32),
-                   np.asarray(rewards, dtype=np.float64), np.asarray(terms, dtype=bool),
-                   np.asarray(truncs, dtype=bool), success, expert, seed)
+    truncs[t - 1] = not terms[t - 1]
+    return Episode(observations[:t + 1], actions[:t], rewards[:t], terms[:t], truncs[:t], success, expert, seed)
 
 
 def client_seed(seed: int, task: str) -> int:
@@ -103,30 +107,30 @@ def client_seed(seed: int, task: str) -> int:
 
 
 def collect_episodes(task: str, cfg: CollectSection, seed: int, episode_steps: int = EPISODE_STEPS,
-                     progress: Progress = NULL_PROGRESS) -> list[Episode]:
+                     progress: Progress = NULL_PROGRESS, env=None) -> list[Episode]:
     """Roll out ``cfg.random_episodes`` random and ``cfg.expert_episodes`` noisy-expert episodes.
 
     The same ``(task, cfg, seed)`` gives identical arrays: the environment is seeded through
-    ``gym.make(..., seed=)`` and actions and noise come from one ``numpy`` generator.
+    ``gym.make(..., seed=)`` and actions and noise come from one ``numpy`` generator. ``env`` may be a
+    fresh ``make_env(task, client_seed(seed, task), episode_steps)`` made by the caller (benchmarks do,
+    to time stepping apart from MetaWorld's ~2 s environment construction).
     """
     env_seed = client_seed(seed, task)
-    env = make_env(task, env_seed, episode_steps)
+    env = make_env(task, env_seed, episode_steps) if env is None else env
     rng = np.random.default_rng(env_seed)
     expert = expert_policy(task)
 
-    def random_act(obs: np.ndarray) -> np.ndarray:
-        return rng.uniform(-1.0, 1.0, ACTION_DIM).astype(np.float32)
-
-    def noisy_expert_act(obs: np.ndarray) -> np.ndarray:
-        return expert(obs) + rng.normal(0.0, cfg.expert_action_noise, ACTION_DIM).astype(np.float32)
-
+    zero_action = np.zeros(ACTION_DIM, dtype=np.float32)
     episodes = []
     progress.start(f"collect {task}", cfg.random_episodes + cfg.expert_episodes)
-    for kind, count, act in (("random", cfg.random_episodes, random_act), ("expert", cfg.expert_episodes,
-                                                                           noisy_expert_act)):
-        for _ in range(count):
-            episodes.append(_rollout(env, act, episode_steps, kind == "expert", env_seed))
-            progress.advance(f"collect {task}")
+    for _ in range(cfg.random_episodes):  # uniform random actions: zero "policy" + U(-1, 1) noise
+        noise = rng.uniform(-1.0, 1.0, (episode_steps, ACTION_DIM)).astype(np.float32)
+        episodes.append(_rollout(env, lambda obs: zero_action, noise, False, env_seed))
+        progress.advance(f"collect {task}")
+    for _ in range(cfg.expert_episodes):  # scripted expert + Gaussian noise for coverage
+        noise = rng.normal(0.0, cfg.expert_action_noise, (episode_steps, ACTION_DIM)).astype(np.float32)
+        episodes.append(_rollout(env, expert, noise, True, env_seed))
+        progress.advance(f"collect {task}")
     env.close()
     return episodes
 
@@ -172,7 +176,8 @@ def _write_minari(episodes: list[Episode], ids: list[int], dataset_name: str, de
                       terminations=list(episodes[i].terminations), truncations=list(episodes[i].truncations))
         for k, i in enumerate(ids)
     ]
-    with tempfile.TemporaryDirectory(dir=destination.parent, prefix=".minari-") as tmp:
+    with tempfile.TemporaryDirectory(dir=destination.parent, prefix=".minari-") as tmp, warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # Minari's advice on optional metadata (permalink, e-mail, eval env)
         previous = os.environ.get("MINARI_DATASETS_PATH")
         os.environ["MINARI_DATASETS_PATH"] = tmp
         try:
@@ -303,9 +308,9 @@ def load_client_data(directory: Path, task: str) -> ClientData:
 
 
 def collect_client(task: str, cfg: CollectSection, seed: int, directory: Path, episode_steps: int = EPISODE_STEPS,
-                   progress: Progress = NULL_PROGRESS) -> dict:
+                   progress: Progress = NULL_PROGRESS, env=None) -> dict:
     """Collect and write one client's dataset; returns its manifest."""
-    episodes = collect_episodes(task, cfg, seed, episode_steps, progress)
+    episodes = collect_episodes(task, cfg, seed, episode_steps, progress, env)
     return write_client_dataset(task, episodes, cfg, seed, directory)
 
 

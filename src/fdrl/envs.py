@@ -26,6 +26,7 @@ EPISODE_STEPS = 500
 os.environ.setdefault("MUJOCO_GL", "egl")
 warnings.filterwarnings("ignore", message=".*not within the observation space.*")
 warnings.filterwarnings("ignore", message=".*Overriding environment.*")
+warnings.filterwarnings("ignore", message=".*Constant\\(s\\) may be too high.*")  # experts' actions; the env clips
 
 
 def check_task(task: str) -> str:
@@ -55,9 +56,7 @@ def expert_policy(task: str) -> Callable[[np.ndarray], np.ndarray]:
     policy = ENV_POLICY_MAP[check_task(task)]()
 
     def act(obs: np.ndarray) -> np.ndarray:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # "Constant(s) may be too high": the env clips actions anyway
-            return np.asarray(policy.get_action(obs), dtype=np.float32)
+        return np.asarray(policy.get_action(obs), dtype=np.float32)
 
     return act
 
