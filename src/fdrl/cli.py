@@ -136,12 +136,23 @@ def _main(args: argparse.Namespace, console) -> int:
                 did = pipeline.train(config, layout, method, progress)
                 console.print(f"trained {method}" if did else f"nothing to do: {method} training is complete")
         elif args.command == "run":
-            from fdrl.pipeline import run_all
-
-            summary = run_all(config, layout, progress)
-            console.print(summary)
+            summary = pipeline.run_all(config, layout, progress)
+            _print_summary(console, summary)
     console.print(f"done in {time.perf_counter() - start:.1f} s; run directory {layout.root}")
     return 0
+
+
+def _print_summary(console, summary) -> None:
+    """The end-of-run table: every stage, whether it ran now or was already complete, its wall time."""
+    from rich.table import Table
+
+    table = Table(title="fdrl run", title_justify="left")
+    for column in ("stage", "status", "wall time (s)"):
+        table.add_column(column, justify="right" if column.startswith("wall") else "left")
+    for s in summary.stages:
+        table.add_row(s.stage, "ran" if s.ran else "already complete", f"{s.seconds:.1f}")
+    console.print(table)
+    console.print(summary.message, soft_wrap=True)
 
 
 def _set_threads(threads: int) -> None:

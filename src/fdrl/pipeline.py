@@ -8,6 +8,9 @@ from __future__ import annotations
 
 import difflib
 import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 from fdrl.config import METHODS, PRETRAIN_METHODS, Config, load_config, read_toml, to_toml
@@ -72,12 +75,21 @@ def check_method(method: str, allowed: tuple[str, ...], stage: str) -> str:
     return method
 
 
+def _timed(layout: RunLayout, stage: str, run) -> bool:
+    """Run one stage step; when it did work, add its wall time to ``stages/timing.json`` under ``stage``."""
+    start = time.perf_counter()
+    did = run()
+    if did:
+        record_stage_time(layout, stage, time.perf_counter() - start)
+    return did
+
+
 def pretrain(config: Config, layout: RunLayout, method: str, progress: Progress = NULL_PROGRESS) -> bool:
     """Federated (or pooled) representation pretraining for ``method``; returns False if already complete."""
     check_method(method, PRETRAIN_METHODS, "pretraining")
     from fdrl.federation import stage
 
-    return stage.pretrain(config, layout, method, progress)
+    return _timed(layout, f"pretrain/{method}", lambda: stage.pretrain(config, layout, method, progress))
 
 
 def train(config: Config, layout: RunLayout, method: str, progress: Progress = NULL_PROGRESS) -> bool:
@@ -85,28 +97,75 @@ def train(config: Config, layout: RunLayout, method: str, progress: Progress = N
     check_method(method, METHODS, "training")
     from fdrl.rl import stage
 
-    return stage.train(config, layout, method, progress)
+    return _timed(layout, f"train/{method}", lambda: stage.train(config, layout, method, progress))
 
 
 def report(config: Config, layout: RunLayout, progress: Progress = NULL_PROGRESS) -> Path:
     """Write ``report/index.md`` and ``report/index.html`` from whatever the run directory holds."""
     from fdrl.evaluation import report as report_module
 
-    return report_module.write_report(config, layout, progress)
+    start = time.perf_counter()
+    path = report_module.write_report(config, layout, progress)
+    record_stage_time(layout, "report", time.perf_counter() - start)
+    return path
 
 
-def run_all(config: Config, layout: RunLayout, progress: Progress = NULL_PROGRESS) -> str:
-    """Every stage for every method in ``config.run.methods``, skipping what is complete."""
-    done = []
-    if collect(config, layout, progress):
-        done.append("collect")
-    for method in config.run.methods:
-        if method in PRETRAIN_METHODS and pretrain(config, layout, method, progress):
-            done.append(f"pretrain {method}")
-    for method in config.run.methods:
-        if train(config, layout, method, progress):
-            done.append(f"train {method}")
-    path = report(config, layout, progress)
-    if not done:
-        return f"nothing to do: every stage is complete; report at {path}"
-    return f"ran {', '.join(done)}; report at {path}"
+@dataclass(frozen=True)
+class StageResult:
+    """One step of ``run_all``: its name, whether it did work now, and its wall time in this call."""
+
+    stage: str
+    ran: bool
+    seconds: float
+
+
+@dataclass
+class RunSummary:
+    """What ``run_all`` did, step by step (the CLI prints it as a table), and where the report is."""
+
+    stages: list[StageResult] = field(default_factory=list)
+    report: Path | None = None
+
+    @property
+    def ran(self) -> list[str]:
+        return [s.stage for s in self.stages if s.ran]
+
+    @property
+    def message(self) -> str:
+        if not self.ran:
+            return f"nothing to do: every stage is complete and the report is current ({self.report})"
+        return f"ran {', '.join(self.ran)}; report at {self.report}"
+
+    def __str__(self) -> str:
+        return self.message
+
+
+def run_all(config: Config, layout: RunLayout, progress: Progress = NULL_PROGRESS) -> RunSummary:
+    """Every stage for every method in ``config.run.methods``: collect, pretrain (fdrl, fedavg, centralized),
+    train (all methods), report. Skips what is complete, resumes what was interrupted (each stage resumes
+    from its own files), and rewrites the report only if an input changed since it was written."""
+    from fdrl.evaluation.report import report_is_current
+
+    steps: list[tuple[str, Callable[[], bool]]] = [("collect", lambda: bool(collect(config, layout, progress)))]
+    steps += [(f"pretrain/{m}", partial(pretrain, config, layout, m, progress))
+              for m in config.run.methods if m in PRETRAIN_METHODS]
+    steps += [(f"train/{m}", partial(train, config, layout, m, progress)) for m in config.run.methods]
+    summary = RunSummary()
+
+    def write_report_if_stale() -> bool:
+        if report_is_current(layout):
+            summary.report = layout.report / "index.html"
+            return False
+        summary.report = report(config, layout, progress)
+        return True
+
+    steps.append(("report", write_report_if_stale))
+    progress.start("run: all stages", len(steps))
+    for k, (name, step) in enumerate(steps, 1):
+        start = time.perf_counter()
+        did = step()
+        seconds = time.perf_counter() - start
+        summary.stages.append(StageResult(name, did, seconds))
+        progress.info(f"[{k}/{len(steps)}] {name}: " + (f"done in {seconds:.1f} s" if did else "already complete"))
+        progress.advance("run: all stages")
+    return summary

@@ -8,6 +8,7 @@ the HTML). Both documents are rendered from one list of sections, so they hold t
 from __future__ import annotations
 
 import base64
+import hashlib
 import html
 import platform
 import time
@@ -65,10 +66,29 @@ def package_versions() -> dict[str, str]:
 def stage_status(layout: RunLayout) -> tuple[list[str], dict[str, float]]:
     """Completed stage markers and the wall time per stage (``stages/timing.json``)."""
     stages = layout.root / "stages"
-    done = sorted(p.stem for p in stages.glob("*.done")) if stages.is_dir() else []
+    done = sorted(p.stem for p in stages.glob("*.done") if p.stem != "report") if stages.is_dir() else []
     timing_path = stages / "timing.json"
     timing = read_json(timing_path) if timing_path.is_file() else {}
     return done, {str(k): float(v) for k, v in timing.items()}
+
+
+def inputs_fingerprint(layout: RunLayout) -> str:
+    """A hash of every file the report reads (name, size, mtime): it changes whenever a stage writes."""
+    root = layout.root
+    paths = [layout.config, *root.glob("rl/*/*/seed*/results.csv"), *root.glob("pretrain/*/rounds/round_*.json"),
+             *(p for p in root.glob("stages/*.done") if p != layout.stage_marker("report"))]
+    digest = hashlib.sha256()
+    for path in sorted(p for p in paths if p.is_file()):
+        stat = path.stat()
+        digest.update(f"{path.relative_to(root).as_posix()}:{stat.st_size}:{stat.st_mtime_ns}\n".encode())
+    return digest.hexdigest()
+
+
+def report_is_current(layout: RunLayout) -> bool:
+    """True when the report exists and no input changed since it was written (a rerun would do no work)."""
+    marker = layout.stage_marker("report")
+    return (marker.is_file() and (layout.report / "index.html").is_file()
+            and marker.read_text().strip() == inputs_fingerprint(layout))
 
 
 def write_report(config: Config, layout: RunLayout, progress: Progress = NULL_PROGRESS) -> Path:
@@ -77,6 +97,7 @@ def write_report(config: Config, layout: RunLayout, progress: Progress = NULL_PR
     Returns the path of ``index.html``. Sections without data say so instead of failing.
     """
     start = time.perf_counter()
+    fingerprint = inputs_fingerprint(layout)  # before reading: a file written meanwhile makes the report stale
     out = layout.report
     figures, table_dir = out / "figures", out / "tables"
     methods, tasks, rcfg = config.run.methods, config.run.tasks, config.report
@@ -118,6 +139,7 @@ def write_report(config: Config, layout: RunLayout, progress: Progress = NULL_PR
     write_json(out / "summary.json", {"stability": stability_rows, "aggregate": aggregate_rows,
                                       "aggregation": weight_rows, "stages_done": done, "timing_s": timing,
                                       "report_s": time.perf_counter() - start})
+    write_text(layout.stage_marker("report"), fingerprint + "\n")
     progress.advance("report")
     progress.info(f"report: {len(curves)} (method, task) curves, {len(weight_rounds)} weight logs -> {out}")
     return out / "index.html"
