@@ -1,0 +1,375 @@
+"""The same federated rounds on Flower 1.42 (Message API): a thin layer over our own functions.
+
+- ``ClientApp`` (``app`` below, one per SuperNode = one client): converts the received records to
+  arrays, calls ``client.client_round`` on a stack of one, keeps its local state in ``context.state``
+  (and on its own disk, for resume) and replies with the shared arrays, the summary and the losses.
+  A ``query.export`` message after the last round makes it write its encoder file (eq 14 applied).
+- ``ServerApp`` (``server_app``): ``FdrlStrategy`` subclasses Flower's ``FedAvg`` and overrides
+  ``aggregate_train`` with ``strategies.server_round``; it writes the round logs and the checkpoint.
+
+Replies are matched to clients by the client id they carry (node ids are random), so the order is
+the config order whatever order they arrive in. Every node is sampled every round. The server sends
+the resolved config (TOML text) in every train message, so all clients train with the server's
+hyperparameters. Node config: ``partition-id``, ``num-partitions`` and optionally ``run-dir`` (the
+client's own run directory holding ``data/<task>``; in simulation the server's run directory).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import tempfile
+from collections.abc import Iterable, Mapping
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from flwr.app import Array, ArrayRecord, ConfigRecord, Context, Message, MetricRecord, RecordDict
+from flwr.clientapp import ClientApp
+from flwr.serverapp import Grid, ServerApp
+from flwr.serverapp.strategy import FedAvg
+
+from fdrl.config import Config, load_config, read_toml, to_toml
+from fdrl.errors import DataError, FederationError
+from fdrl.federation import strategies
+from fdrl.federation.client import client_round, create_stack, finish_clients, initial_global, to_numpy
+from fdrl.federation.methods import client_ids, encoder_path, load_client, publish_encoders, summary_dim
+from fdrl.federation.protocol import ClientReply
+from fdrl.federation.records import ServerState, load_state, save_state, write_round
+from fdrl.federation.validation import ReplySpec
+from fdrl.io import load_arrays, save_arrays
+from fdrl.layout import RunLayout
+from fdrl.progress import NULL_PROGRESS, Progress
+
+STATE_KEY = "fdrl-local-state"
+EXPORT = "query.export"
+
+# ----------------------------------------------------------------------------- record conversion
+
+
+def to_record(arrays: Mapping[str, np.ndarray]) -> ArrayRecord:
+    return ArrayRecord({k: Array(np.ascontiguousarray(v)) for k, v in arrays.items()})
+
+
+def from_record(record: ArrayRecord) -> dict[str, np.ndarray]:
+    return {k: record[k].numpy() for k in record}
+
+
+def reply_to_records(reply: ClientReply, partition_id: int) -> RecordDict:
+    """A ``ClientReply`` as Flower records: arrays, metrics (summary, losses per epoch), the client id."""
+    terms = sorted(reply.losses[0]) if reply.losses else []
+    metrics: dict[str, Any] = {"num-examples": int(reply.num_examples), "partition-id": int(partition_id),
+                               "summary": [float(x) for x in reply.summary]}
+    metrics |= {f"loss.{t}": [float(epoch[t]) for epoch in reply.losses] for t in terms}
+    return RecordDict({"arrays": to_record(reply.arrays), "metrics": MetricRecord(metrics),
+                       "info": ConfigRecord({"client": reply.client})})
+
+
+def records_to_reply(content: RecordDict) -> ClientReply:
+    """The inverse of ``reply_to_records`` (malformed content raises KeyError/TypeError/ValueError)."""
+    metrics = content["metrics"]
+    terms = [k.removeprefix("loss.") for k in metrics if k.startswith("loss.")]
+    epochs = len(metrics[f"loss.{terms[0]}"]) if terms else 0
+    losses = [{t: float(metrics[f"loss.{t}"][e]) for t in terms} for e in range(epochs)]
+    return ClientReply(str(content["info"]["client"]), from_record(content["arrays"]),
+                       np.asarray(metrics["summary"], dtype=np.float64), losses, int(metrics["num-examples"]))
+
+
+# ----------------------------------------------------------------------------- client side
+
+
+def _client_context(message: Message, context: Context) -> tuple[Config, RunLayout, str, str, int]:
+    """The server's config, this node's run directory, the method, this client's id and round."""
+    cfg = message.content["config"]
+    if "config-toml" not in cfg or "method" not in cfg:
+        raise FederationError("the server's message carries no fdrl config; run the fdrl ServerApp "
+                              "(fdrl.federation.flower_app:server_app) with this ClientApp")
+    config = _config_from_text(str(cfg["config-toml"]))
+    method = str(cfg["method"])
+    run_dir = context.node_config.get("run-dir") or cfg["run-dir"]
+    partition = int(context.node_config["partition-id"])
+    clients = client_ids(config, method)
+    if not 0 <= partition < len(clients):
+        raise FederationError(f"node partition-id {partition} has no client: {method} has {len(clients)} "
+                              f"(set --node-config partition-id=0..{len(clients) - 1})")
+    return config, RunLayout(Path(str(run_dir))), method, clients[partition], int(cfg.get("fdrl-round", 0))
+
+
+def _config_from_text(text: str) -> Config:
+    with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as fh:
+        fh.write(text)
+    try:
+        return load_config(file=Path(fh.name))
+    finally:
+        os.unlink(fh.name)
+
+
+_DATA_CACHE: dict[tuple[str, str, str], Any] = {}
+
+
+def _client_data(config: Config, layout: RunLayout, method: str, client: str):
+    """This client's data, read once per process (a simulation actor serves many rounds)."""
+    key = (str(layout.root), method, client)
+    if key not in _DATA_CACHE:
+        _DATA_CACHE[key] = load_client(config, layout, method, client)
+    return _DATA_CACHE[key]
+
+
+def client_checkpoint(layout: RunLayout, method: str, client: str, round_number: int) -> Path:
+    return layout.pretrain(method) / "clients" / client / f"round_{round_number:04d}.npz"
+
+
+def _load_local_state(context: Context, layout: RunLayout, method: str, client: str, round_number: int):
+    """This client's state after round ``round_number - 1``: from ``context.state`` or its checkpoint."""
+    if STATE_KEY in context.state:
+        return from_record(context.state[STATE_KEY])
+    if round_number <= 1:
+        return None
+    path = client_checkpoint(layout, method, client, round_number - 1)
+    if not path.is_file():
+        raise DataError(f"client {client} has no state for round {round_number - 1} ({path} is missing); "
+                        f"delete {layout.pretrain(method)} and rerun the pretraining from round 1")
+    return load_arrays(path)
+
+
+def _save_local_state(context: Context, layout: RunLayout, method: str, client: str, round_number: int,
+                      state: dict[str, np.ndarray]) -> None:
+    context.state[STATE_KEY] = to_record(state)
+    save_arrays(client_checkpoint(layout, method, client, round_number), state)
+    for old in client_checkpoint(layout, method, client, round_number).parent.glob("round_*.npz"):
+        if int(old.stem.split("_")[1]) < round_number - 1:
+            old.unlink(missing_ok=True)
+
+
+def make_client_app(fail_at: Mapping[str, int] | None = None) -> ClientApp:
+    """The fdrl ``ClientApp``; ``fail_at`` (client -> round) makes that client raise in that round (tests)."""
+    app = ClientApp()
+    failures = dict(fail_at or {})
+
+    @app.train()
+    def train(message: Message, context: Context) -> Message:
+        config, layout, method, client, round_number = _client_context(message, context)
+        if failures.get(client) == round_number:
+            raise RuntimeError(f"injected failure of {client} in round {round_number}")
+        _set_threads(config)
+        stack = create_stack(config, 1, "cpu")
+        state = _load_local_state(context, layout, method, client, round_number)
+        if state is not None:
+            stack.load_state_arrays(0, state)
+        global_params = from_record(message.content["arrays"])
+        data = _client_data(config, layout, method, client)
+        (reply,) = client_round(stack, [client], [data], global_params, round_number, config)
+        _save_local_state(context, layout, method, client, round_number, to_numpy(stack.state_arrays(0)))
+        return Message(reply_to_records(reply, int(context.node_config["partition-id"])), reply_to=message)
+
+    @app.query("export")
+    def export(message: Message, context: Context) -> Message:
+        config, layout, method, client, round_number = _client_context(message, context)
+        stack = create_stack(config, 1, "cpu")
+        state = _load_local_state(context, layout, method, client, round_number)
+        if state is None:
+            raise FederationError(f"client {client} has no local state to export; no round ran")
+        stack.load_state_arrays(0, state)
+        path = encoder_path(layout, method, client)
+        finish_clients(stack, [path], from_record(message.content["arrays"]), config)
+        publish_encoders(config, layout, method)
+        return Message(RecordDict({"info": ConfigRecord({"client": client, "path": str(path)})}), reply_to=message)
+
+    return app
+
+
+def _set_threads(config: Config) -> None:
+    import torch
+
+    if config.run.torch_threads > 0:
+        torch.set_num_threads(config.run.torch_threads)
+
+
+app = make_client_app()
+"""The ``ClientApp`` named in ``[tool.flwr.app.components]``."""
+
+
+# ----------------------------------------------------------------------------- server side
+
+
+class FdrlStrategy(FedAvg):
+    """FedAvg with our server round: every node sampled, replies validated, eq 9-13, logs on disk."""
+
+    def __init__(self, config: Config, layout: RunLayout, method: str, start_round: int,
+                 global_params: dict[str, np.ndarray], progress: Progress = NULL_PROGRESS) -> None:
+        self.clients = client_ids(config, method)
+        n = len(self.clients)
+        super().__init__(fraction_train=1.0, fraction_evaluate=0.0, min_train_nodes=n, min_available_nodes=n)
+        self.config, self.layout, self.method = config, layout, method
+        self.start_round = start_round
+        self.global_params = global_params
+        self.spec = ReplySpec.from_params(global_params, summary_dim(config), config.federation.update_norm_bound)
+        self.progress = progress
+        self.node_clients: dict[int, str] = {}
+        self.error: BaseException | None = None
+
+    def fdrl_round(self, server_round: int) -> int:
+        """Flower counts the rounds of this run from 1; ours continue after the last completed one."""
+        return self.start_round + server_round
+
+    def configure_train(self, server_round: int, arrays: ArrayRecord, config: ConfigRecord,
+                        grid: Grid) -> Iterable[Message]:
+        config = ConfigRecord(dict(config))
+        config["fdrl-round"] = self.fdrl_round(server_round)
+        return super().configure_train(server_round, arrays, config, grid)
+
+    def aggregate_train(self, server_round: int,
+                        replies: Iterable[Message]) -> tuple[ArrayRecord | None, MetricRecord | None]:
+        round_number = self.fdrl_round(server_round)
+        parsed, failures, unattributed = [], {}, {}
+        for message in replies:
+            node = message.metadata.src_node_id
+            if message.has_error():
+                reason = f"error reply: {message.error.reason.strip().splitlines()[-1][:300]}"
+                if node in self.node_clients:
+                    failures[self.node_clients[node]] = reason
+                else:
+                    unattributed[f"node {node}"] = reason
+                continue
+            try:
+                reply = records_to_reply(message.content)
+            except (KeyError, TypeError, ValueError) as exc:
+                unattributed[f"node {node}"] = f"malformed reply ({type(exc).__name__})"
+                continue
+            self.node_clients[node] = reply.client
+            parsed.append(reply)
+        try:
+            outcome = strategies.server_round(self.method, round_number, self.clients, parsed, failures,
+                                              self.global_params, self.spec, self.config.federation)
+        except FederationError as exc:
+            self.error = exc
+            raise
+        outcome.log["excluded"] |= unattributed
+        self.global_params = outcome.global_params
+        write_round(self.layout, self.method, outcome.log)
+        save_state(self.layout, self.method, ServerState(round_number, self.global_params))
+        self.progress.advance(f"pretrain {self.method}")
+        return to_record(self.global_params), MetricRecord({"effective-clients": outcome.log["effective_clients"]})
+
+
+def _train_config(config: Config, layout: RunLayout, method: str) -> ConfigRecord:
+    return ConfigRecord({"config-toml": to_toml(config), "method": method, "run-dir": str(layout.root.resolve())})
+
+
+def serve(grid: Grid, config: Config, layout: RunLayout, method: str, progress: Progress = NULL_PROGRESS) -> None:
+    """The server's whole run: resume point, the remaining rounds, then the clients' encoder export."""
+    state = load_state(layout, method)
+    start_round, global_params = (0, initial_global(config)) if state is None else (state.round, state.global_params)
+    rounds = config.federation.rounds
+    progress.start(f"pretrain {method}", rounds)
+    progress.advance(f"pretrain {method}", start_round)
+    strategy = FdrlStrategy(config, layout, method, start_round, global_params, progress)
+    train_config = _train_config(config, layout, method)
+    if start_round < rounds:
+        strategy.start(grid, to_record(global_params), num_rounds=rounds - start_round,
+                       timeout=config.federation.client_timeout_s, train_config=train_config)
+    export_config = ConfigRecord(dict(train_config))
+    export_config["fdrl-round"] = rounds + 1
+    record = RecordDict({"arrays": to_record(strategy.global_params), "config": export_config})
+    nodes = list(grid.get_node_ids())
+    messages = [Message(RecordDict(dict(record)), node, EXPORT) for node in nodes]
+    replies = list(grid.send_and_receive(messages, timeout=config.federation.client_timeout_s))
+    exported = {str(m.content["info"]["client"]) for m in replies if not m.has_error()}
+    missing = sorted(set(strategy.clients) - exported)
+    if missing:
+        raise FederationError(f"clients {', '.join(missing)} did not write their encoder files after round {rounds}; "
+                              f"the global model is saved in {layout.pretrain(method)}, rerun to retry the export")
+
+
+def make_server_app(config: Config | None = None, layout: RunLayout | None = None, method: str | None = None,
+                    progress: Progress = NULL_PROGRESS) -> ServerApp:
+    """The fdrl ``ServerApp``; without arguments it reads ``run-dir`` and ``method`` from the run config."""
+    server = ServerApp()
+    server.errors = []  # type: ignore[attr-defined]  # what stopped the run, for run_simulation to re-raise
+
+    @server.main()
+    def main(grid: Grid, context: Context) -> None:
+        try:
+            if config is None:
+                run_layout = RunLayout(Path(str(context.run_config.get("run-dir", "runs/default"))))
+                read_toml(run_layout.config)
+                serve(grid, load_config(file=run_layout.config), run_layout,
+                      str(context.run_config.get("method", "fdrl")), progress)
+            else:
+                serve(grid, config, layout, method, progress)
+        except Exception as exc:
+            server.errors.append(exc)  # type: ignore[attr-defined]
+            raise
+
+    return server
+
+
+server_app = make_server_app()
+"""The ``ServerApp`` named in ``[tool.flwr.app.components]`` (for ``flwr run`` against a SuperLink)."""
+
+
+# ----------------------------------------------------------------------------- simulation engine
+
+
+@contextmanager
+def flower_environment(directory: Path):
+    """Flower and Ray state in ``directory``: no telemetry, no runtime installs, no writes to ~/.flwr."""
+    keys = {"FLWR_HOME": str(directory / "flwr"), "FLWR_TELEMETRY_ENABLED": "0",
+            "FLWR_DISABLE_RUNTIME_DEPENDENCY_INSTALLATION": "1", "RAY_TMPDIR": str(directory),
+            "RAY_DEDUP_LOGS": "0", "RAY_ACCEL_ENV_VAR_OVERRIDE_ON_ZERO": "0"}
+    previous = {k: os.environ.get(k) for k in keys}
+    os.environ.update(keys)
+    flwr_logger = logging.getLogger("flwr")
+    level = flwr_logger.level
+    flwr_logger.setLevel(logging.WARNING)
+    try:
+        yield
+    finally:
+        flwr_logger.setLevel(level)
+        for k, v in previous.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def run_simulation(config: Config, layout: RunLayout, method: str, progress: Progress = NULL_PROGRESS,
+                   client_app: ClientApp | None = None) -> None:
+    """``method``'s rounds in Flower's simulation engine (Ray), one virtual SuperNode per client."""
+    from flwr.simulation import run_simulation as flower_run_simulation
+
+    n = len(client_ids(config, method))
+    cpus = max(1, min(config.federation.client_cpus, os.cpu_count() or 1))
+    server = make_server_app(config, layout, method, progress)
+    backend = {"client_resources": {"num_cpus": cpus, "num_gpus": 0.0},
+               "init_args": {"num_cpus": os.cpu_count() or 1, "num_gpus": 0, "include_dashboard": False,
+                             "logging_level": logging.ERROR, "log_to_driver": False}}
+    with tempfile.TemporaryDirectory(prefix="fdrl-ray-", dir="/tmp") as tmp, flower_environment(Path(tmp)):
+        try:
+            flower_run_simulation(server_app=server, client_app=client_app or app, num_supernodes=n,
+                                  backend_config=backend)
+        except Exception:
+            if not server.errors:  # type: ignore[attr-defined]
+                raise
+        finally:
+            _shutdown_ray()
+    if server.errors:  # type: ignore[attr-defined]
+        raise server.errors[0]  # type: ignore[attr-defined]
+    state = load_state(layout, method)
+    if state is None or state.round < config.federation.rounds:
+        done = 0 if state is None else state.round
+        raise FederationError(f"the Flower simulation of {method} stopped after round {done} of "
+                              f"{config.federation.rounds}; see the log above, then rerun to resume")
+    if not all(encoder_path(layout, method, c).is_file() for c in client_ids(config, method)):
+        raise FederationError(f"the Flower simulation of {method} finished without every encoder file; rerun")
+
+
+def _shutdown_ray() -> None:
+    try:
+        import ray
+
+        if ray.is_initialized():
+            ray.shutdown()
+    except Exception:  # noqa: BLE001 - best effort cleanup
+        pass

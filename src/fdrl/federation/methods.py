@@ -1,0 +1,65 @@
+"""Who the clients of a pretraining method are, what data each holds, where its encoders go.
+
+``fdrl`` and ``fedavg`` have one client per task (client id = task name, config order). The
+``centralized`` baseline has one client, ``pooled``, holding every task's data; its single encoder
+file is then copied to every task's path, so every task's agents get the same pooled encoder.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from fdrl.config import PRETRAIN_METHODS, Config
+from fdrl.data import ClientData, load_client_data
+from fdrl.errors import ConfigError
+from fdrl.federation.client import pooled_data
+from fdrl.federation.protocol import POOLED_CLIENT
+from fdrl.io import write_bytes
+from fdrl.layout import RunLayout
+
+
+def check_method(method: str) -> str:
+    if method not in PRETRAIN_METHODS:
+        raise ConfigError(f"method {method!r} has no pretraining stage; choose one of {', '.join(PRETRAIN_METHODS)}")
+    return method
+
+
+def client_ids(config: Config, method: str) -> list[str]:
+    """The client ids of ``method`` in the order every round log and weight vector uses."""
+    return [POOLED_CLIENT] if check_method(method) == "centralized" else list(config.run.tasks)
+
+
+def load_client(config: Config, layout: RunLayout, method: str, client: str) -> ClientData:
+    """One client's offline data: its own task's dataset, or every task's for the pooled client."""
+    if client == POOLED_CLIENT and method == "centralized":
+        return pooled_data([load_client_data(layout.dataset(t), t) for t in config.run.tasks])
+    return load_client_data(layout.dataset(client), client)
+
+
+def method_clients(config: Config, layout: RunLayout, method: str) -> tuple[list[str], list[ClientData]]:
+    clients = client_ids(config, method)
+    return clients, [load_client(config, layout, method, c) for c in clients]
+
+
+def summary_dim(config: Config) -> int:
+    """Length m of a Gram fingerprint: the upper triangle of a D x D matrix, D (D + 1) / 2."""
+    d = config.representation.latent_dim
+    return d * (d + 1) // 2
+
+
+def encoder_path(layout: RunLayout, method: str, client: str) -> Path:
+    """Where ``client`` writes its final encoder file (the pooled one beside the per-task files)."""
+    return layout.encoder(method, client) if client != POOLED_CLIENT else layout.pretrain(method) / "pooled.safetensors"
+
+
+def encoder_paths(layout: RunLayout, method: str, clients: list[str]) -> list[Path]:
+    return [encoder_path(layout, method, c) for c in clients]
+
+
+def publish_encoders(config: Config, layout: RunLayout, method: str) -> None:
+    """Centralized: copy the pooled encoder file to every task's encoder path (atomically)."""
+    if method != "centralized":
+        return
+    data = encoder_path(layout, method, POOLED_CLIENT).read_bytes()
+    for task in config.run.tasks:
+        write_bytes(layout.encoder(method, task), data)

@@ -1,0 +1,92 @@
+"""What the server keeps on disk: one log per round, TensorBoard scalars and the resume checkpoint.
+
+``pretrain/<method>/rounds/round_XXXX.json`` is written by ``write_round`` (section 4.5: the report
+stacks the weights into W, R x N). ``pretrain/<method>/state.npz`` holds, after every completed
+round, the round number, the global parameters and (embedded engine) every client's state arrays,
+written atomically: a killed run restarts from the last completed round and never redoes one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fdrl.io import load_arrays, save_arrays, write_json
+from fdrl.layout import RunLayout
+from fdrl.live import log_scalars
+
+SEP = "::"
+
+
+def round_path(layout: RunLayout, method: str, round_number: int) -> Path:
+    return layout.rounds(method) / f"round_{round_number:04d}.json"
+
+
+def state_path(layout: RunLayout, method: str) -> Path:
+    return layout.pretrain(method) / "state.npz"
+
+
+def write_round(layout: RunLayout, method: str, log: dict[str, Any]) -> None:
+    """Write one round's log file and its TensorBoard scalars (weights, similarity, losses)."""
+    write_json(round_path(layout, method, log["round"]), log)
+    scalars = {"effective_clients": log["effective_clients"], "similarity_spread": log["similarity_spread"],
+               "excluded_clients": len(log["excluded"])}
+    for client, weight, sim in zip(log["clients"], log["weights"], log["similarity"], strict=True):
+        scalars[f"weight/{client}"] = weight
+        if sim is not None:
+            scalars[f"similarity/{client}"] = sim
+    for client, epochs in log["losses"].items():
+        if epochs:
+            for term in epochs[-1]:
+                scalars[f"loss_{term}/{client}"] = float(np.mean([e[term] for e in epochs]))
+    log_scalars(layout.tensorboard / "pretrain" / method, log["round"], scalars)
+
+
+@dataclass
+class ServerState:
+    """The resume point: last completed round, global parameters, client states (may be empty)."""
+
+    round: int
+    global_params: dict[str, np.ndarray]
+    clients: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
+
+
+def save_state(layout: RunLayout, method: str, state: ServerState) -> None:
+    arrays = {"round": np.asarray(state.round, dtype=np.int64)}
+    arrays |= {f"global{SEP}{k}": v for k, v in state.global_params.items()}
+    for client, client_arrays in state.clients.items():
+        arrays |= {f"client{SEP}{client}{SEP}{k}": np.asarray(v) for k, v in client_arrays.items()}
+    save_arrays(state_path(layout, method), arrays)
+
+
+def load_state(layout: RunLayout, method: str) -> ServerState | None:
+    """The last saved ``ServerState`` of ``method``, or None when no round has completed yet."""
+    path = state_path(layout, method)
+    if not path.is_file():
+        return None
+    arrays = load_arrays(path)
+    state = ServerState(int(arrays.pop("round")), {})
+    for key, value in arrays.items():
+        kind, _, rest = key.partition(SEP)
+        if kind == "global":
+            state.global_params[rest] = value
+        else:
+            client, _, name = rest.partition(SEP)
+            state.clients.setdefault(client, {})[name] = value
+    return state
+
+
+def client_states(stack, clients: list[str]) -> dict[str, dict[str, np.ndarray]]:
+    """Every client's ``state_arrays`` from a stack (parameters, optimiser moments, step counters)."""
+    from fdrl.federation.client import to_numpy
+
+    return {c: to_numpy(stack.state_arrays(i)) for i, c in enumerate(clients)}
+
+
+def restore_clients(stack, clients: list[str], states: Mapping[str, Mapping[str, np.ndarray]]) -> None:
+    for i, client in enumerate(clients):
+        stack.load_state_arrays(i, dict(states[client]))

@@ -1,0 +1,50 @@
+"""The pretrain stage: run a method's federated (or pooled) rounds with the configured engine.
+
+``fdrl.pipeline.pretrain`` calls ``pretrain``. It is complete when ``stages/pretrain-<method>.done``
+exists; until then a rerun resumes from the last completed round (``pretrain/<method>/state.npz``).
+"""
+
+from __future__ import annotations
+
+import time
+
+from fdrl.config import Config
+from fdrl.federation.methods import check_method
+from fdrl.io import write_json
+from fdrl.layout import RunLayout
+from fdrl.progress import NULL_PROGRESS, Progress
+
+
+def resolve_device(device: str) -> str:
+    """``auto`` -> cuda when available, else cpu."""
+    if device != "auto":
+        return device
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def marker(layout: RunLayout, method: str):
+    return layout.stage_marker(f"pretrain-{method}")
+
+
+def pretrain(config: Config, layout: RunLayout, method: str, progress: Progress = NULL_PROGRESS) -> bool:
+    """Pretrain ``method`` (fdrl, fedavg or centralized); False if it was already complete."""
+    check_method(method)
+    done = marker(layout, method)
+    if done.is_file():
+        return False
+    start = time.perf_counter()
+    engine = config.federation.engine
+    if engine == "flower":
+        from fdrl.federation.flower_app import run_simulation
+
+        run_simulation(config, layout, method, progress)
+    else:
+        from fdrl.federation.inprocess import run_embedded
+
+        run_embedded(config, layout, method, resolve_device(config.run.device), progress)
+    seconds = time.perf_counter() - start
+    write_json(done, {"method": method, "engine": engine, "rounds": config.federation.rounds,
+                      "clients": len(config.run.tasks), "seconds": seconds})
+    return True
