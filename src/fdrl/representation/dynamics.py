@@ -1,0 +1,38 @@
+"""The state-action objective: latent dynamics (eq 6) and wrong-action contrast (eq 7), summed in eq 8.
+
+Inputs are [..., B, D] tensors; each loss is the mean over the B samples (one value per leading index).
+The caller passes z(s) and z(s') detached (the stop-gradient of section 3.4.1), so eq 6-8 train F_phi only.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from fdrl.config import RepresentationSection
+
+STATE_ACTION_TERMS = ("dynamics", "wrong_action")
+
+
+def latent_dynamics_loss(z_pred: torch.Tensor, z_next: torch.Tensor) -> torch.Tensor:
+    """Eq 6: E[||z(s') - z_hat(s, a)||_2^2]."""
+    return (z_next - z_pred).square().sum(-1).mean(-1)
+
+
+def wrong_action_loss(z_pred: torch.Tensor, z_pred_wrong: torch.Tensor, z_next: torch.Tensor, temperature: float,
+                      eps: float) -> torch.Tensor:
+    """Eq 7: E[-log(sigmoid((cos(z_hat(s,a), z(s')) - cos(z_hat(s,a~), z(s'))) / T) + eps)]."""
+    margin = F.cosine_similarity(z_pred, z_next, dim=-1) - F.cosine_similarity(z_pred_wrong, z_next, dim=-1)
+    return -torch.log(torch.sigmoid(margin / temperature) + eps).mean(-1)
+
+
+def state_action_losses(z_pred: torch.Tensor, z_pred_wrong: torch.Tensor, z_next: torch.Tensor,
+                        cfg: RepresentationSection) -> dict[str, torch.Tensor]:
+    """Eq 6, eq 7 and their weighted sum ``state_action_total`` (eq 8)."""
+    terms = {
+        "dynamics": latent_dynamics_loss(z_pred, z_next),
+        "wrong_action": wrong_action_loss(z_pred, z_pred_wrong, z_next, cfg.contrastive_temperature,
+                                          cfg.contrastive_eps),
+    }
+    total = cfg.weight_dynamics * terms["dynamics"] + cfg.weight_wrong_action * terms["wrong_action"]
+    return terms | {"state_action_total": total}

@@ -1,0 +1,339 @@
+"""Local representation learning of N clients at once (Algorithm 1, lines 3-6; section 3.4.1).
+
+One step of one client: a minibatch (s_t1, a_t1, r_t1, s'_t1) and a second, independently sampled one
+(s_t2, ...) for the pairs of eq 2-4; E_theta encodes all four state batches in one forward; L_state
+(eq 5) trains theta; F_phi predicts z_hat(s, a) and z_hat(s, a~) from the detached z(s) (stop-gradient),
+against the detached z(s'), and L_SA (eq 8) trains phi. Both take one Adam step (learning rate 1e-4).
+
+``ClientStack`` runs this for N clients as one batched network step (client i = row i of every
+tensor). Client i's parameters, losses and summaries are bit-for-bit those of a stack of 1 holding
+client i alone with the same seed and data, so the embedded runner (all clients in one stack) and the
+Flower engine (one client per process) agree exactly. Clients with fewer minibatches per epoch skip
+the trailing steps of the largest client (a mask on Adam). Adam moments persist across rounds (the
+paper is silent; our documented choice). ``centralized`` pretraining is a stack of 1 on pooled data.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from fdrl.config import RepresentationSection
+from fdrl.data import Transitions, minibatch_indices
+from fdrl.envs import OBS_DIM
+from fdrl.errors import DataError, check_finite
+from fdrl.representation.dynamics import STATE_ACTION_TERMS, state_action_losses
+from fdrl.representation.fingerprint import client_summary
+from fdrl.representation.networks import DynamicsModule, StateEncoder, build_networks, save_representation
+from fdrl.representation.priors import STATE_TERMS, state_losses
+from fdrl.representation.stacked import AdamState, ParamTable, adam_step, stacked_mlp
+
+LOSS_TERMS = (*STATE_TERMS, "state_total", *STATE_ACTION_TERMS, "state_action_total")
+"""Keys of every per-epoch loss dict, in this order."""
+
+
+# ----------------------------------------------------------------------------- sampling
+
+
+def derangement(n: int, rng: np.random.Generator) -> np.ndarray:
+    """A random permutation of range(n) without fixed points (one cycle through a shuffled order)."""
+    order = rng.permutation(n)
+    out = np.empty(n, np.int64)
+    out[order] = np.roll(order, -1)
+    return out
+
+
+@dataclass
+class EpochPlan:
+    """Row indices of one epoch of one client: ``first``/``second`` [S, B] batches, ``wrong`` [S, B]."""
+
+    first: np.ndarray  # batch t1 of each step
+    second: np.ndarray  # batch t2 of each step (eq 2-4 pairs row k of first with row k of second)
+    wrong: np.ndarray  # position within the batch whose action is a~ (eq 7), a derangement per step
+
+
+def epoch_plan(n: int, batch_size: int, rng: np.random.Generator, pair_sampling: str) -> EpochPlan:
+    """One epoch over n transitions: a random permutation cut into batches, plus the pairs and wrong actions.
+
+    ``independent``: the second batch of each step comes from an independent permutation (Botteghi et
+    al. 2021); ``permutation``: it is the first batch under a derangement.
+    """
+    if n < batch_size:
+        raise DataError(f"a client has {n} training transitions, fewer than representation.batch_size="
+                        f"{batch_size}; collect more episodes or lower representation.batch_size")
+    first = np.stack(minibatch_indices(n, batch_size, rng))
+    if pair_sampling == "independent":
+        second = np.stack(minibatch_indices(n, batch_size, rng))
+    else:
+        second = np.stack([row[derangement(batch_size, rng)] for row in first])
+    wrong = np.stack([derangement(batch_size, rng) for _ in range(len(first))])
+    return EpochPlan(first, second, wrong)
+
+
+def observation_stats(observations: np.ndarray, std_floor: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per-dim mean and std of a client's observations, the std floored at ``std_floor``; identity if 0.
+
+    A floor keeps near-constant dims (e.g. reach's puck quaternion) from being blown up into noise.
+    """
+    if std_floor <= 0:
+        return np.zeros(OBS_DIM, np.float32), np.ones(OBS_DIM, np.float32)
+    obs = observations.astype(np.float64)
+    return obs.mean(0).astype(np.float32), np.maximum(obs.std(0), std_floor).astype(np.float32)
+
+
+# ----------------------------------------------------------------------------- validation and summaries
+
+
+def _tensor(x: np.ndarray, device: torch.device | str) -> torch.Tensor:
+    return torch.as_tensor(np.ascontiguousarray(x), dtype=torch.float32, device=device)
+
+
+@torch.no_grad()
+def validation_diagnostics(encoder: StateEncoder, dynamics: DynamicsModule, transitions: Transitions,
+                           rng: np.random.Generator) -> dict[str, float]:
+    """How well F_phi predicts on held-out data (DESIGN: report both numbers).
+
+    ``val_mse_ratio``: E||z_hat(s,a) - z(s')||^2 / E||z(s) - z(s')||^2 (below 1: F beats the trivial
+    predictor z(s)); ``val_wrong_action_accuracy``: fraction of samples where cos(z_hat(s,a), z(s')) >
+    cos(z_hat(s,a~), z(s')) for a~ a derangement of the actions; plus eq 6 and the mean std of z's dims.
+    """
+    device = next(encoder.parameters()).device
+    obs, nxt, act = (_tensor(x, device) for x in (transitions.observations, transitions.next_observations,
+                                                    transitions.actions))
+    z, z_next = encoder(obs), encoder(nxt)
+    z_pred = dynamics(z, act)
+    z_wrong = dynamics(z, act[torch.as_tensor(derangement(len(act), rng), device=device)])
+    mse = (z_pred - z_next).square().sum(-1).mean()
+    trivial = (z - z_next).square().sum(-1).mean()
+    cos = torch.nn.functional.cosine_similarity
+    accuracy = (cos(z_pred, z_next, dim=-1) > cos(z_wrong, z_next, dim=-1)).float().mean()
+    return {
+        "val_dynamics": float(mse),
+        "val_trivial_dynamics": float(trivial),
+        "val_mse_ratio": float(mse / trivial) if float(trivial) > 0 else float("inf"),
+        "val_wrong_action_accuracy": float(accuracy),
+        "val_z_std": float(z.std(0).mean()),
+    }
+
+
+@torch.no_grad()
+def fingerprint_summary(encoder: StateEncoder, dynamics: DynamicsModule, transitions: Transitions,
+                        cfg: RepresentationSection, rng: np.random.Generator) -> np.ndarray:
+    """Client summary e_i (section 4.1): mean Gram fingerprint of z(s, a) over random validation batches.
+
+    ``cfg.fingerprint_batches`` batches of ``cfg.fingerprint_batch_size`` rows, each drawn without
+    replacement (with replacement if the split is smaller than a batch).
+    """
+    n, size = len(transitions), cfg.fingerprint_batch_size
+    rows = np.stack([rng.choice(n, size, replace=n < size) for _ in range(cfg.fingerprint_batches)])
+    device = next(encoder.parameters()).device
+    obs, act = _tensor(transitions.observations[rows.ravel()], device), _tensor(transitions.actions[rows.ravel()],
+                                                                               device)
+    z_sa = dynamics(encoder(obs), act)
+    return client_summary(z_sa.cpu().numpy().reshape(cfg.fingerprint_batches, size, -1))
+
+
+# ----------------------------------------------------------------------------- the stack
+
+
+class ClientStack:
+    """N clients' E_theta, F_phi and optimiser states as stacked tensors (client i = index i)."""
+
+    def __init__(self, cfg: RepresentationSection, params: torch.Tensor, table: ParamTable, adam: AdamState,
+                 obs_mean: np.ndarray, obs_std: np.ndarray, device: torch.device | str = "cpu"):
+        self.cfg = cfg
+        self.params = params  # [N, P]
+        self.table = table
+        self.adam = adam
+        self.obs_mean = obs_mean  # [N, 39]
+        self.obs_std = obs_std  # [N, 39]
+        self.stats_set = np.zeros(len(params), bool)
+        self.device = torch.device(device)
+        self._n_encoder = len(self.table.views(self.params, "encoder"))
+        self._leaves = self.table.views(self.params, "encoder") + self.table.views(self.params, "dynamics")
+        for leaf in self._leaves:
+            leaf.requires_grad_(True)
+
+    @classmethod
+    def create(cls, cfg: RepresentationSection, seeds: list[int], device: str | torch.device = "cpu") -> ClientStack:
+        """Client i initialised exactly as a lone client with ``seeds[i]`` (PyTorch's default init under that seed)."""
+        rows, table = [], None
+        for seed in seeds:
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(seed)
+                encoder, dynamics = build_networks(cfg)
+            modules = {"encoder": encoder, "dynamics": dynamics}
+            table = table or ParamTable(modules)
+            rows.append(table.flatten(modules))
+        params = torch.stack(rows).to(device)
+        n = len(seeds)
+        return cls(cfg, params, table, AdamState.zeros(n, table.size, device),
+                   np.zeros((n, OBS_DIM), np.float32), np.ones((n, OBS_DIM), np.float32), device)
+
+    def __len__(self) -> int:
+        return self.params.shape[0]
+
+    # ------------------------------------------------------------------ parameters and state
+
+    def get_params(self, i: int) -> dict[str, np.ndarray]:
+        """Client i's parameters by name: ``encoder.net.0.weight``, ..., ``dynamics.net.4.bias`` (copies)."""
+        row = self.params[i].detach().cpu().numpy()
+        return {s.name: row[s.offset:s.offset + s.size].reshape(s.shape).copy() for s in self.table.slots}
+
+    def set_params(self, i: int, params: dict[str, np.ndarray]) -> None:
+        """Overwrite some or all of client i's parameters (e.g. only ``encoder.*`` after aggregation)."""
+        with torch.no_grad():
+            for name, value in params.items():
+                slot = self.table.by_name.get(name)
+                if slot is None:
+                    raise DataError(f"unknown representation parameter {name!r}; expected names like "
+                                    f"{self.table.slots[0].name}")
+                value = np.asarray(value, dtype=np.float32)
+                if value.shape != slot.shape:
+                    raise DataError(f"parameter {name} has shape {value.shape}, expected {slot.shape}; "
+                                    f"the sender uses another architecture")
+                self.params[i, slot.offset:slot.offset + slot.size] = _tensor(value.reshape(-1), self.device)
+
+    def state_arrays(self, i: int) -> dict[str, np.ndarray]:
+        """Everything client i keeps across rounds: parameters, Adam moments and step, input standardisation."""
+        return self.get_params(i) | {
+            "adam.exp_avg": self.adam.exp_avg[i].cpu().numpy().copy(),
+            "adam.exp_avg_sq": self.adam.exp_avg_sq[i].cpu().numpy().copy(),
+            "adam.step": np.array([self.adam.steps[i]], np.int64),
+            "encoder.obs_mean": self.obs_mean[i].copy(),
+            "encoder.obs_std": self.obs_std[i].copy(),
+            "stats_set": np.array([self.stats_set[i]]),
+        }
+
+    def load_state_arrays(self, i: int, arrays: dict[str, np.ndarray]) -> None:
+        """Restore what ``state_arrays(i)`` returned (exactly)."""
+        missing = {"adam.exp_avg", "adam.exp_avg_sq", "adam.step", "encoder.obs_mean", "encoder.obs_std",
+                   "stats_set"} - set(arrays)
+        if missing:
+            raise DataError(f"client state lacks {', '.join(sorted(missing))}; it was not written by "
+                            f"ClientStack.state_arrays, start the client afresh")
+        self.set_params(i, {k: v for k, v in arrays.items() if k in self.table.by_name})
+        for name, target in (("adam.exp_avg", self.adam.exp_avg), ("adam.exp_avg_sq", self.adam.exp_avg_sq)):
+            if arrays[name].shape != (self.table.size,):
+                raise DataError(f"client state {name} has shape {arrays[name].shape}, expected "
+                                f"({self.table.size},); it comes from another architecture")
+            target[i] = _tensor(arrays[name], self.device)
+        self.adam.steps[i] = int(arrays["adam.step"][0])
+        self.obs_mean[i], self.obs_std[i] = arrays["encoder.obs_mean"], arrays["encoder.obs_std"]
+        self.stats_set[i] = bool(arrays["stats_set"][0])
+
+    def modules(self, i: int) -> tuple[StateEncoder, DynamicsModule]:
+        """Client i as ordinary ``nn.Module``s (eval mode) holding copies of its parameters."""
+        encoder, dynamics = build_networks(self.cfg)
+        state = {k: torch.from_numpy(v) for k, v in self.get_params(i).items()}
+        encoder.load_state_dict({k.removeprefix("encoder."): v for k, v in state.items() if k.startswith("encoder.")}
+                                | {"obs_mean": torch.from_numpy(self.obs_mean[i].copy()),
+                                   "obs_std": torch.from_numpy(self.obs_std[i].copy())})
+        dynamics.load_state_dict({k.removeprefix("dynamics."): v for k, v in state.items()
+                                  if k.startswith("dynamics.")})
+        return encoder.to(self.device).eval(), dynamics.to(self.device).eval()
+
+    def export(self, i: int, path: Path | str) -> None:
+        """Write client i's E_theta and F_phi in the encoder file format (``save_representation``)."""
+        encoder, dynamics = self.modules(i)
+        save_representation(path, encoder, dynamics)
+
+    # ------------------------------------------------------------------ training
+
+    def _forward_losses(self, states: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor
+                        ) -> dict[str, torch.Tensor]:
+        """Every loss term [N] of one step; states [N, 4B, 39] = (s_t1, s'_t1, s_t2, s'_t2), actions [N, 3B, 4]
+        = (a_t1, a_t2, a~_t1), rewards [N, 2B] = (r_t1, r_t2)."""
+        batch = self.cfg.batch_size
+        n_enc = self._n_encoder
+        z = stacked_mlp(states, self._leaves[:n_enc])
+        z1, z1_next, z2, z2_next = z.split(batch, dim=1)
+        a1, a2, a_wrong = actions.split(batch, dim=1)
+        r1, r2 = rewards.split(batch, dim=1)
+        losses = state_losses(z1, z1_next, z2, z2_next, a1, a2, r1, r2, self.cfg)
+        z_s, z_target = z1.detach(), z1_next.detach()  # stop-gradient: eq 6-8 never change theta
+        inputs = torch.cat([torch.cat([z_s, a1], dim=-1), torch.cat([z_s, a_wrong], dim=-1)], dim=1)
+        out = stacked_mlp(inputs, self._leaves[n_enc:])
+        if self.cfg.dynamics_form == "residual":
+            out = out + torch.cat([z_s, z_s], dim=1)
+        z_pred, z_pred_wrong = out.split(batch, dim=1)
+        return losses | state_action_losses(z_pred, z_pred_wrong, z_target, self.cfg)
+
+    def _client_tables(self, data: list[Transitions]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[int]]:
+        """All clients' rows in one table: states [2T, 39] (s then s', standardised), actions [T, 4], rewards [T]."""
+        if len(data) != len(self):
+            raise DataError(f"train_round got data for {len(data)} clients, the stack holds {len(self)}")
+        for i, d in enumerate(data):
+            if self.cfg.observation_std_floor > 0 and not self.stats_set[i]:
+                self.obs_mean[i], self.obs_std[i] = observation_stats(d.observations, self.cfg.observation_std_floor)
+                self.stats_set[i] = True
+        obs = [(d.observations - self.obs_mean[i]) / self.obs_std[i] for i, d in enumerate(data)]
+        nxt = [(d.next_observations - self.obs_mean[i]) / self.obs_std[i] for i, d in enumerate(data)]
+        states = _tensor(np.concatenate(obs + nxt), self.device)
+        actions = _tensor(np.concatenate([d.actions for d in data]), self.device)
+        rewards = _tensor(np.concatenate([d.rewards for d in data]), self.device)
+        offsets = np.cumsum([0] + [len(d) for d in data])[:-1].tolist()
+        return states, actions, rewards, offsets
+
+    def _epoch_batches(self, plans: list[EpochPlan], offsets: list[int], total: int, states: torch.Tensor,
+                       actions: torch.Tensor, rewards: torch.Tensor):
+        """Gather one epoch of every client, padded to the longest: [S, N, 4B, 39], [S, N, 3B, 4], [S, N, 2B], mask."""
+        steps = max(len(p.first) for p in plans)
+        mask = np.zeros((steps, len(plans)), bool)
+        s_idx, a_idx, r_idx = [], [], []
+        for i, (plan, off) in enumerate(zip(plans, offsets, strict=True)):
+            mask[:len(plan.first), i] = True
+            pad = np.zeros(steps - len(plan.first), np.int64)  # masked steps reuse batch 0; never applied
+            first, second = (np.concatenate([x, x[pad]]) + off for x in (plan.first, plan.second))
+            wrong = np.concatenate([plan.wrong, plan.wrong[pad]])
+            first_wrong = np.take_along_axis(first, wrong, axis=1)
+            s_idx.append(np.concatenate([first, first + total, second, second + total], axis=1))
+            a_idx.append(np.concatenate([first, second, first_wrong], axis=1))
+            r_idx.append(np.concatenate([first, second], axis=1))
+        gather = [torch.as_tensor(np.stack(x, axis=1), device=self.device) for x in (s_idx, a_idx, r_idx)]
+        return states[gather[0]], actions[gather[1]], rewards[gather[2]], mask
+
+    def train_round(self, data: list[Transitions], epochs: int, seeds: list[int]) -> list[list[dict[str, float]]]:
+        """``epochs`` passes over each client's training split; per client, per epoch, the mean of each loss term.
+
+        ``seeds[i]`` drives client i's minibatch order, pairs and wrong actions for this round.
+        """
+        states, actions, rewards, offsets = self._client_tables(data)
+        rngs = [np.random.default_rng(s) for s in seeds]
+        history: list[list[dict[str, float]]] = [[] for _ in data]
+        for epoch in range(epochs):
+            plans = [epoch_plan(len(d), self.cfg.batch_size, rng, self.cfg.pair_sampling)
+                     for d, rng in zip(data, rngs, strict=True)]
+            s_ep, a_ep, r_ep, mask = self._epoch_batches(plans, offsets, len(actions), states, actions, rewards)
+            step_losses = []
+            for step in range(len(mask)):
+                losses = self._forward_losses(s_ep[step], a_ep[step], r_ep[step])
+                total = (losses["state_total"] + losses["state_action_total"]).sum()
+                grads = torch.autograd.grad(total, self._leaves)
+                with torch.no_grad():
+                    adam_step(self.params, torch.cat([g.reshape(len(self), -1) for g in grads], dim=1), self.adam,
+                              self.cfg.learning_rate, None if mask[step].all() else mask[step])
+                step_losses.append(torch.stack([losses[k].detach() for k in LOSS_TERMS], dim=1))
+            table = torch.stack(step_losses).cpu().numpy().astype(np.float64)  # [S, N, K]
+            for i, plan in enumerate(plans):
+                means = table[:len(plan.first), i].mean(axis=0)
+                record = {k: float(v) for k, v in zip(LOSS_TERMS, means, strict=True)}
+                for key in ("state_total", "state_action_total"):
+                    check_finite(record[key], what=f"representation loss {key}", where=f"client {i}, epoch {epoch}")
+                history[i].append(record)
+        return history
+
+    # ------------------------------------------------------------------ evaluation
+
+    def validation_diagnostics(self, validation: list[Transitions], seeds: list[int]) -> list[dict[str, float]]:
+        """``validation_diagnostics`` of each client on its validation split (one dict per client)."""
+        return [validation_diagnostics(*self.modules(i), v, np.random.default_rng(s))
+                for i, (v, s) in enumerate(zip(validation, seeds, strict=True))]
+
+    def summaries(self, validation: list[Transitions], seeds: list[int]) -> np.ndarray:
+        """[N, m] client summaries e_i: mean Gram fingerprints of z(s, a) on each validation split."""
+        return np.stack([fingerprint_summary(*self.modules(i), v, self.cfg, np.random.default_rng(s))
+                         for i, (v, s) in enumerate(zip(validation, seeds, strict=True))])

@@ -1,0 +1,106 @@
+"""N clients' networks as one stacked tensor: a flat parameter table [N, P], batched MLPs, masked Adam.
+
+Client i is row i of every tensor, and no operation mixes rows, so a client's numbers do not depend on
+which other clients share its stack (a test checks this bit for bit). Layers run as ``torch.baddbmm``
+over the stack; Adam is written out elementwise so that one client can skip a step (``mask``) without
+touching the others, e.g. when its dataset has fewer minibatches per epoch than the largest one.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+
+@dataclass(frozen=True)
+class Slot:
+    """Where one named parameter sits in a row of the flat table."""
+
+    name: str
+    shape: tuple[int, ...]
+    offset: int
+
+    @property
+    def size(self) -> int:
+        return math.prod(self.shape)
+
+
+class ParamTable:
+    """The named parameters of some modules laid out one after another in a flat row of length ``size``."""
+
+    def __init__(self, modules: dict[str, nn.Module]):
+        self.slots: list[Slot] = []
+        offset = 0
+        for prefix, module in modules.items():
+            for name, p in module.named_parameters():
+                self.slots.append(Slot(f"{prefix}.{name}", tuple(p.shape), offset))
+                offset += p.numel()
+        self.size = offset
+        self.by_name = {s.name: s for s in self.slots}
+
+    def flatten(self, modules: dict[str, nn.Module]) -> torch.Tensor:
+        """One row [P] holding the modules' parameters in slot order."""
+        named = {f"{prefix}.{n}": p for prefix, m in modules.items() for n, p in m.named_parameters()}
+        return torch.cat([named[s.name].detach().reshape(-1) for s in self.slots])
+
+    def views(self, flat: torch.Tensor, prefix: str) -> list[torch.Tensor]:
+        """[N, *shape] views into ``flat`` [N, P] of every slot under ``prefix`` (weight, bias, weight, ...)."""
+        n = flat.shape[0]
+        return [flat[:, s.offset:s.offset + s.size].view(n, *s.shape) for s in self.slots
+                if s.name.startswith(prefix + ".")]
+
+
+def stacked_mlp(x: torch.Tensor, layers: list[torch.Tensor]) -> torch.Tensor:
+    """Linear/ReLU MLP over a stack: x [N, B, in], layers [W1 [N, out, in], b1 [N, out], W2, b2, ...]."""
+    count = len(layers) // 2
+    for k in range(count):
+        weight, bias = layers[2 * k], layers[2 * k + 1]
+        x = torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
+        if k < count - 1:
+            x = torch.relu(x)
+    return x
+
+
+@dataclass
+class AdamState:
+    """Stacked Adam moments [N, P] and per-client step counts (Kingma & Ba 2015, PyTorch's defaults)."""
+
+    exp_avg: torch.Tensor
+    exp_avg_sq: torch.Tensor
+    steps: np.ndarray  # [N] int64
+    betas: tuple[float, float] = (0.9, 0.999)
+    eps: float = 1e-8
+
+    @classmethod
+    def zeros(cls, n: int, size: int, device: str | torch.device = "cpu") -> AdamState:
+        return cls(torch.zeros(n, size, device=device), torch.zeros(n, size, device=device), np.zeros(n, np.int64))
+
+
+def adam_step(params: torch.Tensor, grad: torch.Tensor, state: AdamState, lr: float,
+              mask: np.ndarray | None = None) -> None:
+    """One Adam update of ``params`` [N, P] in place; rows where ``mask`` is False stay exactly as they are.
+
+    m = b1 m + (1 - b1) g;  v = b2 v + (1 - b2) g^2;  p -= (lr / (1 - b1^t)) m / (sqrt(v) / sqrt(1 - b2^t) + eps).
+    Every operation is elementwise (no fused multiply-add), so a row's result is independent of the stack.
+    """
+    b1, b2 = state.betas
+    active = np.ones(len(state.steps), bool) if mask is None else np.asarray(mask, bool)
+    state.steps = state.steps + active
+    t = np.maximum(state.steps, 1).astype(np.float64)
+    step_size = torch.tensor(lr / (1.0 - b1 ** t), dtype=params.dtype, device=params.device).unsqueeze(1)
+    bc2_sqrt = torch.tensor(np.sqrt(1.0 - b2 ** t), dtype=params.dtype, device=params.device).unsqueeze(1)
+    exp_avg = state.exp_avg * b1 + grad * (1.0 - b1)
+    exp_avg_sq = state.exp_avg_sq * b2 + (grad * grad) * (1.0 - b2)
+    new_params = params - (exp_avg / (exp_avg_sq.sqrt() / bc2_sqrt + state.eps)) * step_size
+    if active.all():
+        state.exp_avg, state.exp_avg_sq = exp_avg, exp_avg_sq
+        params.copy_(new_params)
+        return
+    keep = torch.as_tensor(active, device=params.device).unsqueeze(1)
+    state.exp_avg = torch.where(keep, exp_avg, state.exp_avg)
+    state.exp_avg_sq = torch.where(keep, exp_avg_sq, state.exp_avg_sq)
+    params.copy_(torch.where(keep, new_params, params))
