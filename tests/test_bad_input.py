@@ -25,8 +25,10 @@ from fdrl.errors import DataError
 REPO = Path(__file__).resolve().parents[1]
 FDRL = Path(sys.executable).with_name("fdrl")
 TASK = "reach-v3"
-# A run small enough to collect in a few seconds (one client, 2 + 2 episodes of 60 steps).
-SMALL = ["--preset", "smoke", "--set", f"run.tasks={TASK}", "--set", "run.episode_steps=60"]
+# A run small enough to collect in a few seconds (one client, 2 + 2 episodes of 60 steps; 120
+# training transitions, so the representation batch is lowered to 32).
+SMALL = ["--preset", "smoke", "--set", f"run.tasks={TASK}", "--set", "run.episode_steps=60",
+         "--set", "representation.batch_size=32"]
 
 
 def fdrl(capsys, *args: str) -> tuple[int, str, str]:
@@ -173,17 +175,27 @@ def test_train_on_missing_run_directory(capsys, tmp_path):
     assert not (tmp_path / "nowhere").exists()
 
 
-# ----------------------------------------------------------------------------- datasets (load_client_data)
+# ----------------------------------------------------------------------------- datasets
 
 
 def _truncate(path: Path, keep: int) -> None:
     path.write_bytes(path.read_bytes()[:keep])
 
 
+def _flip(path: Path, fraction: float) -> None:
+    """Invert 16 bytes in the middle of a file: the kind of damage that still parses."""
+    data = bytearray(path.read_bytes())
+    at = int(len(data) * fraction)
+    data[at:at + 16] = bytes(b ^ 0xFF for b in data[at:at + 16])
+    path.write_bytes(bytes(data))
+
+
 DATASET_DAMAGE = {
     "truncated-arrow": lambda d: _truncate(d / "train" / "0" / "part-0.arrow", 1000),
     "empty-arrow": lambda d: _truncate(d / "train" / "0" / "part-0.arrow", 0),
     "garbage-arrow": lambda d: (d / "train" / "1" / "part-0.arrow").write_bytes(os.urandom(4096)),
+    "flipped-bytes-0.7": lambda d: _flip(d / "train" / "0" / "part-0.arrow", 0.7),
+    "flipped-bytes-0.98": lambda d: _flip(d / "validation" / "0" / "part-0.arrow", 0.98),
     "truncated-minari-metadata": lambda d: _truncate(d / "train" / "metadata.json", 50),
     "episode-missing": lambda d: shutil.rmtree(d / "train" / "1"),
     "split-missing": lambda d: shutil.rmtree(d / "validation"),
@@ -193,15 +205,36 @@ DATASET_DAMAGE = {
 
 @pytest.mark.parametrize("damage", sorted(DATASET_DAMAGE))
 def test_damaged_dataset_is_a_one_line_data_error(run_copy, damage):
-    directory = run_copy / "data" / TASK
-    DATASET_DAMAGE[damage](directory)
+    """Each kind of damage is found on load (byte flips too: the manifest keeps a sha256 per file)."""
     from fdrl.data import load_client_data
 
+    directory = run_copy / "data" / TASK
+    DATASET_DAMAGE[damage](directory)
     with pytest.raises(DataError) as info:
         load_client_data(directory, TASK)
     message = str(info.value)
     assert "\n" not in message
-    assert str(directory) in message and ("rerun" in message or "delete" in message)
+    assert str(directory) in message and "delete" in message
+
+
+@pytest.mark.parametrize("damage", ["truncated-arrow", "flipped-bytes-0.7", "split-missing"])
+def test_pretrain_on_damaged_dataset_stops_with_one_line_and_writes_nothing(capsys, run_copy, damage):
+    directory = run_copy / "data" / TASK
+    DATASET_DAMAGE[damage](directory)
+    before = snapshot(run_copy)
+    rc, _, err = fdrl(capsys, "pretrain", "--out", run_copy)
+    assert_one_line_error(rc, err, str(directory), "delete", "fdrl collect")
+    assert snapshot(run_copy) == before, "a failed pretraining must leave the run directory as it was"
+
+
+def test_pretrain_on_missing_dataset_collects_it(capsys, run_copy):
+    """Not an error: a dataset that was never completed (no manifest) is collected again, the rest kept."""
+    shutil.rmtree(run_copy / "data" / TASK)
+    config_before = (run_copy / "config.toml").read_bytes()
+    rc, _, err = fdrl(capsys, "collect", "--out", run_copy)
+    assert rc == 0, err
+    assert (run_copy / "data" / TASK / "manifest.json").is_file()
+    assert (run_copy / "config.toml").read_bytes() == config_before
 
 
 def write_minari_split(destination: Path, obs_dim: int, action_dim: int, episodes: int = 2, steps: int = 5) -> None:
@@ -234,15 +267,26 @@ def write_minari_split(destination: Path, obs_dim: int, action_dim: int, episode
     shutil.rmtree(staging)
 
 
-@pytest.mark.parametrize(("obs_dim", "action_dim"), [(38, 4), (39, 3)])
-def test_dataset_with_wrong_shape_names_the_shapes(run_copy, obs_dim, action_dim):
-    from fdrl.data import load_client_data
+def replace_with_wrong_shape(directory: Path, obs_dim: int, action_dim: int) -> None:
+    """Swap the train split for a valid Minari dataset of other sizes, with a consistent manifest."""
+    from fdrl.data import file_digests
+    from fdrl.io import read_json, write_json
 
+    manifest = read_json(directory / "manifest.json")
+    write_minari_split(directory / "train", obs_dim, action_dim, episodes=len(manifest["splits"]["train"]["episodes"]))
+    manifest["sha256"] = file_digests(directory)
+    write_json(directory / "manifest.json", manifest)
+
+
+@pytest.mark.parametrize(("obs_dim", "action_dim"), [(38, 4), (39, 3)])
+def test_dataset_with_wrong_shape_names_the_shapes(capsys, run_copy, obs_dim, action_dim):
     directory = run_copy / "data" / TASK
-    write_minari_split(directory / "train", obs_dim, action_dim, episodes=2)
-    with pytest.raises(DataError, match=r"needs \(39,\) and \(4,\)") as info:
-        load_client_data(directory, TASK)
-    assert f"({obs_dim},)" in str(info.value) and f"({action_dim},)" in str(info.value)
+    replace_with_wrong_shape(directory, obs_dim, action_dim)
+    before = snapshot(run_copy)
+    rc, _, err = fdrl(capsys, "pretrain", "--out", run_copy)
+    line = assert_one_line_error(rc, err, str(directory / "train"), f"{TASK} needs (39,) and (4,)", "delete")
+    assert f"({obs_dim},)" in line and f"({action_dim},)" in line
+    assert snapshot(run_copy) == before
 
 
 # ----------------------------------------------------------------------------- the real entry point

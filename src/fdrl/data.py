@@ -7,6 +7,7 @@ seeds, success rates, package versions). In memory a split is a flat ``Transitio
 
 from __future__ import annotations
 
+import hashlib
 import os
 import shutil
 import tempfile
@@ -239,6 +240,7 @@ def write_client_dataset(task: str, episodes: list[Episode], cfg: CollectSection
             "observation_shape": [OBS_DIM], "action_shape": [ACTION_DIM], "format": "minari-arrow",
             "versions": _package_versions(),
         }
+        manifest["sha256"] = file_digests(staging)
         write_json(staging / "manifest.json", manifest)
         if directory.exists():
             shutil.rmtree(directory)
@@ -247,6 +249,21 @@ def write_client_dataset(task: str, episodes: list[Episode], cfg: CollectSection
         if staging.exists():
             shutil.rmtree(staging)
     return manifest
+
+
+def file_digests(directory: Path) -> dict[str, str]:
+    """sha256 of every file under ``directory`` but the manifest (relative path -> hex digest)."""
+    return {p.relative_to(directory).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(Path(directory).rglob("*")) if p.is_file() and p.name != "manifest.json"}
+
+
+def _check_digests(directory: Path, digests: dict[str, str]) -> None:
+    """Arrow files carry no checksum: a flipped byte would load as silently wrong numbers."""
+    for name, digest in digests.items():
+        path = directory / name
+        if not path.is_file() or hashlib.sha256(path.read_bytes()).hexdigest() != digest:
+            raise DataError(f"dataset file {path} is missing or corrupt (its sha256 differs from the manifest); "
+                            f"delete {directory} and rerun `fdrl collect`")
 
 
 def dataset_complete(directory: Path) -> bool:
@@ -258,7 +275,7 @@ def _read_split(path: Path, task: str, episode_ids: list[int], expert_ids: set[i
     from minari import MinariDataset
 
     if not path.is_dir():
-        raise DataError(f"dataset split {path} is missing; rerun `fdrl collect` for {task}")
+        raise DataError(f"dataset split {path} is missing; delete {path.parent} and rerun `fdrl collect`")
     try:
         dataset = MinariDataset(str(path))
         parts = []
@@ -301,7 +318,8 @@ def load_client_data(directory: Path, task: str) -> ClientData:
     manifest = read_json(directory / "manifest.json")
     if manifest.get("task") != task:
         raise DataError(f"dataset {directory} was collected for {manifest.get('task')!r}, not {task!r}; "
-                        f"rerun `fdrl collect`")
+                        f"delete it and rerun `fdrl collect`")
+    _check_digests(directory, manifest.get("sha256", {}))
     expert_ids = set(manifest["expert_episodes_ids"])
     return ClientData(task, *(_read_split(directory / split, task, manifest["splits"][split]["episodes"], expert_ids)
                               for split in SPLITS))
