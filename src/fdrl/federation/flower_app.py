@@ -31,7 +31,7 @@ from flwr.serverapp import Grid, ServerApp
 from flwr.serverapp.strategy import FedAvg
 
 from fdrl.config import Config, load_config, read_toml, to_toml
-from fdrl.errors import DataError, FederationError
+from fdrl.errors import FederationError
 from fdrl.federation import strategies
 from fdrl.federation.client import client_round, create_stack, finish_clients, initial_global, to_numpy
 from fdrl.federation.methods import client_ids, encoder_path, load_client, publish_encoders, summary_dim
@@ -43,6 +43,7 @@ from fdrl.layout import RunLayout
 from fdrl.progress import NULL_PROGRESS, Progress
 
 STATE_KEY = "fdrl-local-state"
+ROUND_KEY = "fdrl-local-round"
 EXPORT = "query.export"
 
 # ----------------------------------------------------------------------------- record conversion
@@ -121,24 +122,32 @@ def client_checkpoint(layout: RunLayout, method: str, client: str, round_number:
 
 
 def _load_local_state(context: Context, layout: RunLayout, method: str, client: str, round_number: int):
-    """This client's state after round ``round_number - 1``: from ``context.state`` or its checkpoint."""
+    """This client's latest state from before round ``round_number``, or None if it has none yet.
+
+    ``context.state`` holds it while the run lives; after a restart it comes from the client's own
+    checkpoint files. A client whose round failed keeps its older state, as in the embedded runner.
+    """
     if STATE_KEY in context.state:
-        return from_record(context.state[STATE_KEY])
-    if round_number <= 1:
-        return None
-    path = client_checkpoint(layout, method, client, round_number - 1)
-    if not path.is_file():
-        raise DataError(f"client {client} has no state for round {round_number - 1} ({path} is missing); "
-                        f"delete {layout.pretrain(method)} and rerun the pretraining from round 1")
-    return load_arrays(path)
+        saved = int(context.state[ROUND_KEY]["round"])
+        if saved < round_number:
+            return from_record(context.state[STATE_KEY])
+    directory = client_checkpoint(layout, method, client, 0).parent
+    done = sorted(r for r in (_round_of(p) for p in directory.glob("round_*.npz")) if r < round_number)
+    return load_arrays(client_checkpoint(layout, method, client, done[-1])) if done else None
+
+
+def _round_of(path: Path) -> int:
+    return int(path.stem.split("_")[1])
 
 
 def _save_local_state(context: Context, layout: RunLayout, method: str, client: str, round_number: int,
                       state: dict[str, np.ndarray]) -> None:
     context.state[STATE_KEY] = to_record(state)
-    save_arrays(client_checkpoint(layout, method, client, round_number), state)
-    for old in client_checkpoint(layout, method, client, round_number).parent.glob("round_*.npz"):
-        if int(old.stem.split("_")[1]) < round_number - 1:
+    context.state[ROUND_KEY] = ConfigRecord({"round": round_number})
+    path = client_checkpoint(layout, method, client, round_number)
+    save_arrays(path, state)
+    for old in path.parent.glob("round_*.npz"):
+        if _round_of(old) < round_number - 1:
             old.unlink(missing_ok=True)
 
 

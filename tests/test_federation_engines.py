@@ -1,0 +1,199 @@
+"""The pretrain stage on real MetaWorld data: embedded runner, resume, faults, and Flower simulation parity."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from fdrl.config import load_config
+from fdrl.errors import FederationError
+from fdrl.federation.stage import pretrain
+from fdrl.io import load_arrays, read_json
+from fdrl.layout import RunLayout
+from fdrl.pipeline import prepare_run_dir
+from fdrl.progress import NullProgress
+
+TASKS = ["reach-v3", "drawer-close-v3", "window-open-v3"]
+
+
+@pytest.fixture(scope="module")
+def data_dir(small_datasets, small_collect_cfg, tmp_path_factory) -> Path:
+    """Datasets of three clients: the session's two plus window-open (same small collection settings)."""
+    from fdrl.data import collect_client
+
+    layout, _ = small_datasets
+    root = tmp_path_factory.mktemp("fed-data")
+    for task in TASKS[:2]:
+        shutil.copytree(layout.dataset(task), root / task)
+    collect_client(TASKS[2], small_collect_cfg, 0, root / TASKS[2], episode_steps=150)
+    return root
+
+
+def make_run(data_dir: Path, out: Path, *overrides: str, tasks=TASKS):
+    torch.set_num_threads(1)
+    config = load_config("smoke", [f"run.tasks={','.join(tasks)}", *overrides])
+    layout = prepare_run_dir(config, out)
+    for task in tasks:
+        shutil.copytree(data_dir / task, layout.dataset(task))
+    return config, layout
+
+
+def round_files(layout: RunLayout, method: str) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(layout.rounds(method).glob("round_*.json"))}
+
+
+def encoder_files(layout: RunLayout, method: str) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted((layout.pretrain(method) / "encoders").glob("*.safetensors"))}
+
+
+def global_params(layout: RunLayout, method: str) -> dict[str, np.ndarray]:
+    return {k: v for k, v in load_arrays(layout.pretrain(method) / "state.npz").items() if k.startswith("global::")}
+
+
+@pytest.fixture(scope="module")
+def embedded_fdrl(data_dir, tmp_path_factory):
+    """One uninterrupted embedded fdrl run (3 clients, 2 rounds), the reference of several tests."""
+    config, layout = make_run(data_dir, tmp_path_factory.mktemp("embedded") / "run")
+    assert pretrain(config, layout, "fdrl") is True
+    return config, layout
+
+
+def test_embedded_fdrl_writes_round_logs_and_encoder_files(embedded_fdrl):
+    from fdrl.representation.networks import load_representation
+
+    config, layout = embedded_fdrl
+    logs = [read_json(layout.rounds("fdrl") / f"round_{r:04d}.json") for r in (1, 2)]
+    for r, log in enumerate(logs, start=1):
+        assert log["round"] == r and log["clients"] == TASKS and log["participants"] == TASKS
+        w = np.array(log["weights"])
+        assert abs(w.sum() - 1) < 1e-12 and np.all(w >= (1 - config.federation.uniform_mix) / 3 - 1e-12)
+        assert log["effective_clients"] == pytest.approx(1 / np.sum(w**2))
+        assert len(log["similarity"]) == 3 and log["excluded"] == {}
+        assert set(log["losses"]) == set(TASKS)
+        assert len(log["losses"]["reach-v3"]) == config.representation.local_epochs
+    for task in TASKS:
+        encoder, dynamics = load_representation(layout.encoder("fdrl", task))
+        assert encoder(torch.zeros(2, 39)).shape == (2, 16)
+    # global_mix = 1: every client's encoder equals the final global encoder; F_phi stays local
+    g = global_params(layout, "fdrl")
+    from fdrl.io import load_tensors
+
+    files = [load_tensors(layout.encoder("fdrl", t)) for t in TASKS]
+    for f in files:
+        np.testing.assert_array_equal(f["encoder.net.0.weight"].numpy(), g["global::encoder.net.0.weight"])
+    assert not np.array_equal(files[0]["dynamics.net.0.weight"].numpy(), files[1]["dynamics.net.0.weight"].numpy())
+    assert layout.stage_marker("pretrain-fdrl").is_file()
+    assert pretrain(config, layout, "fdrl") is False
+
+
+class StopAfter(NullProgress):
+    """Interrupts the run like Ctrl-C once ``rounds`` rounds have completed."""
+
+    def __init__(self, rounds: int):
+        self.rounds, self.done, self.first = rounds, 0, None
+
+    def advance(self, name: str, n: int = 1) -> None:
+        if self.first is None:
+            self.first = n  # the first call reports the rounds already done (resume point)
+        self.done += n
+        if self.done >= self.rounds:
+            raise KeyboardInterrupt
+
+
+def test_killed_run_resumes_from_the_last_round_with_the_same_result(embedded_fdrl, data_dir, tmp_path):
+    config, layout = make_run(data_dir, tmp_path / "run")
+    with pytest.raises(KeyboardInterrupt):
+        pretrain(config, layout, "fdrl", StopAfter(1))
+    assert sorted(round_files(layout, "fdrl")) == ["round_0001.json"]
+    assert not layout.encoder("fdrl", TASKS[0]).exists()
+    first_round = layout.rounds("fdrl") / "round_0001.json"
+    stamp = first_round.stat().st_mtime_ns
+    progress = StopAfter(99)
+    assert pretrain(config, layout, "fdrl", progress) is True
+    assert progress.first == 1  # resumed after round 1
+    assert first_round.stat().st_mtime_ns == stamp  # round 1 was not redone
+    _, reference = embedded_fdrl
+    assert round_files(layout, "fdrl") == round_files(reference, "fdrl")
+    assert encoder_files(layout, "fdrl") == encoder_files(reference, "fdrl")
+
+
+def test_fedavg_and_centralized(data_dir, tmp_path):
+    config, layout = make_run(data_dir, tmp_path / "run")
+    assert pretrain(config, layout, "fedavg")
+    log = read_json(layout.rounds("fedavg") / "round_0002.json")
+    assert log["weights"] == [1 / 3] * 3 and log["effective_clients"] == pytest.approx(3.0)
+    assert all(s is not None for s in log["similarity"])
+    assert pretrain(config, layout, "centralized")
+    log = read_json(layout.rounds("centralized") / "round_0001.json")
+    assert log["clients"] == ["pooled"] and log["weights"] == [1.0]
+    total = sum(read_json(layout.dataset(t) / "manifest.json")["splits"]["train"]["transitions"] for t in TASKS)
+    assert log["num_examples"] == {"pooled": total}
+    blobs = {layout.encoder("centralized", t).read_bytes() for t in TASKS}
+    assert len(blobs) == 1  # every task gets the same pooled encoder
+
+
+def test_a_client_that_raises_is_excluded_and_the_others_are_unchanged(data_dir, tmp_path):
+    from fdrl.data import load_client_data
+    from fdrl.federation.client import client_round, create_stack, initial_global
+    from fdrl.federation.inprocess import robust_client_round
+
+    config, layout = make_run(data_dir, tmp_path / "run")
+    data = [load_client_data(layout.dataset(t), t) for t in TASKS]
+    broken = load_client_data(layout.dataset(TASKS[1]), TASKS[1])
+    broken.train = broken.train.take(np.arange(10))  # fewer rows than a minibatch: local training raises
+    theta0 = initial_global(config)
+    stack = create_stack(config, 3, "cpu")
+    replies, failures = robust_client_round(stack, TASKS, [data[0], broken, data[2]], theta0, 1, config, "cpu")
+    assert [r.client for r in replies] == [TASKS[0], TASKS[2]]
+    assert list(failures) == [TASKS[1]] and "DataError" in failures[TASKS[1]]
+    pair = create_stack(config, 2, "cpu")
+    expected = client_round(pair, [TASKS[0], TASKS[2]], [data[0], data[2]], theta0, 1, config)
+    for got, want in zip(replies, expected, strict=True):
+        np.testing.assert_array_equal(got.summary, want.summary)
+        for name in want.arrays:
+            np.testing.assert_array_equal(got.arrays[name], want.arrays[name])
+    # the failed client keeps its state from before the round
+    fresh = create_stack(config, 1, "cpu")
+    np.testing.assert_array_equal(stack.state_arrays(1)["adam.exp_avg"], fresh.state_arrays(0)["adam.exp_avg"])
+
+
+def test_a_round_without_valid_replies_stops_with_one_clear_error(data_dir, tmp_path):
+    config, layout = make_run(data_dir, tmp_path / "run", "federation.update_norm_bound=1e-9")
+    with pytest.raises(FederationError, match="round 1 of fdrl pretraining got no valid client reply") as info:
+        pretrain(config, layout, "fdrl")
+    assert "update_norm_bound" in str(info.value) and "\n" not in str(info.value)
+    assert not layout.stage_marker("pretrain-fdrl").exists()
+    assert not (layout.pretrain("fdrl") / "state.npz").exists()
+
+
+# ----------------------------------------------------------------------------- Flower simulation
+
+
+@pytest.mark.slow
+def test_flower_simulation_matches_the_embedded_runner_bit_for_bit(embedded_fdrl, data_dir, tmp_path):
+    config, layout = make_run(data_dir, tmp_path / "run", "federation.engine=flower")
+    assert pretrain(config, layout, "fdrl") is True
+    _, reference = embedded_fdrl
+    assert round_files(layout, "fdrl") == round_files(reference, "fdrl")
+    assert encoder_files(layout, "fdrl") == encoder_files(reference, "fdrl")
+    got, want = global_params(layout, "fdrl"), global_params(reference, "fdrl")
+    assert sorted(got) == sorted(want) and all(np.array_equal(got[k], want[k]) for k in want)
+
+
+@pytest.mark.slow
+def test_flower_client_that_raises_in_one_round_does_not_stop_the_run(data_dir, tmp_path):
+    from fdrl.federation.flower_app import make_client_app, run_simulation
+
+    tasks = TASKS[:2]
+    config, layout = make_run(data_dir, tmp_path / "run", "federation.engine=flower", tasks=tasks)
+    run_simulation(config, layout, "fedavg", client_app=make_client_app(fail_at={tasks[1]: 1}))
+    first = read_json(layout.rounds("fedavg") / "round_0001.json")
+    second = read_json(layout.rounds("fedavg") / "round_0002.json")
+    assert first["participants"] == [tasks[0]] and first["weights"] == [1.0, 0.0]
+    assert tasks[1] in first["excluded"] or any(k.startswith("node") for k in first["excluded"])
+    assert second["participants"] == tasks and second["weights"] == [0.5, 0.5]
+    assert all(layout.encoder("fedavg", t).is_file() for t in tasks)
