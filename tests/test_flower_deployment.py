@@ -1,0 +1,169 @@
+"""Loopback deployment: a real SuperLink and two SuperNodes on 127.0.0.1, driven by `flwr run`.
+
+Every process the test starts runs in its own process group and is stopped at the end, also when the
+test fails; the test then checks that none of them (or their children) is left running.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fdrl.config import load_config
+from fdrl.federation.stage import pretrain
+from fdrl.io import load_tensors
+from fdrl.pipeline import prepare_run_dir
+
+from .conftest import REPO
+
+TASKS = ["reach-v3", "drawer-close-v3"]
+BIN = Path(sys.executable).parent
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for_port(port: int, process: subprocess.Popen, timeout: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if process.poll() is not None:
+            raise RuntimeError(f"process {process.args[0]} exited with {process.returncode} before listening")
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.5)
+    raise TimeoutError(f"nothing listens on 127.0.0.1:{port} after {timeout} s")
+
+
+def descendants(pid: int) -> set[int]:
+    """Every live process below ``pid`` (from /proc), so detached children are stopped too."""
+    parents: dict[int, list[int]] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            parents.setdefault(ppid, []).append(int(entry.name))
+    found, todo = set(), [pid]
+    while todo:
+        for child in parents.get(todo.pop(), []):
+            if child not in found:
+                found.add(child)
+                todo.append(child)
+    return found
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    stat = Path(f"/proc/{pid}/stat")
+    return not (stat.exists() and stat.read_text().rsplit(")", 1)[1].split()[0] == "Z")
+
+
+def send(pid: int, sig: int, group: bool = False) -> None:
+    with contextlib.suppress(ProcessLookupError, PermissionError):
+        (os.killpg if group else os.kill)(pid, sig)
+
+
+def stop_all(processes: list[subprocess.Popen]) -> set[int]:
+    """SIGTERM each process group and every descendant, then SIGKILL what is left; returns the survivors."""
+    pids = set()
+    for p in processes:
+        pids |= {p.pid} | descendants(p.pid)
+    for p in processes:
+        send(p.pid, signal.SIGTERM, group=True)
+    for pid in pids:
+        send(pid, signal.SIGTERM)
+    deadline = time.monotonic() + 15
+    while time.monotonic() < deadline and any(alive(pid) for pid in pids):
+        for p in processes:
+            p.poll()
+        time.sleep(0.3)
+    for pid in pids:
+        if alive(pid):
+            send(pid, signal.SIGKILL)
+    for p in processes:
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            p.wait(timeout=10)
+    time.sleep(0.5)
+    return {pid for pid in pids if alive(pid)}
+
+
+@pytest.mark.slow
+def test_loopback_superlink_and_two_supernodes(small_datasets, tmp_path):
+    data_layout, _ = small_datasets
+    config = load_config("smoke", [f"run.tasks={','.join(TASKS)}", "federation.rounds=1"])
+    server = prepare_run_dir(config, tmp_path / "server")
+    client_dirs = []
+    for i, task in enumerate(TASKS):  # each client machine holds only its own task's data
+        directory = tmp_path / f"client{i}"
+        shutil.copytree(data_layout.dataset(task), directory / "data" / task)
+        client_dirs.append(directory)
+
+    link, node_ports = free_port(), [free_port(), free_port()]
+    home = tmp_path / "flwr"
+    home.mkdir()
+    (home / "config.toml").write_text(
+        f'[superlink]\ndefault = "loopback"\n\n[superlink.loopback]\naddress = "127.0.0.1:{link}"\ninsecure = true\n')
+    env = os.environ | {"PATH": f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}", "FLWR_HOME": str(home),
+                        "FLWR_TELEMETRY_ENABLED": "0", "FLWR_DISABLE_RUNTIME_DEPENDENCY_INSTALLATION": "1"}
+    processes: list[subprocess.Popen] = []
+    logs = []
+
+    def start(name: str, *args: str) -> subprocess.Popen:
+        log = open(tmp_path / f"{name}.log", "w")  # noqa: SIM115 - closed in finally
+        logs.append(log)
+        p = subprocess.Popen([str(BIN / args[0]), *args[1:]], env=env, cwd=tmp_path, stdout=log,
+                             stderr=subprocess.STDOUT, start_new_session=True)
+        processes.append(p)
+        return p
+
+    survivors: set[int] = set()
+    try:
+        superlink = start("superlink", "flower-superlink", "--insecure", "--host", "127.0.0.1", "--port", str(link))
+        wait_for_port(link, superlink)
+        for i, directory in enumerate(client_dirs):
+            start(f"supernode{i}", "flower-supernode", "--insecure", "--superlink", f"127.0.0.1:{link}",
+                  "--port", str(node_ports[i]),
+                  "--node-config", f"partition-id={i} num-partitions={len(TASKS)} run-dir='{directory}'")
+        run = subprocess.run(
+            [str(BIN / "flwr"), "run", str(REPO), "loopback", "--stream",
+             "--run-config", f"run-dir='{server.root}' method='fdrl'"],
+            env=env, cwd=tmp_path, capture_output=True, text=True, timeout=480)
+        assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+        log = (server.rounds("fdrl") / "round_0001.json")
+        assert log.is_file(), run.stdout[-3000:]
+    finally:
+        survivors = stop_all(processes)
+        for f in logs:
+            f.close()
+    assert not survivors, f"processes still running after the test: {sorted(survivors)}"
+
+    # every client wrote its own encoder file on its own "machine", identical to the embedded runner's
+    reference = prepare_run_dir(config, tmp_path / "embedded")
+    for task in TASKS:
+        shutil.copytree(data_layout.dataset(task), reference.dataset(task))
+    assert pretrain(config, reference, "fdrl")
+    assert (server.rounds("fdrl") / "round_0001.json").read_bytes() == \
+        (reference.rounds("fdrl") / "round_0001.json").read_bytes()
+    for directory, task in zip(client_dirs, TASKS, strict=True):
+        got = load_tensors(directory / "pretrain" / "fdrl" / "encoders" / f"{task}.safetensors")
+        want = load_tensors(reference.encoder("fdrl", task))
+        assert sorted(got) == sorted(want)
+        assert all(np.array_equal(got[k].numpy(), want[k].numpy()) for k in want)
