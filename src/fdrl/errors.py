@@ -31,7 +31,7 @@ def check_finite(value: float, *, what: str, where: str) -> float:
     """Raise ``TrainingError`` naming ``what`` and ``where`` if ``value`` is NaN or inf."""
     if value != value or value in (float("inf"), float("-inf")):
         raise TrainingError(
-            f"{what} became {value} at {where}; the last good checkpoint is kept. "
-            "Lower the learning rate or check the data, then rerun the same command to resume."
+            f"{what} became {value} at {where}; the last good checkpoint is kept. Lower the learning rate in "
+            "the run directory's config.toml (or check the data), then resume with `fdrl <stage> --out RUN_DIR`."
         )
     return value
