@@ -78,6 +78,7 @@ class BatchedTrainer:
         self.episode_steps, self.checkpoint_path = episode_steps, checkpoint
         self.terminate_on_success = terminate_on_success
         K = len(agents)
+        self.reward_scale = np.full(K, cfg.reward_scale, np.float32)  # per agent (the learning check varies it)
         self.buffer = StackedReplayBuffer(K, min(cfg.buffer_size, cfg.total_steps), OBS_DIM, ACTION_DIM, td3.device)
         self.rngs = [np.random.default_rng(a.seed) for a in agents]
         self.envs = [make_env(a.task, a.env_seed, episode_steps) for a in agents]
@@ -117,7 +118,7 @@ class BatchedTrainer:
             terminal = terminated or (self.terminate_on_success and success)
             dones[k] = float(terminal)  # a truncation is not terminal: the TD target bootstraps from s'
             ended[k] = terminal or truncated
-        self.buffer.add(self.obs, actions, rewards * self.cfg.reward_scale, next_obs, dones)
+        self.buffer.add(self.obs, actions, rewards * self.reward_scale, next_obs, dones)
         self.step += 1
         self.obs = next_obs
         for k in np.flatnonzero(ended):
@@ -176,7 +177,8 @@ class BatchedTrainer:
     # ------------------------------------------------------------------ the loop
 
     def run(self, progress: Progress = NULL_PROGRESS, name: str = "train", stop_at: int | None = None) -> None:
-        """Steps until ``cfg.total_steps`` (or ``stop_at``, for tests of interruption), evaluating and checkpointing."""
+        """Steps until ``cfg.total_steps``, evaluating and checkpointing; ``stop_at`` stops early without a
+        checkpoint, as a killed run would (for tests of resumption)."""
         cfg = self.cfg
         end = cfg.total_steps if stop_at is None else min(stop_at, cfg.total_steps)
         progress.start(name, cfg.total_steps)
@@ -187,7 +189,8 @@ class BatchedTrainer:
                 self.train_step()
             if self.step % cfg.eval_every == 0:
                 self.record_evaluation()
-            if self.checkpoint_path is not None and (self.step % cfg.checkpoint_every == 0 or self.step == end):
+            if self.checkpoint_path is not None and (self.step % cfg.checkpoint_every == 0
+                                                     or self.step == cfg.total_steps):
                 self.save_checkpoint(self.checkpoint_path)
             progress.advance(name)
 

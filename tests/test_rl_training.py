@@ -1,0 +1,126 @@
+"""The training loop on real MetaWorld: batched == single, resume after a kill, the train stage of all five methods."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+import torch
+
+from fdrl.config import METHODS, PRETRAIN_METHODS, load_config
+from fdrl.errors import DataError
+from fdrl.layout import RunLayout
+from fdrl.rl import stage
+from fdrl.rl.td3 import BatchedTD3
+from fdrl.rl.train import AgentSpec, BatchedTrainer
+
+torch.set_num_threads(1)
+
+TASKS = ["reach-v3", "drawer-close-v3"]
+TINY = ["rl.hidden=32,32", "rl.batch_size=32", "rl.learning_starts=60", "rl.eval_every=100", "rl.eval_episodes=1",
+        "run.episode_steps=50"]
+
+
+def _config(steps: int, *extra: str):
+    return load_config(None, [f"run.tasks={','.join(TASKS)}", "rl.seeds=1", f"rl.total_steps={steps}",
+                              f"rl.checkpoint_every={steps}", *TINY, *extra])
+
+
+def _trainer(cfg, agents, checkpoint=None) -> BatchedTrainer:
+    td3 = BatchedTD3([a.seed for a in agents], cfg.rl, None, "cpu")
+    return BatchedTrainer(agents, cfg.rl, td3, cfg.run.episode_steps, checkpoint)
+
+
+def _agents(tmp_path, tasks=TASKS) -> list[AgentSpec]:
+    return [AgentSpec("raw", t, 0, 11 + i, tmp_path / t) for i, t in enumerate(tasks)]
+
+
+def test_two_batched_agents_equal_two_single_runs(tmp_path):
+    cfg = _config(200)
+    agents = _agents(tmp_path)
+    batched = _trainer(cfg, agents)
+    batched.run()
+    for k, agent in enumerate(agents):
+        single = _trainer(cfg, [agent])
+        single.run()
+        for pb, ps in zip(batched.td3.actor.parameters(), single.td3.actor.parameters(), strict=True):
+            assert torch.allclose(pb[k], ps[0], rtol=1e-4, atol=1e-5)
+        for pb, ps in zip(batched.td3.critic.parameters(), single.td3.critic.parameters(), strict=True):
+            assert torch.allclose(pb[[k, 2 + k]], ps[[0, 1]], rtol=1e-4, atol=1e-5)
+        assert np.allclose(batched.buffer.data["actions"][k].numpy(), single.buffer.data["actions"][0].numpy(),
+                           atol=1e-4)
+        assert [r[0] for r in batched.results[k]] == [100, 200]
+        assert np.allclose(np.array(batched.results[k]), np.array(single.results[0]), atol=1e-3)
+
+
+def test_resume_after_interruption_gives_the_same_results(tmp_path):
+    cfg = _config(200, "rl.checkpoint_every=80")
+    uninterrupted = _trainer(cfg, _agents(tmp_path / "a"))
+    uninterrupted.run()
+
+    checkpoint = tmp_path / "b" / "checkpoint.safetensors"
+    killed = _trainer(cfg, _agents(tmp_path / "b"), checkpoint)
+    killed.run(stop_at=130)  # last checkpoint at step 80, in the middle of an episode (50 steps each)
+    assert killed.step == 130
+    resumed = _trainer(cfg, _agents(tmp_path / "b"), checkpoint)
+    resumed.load_checkpoint(checkpoint)
+    assert resumed.step == 80 and resumed.td3.updates == 80 - 60
+    resumed.run()
+    assert resumed.results == uninterrupted.results
+    for pa, pb in zip(uninterrupted.td3.actor.parameters(), resumed.td3.actor.parameters(), strict=True):
+        assert torch.allclose(pa, pb, atol=1e-6)
+    rows = list(csv.DictReader(open(tmp_path / "b" / "reach-v3" / "results.csv")))
+    assert [int(r["step"]) for r in rows] == [100, 200]
+
+
+def test_checkpoint_of_other_agents_is_refused(tmp_path):
+    cfg = _config(100)
+    checkpoint = tmp_path / "checkpoint.safetensors"
+    _trainer(cfg, _agents(tmp_path, TASKS[:1]), checkpoint).run()
+    other = _trainer(cfg, [AgentSpec("raw", "reach-v3", 0, 999, tmp_path / "x")])
+    with pytest.raises(DataError, match="other agents"):
+        other.load_checkpoint(checkpoint)
+
+
+@pytest.fixture(scope="module")
+def encoder_run(tmp_path_factory):
+    """A run directory holding random-initialised encoder files for every pretrained method (real files)."""
+    from fdrl.representation.networks import build_networks, save_representation
+
+    cfg = _config(100, "representation.encoder_hidden=16,16", "representation.dynamics_hidden=16,16")
+    layout = RunLayout(tmp_path_factory.mktemp("run"))
+    for i, method in enumerate(PRETRAIN_METHODS):
+        for task in TASKS:
+            torch.manual_seed(i)
+            save_representation(layout.encoder(method, task), *build_networks(cfg.representation))
+    return cfg, layout
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_train_stage_of_each_method_writes_its_results(encoder_run, method):
+    cfg, layout = encoder_run
+    assert stage.train(cfg, layout, method) is True
+    for task in TASKS:
+        rows = list(csv.DictReader(open(layout.rl(method, task, 0) / "results.csv")))
+        assert list(rows[0]) == ["method", "task", "seed", "step", "success", "return"]
+        assert [(r["method"], r["task"], r["seed"], r["step"]) for r in rows] == [(method, task, "0", "100")]
+        assert 0.0 <= float(rows[0]["success"]) <= 100.0 and np.isfinite(float(rows[0]["return"]))
+    assert (layout.tensorboard / "rl" / method / TASKS[0] / "seed0").is_dir()
+    assert stage.train(cfg, layout, method) is False
+
+
+def test_local_method_trains_its_encoder(encoder_run):
+    cfg, _ = encoder_run
+    agents = _agents(RunLayout(encoder_run[1].root).root / "local_check")
+    td3 = stage.build_td3(cfg, None, "local", agents, torch.device("cpu"))
+    before = [p.detach().clone() for p in td3.representation.parameters()]
+    trainer = BatchedTrainer(agents, cfg.rl, td3, cfg.run.episode_steps, None)
+    trainer.run(stop_at=70)
+    assert all(not torch.equal(b, p) for b, p in zip(before, td3.representation.parameters(), strict=True))
+
+
+def test_missing_encoder_file_names_the_pretrain_command(tmp_path):
+    cfg = _config(100)
+    with pytest.raises(DataError, match="fdrl pretrain --method fdrl"):
+        stage.train(cfg, RunLayout(tmp_path), "fdrl")

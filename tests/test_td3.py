@@ -1,0 +1,154 @@
+"""TD3 math and update rules of the batched agents: hand-computed targets, Polyak, policy delay, frozen encoders."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+
+from fdrl.config import RepresentationSection, RLSection
+from fdrl.rl.buffer import Batch
+from fdrl.rl.embeddings import load_frozen
+from fdrl.rl.networks import StackedMLP, TwinCritic, agent_generators
+from fdrl.rl.td3 import BatchedTD3, polyak_update, smoothed_target_action, td3_target
+
+torch.set_num_threads(1)
+
+SMALL = RLSection(hidden=[16, 16], batch_size=8, learning_rate=1e-2)
+
+
+def _batch(K: int, B: int = 8, seed: int = 0) -> Batch:
+    g = torch.Generator().manual_seed(seed)
+    return Batch(torch.randn(K, B, 39, generator=g), torch.rand(K, B, 4, generator=g) * 2 - 1,
+                 torch.randn(K, B, generator=g), torch.randn(K, B, 39, generator=g), torch.zeros(K, B))
+
+
+def _params(module: torch.nn.Module) -> list[torch.Tensor]:
+    return [p.detach().clone() for p in module.parameters()]
+
+
+def _changed(before: list[torch.Tensor], module: torch.nn.Module) -> bool:
+    return any(not torch.equal(b, p) for b, p in zip(before, module.parameters(), strict=True))
+
+
+def test_td3_target_on_a_hand_made_batch():
+    rewards = torch.tensor([[1.0, 2.0, -1.0]])
+    dones = torch.tensor([[0.0, 1.0, 0.0]])
+    q1 = torch.tensor([[10.0, 5.0, 3.0]])
+    q2 = torch.tensor([[8.0, 7.0, 4.0]])
+    y = td3_target(rewards, dones, q1, q2, gamma=0.9)
+    # 1 + 0.9 * min(10, 8); terminal: 2; -1 + 0.9 * min(3, 4)
+    assert torch.allclose(y, torch.tensor([[8.2, 2.0, 1.7]]))
+
+
+def test_smoothed_target_action_clips_noise_then_action():
+    a = torch.tensor([0.5, 0.9, -0.2, 0.0])
+    noise = torch.tensor([0.7, 0.3, -0.1, -2.0])
+    out = smoothed_target_action(a, noise, noise_clip=0.5)
+    # noise clipped to [0.5, 0.3, -0.1, -0.5]; sums 1.0, 1.2 -> 1, -0.3, -0.5
+    assert torch.allclose(out, torch.tensor([1.0, 1.0, -0.3, -0.5]))
+
+
+def test_polyak_update_moves_targets_by_tau():
+    source = [torch.ones(3), torch.full((2,), 2.0)]
+    target = [torch.zeros(3), torch.zeros(2)]
+    polyak_update(source, target, tau=0.005)
+    assert torch.allclose(target[0], torch.full((3,), 0.005)) and torch.allclose(target[1], torch.full((2,), 0.01))
+    polyak_update(source, target, tau=0.005)
+    assert torch.allclose(target[0], torch.full((3,), 0.005 + 0.995 * 0.005))
+
+
+def test_stacked_mlp_equals_per_agent_linear_layers():
+    gens = agent_generators([3, 4], 1)
+    mlp = StackedMLP(gens, [5, 7, 2], "tanh")
+    x = torch.randn(2, 6, 5)
+    for k in range(2):
+        w0, b0 = mlp.layers[0].weight[k], mlp.layers[0].bias[k]
+        w1, b1 = mlp.layers[1].weight[k], mlp.layers[1].bias[k]
+        expected = torch.tanh(torch.relu(x[k] @ w0 + b0) @ w1 + b1)
+        assert torch.allclose(mlp(x)[k], expected, atol=1e-6)
+    # agent 4's weights do not depend on which other agents share the stack
+    alone = StackedMLP(agent_generators([4], 1), [5, 7, 2], "tanh")
+    assert torch.equal(alone.layers[0].weight[0], mlp.layers[0].weight[1])
+
+
+def test_fused_twin_critic_equals_two_separate_critics():
+    critic = TwinCritic(agent_generators([1, 2], 2), agent_generators([1, 2], 3), 6, [8, 8])
+    q1_alone = StackedMLP(agent_generators([1, 2], 2), [6, 8, 8, 1])
+    q2_alone = StackedMLP(agent_generators([1, 2], 3), [6, 8, 8, 1])
+    x = torch.randn(2, 5, 6)
+    q1, q2 = critic(x)
+    assert torch.allclose(q1, q1_alone(x).squeeze(-1), atol=1e-6)
+    assert torch.allclose(q2, q2_alone(x).squeeze(-1), atol=1e-6)
+    assert torch.allclose(critic.q1(x), q1, atol=1e-6)
+
+
+def test_policy_delay_updates_actor_and_targets_every_second_call():
+    td3 = BatchedTD3([0, 1], SMALL, None, "cpu")
+    actor, critic, actor_t, critic_t = (_params(m) for m in (td3.actor, td3.critic, td3.actor_target,
+                                                             td3.critic_target))
+    losses = td3.update(_batch(2), torch.zeros(2, 8, 4))
+    assert _changed(critic, td3.critic)
+    assert not _changed(actor, td3.actor) and not _changed(actor_t, td3.actor_target)
+    assert not _changed(critic_t, td3.critic_target) and "actor_loss" not in losses
+    losses = td3.update(_batch(2, seed=1), torch.zeros(2, 8, 4))
+    assert _changed(actor, td3.actor) and _changed(actor_t, td3.actor_target) and _changed(critic_t, td3.critic_target)
+    assert losses["actor_loss"].shape == (2,) and losses["critic_loss"].shape == (2,)
+
+
+def test_targets_follow_polyak_of_the_online_networks():
+    td3 = BatchedTD3([0], SMALL, None, "cpu")
+    target_before = _params(td3.critic_target)
+    td3.update(_batch(1), torch.zeros(1, 8, 4))
+    td3.update(_batch(1, seed=1), torch.zeros(1, 8, 4))
+    for before, online, target in zip(target_before, td3.critic.parameters(), td3.critic_target.parameters(),
+                                      strict=True):
+        assert torch.allclose(target, 0.995 * before + 0.005 * online.detach(), atol=1e-7)
+
+
+@pytest.fixture
+def encoder_files(tmp_path):
+    from fdrl.representation.networks import build_networks, save_representation
+
+    cfg = RepresentationSection(encoder_hidden=[8, 8], dynamics_hidden=[8, 8], latent_dim=4)
+    paths = []
+    for k in range(2):
+        torch.manual_seed(k)
+        encoder, dynamics = build_networks(cfg)
+        encoder.obs_mean.fill_(0.1 * k)
+        save_representation(tmp_path / f"enc{k}.safetensors", encoder, dynamics)
+        paths.append(tmp_path / f"enc{k}.safetensors")
+    return paths
+
+
+def test_stacked_frozen_encoders_equal_the_files_modules(encoder_files):
+    from fdrl.representation.networks import load_representation
+
+    rep = load_frozen(encoder_files)
+    obs, a = torch.randn(2, 5, 39), torch.rand(2, 5, 4)
+    z = rep.z(obs)
+    for k, path in enumerate(encoder_files):
+        encoder, dynamics = load_representation(path)
+        assert torch.allclose(z[k], encoder(obs[k]), atol=1e-6)
+        assert torch.allclose(rep.z_sa(z, a)[k], dynamics(encoder(obs[k]), a[k]), atol=1e-6)
+
+
+def test_frozen_encoders_unchanged_while_actor_gradient_flows_through_dynamics(encoder_files):
+    rep = load_frozen(encoder_files)
+    before = copy.deepcopy(rep.state_dict())
+    td3 = BatchedTD3([0, 1], SMALL, rep, "cpu")
+    for i in range(4):
+        td3.update(_batch(2, seed=i), torch.zeros(2, 8, 4))
+    assert all(torch.equal(before[k], v) for k, v in rep.state_dict().items())
+    assert not any(p.requires_grad for p in rep.parameters())
+
+    # the critic's only dependence on the action is through z(s, a): the actor's gradient must still be non-zero
+    s = _batch(2).observations
+    with torch.no_grad():
+        td3.critic.net.layers[0].weight[:, 39:43].zero_()  # rows of the raw action a in [s, a, z, z_sa]
+    z = rep.z(s)
+    pi = td3.actor(td3.actor_input(s, z))
+    loss = -td3.critic.q1(td3.critic_input(s, pi, z)).mean(dim=1).sum()
+    grads = torch.autograd.grad(loss, list(td3.actor.parameters()))
+    assert all(torch.count_nonzero(g) > 0 for g in grads)
