@@ -1,0 +1,169 @@
+"""Kill-and-resume of the real ``fdrl`` command, and NaN losses that stop a stage cleanly.
+
+A ``fdrl pretrain`` / ``fdrl train`` subprocess is SIGKILLed (its whole process group) in the middle
+of its run, once its first round log / checkpoint is on disk; the same command is then run again.
+The final outputs must equal, byte for byte, those of an uninterrupted run of the same command,
+which runs at the same time in another directory; and what was complete before the kill (round
+logs) must not have been rewritten. Both runs use ``run.torch_threads=1``, so the float
+reductions are the same in every process.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fdrl.cli import main
+from fdrl.io import load_arrays, load_tensors, read_json
+
+FDRL = Path(sys.executable).with_name("fdrl")
+TASKS = ["reach-v3", "drawer-close-v3"]
+PRETRAIN = ["pretrain", "--preset", "smoke", "--set", f"run.tasks={','.join(TASKS)}", "--set", "run.torch_threads=1",
+            "--set", "federation.rounds=5", "--set", "representation.local_epochs=3"]
+TRAIN = ["train", "--method", "raw", "--preset", "smoke", "--set", "run.tasks=reach-v3", "--set", "run.torch_threads=1",
+         "--set", "run.episode_steps=50", "--set", "rl.total_steps=300", "--set", "rl.learning_starts=100",
+         "--set", "rl.checkpoint_every=100", "--set", "rl.eval_every=100", "--set", "rl.batch_size=32"]
+
+pytestmark = pytest.mark.slow
+
+
+def start(args: list[str], out: Path) -> subprocess.Popen:
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    return subprocess.Popen([str(FDRL), *args, "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            env=env, start_new_session=True)
+
+
+def finish(proc: subprocess.Popen, timeout: float = 600) -> str:
+    try:
+        output, _ = proc.communicate(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    text = output.decode(errors="replace")
+    assert proc.returncode == 0, text[-3000:]
+    return text
+
+
+def kill_when(proc: subprocess.Popen, ready: Path, done: Path, timeout: float = 600) -> None:
+    """SIGKILL ``proc``'s process group as soon as ``ready`` exists; the run must not be ``done`` yet."""
+    deadline = time.monotonic() + timeout
+    try:
+        while not ready.exists():
+            assert proc.poll() is None, proc.stdout.read().decode(errors="replace")[-3000:]
+            assert time.monotonic() < deadline, f"{ready} did not appear"
+            time.sleep(0.02)
+        os.killpg(proc.pid, signal.SIGKILL)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=60)
+    assert proc.returncode == -signal.SIGKILL
+    assert not done.exists(), "the kill came too late: the stage had already completed"
+
+
+def files(root: Path, pattern: str) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.glob(pattern)) if p.is_file()}
+
+
+@pytest.fixture
+def two_runs(small_datasets, tmp_path):
+    """Two run directories holding the session's datasets: ``reference`` and ``killed``."""
+    source, _ = small_datasets
+    runs = {}
+    for name in ("reference", "killed"):
+        runs[name] = tmp_path / name
+        for task in TASKS:
+            shutil.copytree(source.dataset(task), runs[name] / "data" / task)
+    return runs["reference"], runs["killed"]
+
+
+def test_pretrain_killed_mid_run_resumes_to_identical_outputs(two_runs):
+    ref, killed = two_runs
+    reference = start(PRETRAIN, ref)
+    victim = start(PRETRAIN, killed)
+    rounds = killed / "pretrain" / "fdrl" / "rounds"
+    kill_when(victim, rounds / "round_0002.json", killed / "stages" / "pretrain-fdrl.done")
+    complete = {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in sorted(rounds.glob("round_*.json"))}
+    assert 2 <= len(complete) < 5
+
+    finish(start(PRETRAIN, killed))  # the same command again
+    finish(reference)
+
+    for pattern in ("pretrain/fdrl/rounds/*.json", "pretrain/fdrl/encoders/*.safetensors"):
+        got, want = files(killed, pattern), files(ref, pattern)
+        assert got.keys() == want.keys() and got == want, pattern
+    assert len(files(ref, "pretrain/fdrl/rounds/*.json")) == 5
+    got, want = load_arrays(killed / "pretrain/fdrl/state.npz"), load_arrays(ref / "pretrain/fdrl/state.npz")
+    assert got.keys() == want.keys() and all(np.array_equal(got[k], want[k]) for k in want)
+    for name, (content, mtime) in complete.items():  # rounds complete before the kill were not redone
+        assert (rounds / name).read_bytes() == content and (rounds / name).stat().st_mtime_ns == mtime
+
+
+def test_train_killed_mid_run_resumes_to_identical_outputs(tmp_path):
+    ref, killed = tmp_path / "reference", tmp_path / "killed"
+    reference = start(TRAIN, ref)
+    victim = start(TRAIN, killed)
+    checkpoint = killed / "rl" / "raw" / "checkpoint.safetensors"
+    kill_when(victim, checkpoint, killed / "stages" / "train_raw.done")
+
+    output = finish(start(TRAIN, killed))
+    assert "resuming 1 agents at step" in output
+    finish(reference)
+
+    results = "rl/raw/reach-v3/seed0/results.csv"
+    assert (killed / results).read_text() == (ref / results).read_text()
+    assert len((ref / results).read_text().splitlines()) == 1 + 3  # header + evaluations at 100, 200, 300
+    got, want = load_tensors(checkpoint), load_tensors(ref / "rl" / "raw" / "checkpoint.safetensors")
+    assert got.keys() == want.keys()
+    assert all(got[k].equal(want[k]) for k in want), [k for k in want if not got[k].equal(want[k])][:5]
+
+
+def test_nan_loss_stops_training_keeps_the_checkpoint_and_resumes_after_a_fix(capsys, tmp_path):
+    """A diverging learning rate: one line naming the loss, the agent and the step; the last good
+    checkpoint stays; lowering the rate in the run's config.toml and rerunning resumes from it."""
+    out = tmp_path / "run"
+    rc = main([*TRAIN, "--set", "rl.learning_rate=1e30", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "Traceback" not in err
+    line = err.strip()
+    assert "\n" not in line and ("became nan" in line or "became inf" in line), err
+    assert "raw/reach-v3/seed0 step 200" in line and "config.toml" in line
+    checkpoint = out / "rl" / "raw" / "checkpoint.safetensors"
+    from safetensors import safe_open
+
+    with safe_open(str(checkpoint), framework="pt") as fh:
+        assert '"step": 100' in fh.metadata()["state"]  # the last checkpoint before the divergence
+    assert all(bool(v.isfinite().all()) for v in load_tensors(checkpoint).values() if v.is_floating_point())
+    assert not (out / "stages" / "train_raw.done").exists()
+
+    config = out / "config.toml"
+    config.write_text(config.read_text().replace("learning_rate = 1e+30", "learning_rate = 0.0003"))
+    assert main(["train", "--method", "raw", "--out", str(out)]) == 0
+    captured = capsys.readouterr().out
+    assert "resuming 1 agents at step 100" in captured
+    rows = (out / "rl/raw/reach-v3/seed0/results.csv").read_text().splitlines()
+    assert [r.split(",")[3] for r in rows[1:]] == ["100", "200", "300"]
+
+
+def test_nan_loss_in_pretraining_names_round_and_client_and_writes_no_round(capsys, small_datasets, tmp_path):
+    source, _ = small_datasets
+    out = tmp_path / "run"
+    for task in TASKS:
+        shutil.copytree(source.dataset(task), out / "data" / task)
+    rc = main([*PRETRAIN, "--set", "representation.learning_rate=1e30", "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "Traceback" not in err and "\n" not in err, err
+    for needle in ("round 1 of fdrl pretraining", TASKS[0], TASKS[1], "representation loss", "epoch 0"):
+        assert needle in err, (needle, err)
+    assert not (out / "pretrain" / "fdrl" / "state.npz").exists()
+    assert not list((out / "pretrain" / "fdrl").glob("rounds/*.json"))
+    assert read_json(out / "data" / TASKS[0] / "manifest.json")["task"] == TASKS[0]  # data untouched
