@@ -28,7 +28,9 @@ TASK = "reach-v3"
 # A run small enough to collect in a few seconds (one client, 2 + 2 episodes of 60 steps; 120
 # training transitions, so the representation batch is lowered to 32).
 SMALL = ["--preset", "smoke", "--set", f"run.tasks={TASK}", "--set", "run.episode_steps=60",
-         "--set", "representation.batch_size=32"]
+         "--set", "representation.batch_size=32", "--set", "rl.total_steps=100", "--set", "rl.learning_starts=50",
+         "--set", "rl.eval_every=100", "--set", "rl.checkpoint_every=100", "--set", "rl.batch_size=32",
+         "--set", "run.torch_threads=1"]
 
 
 def fdrl(capsys, *args: str) -> tuple[int, str, str]:
@@ -287,6 +289,112 @@ def test_dataset_with_wrong_shape_names_the_shapes(capsys, run_copy, obs_dim, ac
     line = assert_one_line_error(rc, err, str(directory / "train"), f"{TASK} needs (39,) and (4,)", "delete")
     assert f"({obs_dim},)" in line and f"({action_dim},)" in line
     assert snapshot(run_copy) == before
+
+
+# ----------------------------------------------------------------------------- encoder files and checkpoints
+
+
+@pytest.fixture(scope="module")
+def pretrained_run(collected_run, tmp_path_factory) -> Path:
+    """The collected run after ``fdrl pretrain`` (fdrl method) and a short ``fdrl train --method raw``."""
+    root = tmp_path_factory.mktemp("pretrained") / "run"
+    shutil.copytree(collected_run, root)
+    assert main(["pretrain", "--out", str(root)]) == 0
+    assert main(["train", "--method", "raw", "--out", str(root)]) == 0
+    return root
+
+
+def _rewrite_encoder(path: Path, change) -> None:
+    from safetensors import safe_open
+
+    from fdrl.io import load_tensors, save_tensors
+
+    tensors = load_tensors(path)
+    with safe_open(str(path), framework="pt") as fh:
+        metadata = fh.metadata()
+    change(tensors)
+    save_tensors(path, tensors, metadata)
+
+
+def _torch_pickle(path: Path) -> None:
+    import torch
+
+    torch.save({"encoder.net.0.weight": torch.ones(2)}, path)  # a pickle archive: must be refused, not loaded
+
+
+ENCODER_DAMAGE = {
+    "truncated": (lambda p: _truncate(p, p.stat().st_size - 200), "is truncated or corrupt"),
+    "torch-pickle": (_torch_pickle, "is truncated or corrupt"),
+    "nan-weights": (lambda p: _rewrite_encoder(p, lambda t: t["encoder.net.0.weight"].fill_(float("nan"))),
+                    "holds NaN or inf values"),
+    "38-d-input": (lambda p: _rewrite_encoder(p, lambda t: t.update(
+        {"encoder.net.0.weight": t["encoder.net.0.weight"][:, :38].contiguous()})), "does not match the encoder"),
+}
+
+
+@pytest.mark.parametrize("damage", sorted(ENCODER_DAMAGE))
+def test_train_with_damaged_encoder_stops_with_one_line(capsys, pretrained_run, tmp_path, damage):
+    root = tmp_path / "run"
+    shutil.copytree(pretrained_run, root)
+    encoder = root / "pretrain" / "fdrl" / "encoders" / f"{TASK}.safetensors"
+    change, needle = ENCODER_DAMAGE[damage]
+    change(encoder)
+    before = snapshot(root)
+    rc, _, err = fdrl(capsys, "train", "--method", "fdrl", "--out", root)
+    assert_one_line_error(rc, err, str(encoder), needle, "rerun")
+    assert snapshot(root) == before
+
+
+def test_deleted_encoder_is_rewritten_identically_without_redoing_rounds(capsys, pretrained_run, tmp_path):
+    root = tmp_path / "run"
+    shutil.copytree(pretrained_run, root)
+    encoder = root / "pretrain" / "fdrl" / "encoders" / f"{TASK}.safetensors"
+    original = encoder.read_bytes()
+    rounds = {p: p.stat().st_mtime_ns for p in (root / "pretrain" / "fdrl" / "rounds").glob("*.json")}
+    encoder.unlink()
+    rc, _, err = fdrl(capsys, "train", "--method", "fdrl", "--set", "rl.total_steps=1", "--out", root)
+    assert_one_line_error(rc, err, "different config")  # (options on an existing run dir are refused)
+    rc, _, err = fdrl(capsys, "train", "--method", "fdrl", "--out", root)
+    assert_one_line_error(rc, err, str(encoder), "does not exist", "fdrl pretrain --method fdrl")
+    rc, _, err = fdrl(capsys, "pretrain", "--out", root)
+    assert rc == 0, err
+    assert encoder.read_bytes() == original
+    assert rounds and all(p.stat().st_mtime_ns == mtime for p, mtime in rounds.items())
+
+
+RL_CHECKPOINT_DAMAGE = {
+    "truncated": (lambda p, root: _truncate(p, p.stat().st_size // 2), "is truncated or corrupt"),
+    "flipped-header": (lambda p, root: _flip(p, 0.0), "is truncated or corrupt"),
+    "other-agents": (lambda p, root: _rewrite_checkpoint_agents(p), "belongs to other agents"),
+}
+
+
+def _rewrite_checkpoint_agents(path: Path) -> None:
+    """The checkpoint of a run with another seed: valid file, wrong agents."""
+    import json
+
+    from safetensors import safe_open
+
+    from fdrl.io import load_tensors, save_tensors
+
+    with safe_open(str(path), framework="pt") as fh:
+        state = json.loads(fh.metadata()["state"])
+    state["agents"][0][3] += 1
+    save_tensors(path, load_tensors(path), {"state": json.dumps(state)})
+
+
+@pytest.mark.parametrize("damage", sorted(RL_CHECKPOINT_DAMAGE))
+def test_resume_from_damaged_rl_checkpoint_stops_with_one_line(capsys, pretrained_run, tmp_path, damage):
+    root = tmp_path / "run"
+    shutil.copytree(pretrained_run, root)
+    (root / "stages" / "train_raw.done").unlink()  # as if the run had been killed after its last checkpoint
+    checkpoint = root / "rl" / "raw" / "checkpoint.safetensors"
+    change, needle = RL_CHECKPOINT_DAMAGE[damage]
+    change(checkpoint, root)
+    before = snapshot(root)
+    rc, _, err = fdrl(capsys, "train", "--method", "raw", "--out", root)
+    assert_one_line_error(rc, err, str(checkpoint), needle, "delete")
+    assert snapshot(root) == before
 
 
 # ----------------------------------------------------------------------------- the real entry point

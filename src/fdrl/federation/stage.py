@@ -32,8 +32,8 @@ def pretrain(config: Config, layout: RunLayout, method: str, progress: Progress 
     """Pretrain ``method`` (fdrl, fedavg or centralized); False if it was already complete."""
     check_method(method)
     done = marker(layout, method)
-    if done.is_file():
-        return False
+    if done.is_file() and all(layout.encoder(method, task).is_file() for task in config.run.tasks):
+        return False  # (a deleted encoder file is written again from the saved state, rounds not redone)
     start = time.perf_counter()
     engine = config.federation.engine
     if engine == "flower":

@@ -100,6 +100,9 @@ def load_representation(path: Path | str, device: str | torch.device = "cpu") ->
 
     path = Path(path)
     tensors = load_tensors(path, "cpu")
+    bad = sorted(k for k, v in tensors.items() if v.is_floating_point() and not bool(torch.isfinite(v).all()))
+    if bad:
+        raise DataError(f"{path} holds NaN or inf values (in {bad[0]}); delete it and rerun `fdrl pretrain`")
     with safe_open(str(path), framework="pt") as fh:
         form = (fh.metadata() or {}).get("dynamics_form", "paper")
     if form not in DYNAMICS_FORMS:
