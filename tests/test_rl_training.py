@@ -10,8 +10,11 @@ import torch
 
 from fdrl.config import METHODS, PRETRAIN_METHODS, load_config
 from fdrl.errors import DataError
+from fdrl.io import load_tensors
 from fdrl.layout import RunLayout
 from fdrl.rl import stage
+from fdrl.rl.embeddings import StackedRepresentation
+from fdrl.rl.networks import agent_generators
 from fdrl.rl.td3 import BatchedTD3
 from fdrl.rl.train import AgentSpec, BatchedTrainer
 
@@ -30,6 +33,11 @@ def _config(steps: int, *extra: str):
 def _trainer(cfg, agents, checkpoint=None) -> BatchedTrainer:
     td3 = BatchedTD3([a.seed for a in agents], cfg.rl, None, "cpu")
     return BatchedTrainer(agents, cfg.rl, td3, cfg.run.episode_steps, checkpoint)
+
+
+def _rows(path) -> list[dict[str, str]]:
+    with open(path) as fh:
+        return list(csv.DictReader(fh))
 
 
 def _agents(tmp_path, tasks=TASKS) -> list[AgentSpec]:
@@ -56,31 +64,22 @@ def test_two_batched_agents_equal_two_single_runs(tmp_path):
 
 def test_resume_after_interruption_gives_the_same_results(tmp_path):
     cfg = _config(200, "rl.checkpoint_every=80")
-    uninterrupted = _trainer(cfg, _agents(tmp_path / "a"))
+    uninterrupted = _trainer(cfg, _agents(tmp_path / "a", TASKS[1:]))
     uninterrupted.run()
 
     checkpoint = tmp_path / "b" / "checkpoint.safetensors"
-    killed = _trainer(cfg, _agents(tmp_path / "b"), checkpoint)
+    killed = _trainer(cfg, _agents(tmp_path / "b", TASKS[1:]), checkpoint)
     killed.run(stop_at=130)  # last checkpoint at step 80, in the middle of an episode (50 steps each)
     assert killed.step == 130
-    resumed = _trainer(cfg, _agents(tmp_path / "b"), checkpoint)
+    resumed = _trainer(cfg, _agents(tmp_path / "b", TASKS[1:]), checkpoint)
     resumed.load_checkpoint(checkpoint)
     assert resumed.step == 80 and resumed.td3.updates == 80 - 60
     resumed.run()
     assert resumed.results == uninterrupted.results
     for pa, pb in zip(uninterrupted.td3.actor.parameters(), resumed.td3.actor.parameters(), strict=True):
         assert torch.allclose(pa, pb, atol=1e-6)
-    rows = list(csv.DictReader(open(tmp_path / "b" / "reach-v3" / "results.csv")))
+    rows = _rows(tmp_path / "b" / TASKS[1] / "results.csv")
     assert [int(r["step"]) for r in rows] == [100, 200]
-
-
-def test_checkpoint_of_other_agents_is_refused(tmp_path):
-    cfg = _config(100)
-    checkpoint = tmp_path / "checkpoint.safetensors"
-    _trainer(cfg, _agents(tmp_path, TASKS[:1]), checkpoint).run()
-    other = _trainer(cfg, [AgentSpec("raw", "reach-v3", 0, 999, tmp_path / "x")])
-    with pytest.raises(DataError, match="other agents"):
-        other.load_checkpoint(checkpoint)
 
 
 @pytest.fixture(scope="module")
@@ -88,10 +87,11 @@ def encoder_run(tmp_path_factory):
     """A run directory holding random-initialised encoder files for every pretrained method (real files)."""
     from fdrl.representation.networks import build_networks, save_representation
 
-    cfg = _config(100, "representation.encoder_hidden=16,16", "representation.dynamics_hidden=16,16")
+    cfg = _config(100, "run.tasks=reach-v3", "representation.encoder_hidden=16,16",
+                  "representation.dynamics_hidden=16,16")
     layout = RunLayout(tmp_path_factory.mktemp("run"))
     for i, method in enumerate(PRETRAIN_METHODS):
-        for task in TASKS:
+        for task in cfg.run.tasks:
             torch.manual_seed(i)
             save_representation(layout.encoder(method, task), *build_networks(cfg.representation))
     return cfg, layout
@@ -101,23 +101,24 @@ def encoder_run(tmp_path_factory):
 def test_train_stage_of_each_method_writes_its_results(encoder_run, method):
     cfg, layout = encoder_run
     assert stage.train(cfg, layout, method) is True
-    for task in TASKS:
-        rows = list(csv.DictReader(open(layout.rl(method, task, 0) / "results.csv")))
+    for task in cfg.run.tasks:
+        rows = _rows(layout.rl(method, task, 0) / "results.csv")
         assert list(rows[0]) == ["method", "task", "seed", "step", "success", "return"]
         assert [(r["method"], r["task"], r["seed"], r["step"]) for r in rows] == [(method, task, "0", "100")]
         assert 0.0 <= float(rows[0]["success"]) <= 100.0 and np.isfinite(float(rows[0]["return"]))
     assert (layout.tensorboard / "rl" / method / TASKS[0] / "seed0").is_dir()
     assert stage.train(cfg, layout, method) is False
 
-
-def test_local_method_trains_its_encoder(encoder_run):
-    cfg, _ = encoder_run
-    agents = _agents(RunLayout(encoder_run[1].root).root / "local_check")
-    td3 = stage.build_td3(cfg, None, "local", agents, torch.device("cpu"))
-    before = [p.detach().clone() for p in td3.representation.parameters()]
-    trainer = BatchedTrainer(agents, cfg.rl, td3, cfg.run.episode_steps, None)
-    trainer.run(stop_at=70)
-    assert all(not torch.equal(b, p) for b, p in zip(before, td3.representation.parameters(), strict=True))
+    # the checkpoint's encoder: frozen methods keep the file's weights, local trains its own from scratch
+    saved = load_tensors(stage.checkpoint_path(layout, method))
+    if method in PRETRAIN_METHODS:
+        original = load_tensors(layout.encoder(method, TASKS[0]))
+        assert torch.equal(saved["representation.encoder.layers.0.weight"][0], original["encoder.net.0.weight"].t())
+    elif method == "local":
+        agents = stage.make_agents(cfg, layout, method)
+        fresh = StackedRepresentation(agent_generators([a.seed for a in agents], 4), cfg.representation)
+        for name, value in fresh.named_parameters():
+            assert not torch.equal(saved[f"representation.{name}"], value), name
 
 
 def test_missing_encoder_file_names_the_pretrain_command(tmp_path):

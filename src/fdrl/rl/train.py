@@ -48,7 +48,7 @@ class AgentSpec:
 
     @property
     def eval_seed(self) -> int:
-        """The evaluation environment's seed: the same goals at every checkpoint (fewer noisy curves)."""
+        """The seed of the agent's separate evaluation environment."""
         return int(np.random.SeedSequence([self.seed, 2]).generate_state(1)[0])
 
 
@@ -82,8 +82,10 @@ class BatchedTrainer:
         self.buffer = StackedReplayBuffer(K, min(cfg.buffer_size, cfg.total_steps), OBS_DIM, ACTION_DIM, td3.device)
         self.rngs = [np.random.default_rng(a.seed) for a in agents]
         self.envs = [make_env(a.task, a.env_seed, episode_steps) for a in agents]
+        self.eval_envs = [make_env(a.task, a.eval_seed, episode_steps) for a in agents]
         self.step = 0
         self.resets = [0] * K
+        self.evaluations = 0
         self.episode_start = [0] * K
         self.results: list[list[tuple[int, float, float]]] = [[] for _ in agents]
         self.last_losses: dict[str, torch.Tensor] = {}
@@ -140,8 +142,8 @@ class BatchedTrainer:
         Returns success rate in percent and mean return per agent. An episode succeeds when
         ``info['success']`` is true at any step; it runs to truncation (or termination).
         """
-        K, episodes = len(self.agents), self.cfg.eval_episodes
-        envs = [make_env(a.task, a.eval_seed, self.episode_steps) for a in self.agents]
+        K, episodes, envs = len(self.agents), self.cfg.eval_episodes, self.eval_envs
+        self.evaluations += 1
         successes, returns = np.zeros((K, episodes)), np.zeros((K, episodes))
         for e in range(episodes):
             obs = np.stack([_obs(env.reset()[0]) for env in envs])
@@ -156,8 +158,6 @@ class BatchedTrainer:
                     running[k] = not (terminated or truncated)
                 if not running.any():
                     break
-        for env in envs:
-            env.close()
         return 100.0 * successes.mean(axis=1), returns.mean(axis=1)
 
     def record_evaluation(self) -> None:
@@ -203,6 +203,7 @@ class BatchedTrainer:
         tensors = {**self.td3.state_dict(), **self.buffer.state_dict()}
         tensors = {k: v.detach().cpu().contiguous() for k, v in tensors.items()}
         state = {"step": self.step, "resets": self.resets, "episode_start": self.episode_start,
+                 "evaluations": self.evaluations,
                  "rngs": [rng.bit_generator.state for rng in self.rngs], "results": self.results,
                  "agents": [[a.method, a.task, a.seed_index, a.seed] for a in self.agents]}
         with atomic_path(path) as tmp:
@@ -214,6 +215,8 @@ class BatchedTrainer:
 
         from fdrl.io import load_tensors
 
+        if self.step != 0 or self.evaluations != 0:
+            raise RuntimeError("load_checkpoint restores a freshly constructed trainer only")
         tensors = load_tensors(path)
         with safe_open(str(path), framework="pt") as fh:
             state = json.loads((fh.metadata() or {})["state"])
@@ -226,15 +229,17 @@ class BatchedTrainer:
         for rng, rng_state in zip(self.rngs, state["rngs"], strict=True):
             rng.bit_generator.state = rng_state
         self.results = [[tuple(row) for row in rows] for rows in state["results"]]
+        self.evaluations = state["evaluations"]
         for k in range(len(self.agents)):
             self.obs[k] = self._replay_environment(k, path)
+            for _ in range(self.evaluations * self.cfg.eval_episodes):
+                self.eval_envs[k].reset()
 
     def _replay_environment(self, k: int, path: Path) -> np.ndarray:
         """Rebuild agent k's training environment: the same number of resets, then this episode's actions."""
-        agent = self.agents[k]
-        self.envs[k].close()
-        self.envs[k] = env = make_env(agent.task, agent.env_seed, self.episode_steps)
-        for _ in range(self.resets[k]):
+        agent, env = self.agents[k], self.envs[k]
+        obs = self.obs[k]
+        for _ in range(self.resets[k] - 1):  # the fresh trainer's environment has been reset once already
             obs = _obs(env.reset()[0])
         steps = self.step - self.episode_start[k]
         if steps > self.buffer.capacity:
