@@ -80,7 +80,7 @@ def test_create_initialises_each_client_like_a_lone_seeded_client():
 
 
 def test_stack_step_matches_the_plain_module_reference(reach):
-    """Batched losses and gradients == nn.Module ones on the same batch (to float rounding)."""
+    """Batched losses and hand-written gradients == nn.Module + autograd on the same batch (to float rounding)."""
     train, _ = reach
     stack = ClientStack.create(CFG, [7])
     torch.manual_seed(7)
@@ -88,11 +88,11 @@ def test_stack_step_matches_the_plain_module_reference(reach):
     plan = epoch_plan(len(train), CFG.batch_size, np.random.default_rng(0), CFG.pair_sampling)
     states, actions, rewards, offsets = stack._client_tables([train])
     s_ep, a_ep, r_ep, _ = stack._epoch_batches([plan], offsets, len(actions), states, actions, rewards)
-    ours = stack._forward_losses(s_ep[0], a_ep[0], r_ep[0])
+    ours = stack._losses_and_grads(s_ep[0], a_ep[0], r_ep[0])
     theirs = module_losses(encoder, dynamics, train, plan.first[0], plan.second[0], plan.wrong[0], CFG)
     for key in ours:
         assert ours[key].item() == pytest.approx(theirs[key].item(), rel=1e-5), key
-    our_grads = torch.autograd.grad((ours["state_total"] + ours["state_action_total"]).sum(), stack._leaves)
+    our_grads = stack.table.views(stack.grad, "encoder") + stack.table.views(stack.grad, "dynamics")
     params = [*encoder.parameters(), *dynamics.parameters()]
     their_grads = torch.autograd.grad(theirs["state_total"] + theirs["state_action_total"], params)
     for part in (slice(0, 6), slice(6, 12)):  # E_theta, F_phi; a bias whose true gradient is 0 holds only rounding

@@ -29,7 +29,7 @@ from fdrl.representation.dynamics import STATE_ACTION_TERMS, state_action_losses
 from fdrl.representation.fingerprint import client_summary
 from fdrl.representation.networks import DynamicsModule, StateEncoder, build_networks, save_representation
 from fdrl.representation.priors import STATE_TERMS, state_losses
-from fdrl.representation.stacked import AdamState, ParamTable, adam_step, stacked_mlp
+from fdrl.representation.stacked import AdamState, ParamTable, StackedMLP, adam_step
 
 LOSS_TERMS = (*STATE_TERMS, "state_total", *STATE_ACTION_TERMS, "state_action_total")
 """Keys of every per-epoch loss dict, in this order."""
@@ -152,10 +152,10 @@ class ClientStack:
         self.obs_std = obs_std  # [N, 39]
         self.stats_set = np.zeros(len(params), bool)
         self.device = torch.device(device)
-        self._n_encoder = len(self.table.views(self.params, "encoder"))
-        self._leaves = self.table.views(self.params, "encoder") + self.table.views(self.params, "dynamics")
-        for leaf in self._leaves:
-            leaf.requires_grad_(True)
+        self.grad = torch.zeros_like(params)  # d loss / d params of the last step, [N, P]
+        batch = cfg.batch_size
+        self._encoder = StackedMLP(table.views(params, "encoder"), table.views(self.grad, "encoder"), 4 * batch)
+        self._dynamics = StackedMLP(table.views(params, "dynamics"), table.views(self.grad, "dynamics"), 2 * batch)
 
     @classmethod
     def create(cls, cfg: RepresentationSection, seeds: list[int], device: str | torch.device = "cpu") -> ClientStack:
@@ -243,24 +243,30 @@ class ClientStack:
 
     # ------------------------------------------------------------------ training
 
-    def _forward_losses(self, states: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor
-                        ) -> dict[str, torch.Tensor]:
-        """Every loss term [N] of one step; states [N, 4B, 39] = (s_t1, s'_t1, s_t2, s'_t2), actions [N, 3B, 4]
-        = (a_t1, a_t2, a~_t1), rewards [N, 2B] = (r_t1, r_t2)."""
+    def _losses_and_grads(self, states: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor
+                          ) -> dict[str, torch.Tensor]:
+        """Every loss term [N] of one step, and d(L_state + L_SA)/d params into ``self.grad``.
+
+        states [N, 4B, 39] = (s_t1, s'_t1, s_t2, s'_t2), actions [N, 3B, 4] = (a_t1, a_t2, a~_t1),
+        rewards [N, 2B] = (r_t1, r_t2). Autograd runs only through the losses, from z and z_hat.
+        """
         batch = self.cfg.batch_size
-        n_enc = self._n_encoder
-        z = stacked_mlp(states, self._leaves[:n_enc])
+        z = self._encoder.forward(states).detach().requires_grad_(True)
         z1, z1_next, z2, z2_next = z.split(batch, dim=1)
         a1, a2, a_wrong = actions.split(batch, dim=1)
         r1, r2 = rewards.split(batch, dim=1)
         losses = state_losses(z1, z1_next, z2, z2_next, a1, a2, r1, r2, self.cfg)
         z_s, z_target = z1.detach(), z1_next.detach()  # stop-gradient: eq 6-8 never change theta
         inputs = torch.cat([torch.cat([z_s, a1], dim=-1), torch.cat([z_s, a_wrong], dim=-1)], dim=1)
-        out = stacked_mlp(inputs, self._leaves[n_enc:])
-        if self.cfg.dynamics_form == "residual":
-            out = out + torch.cat([z_s, z_s], dim=1)
-        z_pred, z_pred_wrong = out.split(batch, dim=1)
-        return losses | state_action_losses(z_pred, z_pred_wrong, z_target, self.cfg)
+        out = self._dynamics.forward(inputs).detach().requires_grad_(True)
+        z_hat = out + torch.cat([z_s, z_s], dim=1) if self.cfg.dynamics_form == "residual" else out
+        z_pred, z_pred_wrong = z_hat.split(batch, dim=1)
+        losses |= state_action_losses(z_pred, z_pred_wrong, z_target, self.cfg)
+        grad_z, grad_out = torch.autograd.grad((losses["state_total"] + losses["state_action_total"]).sum(),
+                                               [z, out])
+        self._encoder.backward(grad_z)
+        self._dynamics.backward(grad_out)
+        return losses
 
     def _client_tables(self, data: list[Transitions]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[int]]:
         """All clients' rows in one table: states [2T, 39] (s then s', standardised), actions [T, 4], rewards [T]."""
@@ -310,12 +316,10 @@ class ClientStack:
             s_ep, a_ep, r_ep, mask = self._epoch_batches(plans, offsets, len(actions), states, actions, rewards)
             step_losses = []
             for step in range(len(mask)):
-                losses = self._forward_losses(s_ep[step], a_ep[step], r_ep[step])
-                total = (losses["state_total"] + losses["state_action_total"]).sum()
-                grads = torch.autograd.grad(total, self._leaves)
+                losses = self._losses_and_grads(s_ep[step], a_ep[step], r_ep[step])
                 with torch.no_grad():
-                    adam_step(self.params, torch.cat([g.reshape(len(self), -1) for g in grads], dim=1), self.adam,
-                              self.cfg.learning_rate, None if mask[step].all() else mask[step])
+                    adam_step(self.params, self.grad, self.adam, self.cfg.learning_rate,
+                              None if mask[step].all() else mask[step])
                 step_losses.append(torch.stack([losses[k].detach() for k in LOSS_TERMS], dim=1))
             table = torch.stack(step_losses).cpu().numpy().astype(np.float64)  # [S, N, K]
             for i, plan in enumerate(plans):

@@ -54,15 +54,44 @@ class ParamTable:
                 if s.name.startswith(prefix + ".")]
 
 
-def stacked_mlp(x: torch.Tensor, layers: list[torch.Tensor]) -> torch.Tensor:
-    """Linear/ReLU MLP over a stack: x [N, B, in], layers [W1 [N, out, in], b1 [N, out], W2, b2, ...]."""
-    count = len(layers) // 2
-    for k in range(count):
-        weight, bias = layers[2 * k], layers[2 * k + 1]
-        x = torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2))
-        if k < count - 1:
-            x = torch.relu(x)
-    return x
+class StackedMLP:
+    """Forward and hand-written backward of a stacked Linear/ReLU MLP in preallocated buffers.
+
+    Layer k computes ``baddbmm(b_k, x, W_k^T)`` then ReLU (not on the last layer). The backward is the
+    one autograd would run, without the graph and with no allocation per step: the activations of one
+    step stay in the same (cache-warm) memory from step to step.
+    """
+
+    def __init__(self, layers: list[torch.Tensor], grads: list[torch.Tensor], rows: int):
+        self.layers, self.grads = layers, grads  # weights/biases [N, ...] and their gradient buffers
+        n = layers[0].shape[0]
+        self.outputs = [torch.empty(n, rows, w.shape[1]) for w in layers[0::2]]
+        self.inputs_grad = [torch.empty(n, rows, w.shape[2]) for w in layers[2::2]]
+        self.x: torch.Tensor | None = None
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """The output [N, rows, out]; keeps what backward needs."""
+        self.x = x
+        count = len(self.outputs)
+        for k in range(count):
+            weight, bias = self.layers[2 * k], self.layers[2 * k + 1]
+            out = torch.baddbmm(bias.unsqueeze(1), x, weight.transpose(1, 2), out=self.outputs[k])
+            if k < count - 1:
+                out.relu_()
+            x = out
+        return x
+
+    def backward(self, grad_out: torch.Tensor) -> None:
+        """Write d loss / d (W, b) of every layer into ``grads``, given d loss / d output [N, rows, out]."""
+        g = grad_out
+        for k in range(len(self.outputs) - 1, -1, -1):
+            inp = self.x if k == 0 else self.outputs[k - 1]
+            self.grads[2 * k].copy_(torch.bmm(g.transpose(1, 2), inp))
+            torch.sum(g, dim=1, out=self.grads[2 * k + 1])
+            if k > 0:
+                g = torch.bmm(g, self.layers[2 * k], out=self.inputs_grad[k - 1])
+                # ReLU': autograd's own kernel (0 where the ReLU output is 0), in place
+                torch.ops.aten.threshold_backward.grad_input(g, self.outputs[k - 1], 0.0, grad_input=g)
 
 
 @dataclass
@@ -93,13 +122,15 @@ def adam_step(params: torch.Tensor, grad: torch.Tensor, state: AdamState, lr: fl
     t = np.maximum(state.steps, 1).astype(np.float64)
     step_size = torch.tensor(lr / (1.0 - b1 ** t), dtype=params.dtype, device=params.device).unsqueeze(1)
     bc2_sqrt = torch.tensor(np.sqrt(1.0 - b2 ** t), dtype=params.dtype, device=params.device).unsqueeze(1)
+    if active.all():
+        state.exp_avg.mul_(b1).add_(grad * (1.0 - b1))
+        state.exp_avg_sq.mul_(b2).add_((grad * grad).mul_(1.0 - b2))
+        denom = state.exp_avg_sq.sqrt().div_(bc2_sqrt).add_(state.eps)
+        params.sub_(torch.div(state.exp_avg, denom, out=denom).mul_(step_size))
+        return
     exp_avg = state.exp_avg * b1 + grad * (1.0 - b1)
     exp_avg_sq = state.exp_avg_sq * b2 + (grad * grad) * (1.0 - b2)
     new_params = params - (exp_avg / (exp_avg_sq.sqrt() / bc2_sqrt + state.eps)) * step_size
-    if active.all():
-        state.exp_avg, state.exp_avg_sq = exp_avg, exp_avg_sq
-        params.copy_(new_params)
-        return
     keep = torch.as_tensor(active, device=params.device).unsqueeze(1)
     state.exp_avg = torch.where(keep, exp_avg, state.exp_avg)
     state.exp_avg_sq = torch.where(keep, exp_avg_sq, state.exp_avg_sq)
