@@ -220,3 +220,13 @@ def test_load_tensors_refuses_a_torch_pickle_and_truncation(tmp_path):
     good.write_bytes(good.read_bytes()[:-100])
     with pytest.raises(DataError, match="good.safetensors is truncated or corrupt"):
         load_tensors(good)
+
+
+def test_dataset_directories_get_normal_permissions(small_datasets):
+    """A collected dataset is readable like any directory the user makes (mkdtemp alone gives 0700)."""
+    layout, _ = small_datasets
+    umask = os.umask(0o022)
+    os.umask(umask)
+    for task in ("reach-v3", "drawer-close-v3"):
+        assert layout.dataset(task).stat().st_mode & 0o777 == 0o777 & ~umask
+        assert (layout.dataset(task) / "manifest.json").stat().st_mode & 0o777 == 0o666 & ~umask

@@ -21,7 +21,7 @@ import numpy as np
 from fdrl.config import CollectSection
 from fdrl.envs import ACTION_DIM, EPISODE_STEPS, OBS_DIM, check_task, expert_policy, make_env
 from fdrl.errors import DataError
-from fdrl.io import read_json, write_json
+from fdrl.io import normal_permissions, read_json, write_json
 from fdrl.progress import NULL_PROGRESS, Progress
 
 SPLITS = ("train", "validation")
@@ -219,6 +219,7 @@ def write_client_dataset(task: str, episodes: list[Episode], cfg: CollectSection
     directory.parent.mkdir(parents=True, exist_ok=True)
     splits = split_episodes(episodes, cfg.validation_fraction, client_seed(seed, task) + 1)
     staging = Path(tempfile.mkdtemp(dir=directory.parent, prefix=f".{directory.name}-"))
+    normal_permissions(staging, directory=True)
     try:
         short = task.removesuffix("-v3")
         for split, ids in splits.items():

@@ -21,6 +21,11 @@ _UMASK = os.umask(0o022)  # read the process umask once, at import (setting it b
 os.umask(_UMASK)
 
 
+def normal_permissions(path: Path | str, directory: bool = False) -> None:
+    """Give ``path`` the permissions ``open``/``mkdir`` would (``mkstemp``/``mkdtemp`` make 0600/0700)."""
+    os.chmod(path, (0o777 if directory else 0o666) & ~_UMASK)
+
+
 @contextmanager
 def atomic_path(path: Path | str) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; on success it is fsynced and renamed onto ``path``."""
