@@ -15,6 +15,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
+from matplotlib.ticker import MaxNLocator, NullFormatter  # noqa: E402
 
 from fdrl.evaluation.metrics import effective_clients, mean_ci, similarity_spread, weight_matrix  # noqa: E402
 from fdrl.evaluation.results import Curves, Rounds  # noqa: E402
@@ -98,7 +99,13 @@ def weight_heatmap(rounds: list[Rounds]) -> Figure:
         image = ax_w.imshow(W, aspect="auto", cmap="viridis", vmin=0.0, vmax=vmax, interpolation="nearest",
                             extent=(r.rounds[0] - 0.5, r.rounds[-1] + 0.5, n - 0.5, -0.5))
         ax_w.set_yticks(range(n), rows, fontsize=7)
+        if len(r.rounds) <= 12:  # few cells: print each weight, so near-uniform rounds are readable too
+            for i in range(n):
+                for j, round_number in enumerate(r.rounds):
+                    ax_w.text(round_number, i, f"{W[i, j]:.2f}", ha="center", va="center", fontsize=6,
+                              color="white" if W[i, j] < 0.6 * vmax else "black")
         ax_w.set_xlabel("federated round", fontsize=8)
+        ax_w.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax_w.set_title(f"{label(r.method)}: aggregation weights W (uniform = {1 / n:.3f})", fontsize=9)
         ax_w.tick_params(labelsize=7)
         fig.colorbar(image, ax=ax_w, fraction=0.04, pad=0.02).ax.tick_params(labelsize=7)
@@ -107,6 +114,7 @@ def weight_heatmap(rounds: list[Rounds]) -> Figure:
         ax_n.axhline(n, color="k", lw=0.8, ls=":", label=f"N = {n} (uniform)")
         ax_n.set_ylim(0, n + 0.5)
         ax_n.set_xlabel("federated round", fontsize=8)
+        ax_n.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax_n.set_ylabel("effective clients", fontsize=8)
         ax_n.tick_params(labelsize=7)
         ax_n.grid(alpha=0.3)
@@ -126,7 +134,7 @@ def weight_heatmap(rounds: list[Rounds]) -> Figure:
 
 def pretraining_losses(rounds: Rounds) -> Figure:
     """Each loss term of one pretraining method, one line per client, over federated rounds (mean over the
-    round's local epochs). Log scale where a term is positive throughout: the terms differ by orders."""
+    round's local epochs). Log scale where a term is positive and spans over a decade (the terms differ by orders)."""
     terms = sorted({t for per_client in rounds.losses.values() for t in per_client})
     nrows, ncols = _grid(max(len(terms), 1), 4)
     fig, axes = plt.subplots(nrows, ncols, figsize=(3.4 * ncols, 2.6 * nrows), squeeze=False)
@@ -140,8 +148,11 @@ def pretraining_losses(rounds: Rounds) -> Figure:
                 continue
             ax.plot(rounds.rounds[: y.size], y, color=palette(i % 10), lw=1.3, label=client)
             values.append(y)
-        if values and all(np.all(v[np.isfinite(v)] > 0) for v in values):
+        finite = np.concatenate([v[np.isfinite(v)] for v in values]) if values else np.array([])
+        if finite.size and finite.min() > 0 and finite.max() > 10 * finite.min():
             ax.set_yscale("log")
+            ax.yaxis.set_minor_formatter(NullFormatter())
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.set_title(term, fontsize=9)
         ax.set_xlabel("federated round", fontsize=8)
         ax.tick_params(which="both", labelsize=7)

@@ -1,0 +1,61 @@
+"""`fdrl run --preset smoke` end to end: every stage, every method, every report file; a rerun does no work.
+
+Real MetaWorld, real pretraining and TD3 at the smoke preset's tiny sizes (the preset must stay <= 2 min).
+Skipped only while a stage module has not landed yet.
+"""
+
+import csv
+import importlib.util
+import json
+
+import pytest
+
+from fdrl.cli import main
+from fdrl.config import load_config
+
+MISSING = [m for m in ("fdrl.federation.stage", "fdrl.rl.stage", "fdrl.evaluation.report")
+           if importlib.util.find_spec(m) is None]
+pytestmark = [pytest.mark.slow,
+              pytest.mark.skipif(bool(MISSING), reason=f"stage module(s) not built yet: {', '.join(MISSING)}")]
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("smoke") / "run"
+    rc = main(["run", "--preset", "smoke", "--out", str(out)])
+    assert rc == 0
+    return out
+
+
+def test_smoke_run_writes_every_report_file(smoke_run):
+    config = load_config("smoke")
+    report = smoke_run / "report"
+    expected = ["index.md", "index.html", "summary.json", "figures/learning_curves.png",
+                "figures/aggregation_weights.png", "tables/stability.csv", "tables/stability.md",
+                "tables/aggregate.csv", "tables/aggregate.md", "tables/aggregation.csv", "tables/aggregation.md"]
+    expected += [f"figures/pretraining_losses_{m}.png" for m in ("fdrl", "fedavg", "centralized")]
+    for name in expected:
+        assert (report / name).is_file() and (report / name).stat().st_size > 0, name
+    with open(report / "tables" / "stability.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert {(r["method"], r["task"]) for r in rows} == {(m, t) for m in config.run.methods for t in config.run.tasks}
+    for r in rows:
+        assert 0.0 <= float(r["final_success"]) <= 100.0
+    summary = json.loads((report / "summary.json").read_text())
+    assert {w["method"] for w in summary["aggregation"]} >= {"fdrl", "fedavg"}
+    assert all(w["rounds"] == config.federation.rounds for w in summary["aggregation"])
+    timing = json.loads((smoke_run / "stages" / "timing.json").read_text())
+    assert {"collect", "pretrain/fdrl", "train/raw", "report"} <= set(timing)
+    html = (report / "index.html").read_text()
+    assert html.count("data:image/png;base64,") == 5
+    assert any((smoke_run / "tensorboard").rglob("events.out.tfevents.*"))
+
+
+def test_rerun_of_a_finished_run_does_no_work_and_says_so(smoke_run, capsys):
+    before = {p: p.stat().st_mtime_ns for p in smoke_run.rglob("*") if p.is_file()}
+    rc = main(["run", "--preset", "smoke", "--out", str(smoke_run)])
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert "nothing to do" in out
+    after = {p: p.stat().st_mtime_ns for p in smoke_run.rglob("*") if p.is_file()}
+    assert after == before  # not one file written, the report included
