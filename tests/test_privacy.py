@@ -90,7 +90,7 @@ def flower_run(small_datasets, tmp_path_factory):
     torch.set_num_threads(1)
     source, _ = small_datasets
     root = tmp_path_factory.mktemp("privacy")
-    config = load_config("smoke", [f"run.tasks={','.join(TASKS)}", "federation.engine=flower"])
+    config = load_config("smoke", [f"run.tasks={','.join(TASKS)}", "federation.engine=flower", "federation.rounds=2"])
     layout = prepare_run_dir(config, root / "run")
     for task in TASKS:
         shutil.copytree(source.dataset(task), layout.dataset(task))
