@@ -145,3 +145,42 @@ def test_client_summary_is_the_mean_over_batches():
     batches = rng.normal(size=(5, 64, 16))
     expected = np.mean([gram_fingerprint(b) for b in batches], axis=0)
     np.testing.assert_allclose(client_summary(batches), expected, rtol=1e-12)
+
+
+# ----------------------------------------------------------------------------- hand-derived gradients
+
+
+@pytest.mark.parametrize("variant", ["paper", "reward_masked"])
+def test_fused_losses_and_gradients_equal_autograd_on_the_definitions(variant):
+    """``fused`` (the training fast path) == priors/dynamics values and their autograd gradients."""
+    from fdrl.config import RepresentationSection
+    from fdrl.representation.dynamics import state_action_losses
+    from fdrl.representation.fused import state_action_losses_and_grads, state_losses_and_grads
+    from fdrl.representation.priors import state_losses
+
+    cfg = RepresentationSection(causality_variant=variant, action_beta=0.5, weight_repeatability=0.7,
+                                weight_dynamics=1.3, weight_wrong_action=0.4, contrastive_temperature=0.3)
+    gen = torch.Generator().manual_seed(0)
+    zs = [0.3 * torch.randn(2, 12, 5, generator=gen, dtype=torch.float64) for _ in range(4)]
+    zs[1][0, 3] = zs[0][0, 3]  # a zero delta (no derivative of the norm there)
+    zs[0][1, :, 0] = 2.0 * zs[0][1, :, 0]  # one dim with std above gamma, the others below
+    a1, a2 = (torch.rand(2, 12, 4, generator=gen, dtype=torch.float64) for _ in range(2))
+    r1, r2 = torch.randint(0, 2, (2, 12), generator=gen).double(), torch.randint(0, 2, (2, 12), generator=gen).double()
+    leaves = [z.clone().requires_grad_(True) for z in zs]
+    expected = state_losses(*leaves, a1, a2, r1, r2, cfg)
+    expected_grads = torch.autograd.grad(expected["state_total"].sum(), leaves)
+    values, grads = state_losses_and_grads(*zs, a1, a2, r1, r2, cfg)
+    for key, value in expected.items():
+        torch.testing.assert_close(values[key], value.detach(), rtol=1e-10, atol=1e-12)
+    for mine, ref in zip(grads, expected_grads, strict=True):
+        torch.testing.assert_close(mine, ref, rtol=1e-9, atol=1e-12)
+
+    z_pred, z_wrong, z_next = (torch.randn(2, 12, 5, generator=gen, dtype=torch.float64) for _ in range(3))
+    leaves = [z_pred.clone().requires_grad_(True), z_wrong.clone().requires_grad_(True)]
+    expected = state_action_losses(*leaves, z_next, cfg)
+    expected_grads = torch.autograd.grad(expected["state_action_total"].sum(), leaves)
+    values, grads = state_action_losses_and_grads(z_pred, z_wrong, z_next, cfg)
+    for key, value in expected.items():
+        torch.testing.assert_close(values[key], value.detach(), rtol=1e-10, atol=1e-12)
+    for mine, ref in zip(grads, expected_grads, strict=True):
+        torch.testing.assert_close(mine, ref, rtol=1e-9, atol=1e-12)

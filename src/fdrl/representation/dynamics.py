@@ -7,11 +7,19 @@ The caller passes z(s) and z(s') detached (the stop-gradient of section 3.4.1), 
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 
 from fdrl.config import RepresentationSection
 
 STATE_ACTION_TERMS = ("dynamics", "wrong_action")
+COSINE_EPS = 1e-8
+"""Lower bound on each norm in the cosine similarity (as torch.nn.functional.cosine_similarity)."""
+
+
+def cosine(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """cos(x, y) = <x, y> / (max(||x||, eps) max(||y||, eps)) over the last dim."""
+    norms = (torch.linalg.vector_norm(x, dim=-1).clamp_min(COSINE_EPS)
+             * torch.linalg.vector_norm(y, dim=-1).clamp_min(COSINE_EPS))
+    return (x * y).sum(-1) / norms
 
 
 def latent_dynamics_loss(z_pred: torch.Tensor, z_next: torch.Tensor) -> torch.Tensor:
@@ -22,7 +30,7 @@ def latent_dynamics_loss(z_pred: torch.Tensor, z_next: torch.Tensor) -> torch.Te
 def wrong_action_loss(z_pred: torch.Tensor, z_pred_wrong: torch.Tensor, z_next: torch.Tensor, temperature: float,
                       eps: float) -> torch.Tensor:
     """Eq 7: E[-log(sigmoid((cos(z_hat(s,a), z(s')) - cos(z_hat(s,a~), z(s'))) / T) + eps)]."""
-    margin = F.cosine_similarity(z_pred, z_next, dim=-1) - F.cosine_similarity(z_pred_wrong, z_next, dim=-1)
+    margin = cosine(z_pred, z_next) - cosine(z_pred_wrong, z_next)
     return -torch.log(torch.sigmoid(margin / temperature) + eps).mean(-1)
 
 

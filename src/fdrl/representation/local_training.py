@@ -25,10 +25,11 @@ from fdrl.config import RepresentationSection
 from fdrl.data import Transitions, minibatch_indices
 from fdrl.envs import OBS_DIM
 from fdrl.errors import DataError, check_finite
-from fdrl.representation.dynamics import STATE_ACTION_TERMS, state_action_losses
+from fdrl.representation.dynamics import STATE_ACTION_TERMS, cosine
 from fdrl.representation.fingerprint import client_summary
+from fdrl.representation.fused import state_action_losses_and_grads, state_losses_and_grads
 from fdrl.representation.networks import DynamicsModule, StateEncoder, build_networks, save_representation
-from fdrl.representation.priors import STATE_TERMS, state_losses
+from fdrl.representation.priors import STATE_TERMS
 from fdrl.representation.stacked import AdamState, ParamTable, StackedMLP, adam_step
 
 LOSS_TERMS = (*STATE_TERMS, "state_total", *STATE_ACTION_TERMS, "state_action_total")
@@ -108,8 +109,7 @@ def validation_diagnostics(encoder: StateEncoder, dynamics: DynamicsModule, tran
     z_wrong = dynamics(z, act[torch.as_tensor(derangement(len(act), rng), device=device)])
     mse = (z_pred - z_next).square().sum(-1).mean()
     trivial = (z - z_next).square().sum(-1).mean()
-    cos = torch.nn.functional.cosine_similarity
-    accuracy = (cos(z_pred, z_next, dim=-1) > cos(z_wrong, z_next, dim=-1)).float().mean()
+    accuracy = (cosine(z_pred, z_next) > cosine(z_wrong, z_next)).float().mean()
     return {
         "val_dynamics": float(mse),
         "val_trivial_dynamics": float(trivial),
@@ -248,25 +248,23 @@ class ClientStack:
         """Every loss term [N] of one step, and d(L_state + L_SA)/d params into ``self.grad``.
 
         states [N, 4B, 39] = (s_t1, s'_t1, s_t2, s'_t2), actions [N, 3B, 4] = (a_t1, a_t2, a~_t1),
-        rewards [N, 2B] = (r_t1, r_t2). Autograd runs only through the losses, from z and z_hat.
+        rewards [N, 2B] = (r_t1, r_t2). The gradients of eq 1-8 are the hand-derived ones of ``fused``.
         """
         batch = self.cfg.batch_size
-        z = self._encoder.forward(states).detach().requires_grad_(True)
+        z = self._encoder.forward(states)
         z1, z1_next, z2, z2_next = z.split(batch, dim=1)
         a1, a2, a_wrong = actions.split(batch, dim=1)
         r1, r2 = rewards.split(batch, dim=1)
-        losses = state_losses(z1, z1_next, z2, z2_next, a1, a2, r1, r2, self.cfg)
-        z_s, z_target = z1.detach(), z1_next.detach()  # stop-gradient: eq 6-8 never change theta
-        inputs = torch.cat([torch.cat([z_s, a1], dim=-1), torch.cat([z_s, a_wrong], dim=-1)], dim=1)
-        out = self._dynamics.forward(inputs).detach().requires_grad_(True)
-        z_hat = out + torch.cat([z_s, z_s], dim=1) if self.cfg.dynamics_form == "residual" else out
+        losses, grad_z = state_losses_and_grads(z1, z1_next, z2, z2_next, a1, a2, r1, r2, self.cfg)
+        # stop-gradient: F_phi sees z(s) and z(s') as constants, so eq 6-8 never reach theta
+        inputs = torch.cat([torch.cat([z1, a1], dim=-1), torch.cat([z1, a_wrong], dim=-1)], dim=1)
+        out = self._dynamics.forward(inputs)
+        z_hat = out + torch.cat([z1, z1], dim=1) if self.cfg.dynamics_form == "residual" else out
         z_pred, z_pred_wrong = z_hat.split(batch, dim=1)
-        losses |= state_action_losses(z_pred, z_pred_wrong, z_target, self.cfg)
-        grad_z, grad_out = torch.autograd.grad((losses["state_total"] + losses["state_action_total"]).sum(),
-                                               [z, out])
-        self._encoder.backward(grad_z)
-        self._dynamics.backward(grad_out)
-        return losses
+        sa_losses, grad_out = state_action_losses_and_grads(z_pred, z_pred_wrong, z1_next, self.cfg)
+        self._encoder.backward(torch.cat(grad_z, dim=1))
+        self._dynamics.backward(torch.cat(grad_out, dim=1))
+        return losses | sa_losses
 
     def _client_tables(self, data: list[Transitions]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[int]]:
         """All clients' rows in one table: states [2T, 39] (s then s', standardised), actions [T, 4], rewards [T]."""
@@ -320,7 +318,7 @@ class ClientStack:
                 with torch.no_grad():
                     adam_step(self.params, self.grad, self.adam, self.cfg.learning_rate,
                               None if mask[step].all() else mask[step])
-                step_losses.append(torch.stack([losses[k].detach() for k in LOSS_TERMS], dim=1))
+                step_losses.append(torch.stack([losses[k] for k in LOSS_TERMS], dim=1))
             table = torch.stack(step_losses).cpu().numpy().astype(np.float64)  # [S, N, K]
             for i, plan in enumerate(plans):
                 means = table[:len(plan.first), i].mean(axis=0)
