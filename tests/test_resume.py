@@ -167,3 +167,23 @@ def test_nan_loss_in_pretraining_names_round_and_client_and_writes_no_round(caps
     assert not (out / "pretrain" / "fdrl" / "state.npz").exists()
     assert not list((out / "pretrain" / "fdrl").glob("rounds/*.json"))
     assert read_json(out / "data" / TASKS[0] / "manifest.json")["task"] == TASKS[0]  # data untouched
+
+
+def test_collect_killed_between_clients_resumes_to_identical_datasets(tmp_path):
+    args = ["collect", "--preset", "smoke", "--set", f"run.tasks={','.join(TASKS)}", "--set", "run.episode_steps=30"]
+    ref, killed = tmp_path / "reference", tmp_path / "killed"
+    reference = start(args, ref)
+    victim = start(args, killed)
+    first = killed / "data" / TASKS[0] / "manifest.json"
+    kill_when(victim, first, killed / "data" / TASKS[1] / "manifest.json")
+    kept = {p: p.stat().st_mtime_ns for p in (killed / "data" / TASKS[0]).rglob("*") if p.is_file()}
+
+    output = finish(start(args, killed))
+    assert "collected 1 dataset(s)" in output  # only the missing client
+    finish(reference)
+    def visible(root: Path) -> dict[str, bytes]:  # a kill may leave a hidden staging folder; nothing reads it
+        return {k: v for k, v in files(root, "data/**/*").items() if not any(part.startswith(".") for part in
+                                                                           Path(k).parts)}
+
+    assert visible(killed) == visible(ref) and len(visible(ref)) > 10  # byte-identical Minari files, manifests
+    assert all(p.stat().st_mtime_ns == mtime for p, mtime in kept.items())  # the complete client was kept
