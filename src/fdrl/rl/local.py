@@ -26,11 +26,10 @@ from fdrl.rl.embeddings import StackedRepresentation
 
 
 def representation_loss(representation: StackedRepresentation, cfg: RepresentationSection):
-    """The auxiliary loss ``(batch, z(s)) -> [K]``: L_state (eq 5) + L_SA (eq 8) of every agent."""
+    """The auxiliary loss ``(batch, z(s), z(s')) -> [K]``: L_state (eq 5) + L_SA (eq 8) of every agent."""
 
-    def loss(batch: Batch, z: torch.Tensor) -> torch.Tensor:
-        s_next, a, r = batch.next_observations, batch.actions, batch.rewards
-        z_next = representation.z(s_next)
+    def loss(batch: Batch, z: torch.Tensor, z_next: torch.Tensor) -> torch.Tensor:
+        a, r = batch.actions, batch.rewards
 
         def pair(x: torch.Tensor) -> torch.Tensor:
             return torch.roll(x, shifts=1, dims=1)

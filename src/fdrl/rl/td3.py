@@ -24,8 +24,8 @@ from fdrl.rl.buffer import Batch
 from fdrl.rl.embeddings import StackedRepresentation
 from fdrl.rl.networks import StackedMLP, TwinCritic, agent_generators
 
-AuxiliaryLoss = Callable[[Batch, torch.Tensor], torch.Tensor]
-"""``(batch, z(s)) -> per-agent loss [K]`` added to the critic loss (the ``local`` baseline's representation loss)."""
+AuxiliaryLoss = Callable[[Batch, torch.Tensor, torch.Tensor], torch.Tensor]
+"""``(batch, z(s), z(s')) -> per-agent loss [K]`` added to the critic loss (the ``local`` representation loss)."""
 
 
 def smoothed_target_action(next_action: torch.Tensor, noise: torch.Tensor, noise_clip: float) -> torch.Tensor:
@@ -121,9 +121,9 @@ class BatchedTD3:
             # z(s) and z(s') once per update; with a frozen representation no graph is built for them
             trains_rep = self.auxiliary_loss is not None
             with torch.set_grad_enabled(trains_rep):
-                z = self.embed(s)
+                z, z_next_graph = self.embed(s), self.embed(s_next)
+            z_next = None if z_next_graph is None else z_next_graph.detach()
             with torch.no_grad():
-                z_next = self.embed(s_next)
                 a_next = smoothed_target_action(self.actor_target(self.actor_input(s_next, z_next)), target_noise,
                                                 cfg.target_noise_clip)
                 q1_next, q2_next = self.critic_target(self.critic_input(s_next, a_next, z_next))
@@ -133,7 +133,7 @@ class BatchedTD3:
             critic_loss = per_agent_mse(q1.float(), y) + per_agent_mse(q2.float(), y)
             total = critic_loss
             if trains_rep:
-                total = total + self.auxiliary_loss(batch, z)
+                total = total + self.auxiliary_loss(batch, z, z_next_graph)
         self.critic_optimizer.zero_grad(set_to_none=True)
         total.sum().backward()
         self.critic_optimizer.step()
@@ -145,8 +145,10 @@ class BatchedTD3:
                 z_actor = None if z is None else z.detach()
                 pi = self.actor(self.actor_input(s, z_actor))
                 actor_loss = -self.critic.q1(self.critic_input(s, pi, z_actor)).float().mean(dim=1)
-            self.actor_optimizer.zero_grad(set_to_none=True)
-            actor_loss.sum().backward()
+            # gradients for the actor only: the critics' (and F_phi's) weight gradients are never computed
+            actor_params = list(self.actor.parameters())
+            for p, g in zip(actor_params, torch.autograd.grad(actor_loss.sum(), actor_params), strict=True):
+                p.grad = g
             self.actor_optimizer.step()
             polyak_update(list(self.actor.parameters()), list(self.actor_target.parameters()), cfg.tau)
             polyak_update(list(self.critic.parameters()), list(self.critic_target.parameters()), cfg.tau)
