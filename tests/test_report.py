@@ -149,3 +149,18 @@ def test_malformed_results_csv_is_a_one_line_data_error(tmp_path):
     path.write_text("method,task,seed,step,success\nfdrl,reach-v3,0,1000,50\n")
     with pytest.raises(DataError, match="lacks column"):
         load_curves(layout, ["fdrl"], ["reach-v3"])
+
+
+def test_report_is_current_until_an_input_changes(tmp_path):
+    from fdrl.evaluation.report import report_is_current
+
+    config, layout = make_run(tmp_path, checkpoints=4, seeds=2)
+    assert not report_is_current(layout)
+    write_report(config, layout)
+    assert report_is_current(layout)
+    write_results(layout, "raw", "reach-v3", 2, [0.0, 50.0, 100.0, 100.0])  # a stage wrote a new result
+    assert not report_is_current(layout)
+    write_report(config, layout)
+    assert report_is_current(layout)
+    (layout.report / "index.html").unlink()
+    assert not report_is_current(layout)

@@ -43,11 +43,11 @@ def open_run_dir(out: Path) -> tuple[Config, RunLayout]:
     return load_config(file=layout.config), layout
 
 
-def record_stage_time(layout: RunLayout, stage: str, seconds: float) -> None:
-    """Accumulate the wall time of a stage in ``stages/timing.json`` (the report shows it)."""
+def record_stage_time(layout: RunLayout, stage: str, seconds: float, accumulate: bool = True) -> None:
+    """Accumulate (or, ``accumulate=False``, replace) the wall time of a stage in ``stages/timing.json``."""
     path = layout.root / "stages" / "timing.json"
     timing = read_json(path) if path.is_file() else {}
-    timing[stage] = timing.get(stage, 0.0) + seconds
+    timing[stage] = (timing.get(stage, 0.0) if accumulate else 0.0) + seconds
     write_json(path, timing)
 
 
@@ -106,7 +106,7 @@ def report(config: Config, layout: RunLayout, progress: Progress = NULL_PROGRESS
 
     start = time.perf_counter()
     path = report_module.write_report(config, layout, progress)
-    record_stage_time(layout, "report", time.perf_counter() - start)
+    record_stage_time(layout, "report", time.perf_counter() - start, accumulate=False)  # the latest report's time
     return path
 
 

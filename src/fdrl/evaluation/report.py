@@ -25,6 +25,7 @@ from fdrl.progress import NULL_PROGRESS, Progress
 
 PACKAGES = ("fdrl", "torch", "numpy", "metaworld", "mujoco", "gymnasium", "minari", "flwr", "ray", "rliable",
             "matplotlib", "safetensors")
+_STAGE_ORDER = ("collect", "pretrain", "train", "report")
 WEIGHT_METHODS = ("fdrl", "fedavg")
 """Methods shown in the Fig. 5 analogue: ours and FedAvg for contrast (centralized has no aggregation)."""
 
@@ -157,15 +158,22 @@ def _sections(config, layout, curves, stability_rows, aggregate_rows, weight_row
         f"{expected} (method, task) pairs.")
     overview.text("Completed stages: " + (", ".join(f"`{d}`" for d in done) if done else "none yet") + ".")
     if timing:
+        order = sorted(timing, key=lambda k: (_STAGE_ORDER.index(k.split("/")[0]) if k.split("/")[0] in _STAGE_ORDER
+                                              else len(_STAGE_ORDER), k))
         overview.table((["Stage", "Wall time (s)"],
-                        [[k, f"{v:.1f}"] for k, v in timing.items()] + [["total", f"{sum(timing.values()):.1f}"]]))
+                        [[k, f"{timing[k]:.1f}"] for k in order] + [["total", f"{sum(timing.values()):.1f}"]]))
+        overview.text("Wall time accumulates over every invocation that did work (a resumed stage adds its parts); "
+                      "`report` is the last report's own time.")
 
     n_sat = len({r["task"] for r in stability_rows if r["saturated"]})
+    windows = sorted({(r["window"], r["checkpoints"]) for r in stability_rows})
+    window_text = ", ".join(f"{w} of {n}" for w, n in windows) or "none yet"
     table2 = Section("Table 2 analogue: stability over the first "
                      f"{rcfg.stability_window:.0%} of checkpoints (every task)")
     table2.text(
-        "Final success: seed mean at the last checkpoint. Mean seed std: std across seeds (ddof="
-        f"{rcfg.std_ddof}) at each checkpoint, averaged over the window. AUC of std: the sum of those "
+        f"Window: the first {window_text} checkpoints. Final success: seed mean at the last checkpoint. "
+        f"Mean seed std: std across seeds (ddof={rcfg.std_ddof}) at each checkpoint, averaged over the window. "
+        "AUC of std: the sum of those "
         "per-checkpoint stds over the window (the paper's Table 2 'AUC Std', 28 x mean seed std at 40 checkpoints). "
         "Std of AUC: std across seeds of each seed's area (sum of success over the window), the paper's text "
         "definition. In parentheses: F-DRL's relative change against FedAvg on the same task (negative = more "

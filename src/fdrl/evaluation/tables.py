@@ -96,7 +96,8 @@ def stability_cells(rows: list[dict]) -> Cells:
     for r in rows:
         task = (r["task"] + (" (saturated)" if r["saturated"] else "")) if r["task"] != previous else ""
         previous = r["task"]
-        cells = [_num(r[k]) + _delta(r.get(f"d_{k}_vs_fedavg")) for k in ("mean_seed_std", "auc_of_std", "std_of_auc")]
+        cells = [_num(r[k]) + _delta(r.get(f"d_{k}_vs_fedavg")) if r["seeds"] > 1 else "n/a (1 seed)"
+                 for k in ("mean_seed_std", "auc_of_std", "std_of_auc")]
         body.append([task, label(r["method"]), str(r["seeds"]), _num(r["final_success"]), *cells])
     return header, body
 
