@@ -1,0 +1,112 @@
+"""Throughput of local representation learning: naive per-client loop vs the batched ClientStack.
+
+    .venv/bin/python benchmarks/representation_throughput.py [--threads 1] [--repeats 3] [--synthetic]
+
+Data: one client's default-sized dataset (10 random + 10 noisy-expert episodes of 500 steps of
+drawer-open-v3, 80/20 split by episode, ~8k training transitions), given to every client of the
+stack (``--synthetic``: Gaussian stand-ins of the same size, no MetaWorld). Prints a table of ms per
+step, samples per second (transitions per second, batch 128), the wall time of one paper-sized round
+(20 epochs) for one client, and the extrapolated paper-sized pretraining (7 clients x 100 rounds x 20
+epochs, plus the per-round summaries). The box is shared and noisy: every row is the median of
+``--repeats`` runs, and the naive loop is the baseline measured in the same run; CPU time (process
+time) is shown beside wall time because it is less sensitive to other processes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+import torch
+
+from fdrl.config import CollectSection, RepresentationSection
+from fdrl.data import Transitions, collect_episodes, episodes_to_transitions, split_episodes
+from fdrl.representation.local_training import ClientStack, epoch_plan
+from fdrl.representation.networks import build_networks
+from fdrl.representation.reference import make_optimizer, train_modules_epoch
+
+CLIENTS, ROUNDS, EPOCHS = 7, 100, 20
+
+
+def dataset(synthetic: bool) -> tuple[Transitions, Transitions]:
+    cfg = CollectSection()
+    if synthetic:
+        rng = np.random.default_rng(0)
+
+        def fake(n: int) -> Transitions:
+            obs = rng.normal(size=(n, 39)).astype(np.float32)
+            return Transitions(obs, rng.uniform(-1, 1, (n, 4)).astype(np.float32), rng.normal(size=n).astype(np.float32),
+                               obs + 0.01 * rng.normal(size=(n, 39)).astype(np.float32), np.zeros(n, bool),
+                               np.zeros(n, bool), np.zeros(n, np.int64), np.zeros(n, bool))
+        return fake(8000), fake(2000)
+    episodes = collect_episodes("drawer-open-v3", cfg, 0)
+    splits = split_episodes(episodes, cfg.validation_fraction, 1)
+    return episodes_to_transitions(episodes, splits["train"]), episodes_to_transitions(episodes, splits["validation"])
+
+
+def timed(fn) -> tuple[float, float]:
+    wall, cpu = time.perf_counter(), time.process_time()
+    fn()
+    return time.perf_counter() - wall, time.process_time() - cpu
+
+
+def median_of(repeats: int, fn) -> tuple[float, float]:
+    runs = [timed(fn) for _ in range(repeats)]
+    return statistics.median(r[0] for r in runs), statistics.median(r[1] for r in runs)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--synthetic", action="store_true")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    cfg = RepresentationSection()
+    train, validation = dataset(args.synthetic)
+    steps_per_epoch = len(train) // cfg.batch_size
+
+    encoder, dynamics = build_networks(cfg)
+    optimizer = make_optimizer(encoder, dynamics, cfg)
+    rng = np.random.default_rng(0)
+    plan = epoch_plan(len(train), cfg.batch_size, rng, cfg.pair_sampling)
+    train_modules_epoch(encoder, dynamics, optimizer, train, plan, cfg)  # warm-up
+    naive = median_of(args.repeats, lambda: train_modules_epoch(encoder, dynamics, optimizer, train, plan, cfg))
+
+    stacks = {n: ClientStack.create(cfg, list(range(n))) for n in (1, CLIENTS)}
+    results = {}
+    for n, stack in stacks.items():
+        stack.train_round([train] * n, 1, list(range(n)))  # warm-up
+        results[n] = median_of(args.repeats, lambda s=stack, n=n: s.train_round([train] * n, 1, list(range(n))))
+    summaries = median_of(args.repeats, lambda: stacks[CLIENTS].summaries([validation] * CLIENTS,
+                                                                          list(range(CLIENTS))))
+    paper_round = timed(lambda: stacks[1].train_round([train], EPOCHS, [0]))
+
+    def row(name: str, clients: int, epoch: tuple[float, float]) -> None:
+        per_step = [t / steps_per_epoch * 1e3 for t in epoch]
+        samples = clients * steps_per_epoch * cfg.batch_size / epoch[0]
+        print(f"| {name:38s} | {clients:7d} | {per_step[0]:9.2f} | {per_step[1]:9.2f} | {samples:12,.0f} "
+              f"| {naive[0] * clients / epoch[0]:8.2f} |")
+
+    print(f"threads {args.threads}, {len(train)} training transitions, {steps_per_epoch} steps of {cfg.batch_size} "
+          f"per epoch, median of {args.repeats}")
+    print("| local training                         | clients | wall ms/step | cpu ms/step | samples/s | speed-up vs naive |")
+    print("|---|---|---|---|---|---|")
+    row("naive loop (nn.Module + torch Adam)", 1, naive)
+    row("ClientStack, 1 client", 1, results[1])
+    row(f"ClientStack, {CLIENTS} clients in one step", CLIENTS, results[CLIENTS])
+    total_stack = ROUNDS * (EPOCHS * results[CLIENTS][0] + summaries[0])
+    total_naive = ROUNDS * EPOCHS * CLIENTS * naive[0]
+    print()
+    print(f"one paper-sized round ({EPOCHS} epochs) for one client, ClientStack: {paper_round[0]:.1f} s wall "
+          f"({paper_round[1]:.1f} s cpu); naive loop: {EPOCHS * naive[0]:.1f} s (extrapolated)")
+    print(f"summaries of {CLIENTS} clients per round: {summaries[0] * 1e3:.0f} ms")
+    print(f"paper-sized pretraining ({CLIENTS} clients x {ROUNDS} rounds x {EPOCHS} epochs), extrapolated: "
+          f"ClientStack {total_stack / 60:.1f} min, naive per-client loop {total_naive / 60:.1f} min "
+          f"(ratio {total_naive / total_stack:.2f})")
+
+
+if __name__ == "__main__":
+    main()
