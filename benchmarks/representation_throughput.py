@@ -37,7 +37,8 @@ def dataset(synthetic: bool) -> tuple[Transitions, Transitions]:
 
         def fake(n: int) -> Transitions:
             obs = rng.normal(size=(n, 39)).astype(np.float32)
-            return Transitions(obs, rng.uniform(-1, 1, (n, 4)).astype(np.float32), rng.normal(size=n).astype(np.float32),
+            actions = rng.uniform(-1, 1, (n, 4)).astype(np.float32)
+            return Transitions(obs, actions, rng.normal(size=n).astype(np.float32),
                                obs + 0.01 * rng.normal(size=(n, 39)).astype(np.float32), np.zeros(n, bool),
                                np.zeros(n, bool), np.zeros(n, np.int64), np.zeros(n, bool))
         return fake(8000), fake(2000)
@@ -92,7 +93,8 @@ def main() -> None:
 
     print(f"threads {args.threads}, {len(train)} training transitions, {steps_per_epoch} steps of {cfg.batch_size} "
           f"per epoch, median of {args.repeats}")
-    print("| local training                         | clients | wall ms/step | cpu ms/step | samples/s | speed-up vs naive |")
+    print("| local training                         | clients | wall ms/step | cpu ms/step | samples/s "
+          "| speed-up vs naive |")
     print("|---|---|---|---|---|---|")
     row("naive loop (nn.Module + torch Adam)", 1, naive)
     row("ClientStack, 1 client", 1, results[1])
