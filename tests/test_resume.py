@@ -27,7 +27,7 @@ from fdrl.io import load_arrays, load_tensors, read_json
 FDRL = Path(sys.executable).with_name("fdrl")
 TASKS = ["reach-v3", "drawer-close-v3"]
 PRETRAIN = ["pretrain", "--preset", "smoke", "--set", f"run.tasks={','.join(TASKS)}", "--set", "run.torch_threads=1",
-            "--set", "federation.rounds=5", "--set", "representation.local_epochs=3"]
+            "--set", "federation.rounds=4", "--set", "representation.local_epochs=2"]
 TRAIN = ["train", "--method", "raw", "--preset", "smoke", "--set", "run.tasks=reach-v3", "--set", "run.torch_threads=1",
          "--set", "run.episode_steps=50", "--set", "rl.total_steps=300", "--set", "rl.learning_starts=100",
          "--set", "rl.checkpoint_every=100", "--set", "rl.eval_every=100", "--set", "rl.batch_size=32"]
@@ -92,8 +92,12 @@ def test_pretrain_killed_mid_run_resumes_to_identical_outputs(two_runs):
     victim = start(PRETRAIN, killed)
     rounds = killed / "pretrain" / "fdrl" / "rounds"
     kill_when(victim, rounds / "round_0002.json", killed / "stages" / "pretrain-fdrl.done")
-    complete = {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in sorted(rounds.glob("round_*.json"))}
-    assert 2 <= len(complete) < 5
+    # complete = saved in state.npz; a round whose log was written just before the kill but whose state
+    # was not is redone (to the same bytes)
+    saved = int(load_arrays(killed / "pretrain" / "fdrl" / "state.npz")["round"])
+    complete = {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in sorted(rounds.glob("round_*.json"))
+                if int(p.stem.split("_")[1]) <= saved}
+    assert 1 <= len(complete) < 4
 
     finish(start(PRETRAIN, killed))  # the same command again
     finish(reference)
@@ -101,30 +105,11 @@ def test_pretrain_killed_mid_run_resumes_to_identical_outputs(two_runs):
     for pattern in ("pretrain/fdrl/rounds/*.json", "pretrain/fdrl/encoders/*.safetensors"):
         got, want = files(killed, pattern), files(ref, pattern)
         assert got.keys() == want.keys() and got == want, pattern
-    assert len(files(ref, "pretrain/fdrl/rounds/*.json")) == 5
+    assert len(files(ref, "pretrain/fdrl/rounds/*.json")) == 4
     got, want = load_arrays(killed / "pretrain/fdrl/state.npz"), load_arrays(ref / "pretrain/fdrl/state.npz")
     assert got.keys() == want.keys() and all(np.array_equal(got[k], want[k]) for k in want)
     for name, (content, mtime) in complete.items():  # rounds complete before the kill were not redone
         assert (rounds / name).read_bytes() == content and (rounds / name).stat().st_mtime_ns == mtime
-
-
-def test_train_killed_mid_run_resumes_to_identical_outputs(tmp_path):
-    ref, killed = tmp_path / "reference", tmp_path / "killed"
-    reference = start(TRAIN, ref)
-    victim = start(TRAIN, killed)
-    checkpoint = killed / "rl" / "raw" / "checkpoint.safetensors"
-    kill_when(victim, checkpoint, killed / "stages" / "train_raw.done")
-
-    output = finish(start(TRAIN, killed))
-    assert "resuming 1 agents at step" in output
-    finish(reference)
-
-    results = "rl/raw/reach-v3/seed0/results.csv"
-    assert (killed / results).read_text() == (ref / results).read_text()
-    assert len((ref / results).read_text().splitlines()) == 1 + 3  # header + evaluations at 100, 200, 300
-    got, want = load_tensors(checkpoint), load_tensors(ref / "rl" / "raw" / "checkpoint.safetensors")
-    assert got.keys() == want.keys()
-    assert all(got[k].equal(want[k]) for k in want), [k for k in want if not got[k].equal(want[k])][:5]
 
 
 def test_nan_loss_stops_training_keeps_the_checkpoint_and_resumes_after_a_fix(capsys, tmp_path):
@@ -187,3 +172,28 @@ def test_collect_killed_between_clients_resumes_to_identical_datasets(tmp_path):
 
     assert visible(killed) == visible(ref) and len(visible(ref)) > 10  # byte-identical Minari files, manifests
     assert all(p.stat().st_mtime_ns == mtime for p, mtime in kept.items())  # the complete client was kept
+
+
+def test_run_killed_during_training_resumes_to_identical_results(small_datasets, tmp_path):
+    """`fdrl run` (fdrl and raw, one task) SIGKILLed in the middle of fdrl's RL; pretraining is not redone."""
+    source, _ = small_datasets
+    args = ["run", "--preset", "smoke", "--set", "run.tasks=reach-v3", "--set", "run.methods=fdrl,raw",
+            *TRAIN[5:], "--set", "rl.total_steps=600"]
+    ref, killed = tmp_path / "reference", tmp_path / "killed"
+    for root in (ref, killed):
+        shutil.copytree(source.dataset("reach-v3"), root / "data" / "reach-v3")
+    reference = start(args, ref)
+    victim = start(args, killed)
+    kill_when(victim, killed / "rl" / "fdrl" / "checkpoint.safetensors", killed / "stages" / "train_fdrl.done")
+    pretrained = {p: p.stat().st_mtime_ns for p in (killed / "pretrain").rglob("*") if p.is_file()}
+    assert (killed / "stages" / "pretrain-fdrl.done").is_file() and pretrained
+
+    output = finish(start(args, killed))
+    assert "resuming 1 agents at step 100" in output
+    finish(reference)
+    for pattern in ("rl/*/reach-v3/seed0/results.csv", "rl/*/checkpoint.safetensors", "pretrain/fdrl/**/*",
+                    "report/tables/*.csv"):
+        got, want = files(killed, pattern), files(ref, pattern)
+        assert got and got.keys() == want.keys(), pattern
+        assert [k for k in want if got[k] != want[k]] == [], pattern
+    assert all(p.stat().st_mtime_ns == mtime for p, mtime in pretrained.items())  # pretraining not redone
