@@ -23,7 +23,7 @@ import torch
 
 from fdrl.config import RepresentationSection
 from fdrl.data import Transitions, minibatch_indices
-from fdrl.envs import OBS_DIM
+from fdrl.envs import ACTION_DIM, OBS_DIM
 from fdrl.errors import DataError, check_finite
 from fdrl.representation.dynamics import STATE_ACTION_TERMS, cosine
 from fdrl.representation.fingerprint import client_summary
@@ -156,6 +156,7 @@ class ClientStack:
         batch = cfg.batch_size
         self._encoder = StackedMLP(table.views(params, "encoder"), table.views(self.grad, "encoder"), 4 * batch)
         self._dynamics = StackedMLP(table.views(params, "dynamics"), table.views(self.grad, "dynamics"), 2 * batch)
+        self._dynamics_inputs = torch.empty(len(params), 2 * batch, cfg.latent_dim + ACTION_DIM, device=device)
 
     @classmethod
     def create(cls, cfg: RepresentationSection, seeds: list[int], device: str | torch.device = "cpu") -> ClientStack:
@@ -257,10 +258,13 @@ class ClientStack:
         r1, r2 = rewards.split(batch, dim=1)
         losses, grad_z = state_losses_and_grads(z1, z1_next, z2, z2_next, a1, a2, r1, r2, self.cfg)
         # stop-gradient: F_phi sees z(s) and z(s') as constants, so eq 6-8 never reach theta
-        inputs = torch.cat([torch.cat([z1, a1], dim=-1), torch.cat([z1, a_wrong], dim=-1)], dim=1)
-        out = self._dynamics.forward(inputs)
-        z_hat = out + torch.cat([z1, z1], dim=1) if self.cfg.dynamics_form == "residual" else out
-        z_pred, z_pred_wrong = z_hat.split(batch, dim=1)
+        inputs, latent = self._dynamics_inputs, z1.shape[-1]
+        for half, action in ((inputs[:, :batch], a1), (inputs[:, batch:], a_wrong)):
+            half[..., :latent].copy_(z1)
+            half[..., latent:].copy_(action)
+        z_pred, z_pred_wrong = self._dynamics.forward(inputs).split(batch, dim=1)
+        if self.cfg.dynamics_form == "residual":
+            z_pred, z_pred_wrong = z_pred + z1, z_pred_wrong + z1
         sa_losses, grad_out = state_action_losses_and_grads(z_pred, z_pred_wrong, z1_next, self.cfg)
         self._encoder.backward(torch.cat(grad_z, dim=1))
         self._dynamics.backward(torch.cat(grad_out, dim=1))

@@ -65,8 +65,8 @@ class StackedMLP:
     def __init__(self, layers: list[torch.Tensor], grads: list[torch.Tensor], rows: int):
         self.layers, self.grads = layers, grads  # weights/biases [N, ...] and their gradient buffers
         n = layers[0].shape[0]
-        self.outputs = [torch.empty(n, rows, w.shape[1]) for w in layers[0::2]]
-        self.inputs_grad = [torch.empty(n, rows, w.shape[2]) for w in layers[2::2]]
+        self.outputs = [torch.empty(n, rows, w.shape[1], device=w.device) for w in layers[0::2]]
+        self.inputs_grad = [torch.empty(n, rows, w.shape[2], device=w.device) for w in layers[2::2]]
         self.x: torch.Tensor | None = None
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
