@@ -10,6 +10,7 @@ parameters and the round log that the caller writes to ``pretrain/<method>/round
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -63,11 +64,14 @@ def server_round(
     caller then keeps the last good global model.
     """
     by_client = {r.client: r for r in replies}
+    claims = Counter(r.client for r in replies)
     excluded: dict[str, str] = {}
     valid: list[ClientReply] = []
     for client in clients:
         if client in failures:
             excluded[client] = f"failed: {failures[client]}"
+        elif claims[client] > 1:  # an impostor or a duplicated node: which reply is genuine is unknowable
+            excluded[client] = f"{claims[client]} replies claim to be this client"
         elif client not in by_client:
             excluded[client] = "no reply (timed out or lost)"
         else:
