@@ -331,7 +331,7 @@ def flower_environment(directory: Path):
     os.environ.update(keys)
     flwr_logger = logging.getLogger("flwr")
     level = flwr_logger.level
-    flwr_logger.setLevel(logging.WARNING)
+    flwr_logger.setLevel(logging.ERROR)  # the CLI prints; Flower's INFO/WARNING lines would interleave
     try:
         yield
     finally:

@@ -1,0 +1,149 @@
+"""Pretraining speed: the embedded runner at paper size, and Flower's per-round overhead.
+
+1. Embedded, paper-sized: 7 clients x ``--epochs`` (20) local epochs at the default dataset size
+   (10 random + 10 expert episodes of 500 steps per client). It times ``--rounds`` rounds of the real
+   runner (``run_embedded``) and extrapolates the median round to 100 rounds; beside it, the same
+   round with the clients trained one after another (a stack of 1 each): the batching speedup.
+2. Flower vs embedded, same run, same small settings (7 clients, ``--flower-epochs`` epochs, smoke
+   data): the start-up of the simulation and the median extra seconds per round.
+
+    python benchmarks/pretrain_speed.py --rounds 3   # prints tables; datasets are cached in runs/
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from fdrl.config import TASKS, load_config
+from fdrl.data import load_client_data
+from fdrl.federation.client import client_round, create_stack, initial_global
+from fdrl.federation.inprocess import run_embedded
+from fdrl.pipeline import collect, prepare_run_dir
+from fdrl.progress import NullProgress
+
+
+class Clock(NullProgress):
+    """Records the wall time at each completed round."""
+
+    def __init__(self) -> None:
+        self.started = time.perf_counter()
+        self.stamps: list[float] = []
+
+    def start(self, name: str, total: int | None) -> None:
+        self.stamps = [time.perf_counter()]
+
+    def advance(self, name: str, n: int = 1) -> None:
+        if n:
+            self.stamps.append(time.perf_counter())
+
+    def rounds(self) -> list[float]:
+        return [b - a for a, b in zip(self.stamps, self.stamps[1:], strict=False)]
+
+
+def make_layout(data: Path, out: Path, overrides: list[str]):
+    config = load_config(None, overrides)
+    layout = prepare_run_dir(config, out)
+    for task in config.run.tasks:
+        if not layout.dataset(task).exists():
+            shutil.copytree(data / task, layout.dataset(task))
+    return config, layout
+
+
+def dataset(cache: Path, overrides: list[str]) -> Path:
+    """Collect (once, into ``cache``) the datasets that ``overrides`` describe; returns the data folder."""
+    config = load_config(None, overrides)
+    layout = prepare_run_dir(config, cache)
+    collect(config, layout)
+    return layout.data
+
+
+def embedded_paper(cache: Path, work: Path, rounds: int, epochs: int, threads: int) -> dict[str, float]:
+    """Time ``rounds`` paper-sized rounds of the embedded runner with ``threads`` torch threads."""
+    torch.set_num_threads(threads)
+    overrides = [f"representation.local_epochs={epochs}", f"federation.rounds={rounds}"]
+    data = dataset(cache / "default", [])
+    config, layout = make_layout(data, work / f"embedded-{threads}", overrides)
+    clock = Clock()
+    run_embedded(config, layout, "fdrl", "cpu", clock)
+    per_round = clock.rounds()
+
+    clients = list(config.run.tasks)
+    parts = [load_client_data(layout.dataset(t), t) for t in clients]
+    theta0 = initial_global(config)
+    start = time.perf_counter()
+    for client, part in zip(clients, parts, strict=True):
+        client_round(create_stack(config, 1, "cpu"), [client], [part], theta0, 1, config)
+    sequential = time.perf_counter() - start
+    median = statistics.median(per_round)
+    return {"train_rows": statistics.mean(len(p.train) for p in parts), "round_s": median, "rounds": len(per_round),
+            "sequential_round_s": sequential, "paper_s": 100 * median * 20 / epochs}
+
+
+def flower_overhead(cache: Path, work: Path, rounds: int, epochs: int) -> dict[str, float]:
+    from fdrl.federation.flower_app import run_simulation
+
+    smoke = ["run.episode_steps=100", "collect.random_episodes=2", "collect.expert_episodes=2"]
+    data = dataset(cache / "smoke", smoke)
+    overrides = [*smoke, f"representation.local_epochs={epochs}", f"federation.rounds={rounds}",
+                 "representation.fingerprint_batches=4"]
+    config, layout = make_layout(data, work / "emb-small", overrides)
+    emb = Clock()
+    run_embedded(config, layout, "fdrl", "cpu", emb)
+    config, layout = make_layout(data, work / "flower-small", [*overrides, "federation.engine=flower"])
+    flw = Clock()
+    start = time.perf_counter()
+    run_simulation(config, layout, "fdrl", flw)
+    total = time.perf_counter() - start
+    emb_round = statistics.median(emb.rounds())
+    flw_rounds = flw.rounds()
+    later = statistics.median(flw_rounds[1:]) if len(flw_rounds) > 1 else flw_rounds[0]
+    return {"embedded_round_s": emb_round, "flower_first_round_s": flw_rounds[0], "flower_round_s": later,
+            "flower_startup_s": flw.stamps[0] - flw.started, "flower_total_s": total,
+            "overhead_per_round_s": later - emb_round}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--rounds", type=int, default=3, help="embedded paper-sized rounds to time")
+    parser.add_argument("--epochs", type=int, default=20, help="local epochs per round (paper: 20)")
+    parser.add_argument("--threads", default="1,2", help="torch thread counts to compare, e.g. 1,2")
+    parser.add_argument("--flower-rounds", type=int, default=4)
+    parser.add_argument("--flower-epochs", type=int, default=1)
+    parser.add_argument("--cache", type=Path, default=Path("runs/bench-pretrain"), help="collected datasets")
+    parser.add_argument("--skip-flower", action="store_true")
+    parser.add_argument("--skip-paper", action="store_true", help="only the Flower vs embedded comparison")
+    args = parser.parse_args(argv)
+    with tempfile.TemporaryDirectory(prefix="fdrl-bench-") as tmp:
+        paper = {} if args.skip_paper else {t: embedded_paper(args.cache, Path(tmp), args.rounds, args.epochs, t)
+                                            for t in (int(x) for x in args.threads.split(","))}
+        torch.set_num_threads(1)
+        flower = None if args.skip_flower else flower_overhead(args.cache, Path(tmp), args.flower_rounds,
+                                                               args.flower_epochs)
+    if paper:
+        rows = next(iter(paper.values()))["train_rows"]
+        print(f"embedded fdrl, {len(TASKS)} clients x {args.epochs} epochs, {rows:.0f} train rows per client, "
+              f"median of {args.rounds} rounds")
+        print("| torch threads | round, batched (s) | round, one client after another (s) | batching speedup | "
+              "100 rounds, extrapolated (min) |\n|---|---|---|---|---|")
+        for threads, m in paper.items():
+            print(f"| {threads} | {m['round_s']:.2f} | {m['sequential_round_s']:.2f} | "
+                  f"{m['sequential_round_s'] / m['round_s']:.2f}x | {m['paper_s'] / 60:.1f} |")
+    if flower:
+        print(f"\nFlower simulation vs embedded (1 thread), {len(TASKS)} clients x {args.flower_epochs} epoch(s), "
+              f"smoke data, {args.flower_rounds} rounds")
+        print("| measure | seconds |\n|---|---|")
+        for key, value in flower.items():
+            print(f"| {key} | {value:.2f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
