@@ -69,6 +69,7 @@ def run_sb3(cfg, task: str, seed: int, steps: int) -> list[tuple[int, float, flo
                     succ.append(s)
                     rets.append(ret)
                 rows.append((self.num_timesteps, 100.0 * float(np.mean(succ)), float(np.mean(rets))))
+                print(f"sb3 {task} step {rows[-1][0]} success {rows[-1][1]:g} return {rows[-1][2]:.1f}", flush=True)
             return True
 
     env = make_env(task, AgentSpec("raw", task, 0, seed, Path()).env_seed, cfg.run.episode_steps)

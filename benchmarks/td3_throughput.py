@@ -25,51 +25,46 @@ TASKS = ("reach-v3", "drawer-close-v3", "drawer-open-v3", "window-open-v3", "doo
 WARMUP = 300
 
 
-def sb3_steps_per_second(steps: int, threads: int, seed: int = 0) -> float:
-    """Agent-steps per second of SB3's TD3, timed over ``steps`` learning steps after ``WARMUP`` random ones."""
-    torch.set_num_threads(threads)
+def _sb3_model(seed: int):
     from stable_baselines3 import TD3
-    from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.noise import NormalActionNoise
 
     from fdrl.envs import make_env
-
-    marks: dict[str, float] = {}
-
-    class Clock(BaseCallback):
-        def _on_step(self) -> bool:
-            if self.num_timesteps == WARMUP + 20:
-                marks["start"] = time.perf_counter()
-            return True
 
     model = TD3("MlpPolicy", make_env(TASKS[seed % len(TASKS)], seed), learning_rate=3e-4, buffer_size=100_000,
                 learning_starts=WARMUP, batch_size=256, tau=0.005, gamma=0.99, train_freq=1, gradient_steps=1,
                 policy_delay=2, target_policy_noise=0.2, target_noise_clip=0.5,
                 action_noise=NormalActionNoise(np.zeros(4), 0.2 * np.ones(4)), policy_kwargs={"net_arch": [256, 256]},
                 seed=seed, device="cpu")
-    model.learn(total_timesteps=WARMUP + 20 + steps, callback=Clock())
-    return steps / (time.perf_counter() - marks["start"])
+    model.learn(total_timesteps=WARMUP + 20)
+    return model
+
+
+def _time_sb3(model, steps: int) -> float:
+    start = time.perf_counter()
+    model.learn(total_timesteps=steps, reset_num_timesteps=False)
+    return steps / (time.perf_counter() - start)
 
 
 def _sb3_worker(args: tuple[int, int, int]) -> float:
-    return sb3_steps_per_second(*args)
+    steps, threads, seed = args
+    torch.set_num_threads(threads)
+    return _time_sb3(_sb3_model(seed), steps)
 
 
 def sb3_parallel(processes: int, steps: int, threads: int) -> float:
-    """Aggregate agent-steps per second of ``processes`` SB3 runs side by side."""
+    """Aggregate agent-steps per second of ``processes`` SB3 runs side by side (each timed after its warm-up)."""
     with mp.get_context("spawn").Pool(processes) as pool:
         return sum(pool.map(_sb3_worker, [(steps, threads, seed) for seed in range(processes)]))
 
 
-def ours(agents: int, steps: int, threads: int, precision: str, adam: str) -> tuple[float, float]:
-    """(agent-steps per second, ms per update per agent) of our batched trainer with ``agents`` agents."""
-    torch.set_num_threads(threads)
+def our_trainer(agents: int, precision: str, adam: str):
+    """Our batched trainer with ``agents`` agents on the tasks in turn, its buffer warmed up."""
     from fdrl.config import load_config
     from fdrl.rl.td3 import BatchedTD3
     from fdrl.rl.train import AgentSpec, BatchedTrainer
 
-    cfg = load_config(None, [f"rl.total_steps={WARMUP + 20 + steps}", f"rl.learning_starts={WARMUP}",
-                             f"rl.precision={precision}"])
+    cfg = load_config(None, ["rl.total_steps=100000", f"rl.learning_starts={WARMUP}", f"rl.precision={precision}"])
     specs = [AgentSpec("raw", TASKS[k % len(TASKS)], 0, k, Path("/nonexistent")) for k in range(agents)]
     td3 = BatchedTD3([a.seed for a in specs], cfg.rl, None, "cpu")
     if adam != "fused":
@@ -80,6 +75,11 @@ def ours(agents: int, steps: int, threads: int, precision: str, adam: str) -> tu
         trainer.env_step()
         if trainer.step > WARMUP:
             trainer.train_step()
+    return trainer
+
+
+def time_ours(trainer, steps: int) -> tuple[float, float]:
+    """(agent-steps per second, ms per update per agent) over ``steps`` steps of the full loop."""
     update_s, start = 0.0, time.perf_counter()
     for _ in range(steps):
         trainer.env_step()
@@ -87,6 +87,7 @@ def ours(agents: int, steps: int, threads: int, precision: str, adam: str) -> tu
         trainer.train_step()
         update_s += time.perf_counter() - t
     total = time.perf_counter() - start
+    agents = len(trainer.agents)
     return agents * steps / total, 1e3 * update_s / (steps * agents)
 
 
@@ -101,17 +102,18 @@ def main() -> None:
     parser.add_argument("--no-sb3", action="store_true")
     args = parser.parse_args()
 
+    torch.set_num_threads(args.threads)
     configs: list[tuple[str, object]] = []
     if not args.no_sb3:
-        configs += [("SB3 TD3, 1 process", lambda: (sb3_steps_per_second(args.steps, args.threads), float("nan"))),
+        sb3 = _sb3_model(0)
+        configs += [("SB3 TD3, 1 process", lambda: (_time_sb3(sb3, args.steps), float("nan"))),
                     ("SB3 TD3, 2 processes", lambda: (sb3_parallel(2, args.steps, max(1, args.threads // 2)),
                                                       float("nan")))]
     for precision in args.precision.split(","):
         for adam in args.adam.split(","):
             for k in (int(x) for x in args.agents.split(",")):
-                def run(k=k, precision=precision, adam=adam):
-                    return ours(k, args.steps, args.threads, precision, adam)
-                configs.append((f"ours K={k} {precision} adam={adam}", run))
+                trainer = our_trainer(k, precision, adam)
+                configs.append((f"ours K={k} {precision} adam={adam}", lambda t=trainer: time_ours(t, args.steps)))
     samples: dict[str, list[tuple[float, float]]] = {name: [] for name, _ in configs}
     for _ in range(args.repeats):  # interleaved, so load changes on the shared machine hit every row alike
         for name, fn in configs:

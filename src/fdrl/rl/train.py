@@ -82,7 +82,7 @@ class BatchedTrainer:
         self.buffer = StackedReplayBuffer(K, min(cfg.buffer_size, cfg.total_steps), OBS_DIM, ACTION_DIM, td3.device)
         self.rngs = [np.random.default_rng(a.seed) for a in agents]
         self.envs = [make_env(a.task, a.env_seed, episode_steps) for a in agents]
-        self.eval_envs = [make_env(a.task, a.eval_seed, episode_steps) for a in agents]
+        self._eval_envs: list | None = None  # made on first use: make_env costs seconds (50 goal resets)
         self.step = 0
         self.resets = [0] * K
         self.evaluations = 0
@@ -135,6 +135,13 @@ class BatchedTrainer:
         self.last_losses = self.td3.update(self.buffer.sample(indices), noise)
 
     # ------------------------------------------------------------------ evaluation
+
+    @property
+    def eval_envs(self) -> list:
+        """Each agent's evaluation environment (its own seed, separate from the training environment)."""
+        if self._eval_envs is None:
+            self._eval_envs = [make_env(a.task, a.eval_seed, self.episode_steps) for a in self.agents]
+        return self._eval_envs
 
     def evaluate(self) -> tuple[np.ndarray, np.ndarray]:
         """``eval_episodes`` episodes of each agent's deterministic policy on its own evaluation environment.
