@@ -87,8 +87,8 @@ def test_stack_step_matches_the_plain_module_reference(reach):
     encoder, dynamics = build_networks(CFG)
     plan = epoch_plan(len(train), CFG.batch_size, np.random.default_rng(0), CFG.pair_sampling)
     states, actions, rewards, offsets = stack._client_tables([train])
-    s_ep, a_ep, r_ep, _ = stack._epoch_batches([plan], offsets, len(actions), states, actions, rewards)
-    ours = stack._losses_and_grads(s_ep[0], a_ep[0], r_ep[0])
+    indices, _ = stack._epoch_indices([plan], offsets, len(actions))
+    ours = stack._losses_and_grads(*stack._gather((states, actions, rewards), indices, 0))
     theirs = module_losses(encoder, dynamics, train, plan.first[0], plan.second[0], plan.wrong[0], CFG)
     for key in ours:
         assert ours[key].item() == pytest.approx(theirs[key].item(), rel=1e-5), key

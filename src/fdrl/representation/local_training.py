@@ -157,6 +157,7 @@ class ClientStack:
         self._encoder = StackedMLP(table.views(params, "encoder"), table.views(self.grad, "encoder"), 4 * batch)
         self._dynamics = StackedMLP(table.views(params, "dynamics"), table.views(self.grad, "dynamics"), 2 * batch)
         self._dynamics_inputs = torch.empty(len(params), 2 * batch, cfg.latent_dim + ACTION_DIM, device=device)
+        self._batch_buffers: list[torch.Tensor] | None = None
 
     @classmethod
     def create(cls, cfg: RepresentationSection, seeds: list[int], device: str | torch.device = "cpu") -> ClientStack:
@@ -286,9 +287,10 @@ class ClientStack:
         offsets = np.cumsum([0] + [len(d) for d in data])[:-1].tolist()
         return states, actions, rewards, offsets
 
-    def _epoch_batches(self, plans: list[EpochPlan], offsets: list[int], total: int, states: torch.Tensor,
-                       actions: torch.Tensor, rewards: torch.Tensor):
-        """Gather one epoch of every client, padded to the longest: [S, N, 4B, 39], [S, N, 3B, 4], [S, N, 2B], mask."""
+    def _epoch_indices(self, plans: list[EpochPlan], offsets: list[int], total: int
+                       ) -> tuple[list[torch.Tensor], np.ndarray]:
+        """Row indices of one epoch of every client, padded to the longest: into the state table [S, N, 4B],
+        the action table [S, N, 3B], the reward table [S, N, 2B]; and the step mask [S, N]."""
         steps = max(len(p.first) for p in plans)
         mask = np.zeros((steps, len(plans)), bool)
         s_idx, a_idx, r_idx = [], [], []
@@ -301,8 +303,16 @@ class ClientStack:
             s_idx.append(np.concatenate([first, first + total, second, second + total], axis=1))
             a_idx.append(np.concatenate([first, second, first_wrong], axis=1))
             r_idx.append(np.concatenate([first, second], axis=1))
-        gather = [torch.as_tensor(np.stack(x, axis=1), device=self.device) for x in (s_idx, a_idx, r_idx)]
-        return states[gather[0]], actions[gather[1]], rewards[gather[2]], mask
+        return [torch.as_tensor(np.stack(x, axis=1), device=self.device) for x in (s_idx, a_idx, r_idx)], mask
+
+    def _gather(self, tables: tuple[torch.Tensor, ...], indices: list[torch.Tensor], step: int
+                ) -> list[torch.Tensor]:
+        """One step's states [N, 4B, 39], actions [N, 3B, 4] and rewards [N, 2B], in reused buffers."""
+        if self._batch_buffers is None:
+            self._batch_buffers = [torch.empty(idx.shape[1:] + table.shape[1:], device=self.device)
+                                   for table, idx in zip(tables, indices, strict=True)]
+        return [torch.index_select(table, 0, idx[step].reshape(-1), out=buf.view(-1, *table.shape[1:]))
+                .view(buf.shape) for table, idx, buf in zip(tables, indices, self._batch_buffers, strict=True)]
 
     def train_round(self, data: list[Transitions], epochs: int, seeds: list[int]) -> list[list[dict[str, float]]]:
         """``epochs`` passes over each client's training split; per client, per epoch, the mean of each loss term.
@@ -315,10 +325,10 @@ class ClientStack:
         for epoch in range(epochs):
             plans = [epoch_plan(len(d), self.cfg.batch_size, rng, self.cfg.pair_sampling)
                      for d, rng in zip(data, rngs, strict=True)]
-            s_ep, a_ep, r_ep, mask = self._epoch_batches(plans, offsets, len(actions), states, actions, rewards)
+            indices, mask = self._epoch_indices(plans, offsets, len(actions))
             step_losses = []
             for step in range(len(mask)):
-                losses = self._losses_and_grads(s_ep[step], a_ep[step], r_ep[step])
+                losses = self._losses_and_grads(*self._gather((states, actions, rewards), indices, step))
                 with torch.no_grad():
                     adam_step(self.params, self.grad, self.adam, self.cfg.learning_rate,
                               None if mask[step].all() else mask[step])
