@@ -3,7 +3,8 @@
 1. Embedded, paper-sized: 7 clients x ``--epochs`` (20) local epochs at the default dataset size
    (10 random + 10 expert episodes of 500 steps per client). It times ``--rounds`` rounds of the real
    runner (``run_embedded``) and extrapolates the median round to 100 rounds; beside it, the same
-   round with the clients trained one after another (a stack of 1 each): the batching speedup.
+   round with the clients trained one after another (a stack of 1 each): the batching speedup; and
+   the same rounds split over ``federation.embedded_workers`` processes.
 2. Flower vs embedded, same run, same small settings (7 clients, ``--flower-epochs`` epochs, smoke
    data): the start-up of the simulation and the median extra seconds per round.
 
@@ -65,12 +66,13 @@ def dataset(cache: Path, overrides: list[str]) -> Path:
     return layout.data
 
 
-def embedded_paper(cache: Path, work: Path, rounds: int, epochs: int, threads: int) -> dict[str, float]:
-    """Time ``rounds`` paper-sized rounds of the embedded runner with ``threads`` torch threads."""
+def embedded_paper(cache: Path, work: Path, rounds: int, epochs: int, threads: int, workers: int) -> dict[str, float]:
+    """Time ``rounds`` paper-sized rounds of the embedded runner (``threads`` torch threads, ``workers`` processes)."""
     torch.set_num_threads(threads)
-    overrides = [f"representation.local_epochs={epochs}", f"federation.rounds={rounds}"]
+    overrides = [f"representation.local_epochs={epochs}", f"federation.rounds={rounds}",
+                 f"federation.embedded_workers={workers}", f"run.torch_threads={threads}"]
     data = dataset(cache / "default", [])
-    config, layout = make_layout(data, work / f"embedded-{threads}", overrides)
+    config, layout = make_layout(data, work / f"embedded-{threads}-{workers}", overrides)
     clock = Clock()
     run_embedded(config, layout, "fdrl", "cpu", clock)
     per_round = clock.rounds()
@@ -78,10 +80,12 @@ def embedded_paper(cache: Path, work: Path, rounds: int, epochs: int, threads: i
     clients = list(config.run.tasks)
     parts = [load_client_data(layout.dataset(t), t) for t in clients]
     theta0 = initial_global(config)
-    start = time.perf_counter()
-    for client, part in zip(clients, parts, strict=True):
-        client_round(create_stack(config, 1, "cpu"), [client], [part], theta0, 1, config)
-    sequential = time.perf_counter() - start
+    sequential = float("nan")
+    if workers == 1:  # the same-run baseline: one client after another, a stack of 1 each
+        start = time.perf_counter()
+        for client, part in zip(clients, parts, strict=True):
+            client_round(create_stack(config, 1, "cpu"), [client], [part], theta0, 1, config)
+        sequential = time.perf_counter() - start
     median = statistics.median(per_round)
     return {"train_rows": statistics.mean(len(p.train) for p in parts), "round_s": median, "rounds": len(per_round),
             "sequential_round_s": sequential, "paper_s": 100 * median * 20 / epochs}
@@ -114,7 +118,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--rounds", type=int, default=3, help="embedded paper-sized rounds to time")
     parser.add_argument("--epochs", type=int, default=20, help="local epochs per round (paper: 20)")
-    parser.add_argument("--threads", default="1,2", help="torch thread counts to compare, e.g. 1,2")
+    parser.add_argument("--setups", default="1:1,1:2",
+                        help="THREADS:WORKERS pairs to compare (torch threads, federation.embedded_workers)")
     parser.add_argument("--flower-rounds", type=int, default=4)
     parser.add_argument("--flower-epochs", type=int, default=1)
     parser.add_argument("--cache", type=Path, default=Path("runs/bench-pretrain"), help="collected datasets")
@@ -122,8 +127,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--skip-paper", action="store_true", help="only the Flower vs embedded comparison")
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="fdrl-bench-") as tmp:
-        paper = {} if args.skip_paper else {t: embedded_paper(args.cache, Path(tmp), args.rounds, args.epochs, t)
-                                            for t in (int(x) for x in args.threads.split(","))}
+        setups = [tuple(int(v) for v in x.split(":")) for x in args.setups.split(",")] if not args.skip_paper else []
+        paper = {(t, w): embedded_paper(args.cache, Path(tmp), args.rounds, args.epochs, t, w) for t, w in setups}
         torch.set_num_threads(1)
         flower = None if args.skip_flower else flower_overhead(args.cache, Path(tmp), args.flower_rounds,
                                                                args.flower_epochs)
@@ -131,10 +136,10 @@ def main(argv: list[str] | None = None) -> int:
         rows = next(iter(paper.values()))["train_rows"]
         print(f"embedded fdrl, {len(TASKS)} clients x {args.epochs} epochs, {rows:.0f} train rows per client, "
               f"median of {args.rounds} rounds")
-        print("| torch threads | round, batched (s) | round, one client after another (s) | batching speedup | "
-              "100 rounds, extrapolated (min) |\n|---|---|---|---|---|")
-        for threads, m in paper.items():
-            print(f"| {threads} | {m['round_s']:.2f} | {m['sequential_round_s']:.2f} | "
+        print("| torch threads | workers | round, batched (s) | round, one client after another (s) | "
+              "batching speedup | 100 rounds, extrapolated (min) |\n|---|---|---|---|---|---|")
+        for (threads, workers), m in paper.items():
+            print(f"| {threads} | {workers} | {m['round_s']:.2f} | {m['sequential_round_s']:.2f} | "
                   f"{m['sequential_round_s'] / m['round_s']:.2f}x | {m['paper_s'] / 60:.1f} |")
     if flower:
         print(f"\nFlower simulation vs embedded (1 thread), {len(TASKS)} clients x {args.flower_epochs} epoch(s), "

@@ -121,6 +121,14 @@ def test_killed_run_resumes_from_the_last_round_with_the_same_result(embedded_fd
     assert encoder_files(layout, "fdrl") == encoder_files(reference, "fdrl")
 
 
+def test_worker_processes_give_bit_identical_results(embedded_fdrl, data_dir, tmp_path):
+    config, layout = make_run(data_dir, tmp_path / "run", "federation.embedded_workers=2")
+    assert pretrain(config, layout, "fdrl")
+    _, reference = embedded_fdrl
+    assert round_files(layout, "fdrl") == round_files(reference, "fdrl")
+    assert encoder_files(layout, "fdrl") == encoder_files(reference, "fdrl")
+
+
 def test_fedavg_and_centralized(data_dir, tmp_path):
     config, layout = make_run(data_dir, tmp_path / "run")
     assert pretrain(config, layout, "fedavg")

@@ -150,6 +150,8 @@ class FederationSection:
     client_timeout_s: float = param(600.0, "seconds the server waits for a client's reply in a round", min=1.0)
     update_norm_bound: float = param(0.0, "if > 0, reject a client update whose L2 distance from the last "
                                      "global encoder exceeds this bound; 0 = no bound", min=0.0)
+    embedded_workers: int = param(1, "processes the embedded engine splits the clients over (one batched stack "
+                                  "and one torch thread each); results are bit-identical for any value", min=1)
     client_cpus: int = param(1, "CPUs per virtual client in the Flower simulation engine (Ray); more than the "
                              "machine has hangs Ray, so it is capped at the machine's count", min=1)
 

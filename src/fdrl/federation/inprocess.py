@@ -3,18 +3,22 @@
 Deterministic for a seed, resumable after every round, and the fast path on one machine. It calls
 the same client function (``client.client_round``) and server function (``strategies.server_round``)
 as the Flower app. If the batched step raises, each client is retried alone from its state before
-the round, so one failing client is excluded (and logged) instead of stopping the run.
+the round, so one failing client is excluded (and logged) instead of stopping the run. With
+``federation.embedded_workers`` > 1 the clients are split over that many worker processes (one
+stack each), which only pays off on otherwise idle cores.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
+import numpy as np
+
 from fdrl.config import Config
 from fdrl.data import ClientData
-from fdrl.federation.client import client_round, create_stack, finish_clients, to_numpy
-from fdrl.federation.methods import encoder_paths, method_clients, publish_encoders, summary_dim
-from fdrl.federation.protocol import ClientReply, shared_names
+from fdrl.federation.client import client_round, create_stack, finish_clients, initial_global, to_numpy
+from fdrl.federation.methods import client_ids, encoder_paths, load_client, publish_encoders, summary_dim
+from fdrl.federation.protocol import ClientReply
 from fdrl.federation.records import ServerState, client_states, load_state, restore_clients, save_state, write_round
 from fdrl.federation.strategies import server_round
 from fdrl.federation.validation import ReplySpec
@@ -47,32 +51,135 @@ def robust_client_round(stack, clients: Sequence[str], data: Sequence[ClientData
     return replies, failures
 
 
+class ClientGroup:
+    """Some clients of the run in one ``ClientStack``, with their data; lives in this or a worker process."""
+
+    def __init__(self, config: Config, layout: RunLayout, method: str, clients: Sequence[str], device: str,
+                 states: dict[str, dict[str, np.ndarray]] | None) -> None:
+        self.config, self.layout, self.method, self.device = config, layout, method, device
+        self.clients = list(clients)
+        self.data = [load_client(config, layout, method, c) for c in self.clients]
+        self.stack = create_stack(config, len(self.clients), device)
+        if states:
+            restore_clients(self.stack, self.clients, states)
+
+    def round(self, global_params: dict[str, np.ndarray], round_number: int):
+        """One round of these clients: replies, failures and their new states."""
+        replies, failures = robust_client_round(self.stack, self.clients, self.data, global_params, round_number,
+                                                self.config, self.device)
+        return replies, failures, client_states(self.stack, self.clients)
+
+    def finish(self, global_params: dict[str, np.ndarray]) -> None:
+        finish_clients(self.stack, encoder_paths(self.layout, self.method, self.clients), global_params, self.config)
+
+
+_GROUP: ClientGroup | None = None
+"""The client group of a worker process (set by ``_init_worker``)."""
+
+
+def _init_worker(threads: int, *args) -> None:
+    global _GROUP
+    import torch
+
+    torch.set_num_threads(threads)
+    _GROUP = ClientGroup(*args)
+
+
+def _worker_round(global_params: dict[str, np.ndarray], round_number: int):
+    return _GROUP.round(global_params, round_number)
+
+
+def _worker_finish(global_params: dict[str, np.ndarray]) -> None:
+    _GROUP.finish(global_params)
+
+
+class WorkerGroup:
+    """A ``ClientGroup`` in its own process (one torch thread), for ``federation.embedded_workers`` > 1."""
+
+    def __init__(self, *args) -> None:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        config = args[0]
+        threads = config.run.torch_threads or 1
+        self.executor = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
+                                            initializer=_init_worker, initargs=(threads, *args))
+
+    def submit_round(self, global_params, round_number):
+        return self.executor.submit(_worker_round, global_params, round_number)
+
+    def finish(self, global_params) -> None:
+        self.executor.submit(_worker_finish, global_params).result()
+
+    def close(self) -> None:
+        self.executor.shutdown(wait=True, cancel_futures=True)
+
+
+class _Done:
+    """A finished ``Future`` look-alike, so in-process and worker groups are driven the same way."""
+
+    def __init__(self, value) -> None:
+        self.value = value
+
+    def result(self):
+        return self.value
+
+
+class LocalGroup(ClientGroup):
+    def submit_round(self, global_params, round_number) -> _Done:
+        return _Done(self.round(global_params, round_number))
+
+    def close(self) -> None:
+        pass
+
+
+def split_clients(clients: Sequence[str], workers: int) -> list[list[str]]:
+    """Contiguous, near-equal groups in client order (``workers`` of them at most)."""
+    return [list(part) for part in np.array_split(np.array(clients, dtype=object), min(workers, len(clients)))]
+
+
 def run_embedded(config: Config, layout: RunLayout, method: str, device: str = "cpu",
                  progress: Progress = NULL_PROGRESS) -> None:
-    """Run (or resume) ``method``'s rounds in-process and write every client's encoder file."""
-    clients, data = method_clients(config, layout, method)
-    stack = create_stack(config, len(clients), device)
+    """Run (or resume) ``method``'s rounds and write every client's encoder file.
+
+    With ``federation.embedded_workers`` = 1 every client trains in one stack in this process; with
+    more, the clients are split into that many worker processes (bit-identical results: no operation
+    mixes clients).
+    """
+    clients = client_ids(config, method)
     state = load_state(layout, method)
     if state is None:
-        params = to_numpy(stack.get_params(0))
-        state = ServerState(0, {n: params[n] for n in shared_names(params, config.federation.share_dynamics)})
-    else:
-        restore_clients(stack, clients, state.clients)
-    spec = ReplySpec.from_params(state.global_params, summary_dim(config), config.federation.update_norm_bound)
-    rounds = config.federation.rounds
-    name = f"pretrain {method}"
-    progress.start(name, rounds)
-    progress.advance(name, state.round)
-    global_params = state.global_params
-    for round_number in range(state.round + 1, rounds + 1):
-        replies, failures = robust_client_round(stack, clients, data, global_params, round_number, config, device)
-        outcome = server_round(method, round_number, clients, replies, failures, global_params, spec,
-                               config.federation)
-        global_params = outcome.global_params
-        write_round(layout, method, outcome.log)
-        save_state(layout, method, ServerState(round_number, global_params, client_states(stack, clients)))
-        progress.advance(name)
-    paths = encoder_paths(layout, method, clients)
-    finish_clients(stack, paths, global_params, config)
+        state = ServerState(0, initial_global(config, device))
+    groups_clients = split_clients(clients, config.federation.embedded_workers)
+    kind = LocalGroup if len(groups_clients) == 1 else WorkerGroup
+    groups = []
+    try:
+        for part in groups_clients:
+            states = {c: state.clients[c] for c in part} if state.clients else None
+            groups.append(kind(config, layout, method, part, device, states))
+        spec = ReplySpec.from_params(state.global_params, summary_dim(config), config.federation.update_norm_bound)
+        rounds = config.federation.rounds
+        name = f"pretrain {method}"
+        progress.start(name, rounds)
+        progress.advance(name, state.round)
+        global_params = state.global_params
+        for round_number in range(state.round + 1, rounds + 1):
+            futures = [g.submit_round(global_params, round_number) for g in groups]
+            replies, failures, states = [], {}, {}
+            for future in futures:
+                group_replies, group_failures, group_states = future.result()
+                replies += group_replies
+                failures |= group_failures
+                states |= group_states
+            outcome = server_round(method, round_number, clients, replies, failures, global_params, spec,
+                                   config.federation)
+            global_params = outcome.global_params
+            write_round(layout, method, outcome.log)
+            save_state(layout, method, ServerState(round_number, global_params, states))
+            progress.advance(name)
+        for group in groups:
+            group.finish(global_params)
+    finally:
+        for group in groups:
+            group.close()
     publish_encoders(config, layout, method)
-

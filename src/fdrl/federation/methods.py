@@ -36,11 +36,6 @@ def load_client(config: Config, layout: RunLayout, method: str, client: str) -> 
     return load_client_data(layout.dataset(client), client)
 
 
-def method_clients(config: Config, layout: RunLayout, method: str) -> tuple[list[str], list[ClientData]]:
-    clients = client_ids(config, method)
-    return clients, [load_client(config, layout, method, c) for c in clients]
-
-
 def summary_dim(config: Config) -> int:
     """Length m of a Gram fingerprint: the upper triangle of a D x D matrix, D (D + 1) / 2."""
     d = config.representation.latent_dim
