@@ -51,3 +51,27 @@ def test_each_objective_alone_falls(reach, term):
     history = ClientStack.create(cfg, [0]).train_round([train], 15, [0])[0]
     first, last = history[0][term], history[-1][term]
     assert last < (first - 0.01 if term == "wrong_action" else 0.9 * first), (first, last)
+
+
+def test_dynamics_module_learns_to_use_the_action(reach):
+    """With E_theta frozen (every state weight 0), F_phi learns which action was taken: in-sample, the
+    true action beats a permuted one in cosine (eq 7) for a clear majority of the training transitions."""
+    train, _ = reach
+    frozen = {k: 0.0 for k in ZERO if k not in ("weight_dynamics", "weight_wrong_action")}
+    stack = ClientStack.create(dataclasses.replace(FAST, observation_std_floor=0.01, **frozen), [0])
+    before = stack.validation_diagnostics([train], [1])[0]["val_wrong_action_accuracy"]
+    stack.train_round([train], 60, [0])
+    after = stack.validation_diagnostics([train], [1])[0]["val_wrong_action_accuracy"]
+    assert after > 0.7 and after > before + 0.15, (before, after)
+
+
+@pytest.mark.xfail(strict=True, reason="measured, as in the DESIGN prototype: with the paper's objective on a small "
+                   "dataset F_phi does not beat the trivial predictor z(s) on held-out episodes (MSE ratio 1.0-2.4) "
+                   "and the true action wins eq 7's cosine for only 45-60% of validation samples")
+def test_dynamics_beat_the_trivial_predictor_on_validation(reach):
+    train, validation = reach
+    stack = ClientStack.create(dataclasses.replace(FAST, dynamics_form="residual"), [0])
+    stack.train_round([train], 40, [0])
+    diagnostics = stack.validation_diagnostics([validation], [1])[0]
+    assert diagnostics["val_mse_ratio"] < 1.0, diagnostics
+    assert diagnostics["val_wrong_action_accuracy"] > 0.6, diagnostics
