@@ -11,6 +11,12 @@ client i alone with the same seed and data, so the embedded runner (all clients 
 Flower engine (one client per process) agree exactly. Clients with fewer minibatches per epoch skip
 the trailing steps of the largest client (a mask on Adam). Adam moments persist across rounds (the
 paper is silent; our documented choice). ``centralized`` pretraining is a stack of 1 on pooled data.
+
+Speed: layers are ``baddbmm`` over the stack with a hand-written backward (``stacked.StackedMLP``), the
+gradients of eq 1-8 are hand-derived (``fused``, tested against autograd on ``priors``/``dynamics``),
+Adam is elementwise on one flat [N, P] table, and every step reuses the same buffers. On a shared
+machine use one torch thread (``run.torch_threads = 1``): OpenMP threads that wait for a busy core
+make every op many times slower. ``benchmarks/representation_throughput.py`` measures it.
 """
 
 from __future__ import annotations
