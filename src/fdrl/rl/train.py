@@ -198,16 +198,17 @@ class BatchedTrainer:
                 self.record_evaluation()
             if self.checkpoint_path is not None and (self.step % cfg.checkpoint_every == 0
                                                      or self.step == cfg.total_steps):
-                self.save_checkpoint(self.checkpoint_path)
+                # the final checkpoint keeps the agents but not the replay buffers (GBs at the paper's size)
+                self.save_checkpoint(self.checkpoint_path, with_buffer=self.step < cfg.total_steps)
             progress.advance(name)
 
     # ------------------------------------------------------------------ checkpoints
 
-    def save_checkpoint(self, path: Path) -> None:
+    def save_checkpoint(self, path: Path, with_buffer: bool = True) -> None:
         """Networks, optimisers, buffers, generators, environment bookkeeping and results, in one atomic file."""
         from safetensors.torch import save_file
 
-        tensors = {**self.td3.state_dict(), **self.buffer.state_dict()}
+        tensors = {**self.td3.state_dict(), **(self.buffer.state_dict() if with_buffer else {})}
         tensors = {k: v.detach().cpu().contiguous() for k, v in tensors.items()}
         state = {"step": self.step, "resets": self.resets, "episode_start": self.episode_start,
                  "evaluations": self.evaluations,
@@ -231,8 +232,16 @@ class BatchedTrainer:
         if state["agents"] != expected:
             raise DataError(f"checkpoint {path} belongs to other agents ({state['agents']}); delete it to start over")
         self.td3.load_state_dict(tensors)
-        self.buffer.load_state_dict(tensors)
         self.step, self.resets, self.episode_start = state["step"], state["resets"], state["episode_start"]
+        if "buffer.position" not in tensors:
+            if self.step < self.cfg.total_steps:
+                raise DataError(f"checkpoint {path} has no replay buffer but the run is not complete; "
+                                f"delete it to start over")
+            self.results = [[tuple(row) for row in rows] for rows in state["results"]]
+            for agent, rows in zip(self.agents, self.results, strict=True):
+                write_results(agent, rows)
+            return  # a completed run: nothing left to step
+        self.buffer.load_state_dict(tensors)
         for rng, rng_state in zip(self.rngs, state["rngs"], strict=True):
             rng.bit_generator.state = rng_state
         self.results = [[tuple(row) for row in rows] for rows in state["results"]]
