@@ -127,7 +127,7 @@ def weight_heatmap(rounds: list[Rounds]) -> Figure:
             twin.tick_params(labelsize=7)
             more = twin.get_legend_handles_labels()
             lines = (lines[0] + more[0], lines[1] + more[1])
-        ax_n.legend(*lines, fontsize=7, loc="lower left")
+        ax_n.legend(*lines, fontsize=7, loc="best", framealpha=0.85)
     fig.tight_layout()
     return fig
 
