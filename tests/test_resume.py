@@ -53,14 +53,17 @@ def finish(proc: subprocess.Popen, timeout: float = 600) -> str:
     return text
 
 
-def kill_when(proc: subprocess.Popen, ready: Path, done: Path, timeout: float = 600) -> None:
-    """SIGKILL ``proc``'s process group as soon as ``ready`` exists; the run must not be ``done`` yet."""
+def kill_when(proc: subprocess.Popen, ready: Path, done: Path, timeout: float = 600) -> set[int]:
+    """SIGKILL ``proc``'s process group as soon as ``ready`` exists; the run must not be ``done`` yet.
+
+    Returns the processes of ``proc``'s tree (descendants and its session) just before the kill."""
     deadline = time.monotonic() + timeout
     try:
         while not ready.exists():
             assert proc.poll() is None, proc.stdout.read().decode(errors="replace")[-3000:]
             assert time.monotonic() < deadline, f"{ready} did not appear"
             time.sleep(0.02)
+        tree = _process_tree(proc.pid)
         os.killpg(proc.pid, signal.SIGKILL)
     finally:
         if proc.poll() is None:
@@ -68,6 +71,30 @@ def kill_when(proc: subprocess.Popen, ready: Path, done: Path, timeout: float = 
         proc.wait(timeout=60)
     assert proc.returncode == -signal.SIGKILL
     assert not done.exists(), "the kill came too late: the stage had already completed"
+    return tree
+
+
+def _stat(pid: int) -> list[str] | None:
+    try:
+        return (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+
+
+def _process_tree(root: int) -> set[int]:
+    """``root``, its descendants (by parent pid) and every process of its session."""
+    stats = {int(p.name): s for p in Path("/proc").iterdir() if p.name.isdigit() and (s := _stat(int(p.name)))}
+    tree = {pid for pid, s in stats.items() if int(s[3]) == root} | {root}
+    grew = True
+    while grew:
+        more = {pid for pid, s in stats.items() if int(s[1]) in tree} - tree
+        tree |= more
+        grew = bool(more)
+    return tree
+
+
+def alive(pids: set[int]) -> set[int]:
+    return {pid for pid in pids if (s := _stat(pid)) is not None and s[0] != "Z"}
 
 
 def files(root: Path, pattern: str) -> dict[str, bytes]:
@@ -197,3 +224,26 @@ def test_run_killed_during_training_resumes_to_identical_results(small_datasets,
         assert got and got.keys() == want.keys(), pattern
         assert [k for k in want if got[k] != want[k]] == [], pattern
     assert all(p.stat().st_mtime_ns == mtime for p, mtime in pretrained.items())  # pretraining not redone
+
+
+def test_flower_engine_pretrain_killed_resumes_to_the_embedded_result(two_runs):
+    """SIGKILL of `fdrl pretrain --engine flower` (Ray workers, client state in Flower's context lost):
+    the rerun resumes from the server state and the clients' checkpoints on disk, matches the embedded
+    engine's uninterrupted run byte for byte, and no Ray process outlives the kill."""
+    ref, killed = two_runs
+    embedded = start(PRETRAIN, ref)
+    victim = start([*PRETRAIN, "--engine", "flower"], killed)
+    rounds = killed / "pretrain" / "fdrl" / "rounds"
+    tree = kill_when(victim, rounds / "round_0001.json", killed / "stages" / "pretrain-fdrl.done")
+    assert len(tree) > 3, tree  # the driver and Ray's processes
+    deadline = time.monotonic() + 30
+    while alive(tree) and time.monotonic() < deadline:
+        time.sleep(0.5)
+    assert not alive(tree), f"processes outlived the killed run: {alive(tree)}"
+
+    finish(start([*PRETRAIN, "--engine", "flower"], killed))
+    finish(embedded)
+    for pattern in ("pretrain/fdrl/rounds/*.json", "pretrain/fdrl/encoders/*.safetensors"):
+        got, want = files(killed, pattern), files(ref, pattern)
+        assert got.keys() == want.keys() and got == want, pattern
+
