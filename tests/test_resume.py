@@ -247,3 +247,21 @@ def test_flower_engine_pretrain_killed_resumes_to_the_embedded_result(two_runs):
         got, want = files(killed, pattern), files(ref, pattern)
         assert got.keys() == want.keys() and got == want, pattern
 
+
+
+def test_ctrl_c_stops_with_one_line_and_the_rerun_resumes(tmp_path):
+    out = tmp_path / "run"
+    args = [*TRAIN, "--set", "rl.total_steps=500"]
+    proc = start(args, out)
+    checkpoint = out / "rl" / "raw" / "checkpoint.safetensors"
+    deadline = time.monotonic() + 300
+    while not checkpoint.exists():
+        assert proc.poll() is None and time.monotonic() < deadline
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGINT)  # what Ctrl-C in a terminal sends
+    output, _ = proc.communicate(timeout=120)
+    text = output.decode(errors="replace")
+    assert proc.returncode == 130, text[-2000:]
+    assert "interrupted; rerun the same command to resume" in text and "Traceback" not in text
+    assert not (out / "stages" / "train_raw.done").exists()
+    assert "resuming 1 agents at step" in finish(start(args, out))
