@@ -76,6 +76,7 @@ def test_norm_bound_excludes_a_scaled_update_by_hand():
     outcome = server_round("fedavg", 1, ["a", "b"], [reply("a", 3.0), reply("b", 4.0)], {}, GLOBAL, spec, CFG)
     assert outcome.log["participants"] == ["a"]
     assert "exceeds the bound 10" in outcome.log["excluded"]["b"]
+    assert outcome.log["update_distances"] == {"a": pytest.approx(8 ** 0.5 * 3)}  # logged to choose a bound
     # finite but huge values (a model-replacement attempt) pass without a bound and are stopped with one
     huge = reply("b", 1e30)
     assert validate_reply(huge, SPEC, GLOBAL) == [] and validate_reply(huge, spec, GLOBAL)

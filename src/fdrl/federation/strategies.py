@@ -27,7 +27,7 @@ from fdrl.federation.aggregation import (
     weighted_average,
 )
 from fdrl.federation.protocol import ClientReply
-from fdrl.federation.validation import ReplySpec, validate_reply
+from fdrl.federation.validation import ReplySpec, update_distance, validate_reply
 
 
 @dataclass
@@ -108,5 +108,8 @@ def server_round(
         "num_examples": {r.client: int(r.num_examples) for r in valid},
         "losses": {r.client: [{k: float(v) for k, v in epoch.items()} for epoch in r.losses] for r in valid},
         "summary_norms": {r.client: float(np.linalg.norm(r.summary)) for r in valid},
+        # L2 distance of each valid update from the round's starting global encoder: what
+        # federation.update_norm_bound is compared with (choose a bound from these)
+        "update_distances": {r.client: update_distance(r.arrays, global_params) for r in valid},
     }
     return RoundOutcome(new_global, log)
