@@ -96,7 +96,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     tasks = args.tasks.split(",")
-    cfg = load_config(None, [f"rl.total_steps={args.steps}", *args.set])
+    cfg = load_config(None, [f"rl.total_steps={args.steps or args.sb3_steps}", *args.set])
     curves = []
     start = time.perf_counter()
     if args.steps:

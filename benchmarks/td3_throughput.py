@@ -109,11 +109,14 @@ def main() -> None:
         configs += [("SB3 TD3, 1 process", lambda: (_time_sb3(sb3, args.steps), float("nan"))),
                     ("SB3 TD3, 2 processes", lambda: (sb3_parallel(2, args.steps, max(1, args.threads // 2)),
                                                       float("nan")))]
-    for precision in args.precision.split(","):
-        for adam in args.adam.split(","):
-            for k in (int(x) for x in args.agents.split(",")):
-                trainer = our_trainer(k, precision, adam)
-                configs.append((f"ours K={k} {precision} adam={adam}", lambda t=trainer: time_ours(t, args.steps)))
+    for adam in args.adam.split(","):
+        for k in (int(x) for x in args.agents.split(",")):
+            trainer = our_trainer(k, "fp32", adam)
+            for precision in args.precision.split(","):  # one trainer per K; the precision is switched per window
+                def window(t=trainer, p=precision):
+                    t.td3.cfg.precision = p
+                    return time_ours(t, args.steps)
+                configs.append((f"ours K={k} {precision} adam={adam}", window))
     samples: dict[str, list[tuple[float, float]]] = {name: [] for name, _ in configs}
     for _ in range(args.repeats):  # interleaved, so load changes on the shared machine hit every row alike
         for name, fn in configs:
