@@ -14,6 +14,9 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import hashlib
+import json
 import shutil
 import statistics
 import sys
@@ -59,9 +62,13 @@ def make_layout(data: Path, out: Path, overrides: list[str]):
 
 
 def dataset(cache: Path, overrides: list[str]) -> Path:
-    """Collect (once, into ``cache``) the datasets that ``overrides`` describe; returns the data folder."""
+    """Collect (once) the datasets that ``overrides`` describe, in a cache folder keyed by what shapes them."""
     config = load_config(None, overrides)
-    layout = prepare_run_dir(config, cache)
+    key = json.dumps([dataclasses.asdict(config.collect), config.run.seed, config.run.episode_steps, config.run.tasks])
+    directory = cache / hashlib.sha256(key.encode()).hexdigest()[:12]
+    if (directory / "config.toml").is_file():
+        (directory / "config.toml").unlink()  # other sections may have changed; the data did not
+    layout = prepare_run_dir(config, directory)
     collect(config, layout)
     return layout.data
 
