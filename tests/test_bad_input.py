@@ -362,6 +362,23 @@ def test_deleted_encoder_is_rewritten_identically_without_redoing_rounds(capsys,
     assert rounds and all(p.stat().st_mtime_ns == mtime for p, mtime in rounds.items())
 
 
+def test_corrupt_results_csv_is_named_by_report_and_rewritten_by_train(capsys, pretrained_run, tmp_path):
+    """The fix the report's message gives really works: delete the file, rerun train, nothing retrained."""
+    root = tmp_path / "run"
+    shutil.copytree(pretrained_run, root)
+    results = root / "rl" / "raw" / TASK / "seed0" / "results.csv"
+    original = results.read_bytes()
+    checkpoint = root / "rl" / "raw" / "checkpoint.safetensors"
+    mtime = checkpoint.stat().st_mtime_ns
+    _truncate(results, 40)
+    rc, _, err = fdrl(capsys, "report", root)
+    assert_one_line_error(rc, err, str(results), "malformed", "delete it and rerun `fdrl train`")
+    results.unlink()
+    rc, _, err = fdrl(capsys, "train", "--method", "raw", "--out", root)
+    assert rc == 0, err
+    assert results.read_bytes() == original and checkpoint.stat().st_mtime_ns == mtime
+
+
 RL_CHECKPOINT_DAMAGE = {
     "truncated": (lambda p, root: _truncate(p, p.stat().st_size // 2), "is truncated or corrupt"),
     "flipped-header": (lambda p, root: _flip(p, 0.0), "is truncated or corrupt"),

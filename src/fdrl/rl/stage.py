@@ -66,10 +66,10 @@ def checkpoint_path(layout: RunLayout, method: str) -> Path:
 def train(config: Config, layout: RunLayout, method: str, progress: Progress = NULL_PROGRESS) -> bool:
     """Train (or resume) every agent of ``method``; returns False if the method was already complete."""
     marker = layout.stage_marker(f"train_{method}")
-    if marker.is_file():
-        return False
-    device = resolve_device(config.run.device)
     agents = make_agents(config, layout, method)
+    if marker.is_file() and all((a.directory / "results.csv").is_file() for a in agents):
+        return False  # (a deleted results.csv is rewritten from the final checkpoint, nothing retrained)
+    device = resolve_device(config.run.device)
     td3 = build_td3(config, layout, method, agents, device)
     checkpoint = checkpoint_path(layout, method)
     trainer = BatchedTrainer(agents, config.rl, td3, config.run.episode_steps, checkpoint,
