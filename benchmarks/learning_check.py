@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from fdrl.config import load_config
-from fdrl.envs import make_env
+from fdrl.envs import evaluate_success, make_env
 from fdrl.io import write_text
 from fdrl.rl.td3 import BatchedTD3
 from fdrl.rl.train import AgentSpec, BatchedTrainer, agent_seed
@@ -49,26 +49,16 @@ def run_sb3(cfg, task: str, seed: int, steps: int) -> list[tuple[int, float, flo
 
     rl = cfg.rl
     rows: list[tuple[int, float, float]] = []
-    eval_seed = AgentSpec("raw", task, 0, seed, Path()).eval_seed
+    eval_env = make_env(task, AgentSpec("raw", task, 0, seed, Path()).eval_seed, cfg.run.episode_steps)  # as ours
 
     class Evaluate(BaseCallback):
         def _on_step(self) -> bool:
             if self.num_timesteps % rl.eval_every == 0:
-                env = make_env(task, eval_seed, cfg.run.episode_steps)
-                succ, rets = [], []
-                for _ in range(rl.eval_episodes):
-                    obs, _ = env.reset()
-                    s, ret = 0.0, 0.0
-                    for _ in range(cfg.run.episode_steps):
-                        action, _ = self.model.predict(obs, deterministic=True)
-                        obs, r, term, trunc, info = env.step(action)
-                        ret += r
-                        s = max(s, float(info.get("success", 0.0)))
-                        if term or trunc:
-                            break
-                    succ.append(s)
-                    rets.append(ret)
-                rows.append((self.num_timesteps, 100.0 * float(np.mean(succ)), float(np.mean(rets))))
+                def act(obs):
+                    return self.model.predict(obs, deterministic=True)[0]
+
+                success, mean_return = evaluate_success(eval_env, act, rl.eval_episodes, cfg.run.episode_steps)
+                rows.append((self.num_timesteps, success, mean_return))
                 print(f"sb3 {task} step {rows[-1][0]} success {rows[-1][1]:g} return {rows[-1][2]:.1f}", flush=True)
             return True
 
