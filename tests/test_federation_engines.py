@@ -88,6 +88,8 @@ def test_embedded_fdrl_writes_round_logs_and_encoder_files(embedded_fdrl):
     assert not np.array_equal(files[0]["dynamics.net.0.weight"].numpy(), files[1]["dynamics.net.0.weight"].numpy())
     assert layout.stage_marker("pretrain-fdrl").is_file()
     assert pretrain(config, layout, "fdrl") is False
+    events = list((layout.tensorboard / "pretrain" / "fdrl").glob("events.out.tfevents.*"))
+    assert events and events[0].stat().st_size > 0  # weights and losses per round for TensorBoard
 
 
 class StopAfter(NullProgress):
