@@ -206,3 +206,20 @@ def test_user_errors_are_one_line(reach):
     broken.observations[3, 0] = np.nan
     with pytest.raises(TrainingError, match="client 0, epoch 0"):
         stack.train_round([broken], 1, [0])
+
+
+def test_results_do_not_depend_on_the_thread_count(reach):
+    """A Flower client process may run with another torch thread count than the embedded runner."""
+    train, _ = reach
+    data, seeds = client_data(train), [5, 6, 7]
+    results = {}
+    threads = torch.get_num_threads()
+    try:
+        for count in (1, 2):
+            torch.set_num_threads(count)
+            stack = ClientStack.create(CFG, seeds)
+            results[count] = (stack.train_round(data, 1, seeds), stack.state_arrays(2))
+    finally:
+        torch.set_num_threads(threads)
+    assert results[1][0] == results[2][0]
+    assert_same_state(results[1][1], results[2][1])
