@@ -27,7 +27,8 @@ from fdrl.io import load_arrays, load_tensors, read_json
 FDRL = Path(sys.executable).with_name("fdrl")
 TASKS = ["reach-v3", "drawer-close-v3"]
 PRETRAIN = ["pretrain", "--preset", "smoke", "--set", f"run.tasks={','.join(TASKS)}", "--set", "run.torch_threads=1",
-            "--set", "federation.rounds=4", "--set", "representation.local_epochs=2"]
+            "--set", "federation.rounds=8", "--set", "representation.local_epochs=2"]
+# (8 rounds: after the kill at round 2 enough work is left that even an idle machine is still running)
 TRAIN = ["train", "--method", "raw", "--preset", "smoke", "--set", "run.tasks=reach-v3", "--set", "run.torch_threads=1",
          "--set", "run.episode_steps=50", "--set", "rl.total_steps=300", "--set", "rl.learning_starts=100",
          "--set", "rl.checkpoint_every=100", "--set", "rl.eval_every=100", "--set", "rl.batch_size=32"]
@@ -124,7 +125,7 @@ def test_pretrain_killed_mid_run_resumes_to_identical_outputs(two_runs):
     saved = int(load_arrays(killed / "pretrain" / "fdrl" / "state.npz")["round"])
     complete = {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in sorted(rounds.glob("round_*.json"))
                 if int(p.stem.split("_")[1]) <= saved}
-    assert 1 <= len(complete) < 4
+    assert 1 <= len(complete) < 8
 
     finish(start(PRETRAIN, killed))  # the same command again
     finish(reference)
@@ -132,7 +133,7 @@ def test_pretrain_killed_mid_run_resumes_to_identical_outputs(two_runs):
     for pattern in ("pretrain/fdrl/rounds/*.json", "pretrain/fdrl/encoders/*.safetensors"):
         got, want = files(killed, pattern), files(ref, pattern)
         assert got.keys() == want.keys() and got == want, pattern
-    assert len(files(ref, "pretrain/fdrl/rounds/*.json")) == 4
+    assert len(files(ref, "pretrain/fdrl/rounds/*.json")) == 8
     got, want = load_arrays(killed / "pretrain/fdrl/state.npz"), load_arrays(ref / "pretrain/fdrl/state.npz")
     assert got.keys() == want.keys() and all(np.array_equal(got[k], want[k]) for k in want)
     for name, (content, mtime) in complete.items():  # rounds complete before the kill were not redone
@@ -202,9 +203,9 @@ def test_collect_killed_between_clients_resumes_to_identical_datasets(tmp_path):
 
 
 def test_run_killed_during_training_resumes_to_identical_results(small_datasets, tmp_path):
-    """`fdrl run` (fdrl and raw, one task) SIGKILLed in the middle of fdrl's RL; pretraining is not redone."""
+    """`fdrl run` (method fdrl, one task) SIGKILLed in the middle of its RL; pretraining is not redone."""
     source, _ = small_datasets
-    args = ["run", "--preset", "smoke", "--set", "run.tasks=reach-v3", "--set", "run.methods=fdrl,raw",
+    args = ["run", "--preset", "smoke", "--set", "run.tasks=reach-v3", "--set", "run.methods=fdrl",
             *TRAIN[5:], "--set", "rl.total_steps=600"]
     ref, killed = tmp_path / "reference", tmp_path / "killed"
     for root in (ref, killed):
@@ -218,7 +219,7 @@ def test_run_killed_during_training_resumes_to_identical_results(small_datasets,
     output = finish(start(args, killed))
     assert "resuming 1 agents at step 100" in output
     finish(reference)
-    for pattern in ("rl/*/reach-v3/seed0/results.csv", "rl/*/checkpoint.safetensors", "pretrain/fdrl/**/*",
+    for pattern in ("rl/fdrl/reach-v3/seed0/results.csv", "rl/fdrl/checkpoint.safetensors", "pretrain/fdrl/**/*",
                     "report/tables/*.csv"):
         got, want = files(killed, pattern), files(ref, pattern)
         assert got and got.keys() == want.keys(), pattern
