@@ -35,8 +35,6 @@ BIN = Path(sys.executable).parent
 TASKS = ["reach-v3", "drawer-close-v3"]
 CONNECTION = "fdrl-tls-test"
 
-pytestmark = pytest.mark.slow
-
 
 def free_port() -> int:
     with socket.socket() as s:
@@ -152,6 +150,27 @@ def tls_env(tmp_path):
     return {"certs": certs, "keys": keys, "port": port, "env": env, "dir": tmp_path}
 
 
+def test_make_test_certs_script(tmp_path):
+    """A CA and a server certificate signed by it, for loopback plus the extra hosts given; keys private."""
+    script = REPO / "scripts" / "make_test_certs.sh"
+    result = subprocess.run(["bash", str(script), str(tmp_path / "c"), "10.1.2.3", "fl.example.org"],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    c = tmp_path / "c"
+    assert sorted(p.name for p in c.iterdir()) == ["ca.crt", "ca.key", "server.key", "server.pem"]
+    assert (c / "ca.key").stat().st_mode & 0o077 == 0 and (c / "server.key").stat().st_mode & 0o077 == 0
+    verify = subprocess.run(["openssl", "verify", "-CAfile", str(c / "ca.crt"), str(c / "server.pem")],
+                            capture_output=True, text=True, timeout=60)
+    assert verify.returncode == 0, verify.stdout + verify.stderr
+    san = subprocess.run(["openssl", "x509", "-in", str(c / "server.pem"), "-noout", "-ext", "subjectAltName"],
+                         capture_output=True, text=True, timeout=60).stdout
+    for name in ("IP Address:127.0.0.1", "DNS:localhost", "IP Address:10.1.2.3", "DNS:fl.example.org"):
+        assert name in san, san
+    usage = subprocess.run(["bash", str(script)], capture_output=True, text=True, timeout=60)
+    assert usage.returncode == 2 and "make_test_certs.sh DIR" in usage.stdout
+
+
+@pytest.mark.slow
 def test_tls_round_with_two_supernodes_and_intruders_refused(tls_env, small_datasets):
     certs, keys, port, env, tmp = (tls_env[k] for k in ("certs", "keys", "port", "env", "dir"))
     config = load_config("smoke", [f"run.tasks={','.join(TASKS)}", "federation.rounds=1", "run.torch_threads=1"])
