@@ -207,3 +207,32 @@ def test_flower_client_that_raises_in_one_round_does_not_stop_the_run(data_dir, 
     assert tasks[1] in first["excluded"] or any(k.startswith("node") for k in first["excluded"])
     assert second["participants"] == tasks and second["weights"] == [0.5, 0.5]
     assert all(layout.encoder("fedavg", t).is_file() for t in tasks)
+
+
+class CrashAfter(NullProgress):
+    """Crashes the server (an exception in the ServerApp) once ``rounds`` rounds have completed."""
+
+    def __init__(self, rounds: int):
+        self.rounds, self.done = rounds, 0
+
+    def advance(self, name: str, n: int = 1) -> None:
+        self.done += n
+        if self.done >= self.rounds:
+            raise RuntimeError("server crashed")
+
+
+@pytest.mark.slow
+def test_flower_run_killed_after_a_round_resumes_with_the_same_result(embedded_fdrl, data_dir, tmp_path):
+    from fdrl.federation.flower_app import run_simulation
+
+    config, layout = make_run(data_dir, tmp_path / "run", "federation.engine=flower")
+    with pytest.raises(RuntimeError, match="server crashed"):
+        run_simulation(config, layout, "fdrl", CrashAfter(1))
+    assert sorted(round_files(layout, "fdrl")) == ["round_0001.json"]
+    stamp = (layout.rounds("fdrl") / "round_0001.json").stat().st_mtime_ns
+    assert pretrain(config, layout, "fdrl") is True  # a new simulation: clients resume from their checkpoints
+    assert (layout.rounds("fdrl") / "round_0001.json").stat().st_mtime_ns == stamp
+    _, reference = embedded_fdrl
+    assert round_files(layout, "fdrl") == round_files(reference, "fdrl")
+    assert encoder_files(layout, "fdrl") == encoder_files(reference, "fdrl")
+
