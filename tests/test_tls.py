@@ -9,16 +9,14 @@ holding the CA certificate and a registered key, and ``flwr run`` of this reposi
 - a SuperNode with the CA certificate but an unregistered key: the SuperLink refuses to activate it.
 
 Every process runs in its own process group on loopback ports picked free at start; all of them
-(and the SuperExec/app processes they spawn) are stopped in ``finally``, whatever happened.
+(and the SuperExec/app processes they spawn) are stopped in ``finally``, whatever happened, by
+``tests/flower_processes.stop_all`` (SIGTERM to groups and descendants, then SIGKILL).
 """
 
 from __future__ import annotations
 
-import contextlib
 import os
 import shutil
-import signal
-import socket
 import subprocess
 import sys
 import time
@@ -30,16 +28,12 @@ from fdrl.config import load_config
 from fdrl.io import read_json, write_bytes, write_text
 from fdrl.pipeline import prepare_run_dir
 
+from .flower_processes import free_port, stop_all
+
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 TASKS = ["reach-v3", "drawer-close-v3"]
 CONNECTION = "fdrl-tls-test"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def make_key(directory: Path, name: str) -> Path:
@@ -55,40 +49,6 @@ def make_key(directory: Path, name: str) -> Path:
     write_bytes(private.with_suffix(".pub"), key.public_key().public_bytes(
         serialization.Encoding.OpenSSH, serialization.PublicFormat.OpenSSH) + b"\n")
     return private
-
-
-def _children() -> dict[int, list[int]]:
-    tree: dict[int, list[int]] = {}
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            except (OSError, IndexError, ValueError):
-                continue
-            tree.setdefault(ppid, []).append(int(entry.name))
-    return tree
-
-
-def _cmdline(pid: int) -> str:
-    try:
-        return (Path("/proc") / str(pid) / "cmdline").read_bytes().replace(b"\0", b" ").decode()
-    except OSError:
-        return ""
-
-
-def process_tree(roots: list[int]) -> set[int]:
-    """``roots``, their descendants, and the processes started with ``--parent-pid`` of one of them
-    (Flower's SuperExec detaches into its own session and watches its parent by pid)."""
-    tree, found, todo = _children(), set(), list(roots)
-    while todo:
-        pid = todo.pop()
-        if pid in found:
-            continue
-        found.add(pid)
-        todo += tree.get(pid, [])
-        todo += [int(p.name) for p in Path("/proc").iterdir() if p.name.isdigit()
-                 and f"--parent-pid {pid} " in _cmdline(int(p.name)) + " "]
-    return found
 
 
 class Processes:
@@ -108,23 +68,10 @@ class Processes:
         return (self.log_dir / f"{name}.log").read_text(errors="replace")
 
     def stop(self) -> None:
-        pids = process_tree([p.pid for p, _ in self.procs.values() if p.poll() is None])
-        for sig, grace in ((signal.SIGTERM, 10.0), (signal.SIGKILL, 5.0)):
-            for proc, _ in self.procs.values():
-                if proc.poll() is None:
-                    with contextlib.suppress(ProcessLookupError):
-                        os.killpg(proc.pid, sig)
-            for pid in pids:
-                with contextlib.suppress(ProcessLookupError, PermissionError):
-                    os.kill(pid, sig)
-            deadline = time.monotonic() + grace
-            while time.monotonic() < deadline and any(p.poll() is None for p, _ in self.procs.values()):
-                time.sleep(0.1)
-        for proc, log in self.procs.values():
-            proc.wait(timeout=5)
+        survivors = stop_all([proc for proc, _ in self.procs.values()])
+        for _, log in self.procs.values():
             log.close()
-        left = {pid for pid in pids if Path(f"/proc/{pid}").exists() and "flower" in _cmdline(pid) + "flwr"}
-        assert not left, f"processes left running: {left}"
+        assert not survivors, f"processes left running: {survivors}"
 
 
 def run(env: dict[str, str], *args: str, timeout: float) -> subprocess.CompletedProcess:
