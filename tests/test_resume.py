@@ -140,11 +140,13 @@ def test_pretrain_killed_mid_run_resumes_to_identical_outputs(two_runs):
         assert (rounds / name).read_bytes() == content and (rounds / name).stat().st_mtime_ns == mtime
 
 
-def test_nan_loss_stops_training_keeps_the_checkpoint_and_resumes_after_a_fix(capsys, tmp_path):
+@pytest.mark.parametrize("eval_every", [100, 300])
+def test_nan_loss_stops_training_keeps_the_checkpoint_and_resumes_after_a_fix(capsys, tmp_path, eval_every):
     """A diverging learning rate: one line naming the loss, the agent and the step; the last good
-    checkpoint stays; lowering the rate in the run's config.toml and rerunning resumes from it."""
+    checkpoint stays (also when checkpoints fall between evaluations: eval_every=300, checkpoints every
+    100); lowering the rate in the run's config.toml and rerunning resumes from it."""
     out = tmp_path / "run"
-    rc = main([*TRAIN, "--set", "rl.learning_rate=1e30", "--out", str(out)])
+    rc = main([*TRAIN, "--set", "rl.learning_rate=1e30", "--set", f"rl.eval_every={eval_every}", "--out", str(out)])
     err = capsys.readouterr().err
     assert rc == 2 and "Traceback" not in err
     line = err.strip()
@@ -164,7 +166,7 @@ def test_nan_loss_stops_training_keeps_the_checkpoint_and_resumes_after_a_fix(ca
     captured = capsys.readouterr().out
     assert "resuming 1 agents at step 100" in captured
     rows = (out / "rl/raw/reach-v3/seed0/results.csv").read_text().splitlines()
-    assert [r.split(",")[3] for r in rows[1:]] == ["100", "200", "300"]
+    assert [r.split(",")[3] for r in rows[1:]] == [str(s) for s in range(eval_every, 301, eval_every)]
 
 
 def test_nan_loss_in_pretraining_names_round_and_client_and_writes_no_round(capsys, small_datasets, tmp_path):

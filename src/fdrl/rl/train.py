@@ -167,11 +167,15 @@ class BatchedTrainer:
                     break
         return 100.0 * successes.mean(axis=1), returns.mean(axis=1)
 
-    def record_evaluation(self) -> None:
+    def check_losses(self) -> None:
+        """A NaN/inf loss stops the run (``TrainingError`` naming the agent and step) before it is saved."""
         for name, value in self.last_losses.items():
             for k, agent in enumerate(self.agents):
                 check_finite(float(value[k]), what=name, where=f"{agent.method}/{agent.task}/seed{agent.seed_index} "
                              f"step {self.step}")
+
+    def record_evaluation(self) -> None:
+        self.check_losses()
         success, returns = self.evaluate()
         for k, agent in enumerate(self.agents):
             self.results[k].append((self.step, float(success[k]), float(returns[k])))
@@ -199,6 +203,7 @@ class BatchedTrainer:
             if self.checkpoint_path is not None and (self.step % cfg.checkpoint_every == 0
                                                      or self.step == cfg.total_steps):
                 # the final checkpoint keeps the agents but not the replay buffers (GBs at the paper's size)
+                self.check_losses()  # never overwrite the last good checkpoint with a diverged model
                 self.save_checkpoint(self.checkpoint_path, with_buffer=self.step < cfg.total_steps)
             progress.advance(name)
 
