@@ -73,6 +73,20 @@ def run_sb3(cfg, task: str, seed: int, steps: int) -> list[tuple[int, float, flo
     return rows
 
 
+def saturation(checkpoint: Path, hidden: list[int]) -> list[float]:
+    """Per agent of a raw-TD3 checkpoint: the fraction of action components with |pi(s)| > 0.99 on its replay states."""
+    from fdrl.io import load_tensors
+    from fdrl.rl.networks import StackedMLP
+
+    tensors = load_tensors(checkpoint)
+    K = tensors["actor.layers.0.weight"].shape[0]
+    actor = StackedMLP([torch.Generator() for _ in range(K)], [39, *hidden, 4], "tanh")
+    actor.load_state_dict({k[len("actor."):]: v for k, v in tensors.items() if k.startswith("actor.")})
+    with torch.no_grad():
+        actions = actor(tensors["buffer.observations"][:, -5000:])
+    return (actions.abs() > 0.99).float().mean(dim=(1, 2)).tolist()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=50_000, help="our TD3's steps per task")
@@ -83,7 +97,11 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--set", action="append", default=[], help="config override, e.g. rl.reward_scale=0.1")
     parser.add_argument("--out", type=Path, default=Path("runs/learning_check"))
+    parser.add_argument("--saturation", type=Path, help="only print the actor saturation of this checkpoint")
     args = parser.parse_args()
+    if args.saturation:
+        print("fraction of |pi(s)| > 0.99 per agent:", [f"{x:.2f}" for x in saturation(args.saturation, [256, 256])])
+        return
     torch.set_num_threads(args.threads)
     tasks = args.tasks.split(",")
     cfg = load_config(None, [f"rl.total_steps={args.steps or args.sb3_steps}", *args.set])
