@@ -75,12 +75,54 @@ def test_true_action_beats_a_permuted_one_on_validation(drawer):
     assert after > 0.6 and after > before + 0.1, (before, after)
 
 
-@pytest.mark.xfail(strict=True, reason="measured, as in the DESIGN prototype: with the paper's objective F_phi does "
-                   "not beat the trivial predictor z(s) on held-out episodes of a small dataset (MSE ratio 1.5-4.9 on "
-                   "drawer-open, 1.0-2.4 on reach)")
+# F_phi vs the trivial predictor z(s) on held-out episodes: val MSE ratio E||z_hat - z'||^2 / E||z - z'||^2
+# after 15 epochs at lr 1e-3, 3 init seeds each (measured; 5 random + 5 noisy-expert episodes of 200 steps,
+# collection seed in brackets):
+#   paper form, w_wa 1 (default)    drawer [0] 1.28-1.60, [1] 1.13-2.11, [2] 1.45-2.75; reach [0] 1.13-1.58,
+#                                    [1] 1.85-2.57, [2] 1.72-2.35; window-open [0] 1.41-1.98 (train split 1.0-2.2)
+#   residual form, w_wa 0.1         drawer [0] 0.86-0.89, [1] 0.87-1.52, [2] 0.98-1.03; reach [0] 0.93-0.95,
+#                                    [1] 1.03-1.11, [2] 1.02-1.06; window-open [0] 0.54-0.59, [1] 0.55-0.59, [2] 0.69-0.73
+# Why the paper form loses: z(s') differs from z(s) by ~2-4% of z's spread (trivial MSE 0.01-0.06 vs
+# std ~1 per dim), so F = MLP([z, a]) must learn the identity more precisely than that (paper form with
+# w_wa 0: 1.1 jointly, 0.93 after 40 more epochs on a frozen encoder); and eq 7 at T = 0.1, weight 1,
+# rewards exaggerated action sensitivity (cosines of nearly parallel vectors): on a frozen encoder 40
+# more epochs make the ratio worse (paper 1.3 -> 3.9-5.7, residual 1.0 -> 8.2-8.7). The residual form
+# with a small w_wa fixes both; the remaining margin is set by the learned z (a linear model on raw
+# observations predicts s' - s to a ratio of 0.02-0.06 on the same held-out episodes), and random-action
+# episodes stay near 1 (0.9-1.2) while expert ones reach 0.24-0.86, hence the data-seed dependence.
+RESIDUAL = {"dynamics_form": "residual", "weight_wrong_action": 0.1}
+
+
+@pytest.fixture(scope="module")
+def window():
+    """window-open-v3, collected and split like ``drawer``."""
+    torch.set_num_threads(1)
+    episodes = collect_episodes("window-open-v3", CollectSection(random_episodes=5, expert_episodes=5), 0,
+                                episode_steps=200)
+    splits = split_episodes(episodes, 0.2, 1)
+    return episodes_to_transitions(episodes, splits["train"]), episodes_to_transitions(episodes, splits["validation"])
+
+
+def _held_out_dynamics(data, seed: int, **overrides) -> dict[str, float]:
+    train, validation = data
+    stack = ClientStack.create(dataclasses.replace(FAST, learning_rate=1e-3, **overrides), [seed])
+    stack.train_round([train], 15, [seed])
+    return stack.validation_diagnostics([validation], [1])[0]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("task", ["drawer", "window"])
+def test_residual_dynamics_beat_the_trivial_predictor_on_validation(request, task, seed):
+    """Residual F_phi (z + MLP) with w_wa 0.1: z_hat(s, a) is closer to z(s') than z(s) is, on held-out
+    episodes (measured 0.86-0.89 on drawer-open, 0.54-0.59 on window-open), and the true action still
+    beats a permuted one in cosine for a majority (0.65-0.76)."""
+    diagnostics = _held_out_dynamics(request.getfixturevalue(task), seed, **RESIDUAL)
+    assert diagnostics["val_mse_ratio"] < 0.95, diagnostics
+    assert diagnostics["val_wrong_action_accuracy"] > 0.6, diagnostics
+
+
+@pytest.mark.xfail(strict=True, reason="measured (table above): with the paper's objective (F = MLP([z, a]), "
+                   "w_wa 1, T 0.1) F_phi does not beat the trivial predictor z(s) on held-out episodes of a small "
+                   "dataset (drawer-open 1.28-1.60 here; 1.1-2.8 over 3 collection seeds and 3 tasks)")
 def test_dynamics_beat_the_trivial_predictor_on_validation(drawer):
-    train, validation = drawer
-    stack = ClientStack.create(dataclasses.replace(FAST, learning_rate=1e-3), [0])
-    stack.train_round([train], 15, [0])
-    diagnostics = stack.validation_diagnostics([validation], [1])[0]
-    assert diagnostics["val_mse_ratio"] < 1.0, diagnostics
+    assert _held_out_dynamics(drawer, 0)["val_mse_ratio"] < 1.0

@@ -94,8 +94,9 @@ class RepresentationSection:
     encoder_hidden: list[int] = param([64, 64], "hidden layers of the state encoder E_theta (ReLU)", source="paper")
     dynamics_hidden: list[int] = param([64, 64], "hidden layers of the action-conditioned module F_phi (ReLU)",
                                        source="paper")
-    dynamics_form: str = param("paper", "F_phi output: paper = MLP([z, a]); residual = z + MLP([z, a])",
-                               choices=("paper", "residual"))
+    dynamics_form: str = param("paper", "F_phi output: paper = MLP([z, a]); residual = z + MLP([z, a]) (with "
+                               "weight_wrong_action 0.1 it beats the trivial z(s) on held-out episodes, the paper "
+                               "form does not: measured)", choices=("paper", "residual"))
     learning_rate: float = param(1e-4, "Adam learning rate of E_theta and F_phi", source="paper", min=0.0)
     batch_size: int = param(128, "minibatch size of local representation learning", source="paper", min=2)
     local_epochs: int = param(20, "passes over the client's training split per federated round", source="paper", min=1)
@@ -121,7 +122,8 @@ class RepresentationSection:
         "paper", "eq 4 as written (paper) or only over pairs with different rewards "
         "(reward_masked, Jonschkowski & Brock 2015)", source="paper", choices=("paper", "reward_masked"))
     weight_dynamics: float = param(1.0, "w_dyn in eq 8", min=0.0)
-    weight_wrong_action: float = param(1.0, "w_wa in eq 8", min=0.0)
+    weight_wrong_action: float = param(1.0, "w_wa in eq 8; at T 0.1 it outweighs eq 6 and makes F worse than the "
+                                       "trivial z(s) (measured; 0.1 with the residual form)", min=0.0)
     contrastive_temperature: float = param(0.1, "temperature T of the wrong-action loss (eq 7)", min=1e-8)
     contrastive_eps: float = param(1e-6, "epsilon inside the log of eq 7 for numerical stability", min=0.0)
     observation_std_floor: float = param(
