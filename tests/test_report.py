@@ -164,3 +164,19 @@ def test_report_is_current_until_an_input_changes(tmp_path):
     assert report_is_current(layout)
     (layout.report / "index.html").unlink()
     assert not report_is_current(layout)
+
+
+def test_tasks_without_any_success_are_flagged(tmp_path):
+    from fdrl.evaluation.tables import stability_table
+
+    config = load_config("smoke", ["run.tasks=reach-v3,drawer-close-v3", "rl.seeds=2"])
+    layout = RunLayout(tmp_path)
+    for method in ("fdrl", "fedavg"):
+        for seed in range(2):
+            write_results(layout, method, "reach-v3", seed, [0.0, 0.0, 0.0, 0.0])
+            write_results(layout, method, "drawer-close-v3", seed, [0.0, 50.0 * seed, 0.0, 100.0])
+    rows = stability_table(load_curves(layout, ["fdrl", "fedavg"], config.run.tasks), ["fdrl", "fedavg"],
+                           config.run.tasks, config.report)
+    flags = {(r["task"], r["method"]): (r["no_success"], r["saturated"]) for r in rows}
+    assert flags[("reach-v3", "fdrl")] == (True, False)
+    assert flags[("drawer-close-v3", "fedavg")] == (False, False)

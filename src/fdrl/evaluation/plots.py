@@ -54,11 +54,12 @@ def learning_curves(curves: dict[tuple[str, str], Curves], methods: list[str], t
             if c is None:
                 continue
             mean, low, high = mean_ci(c.success, ci_method, bootstrap_samples=bootstrap_samples)
-            ax.plot(c.steps, mean, color=color(method), lw=1.6, marker="o" if c.steps.size < 12 else None,
-                    ms=3, label=f"{label(method)} (n={len(c.seeds)})")
+            ours = method == "fdrl"  # drawn on top: overlapping curves (e.g. all at 0%) must not hide it
+            ax.plot(c.steps, mean, color=color(method), lw=2.0 if ours else 1.4, zorder=4 if ours else 3,
+                    marker="o" if c.steps.size < 12 else None, ms=3, label=f"{label(method)} (n={len(c.seeds)})")
             if np.all(np.isfinite(low)):
                 ax.fill_between(c.steps, np.clip(low, 0, 100), np.clip(high, 0, 100), color=color(method),
-                                alpha=0.18, lw=0)
+                                alpha=0.15, lw=0, zorder=1)
         ax.set_title(f"({letter}) {task}", fontsize=9)
         ax.set_ylim(-3, 103)
         ax.grid(alpha=0.3)

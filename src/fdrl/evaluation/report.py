@@ -166,6 +166,7 @@ def _sections(config, layout, curves, stability_rows, aggregate_rows, weight_row
                       "`report` is the last report's own time.")
 
     n_sat = len({r["task"] for r in stability_rows if r["saturated"]})
+    n_none = len({r["task"] for r in stability_rows if r["no_success"]})
     windows = sorted({(r["window"], r["checkpoints"]) for r in stability_rows})
     window_text = ", ".join(f"{w} of {n}" for w, n in windows) or "none yet"
     table2 = Section("Table 2 analogue: stability over the first "
@@ -178,7 +179,8 @@ def _sections(config, layout, curves, stability_rows, aggregate_rows, weight_row
         "Std of AUC: std across seeds of each seed's area (sum of success over the window), the paper's text "
         "definition. In parentheses: F-DRL's relative change against FedAvg on the same task (negative = more "
         f"stable). Tasks where every method reached {rcfg.saturation_threshold:.0f}% within the first quarter of "
-        f"checkpoints are marked saturated ({n_sat} here): the paper omits those, variance is not informative.")
+        f"checkpoints are marked saturated ({n_sat} here): the paper omits those, variance is not informative; "
+        f"so is it where no method succeeded at any checkpoint (marked no success, {n_none} here).")
     table2.table(tables.stability_cells(stability_rows) if stability_rows else (["Status"], [["no RL results yet"]]))
     table2.text("CSV: `tables/stability.csv`.")
 

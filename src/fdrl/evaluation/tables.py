@@ -17,7 +17,7 @@ METHOD_LABELS = {"fdrl": "F-DRL (ours)", "fedavg": "FedAvg", "centralized": "Cen
 
 TABLE2_COLUMNS = ("task", "method", "seeds", "checkpoints", "window", "final_success", "mean_seed_std",
                   "auc_of_std", "std_of_auc", "d_mean_seed_std_vs_fedavg", "d_auc_of_std_vs_fedavg",
-                  "d_std_of_auc_vs_fedavg", "saturated")
+                  "d_std_of_auc_vs_fedavg", "saturated", "no_success")
 
 
 def label(method: str) -> str:
@@ -28,18 +28,20 @@ def stability_table(curves: dict[tuple[str, str], Curves], methods: list[str], t
                     cfg: ReportSection) -> list[dict]:
     """One row per (task, method) with Table 2's metrics; ``fdrl`` rows carry the relative change (%) of each
     std metric against ``fedavg`` on the same task (negative = more stable); ``saturated`` flags tasks where
-    every method reached ``cfg.saturation_threshold`` early (section 4.4 omits those from Table 2)."""
+    every method reached ``cfg.saturation_threshold`` early (section 4.4 omits those from Table 2), ``no_success``
+    tasks where no method succeeded at any checkpoint (their stds are 0 and say nothing either)."""
     rows = []
     for task in tasks:
         present = [m for m in methods if (m, task) in curves]
         is_saturated = saturated({m: curves[(m, task)].success for m in present}, cfg.saturation_threshold)
+        no_success = all(not np.any(curves[(m, task)].success > 0) for m in present)
         metrics = {m: stability(curves[(m, task)].success, cfg.stability_window, cfg.std_ddof) for m in present}
         for m in present:
             s, c = metrics[m], curves[(m, task)]
             row = {"task": task, "method": m, "seeds": len(c.seeds), "checkpoints": int(c.steps.size),
                    "window": s.window_checkpoints, "final_success": s.final_success,
                    "mean_seed_std": s.mean_seed_std, "auc_of_std": s.auc_of_std, "std_of_auc": s.std_of_auc,
-                   "saturated": is_saturated}
+                   "saturated": is_saturated, "no_success": no_success}
             ref = metrics.get("fedavg") if m == "fdrl" else None
             for key in ("mean_seed_std", "auc_of_std", "std_of_auc"):
                 row[f"d_{key}_vs_fedavg"] = relative_change(getattr(s, key), getattr(ref, key)) if ref else math.nan
@@ -94,7 +96,8 @@ def stability_cells(rows: list[dict]) -> Cells:
     header = ["Task", "Method", "Seeds", "Final success (%)", "Mean seed std ↓", "AUC of std ↓", "Std of AUC ↓"]
     body, previous = [], None
     for r in rows:
-        task = (r["task"] + (" (saturated)" if r["saturated"] else "")) if r["task"] != previous else ""
+        flag = " (saturated)" if r["saturated"] else " (no success)" if r["no_success"] else ""
+        task = r["task"] + flag if r["task"] != previous else ""
         previous = r["task"]
         cells = [_num(r[k]) + _delta(r.get(f"d_{k}_vs_fedavg")) if r["seeds"] > 1 else "n/a (1 seed)"
                  for k in ("mean_seed_std", "auc_of_std", "std_of_auc")]
