@@ -146,7 +146,11 @@ def test_nothing_sent_is_shaped_or_valued_like_data(flower_run, small_datasets):
         sent = np.concatenate([a.ravel().astype(np.float64) for a in arrays.values()] + [
             np.ravel(np.asarray(v, dtype=np.float64)) for v in metrics.values()])
         data = load_client_data(layout.dataset(TASKS[int(stem[7])]), TASKS[int(stem[7])])
-        assert sent.size < 10_000 < data.train.observations.size  # far less than the data it was trained on
+        from fdrl.federation.client import initial_global
+
+        model = sum(a.size for a in initial_global(config).values())
+        scalars = 2 + len(metrics["summary"]) + sum(len(v) for k, v in metrics.items() if k.startswith("loss."))
+        assert sent.size == model + scalars  # fixed by the model and the epochs, whatever the data size
         values = set(sent.astype(np.float32).tolist())
         for table in (data.train.observations[:50], data.train.actions[:50]):
             for row in table:
