@@ -89,7 +89,10 @@ def test_true_action_beats_a_permuted_one_on_validation(drawer):
 # more epochs make the ratio worse (paper 1.3 -> 3.9-5.7, residual 1.0 -> 8.2-8.7). The residual form
 # with a small w_wa fixes both; the remaining margin is set by the learned z (a linear model on raw
 # observations predicts s' - s to a ratio of 0.02-0.06 on the same held-out episodes), and random-action
-# episodes stay near 1 (0.9-1.2) while expert ones reach 0.24-0.86, hence the data-seed dependence.
+# episodes stay near 1 (0.9-1.2) while expert ones reach 0.24-0.86, hence the data-seed dependence. A ridge
+# fit of z' - z on [z, a, z (x) a] (train split) does no better on validation (0.74-1.33), so the limit is
+# what the priors put into z, not F's optimisation; 10 + 10 episodes of 500 steps do not lift it (drawer
+# and reach, seeds 1-2: residual 0.80-1.10, paper 1.08-2.09).
 RESIDUAL = {"dynamics_form": "residual", "weight_wrong_action": 0.1}
 
 
