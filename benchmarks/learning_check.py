@@ -1,12 +1,14 @@
 """Learning check: does our `raw` TD3 learn MetaWorld, and how does it compare with Stable-Baselines3's TD3?
 
-Our four tasks run as ONE batched trainer (one agent per task, the same seed index), with the rl
-section of the config (defaults, plus ``--set rl.key=value`` overrides); SB3's TD3 runs with identical
-hyperparameters on each task one after the other, for ``--sb3-steps`` steps (0 = skip). Both evaluate
-``rl.eval_episodes`` deterministic episodes every ``rl.eval_every`` steps on an evaluation environment
-with its own seed; success = ``info['success']`` at any step. Writes ``<out>/curves.csv`` and prints a table.
+Our four tasks run as ONE batched trainer (one agent per task and reward scale, the same seed index), with
+the rl section of the config (defaults, plus ``--set rl.key=value`` overrides); SB3's TD3 runs with
+identical hyperparameters (rewards scaled by ``rl.reward_scale`` like ours) on each task in turn, for
+``--sb3-steps`` steps (0 = skip). Both evaluate ``rl.eval_episodes`` deterministic episodes every
+``rl.eval_every`` steps on an evaluation environment with its own seed; success = ``info['success']`` at any
+step. Writes ``<out>/curves.csv`` and prints a table; ``--saturation CHECKPOINT`` prints how many of each
+agent's actions sit at the tanh bounds.
 
-    python benchmarks/learning_check.py --steps 50000 --sb3-steps 20000 --out runs/learning_check
+    python benchmarks/learning_check.py --steps 50000 --reward-scales 1,0.1 --sb3-steps 20000 --set rl.reward_scale=1
 """
 
 from __future__ import annotations
@@ -62,7 +64,10 @@ def run_sb3(cfg, task: str, seed: int, steps: int) -> list[tuple[int, float, flo
                 print(f"sb3 {task} step {rows[-1][0]} success {rows[-1][1]:g} return {rows[-1][2]:.1f}", flush=True)
             return True
 
+    import gymnasium as gym
+
     env = make_env(task, AgentSpec("raw", task, 0, seed, Path()).env_seed, cfg.run.episode_steps)
+    env = gym.wrappers.TransformReward(env, lambda r: r * rl.reward_scale)  # as our replay buffer stores it
     model = TD3("MlpPolicy", env, learning_rate=rl.learning_rate, buffer_size=min(rl.buffer_size, steps),
                 learning_starts=rl.learning_starts, batch_size=rl.batch_size, tau=rl.tau, gamma=rl.gamma,
                 train_freq=1, gradient_steps=1, policy_delay=rl.policy_delay, target_policy_noise=rl.target_noise,
