@@ -157,7 +157,8 @@ def test_a_client_that_raises_is_excluded_and_the_others_are_unchanged(data_dir,
     broken.train = broken.train.take(np.arange(10))  # fewer rows than a minibatch: local training raises
     theta0 = initial_global(config)
     stack = create_stack(config, 3, "cpu")
-    replies, failures = robust_client_round(stack, TASKS, [data[0], broken, data[2]], theta0, 1, config, "cpu")
+    replies, failures = robust_client_round(stack, TASKS, [data[0], broken, data[2]], theta0, 1, config, "cpu",
+                                            "fdrl")
     assert [r.client for r in replies] == [TASKS[0], TASKS[2]]
     assert list(failures) == [TASKS[1]] and "DataError" in failures[TASKS[1]]
     pair = create_stack(config, 2, "cpu")
@@ -200,7 +201,7 @@ def test_flower_client_that_raises_in_one_round_does_not_stop_the_run(data_dir, 
 
     tasks = TASKS[:2]
     config, layout = make_run(data_dir, tmp_path / "run", "federation.engine=flower", tasks=tasks)
-    run_simulation(config, layout, "fedavg", client_app=make_client_app(fail_at={tasks[1]: 1}))
+    run_simulation(config, layout, "fedavg", client_app=make_client_app(fail_at={tasks[1]: 1}, simulation=True))
     first = read_json(layout.rounds("fedavg") / "round_0001.json")
     second = read_json(layout.rounds("fedavg") / "round_0002.json")
     assert first["participants"] == [tasks[0]] and first["weights"] == [1.0, 0.0]

@@ -41,7 +41,7 @@ def spy_client_app(record_dir: Path, poison: dict[tuple[int, int], str]):
     from fdrl.federation.flower_app import make_client_app
     from fdrl.io import save_arrays, write_json
 
-    inner = make_client_app()
+    inner = make_client_app(simulation=True)
 
     def record_and_poison(message: Message, context, call_next) -> Message:
         reply = call_next(message, context)

@@ -177,7 +177,8 @@ def test_nan_loss_in_pretraining_names_round_and_client_and_writes_no_round(caps
     rc = main([*PRETRAIN, "--set", "representation.learning_rate=1e30", "--out", str(out)])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and "Traceback" not in err and "\n" not in err, err
-    for needle in ("round 1 of fdrl pretraining", TASKS[0], TASKS[1], "representation loss", "epoch 0"):
+    for needle in ("in stage 'pretrain' (method fdrl, client reach-v3, round 1, epoch 0", "representation loss",
+                   "nothing was saved", "representation.learning_rate"):
         assert needle in err, (needle, err)
     assert not (out / "pretrain" / "fdrl" / "state.npz").exists()
     assert not list((out / "pretrain" / "fdrl").glob("rounds/*.json"))

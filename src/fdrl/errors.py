@@ -27,11 +27,22 @@ class FederationError(FdrlError):
     """A federated round that cannot complete (e.g. no client replied)."""
 
 
+class NonFiniteError(TrainingError):
+    """A NaN or inf loss; ``what``, ``value`` and ``where`` let a caller name more context (client, round)."""
+
+    def __init__(self, message: str, what: str = "", value: float = float("nan"), where: str = "") -> None:
+        super().__init__(message)
+        self.what, self.value, self.where = what, value, where
+
+    def __reduce__(self):  # picklable across worker processes with its fields
+        return type(self), (str(self), self.what, self.value, self.where)
+
+
 def check_finite(value: float, *, what: str, where: str) -> float:
-    """Raise ``TrainingError`` naming ``what`` and ``where`` if ``value`` is NaN or inf."""
+    """Raise ``NonFiniteError`` (a ``TrainingError``) naming ``what`` and ``where`` if ``value`` is NaN or inf."""
     if value != value or value in (float("inf"), float("-inf")):
-        raise TrainingError(
+        raise NonFiniteError(
             f"{what} became {value} at {where}; the last good checkpoint is kept. Lower the learning rate in "
-            "the run directory's config.toml (or check the data), then resume with `fdrl <stage> --out RUN_DIR`."
-        )
+            "the run directory's config.toml (or check the data), then resume with `fdrl <stage> --out RUN_DIR`.",
+            what, value, where)
     return value

@@ -95,19 +95,34 @@ def _round_losses(entry: object) -> dict[str, float]:
     return {k: float(np.mean(v)) for k, v in terms.items()}
 
 
+def _redo_pretraining(layout: RunLayout, method: str) -> str:
+    """The fix for a damaged round log: round logs cannot be rebuilt from the final state, only rerun."""
+    return (f"round logs cannot be rebuilt, so delete {layout.pretrain(method)} and "
+            f"{layout.stage_marker(f'pretrain-{method}')}, then rerun `fdrl pretrain --method {method}`")
+
+
+def _read_round(layout: RunLayout, method: str, path: Path) -> dict:
+    try:
+        log = read_json(path)
+    except DataError:
+        log = None
+    if not isinstance(log, dict):
+        raise DataError(f"round log {path} is corrupt; {_redo_pretraining(layout, method)}") from None
+    return log
+
+
 def load_rounds(layout: RunLayout, method: str) -> Rounds:
     """Stack ``rounds/round_XXXX.json`` of ``method`` into arrays; an empty ``Rounds`` if none exist yet."""
     paths = sorted(layout.rounds(method).glob("round_*.json"))
     result = Rounds(method)
-    logs = [read_json(p) for p in paths]
+    logs = [_read_round(layout, method, p) for p in paths]
     if not logs:
         return result
     clients = list(logs[0].get("clients") or [])
     weights, similarity = [], []
     for path, log in zip(paths, logs, strict=True):
         if list(log.get("clients") or []) != clients:
-            raise DataError(f"{path} lists other clients than {paths[0].name}; delete the pretraining of {method} "
-                            f"and rerun `fdrl pretrain --method {method}`")
+            raise DataError(f"{path} lists other clients than {paths[0].name}; {_redo_pretraining(layout, method)}")
         result.rounds.append(int(log.get("round", len(result.rounds) + 1)))
         if log.get("weights") is not None:
             weights.append(np.asarray(log["weights"], dtype=np.float64))

@@ -10,8 +10,14 @@
 Replies are matched to clients by the client id they carry (node ids are random), so the order is
 the config order whatever order they arrive in. Every node is sampled every round. The server sends
 the resolved config (TOML text) in every train message, so all clients train with the server's
-hyperparameters. Node config: ``partition-id``, ``num-partitions`` and optionally ``run-dir`` (the
-client's own run directory holding ``data/<task>``; in simulation the server's run directory).
+hyperparameters. Node config: ``partition-id``, ``num-partitions`` and ``run-dir`` (the client's own
+run directory holding ``data/<task>``). ``run-dir`` is required in deployment (``app``): a client
+never reads or writes where the server tells it. Only the simulation engine's app
+(``simulation_app``: server and clients are one trusted process tree) falls back to the server's.
+
+A client whose loss becomes NaN or inf replies with the numbers of that failure instead of arrays;
+the server then stops the run with ``client.divergence_error``, as the embedded engine does. A client
+that raises or times out is excluded from the round and logged.
 """
 
 from __future__ import annotations
@@ -31,11 +37,11 @@ from flwr.serverapp import Grid, ServerApp
 from flwr.serverapp.strategy import FedAvg
 
 from fdrl.config import Config, load_config, read_toml, to_toml
-from fdrl.errors import FederationError
+from fdrl.errors import FederationError, NonFiniteError, check_finite
 from fdrl.federation import strategies
 from fdrl.federation.client import client_round, create_stack, finish_clients, initial_global, to_numpy
 from fdrl.federation.methods import client_ids, encoder_path, load_client, publish_encoders, summary_dim
-from fdrl.federation.protocol import ClientReply
+from fdrl.federation.protocol import ClientReply, divergence_error, failed_epoch
 from fdrl.federation.records import ServerState, load_state, save_state, write_round
 from fdrl.federation.validation import ReplySpec
 from fdrl.io import load_arrays, save_arrays
@@ -80,15 +86,24 @@ def records_to_reply(content: RecordDict) -> ClientReply:
 # ----------------------------------------------------------------------------- client side
 
 
-def _client_context(message: Message, context: Context) -> tuple[Config, RunLayout, str, str, int]:
-    """The server's config, this node's run directory, the method, this client's id and round."""
+def _client_context(message: Message, context: Context,
+                    server_paths: bool = False) -> tuple[Config, RunLayout, str, str, int]:
+    """The server's config, this node's run directory, the method, this client's id and round.
+
+    The run directory comes from this node's own config (``run-dir``); only with ``server_paths``
+    (the simulation engine) may the server's ``run-dir`` stand in for a missing one.
+    """
     cfg = message.content["config"]
     if "config-toml" not in cfg or "method" not in cfg:
         raise FederationError("the server's message carries no fdrl config; run the fdrl ServerApp "
                               "(fdrl.federation.flower_app:server_app) with this ClientApp")
+    run_dir = context.node_config.get("run-dir") or (cfg.get("run-dir") if server_paths else None)
+    if not run_dir:
+        raise FederationError("this SuperNode has no run-dir in its node config, and a client never uses a path "
+                              "the server sends; restart it with --node-config \"partition-id=I num-partitions=N "
+                              "run-dir='/path/to/client/run'\" (see docs/deployment.md)")
     config = _config_from_text(str(cfg["config-toml"]))
     method = str(cfg["method"])
-    run_dir = context.node_config.get("run-dir") or cfg["run-dir"]
     partition = int(context.node_config["partition-id"])
     clients = client_ids(config, method)
     if not 0 <= partition < len(clients):
@@ -151,14 +166,34 @@ def _save_local_state(context: Context, layout: RunLayout, method: str, client: 
             old.unlink(missing_ok=True)
 
 
-def make_client_app(fail_at: Mapping[str, int] | None = None) -> ClientApp:
-    """The fdrl ``ClientApp``; ``fail_at`` (client -> round) makes that client raise in that round (tests)."""
+def divergence_to_records(client: str, exc: NonFiniteError) -> RecordDict:
+    """A client's reply when its loss became NaN or inf: which loss, its value, the epoch (no arrays)."""
+    return RecordDict({"info": ConfigRecord({"client": client, "diverged": exc.what[:100], "value": str(exc.value),
+                                             "epoch": failed_epoch(exc)})})
+
+
+def records_to_divergence(content: RecordDict) -> tuple[str, str, float, int] | None:
+    """(client, loss name, value, epoch) of a divergence reply, None for any other reply."""
+    info = content.config_records.get("info")
+    if info is None or "diverged" not in info:
+        return None
+    what = " ".join(str(info["diverged"]).split())[:100]
+    return str(info["client"]), what, float(str(info.get("value", "nan"))), int(info.get("epoch", -1))
+
+
+def make_client_app(fail_at: Mapping[str, int] | None = None, diverge_at: Mapping[str, int] | None = None,
+                    simulation: bool = False) -> ClientApp:
+    """The fdrl ``ClientApp``; ``simulation`` lets it fall back to the server's run directory.
+
+    For tests: ``fail_at`` (client -> round) makes that client raise in that round, ``diverge_at`` makes
+    its loss NaN in that round (through the same check local training uses).
+    """
     app = ClientApp()
-    failures = dict(fail_at or {})
+    failures, divergences = dict(fail_at or {}), dict(diverge_at or {})
 
     @app.train()
     def train(message: Message, context: Context) -> Message:
-        config, layout, method, client, round_number = _client_context(message, context)
+        config, layout, method, client, round_number = _client_context(message, context, simulation)
         if failures.get(client) == round_number:
             raise RuntimeError(f"injected failure of {client} in round {round_number}")
         _set_threads(config)
@@ -168,13 +203,18 @@ def make_client_app(fail_at: Mapping[str, int] | None = None) -> ClientApp:
             stack.load_state_arrays(0, state)
         global_params = from_record(message.content["arrays"])
         data = _client_data(config, layout, method, client)
-        (reply,) = client_round(stack, [client], [data], global_params, round_number, config)
+        try:
+            if divergences.get(client) == round_number:
+                check_finite(float("nan"), what="representation loss state_total", where="client 0, epoch 0")
+            (reply,) = client_round(stack, [client], [data], global_params, round_number, config)
+        except NonFiniteError as exc:  # the server stops the run; this client's state stays at the last round
+            return Message(divergence_to_records(client, exc), reply_to=message)
         _save_local_state(context, layout, method, client, round_number, to_numpy(stack.state_arrays(0)))
         return Message(reply_to_records(reply, int(context.node_config["partition-id"])), reply_to=message)
 
     @app.query("export")
     def export(message: Message, context: Context) -> Message:
-        config, layout, method, client, round_number = _client_context(message, context)
+        config, layout, method, client, round_number = _client_context(message, context, simulation)
         stack = create_stack(config, 1, "cpu")
         state = _load_local_state(context, layout, method, client, round_number)
         if state is None:
@@ -196,7 +236,10 @@ def _set_threads(config: Config) -> None:
 
 
 app = make_client_app()
-"""The ``ClientApp`` named in ``[tool.flwr.app.components]``."""
+"""The ``ClientApp`` named in ``[tool.flwr.app.components]`` (deployment: ``run-dir`` from the node config)."""
+
+simulation_app = make_client_app(simulation=True)
+"""The ``ClientApp`` of ``run_simulation`` (one trusted process tree: the server's run directory)."""
 
 
 # ----------------------------------------------------------------------------- server side
@@ -231,7 +274,7 @@ class FdrlStrategy(FedAvg):
     def aggregate_train(self, server_round: int,
                         replies: Iterable[Message]) -> tuple[ArrayRecord | None, MetricRecord | None]:
         round_number = self.fdrl_round(server_round)
-        parsed, failures, unattributed = [], {}, {}
+        parsed, failures, unattributed, diverged = [], {}, {}, {}
         for message in replies:
             node = message.metadata.src_node_id
             if message.has_error():
@@ -242,12 +285,20 @@ class FdrlStrategy(FedAvg):
                     unattributed[f"node {node}"] = reason
                 continue
             try:
+                divergence = records_to_divergence(message.content)
+                if divergence is not None:
+                    diverged[divergence[0]] = divergence
+                    continue
                 reply = records_to_reply(message.content)
             except (KeyError, TypeError, ValueError) as exc:
                 unattributed[f"node {node}"] = f"malformed reply ({type(exc).__name__})"
                 continue
             self.node_clients[node] = reply.client
             parsed.append(reply)
+        first = next((diverged[c] for c in self.clients if c in diverged), None)
+        if first is not None:  # a numerical failure stops the run (embedded engine: the same error)
+            self.error = divergence_error(self.method, first[0], round_number, first[1], first[2], first[3])
+            raise self.error
         try:
             outcome = strategies.server_round(self.method, round_number, self.clients, parsed, failures,
                                               self.global_params, self.spec, self.config.federation)
@@ -356,7 +407,7 @@ def run_simulation(config: Config, layout: RunLayout, method: str, progress: Pro
                              "logging_level": logging.ERROR, "log_to_driver": False}}
     with tempfile.TemporaryDirectory(prefix="fdrl-ray-", dir="/tmp") as tmp, flower_environment(Path(tmp)):
         try:
-            flower_run_simulation(server_app=server, client_app=client_app or app, num_supernodes=n,
+            flower_run_simulation(server_app=server, client_app=client_app or simulation_app, num_supernodes=n,
                                   backend_config=backend)
         except Exception:
             if not server.errors:  # type: ignore[attr-defined]

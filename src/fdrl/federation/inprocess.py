@@ -10,15 +10,22 @@ stack each), which only pays off on otherwise idle cores.
 
 from __future__ import annotations
 
+import ctypes
+import os
+import signal
+import sys
+import threading
+import time
 from collections.abc import Sequence
 
 import numpy as np
 
 from fdrl.config import Config
 from fdrl.data import ClientData
+from fdrl.errors import NonFiniteError
 from fdrl.federation.client import client_round, create_stack, finish_clients, initial_global, to_numpy
 from fdrl.federation.methods import client_ids, encoder_paths, load_client, publish_encoders, summary_dim
-from fdrl.federation.protocol import ClientReply
+from fdrl.federation.protocol import ClientReply, divergence_error, failed_epoch
 from fdrl.federation.records import ServerState, client_states, load_state, restore_clients, save_state, write_round
 from fdrl.federation.strategies import server_round
 from fdrl.federation.validation import ReplySpec
@@ -27,11 +34,14 @@ from fdrl.progress import NULL_PROGRESS, Progress
 
 
 def robust_client_round(stack, clients: Sequence[str], data: Sequence[ClientData], global_params: dict,
-                        round_number: int, config: Config, device: str) -> tuple[list[ClientReply], dict[str, str]]:
+                        round_number: int, config: Config, device: str,
+                        method: str) -> tuple[list[ClientReply], dict[str, str]]:
     """``client_round`` over the whole stack; if it raises, each client alone, excluding those that raise.
 
     Returns the replies and ``client -> reason`` for the clients that failed; a failed client keeps
     its state from before the round. Client i alone is bitwise identical to client i in the stack.
+    A client whose loss becomes NaN or inf is not excluded: ``TrainingError`` (``divergence_error``)
+    stops the run, as in the Flower app.
     """
     before = client_states(stack, list(clients))
     try:
@@ -45,6 +55,8 @@ def robust_client_round(stack, clients: Sequence[str], data: Sequence[ClientData
         try:
             replies += client_round(single, [client], [data[i]], global_params, round_number, config)
             stack.load_state_arrays(i, to_numpy(single.state_arrays(0)))
+        except NonFiniteError as exc:
+            raise divergence_error(method, client, round_number, exc.what, exc.value, failed_epoch(exc)) from None
         except Exception as exc:  # noqa: BLE001
             failures[client] = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
             stack.load_state_arrays(i, before[client])
@@ -66,7 +78,7 @@ class ClientGroup:
     def round(self, global_params: dict[str, np.ndarray], round_number: int):
         """One round of these clients: replies, failures and their new states."""
         replies, failures = robust_client_round(self.stack, self.clients, self.data, global_params, round_number,
-                                                self.config, self.device)
+                                                self.config, self.device, self.method)
         return replies, failures, client_states(self.stack, self.clients)
 
     def finish(self, global_params: dict[str, np.ndarray]) -> None:
@@ -77,8 +89,37 @@ _GROUP: ClientGroup | None = None
 """The client group of a worker process (set by ``_init_worker``)."""
 
 
-def _init_worker(threads: int, *args) -> None:
+PR_SET_PDEATHSIG = 1
+"""prctl option (linux/prctl.h): the signal this process gets when its parent dies."""
+
+
+def watch_parent(parent: int, poll_s: float = 0.5) -> None:
+    """End this process when ``parent`` dies (a SIGKILLed main process must not leave workers running).
+
+    On Linux the kernel sends SIGKILL (``prctl(PR_SET_PDEATHSIG)``); elsewhere a daemon thread polls
+    ``os.getppid()``. Either way a parent that died before the watch started is caught too.
+    """
+    armed = False
+    if sys.platform.startswith("linux"):
+        try:
+            armed = ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) == 0
+        except (OSError, AttributeError):
+            armed = False
+    if os.getppid() != parent:
+        os._exit(1)
+    if not armed:
+        threading.Thread(target=_poll_parent, args=(parent, poll_s), daemon=True, name="fdrl-parent-watch").start()
+
+
+def _poll_parent(parent: int, poll_s: float) -> None:
+    while os.getppid() == parent:
+        time.sleep(poll_s)
+    os._exit(1)
+
+
+def _init_worker(parent: int, threads: int, *args) -> None:
     global _GROUP
+    watch_parent(parent)
     import torch
 
     torch.set_num_threads(threads)
@@ -94,7 +135,9 @@ def _worker_finish(global_params: dict[str, np.ndarray]) -> None:
 
 
 class WorkerGroup:
-    """A ``ClientGroup`` in its own process (one torch thread), for ``federation.embedded_workers`` > 1."""
+    """A ``ClientGroup`` in its own process (one torch thread), for ``federation.embedded_workers`` > 1.
+
+    The worker dies with this process (``watch_parent``), also when this one is SIGKILLed."""
 
     def __init__(self, *args) -> None:
         import multiprocessing
@@ -103,7 +146,7 @@ class WorkerGroup:
         config = args[0]
         threads = config.run.torch_threads or 1
         self.executor = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
-                                            initializer=_init_worker, initargs=(threads, *args))
+                                            initializer=_init_worker, initargs=(os.getpid(), threads, *args))
 
     def submit_round(self, global_params, round_number):
         return self.executor.submit(_worker_round, global_params, round_number)

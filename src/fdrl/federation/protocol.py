@@ -4,15 +4,19 @@ A reply carries the client's shared parameters after local training (the state e
 plus F_phi when ``federation.share_dynamics``), its summary e_i (the Gram fingerprint of section
 3.4.2), its per-epoch losses and its number of training examples. Raw data, replay buffers and
 policies never leave a client. Seeds are derived from (run seed, client id, round) so that the
-embedded runner and Flower train every client identically.
+embedded runner and Flower train every client identically. A client whose loss became NaN or inf
+sends no arrays: both engines stop the run with ``divergence_error`` (one line, for resume).
 """
 
 from __future__ import annotations
 
+import re
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from fdrl.errors import NonFiniteError, TrainingError
 
 POOLED_CLIENT = "pooled"
 """Client id of the centralized baseline: one client holding the pooled data of every task."""
@@ -56,3 +60,23 @@ def round_seed(run_seed: int, client: str, round_number: int) -> int:
 def init_seed(run_seed: int) -> int:
     """The seed of theta^0: every client starts from the same initial networks (Algorithm 1)."""
     return derive_seed(run_seed, "init")
+
+
+def failed_epoch(exc: NonFiniteError) -> int:
+    """The local epoch in which a stack of one client hit a non-finite loss (-1 if not named)."""
+    match = re.search(r"epoch (\d+)", exc.where)
+    return int(match.group(1)) if match else -1
+
+
+def divergence_error(method: str, client: str, round_number: int, what: str, value: float, epoch: int) -> TrainingError:
+    """The one-line error that stops pretraining when ``client``'s loss became NaN or inf (both engines).
+
+    A non-finite loss is a numerical failure of the run's hyperparameters, not a faulty client, so the
+    run stops (instead of excluding the client) and the last completed round's state is kept for resume.
+    """
+    at = f"client {client}, round {round_number}" + (f", epoch {epoch}" if epoch >= 0 else "")
+    kept = (f"pretrain/{method}/state.npz keeps round {round_number - 1}" if round_number > 1
+            else "no round had completed, nothing was saved")
+    return TrainingError(f"{what} became {value} in stage 'pretrain' (method {method}, {at}); {kept}. Lower "
+                         f"representation.learning_rate in the run directory's config.toml (or check {client}'s "
+                         f"data), then rerun `fdrl pretrain --method {method} --out RUN_DIR` to resume")
