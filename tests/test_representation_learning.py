@@ -81,7 +81,8 @@ def test_true_action_beats_a_permuted_one_on_validation(drawer):
 #   paper form, w_wa 1 (default)    drawer [0] 1.28-1.60, [1] 1.13-2.11, [2] 1.45-2.75; reach [0] 1.13-1.58,
 #                                    [1] 1.85-2.57, [2] 1.72-2.35; window-open [0] 1.41-1.98 (train split 1.0-2.2)
 #   residual form, w_wa 0.1         drawer [0] 0.86-0.89, [1] 0.87-1.52, [2] 0.98-1.03; reach [0] 0.93-0.95,
-#                                    [1] 1.03-1.11, [2] 1.02-1.06; window-open [0] 0.54-0.59, [1] 0.55-0.59, [2] 0.69-0.73
+#                                    [1] 1.03-1.11, [2] 1.02-1.06;
+#                                    window-open [0] 0.54-0.59, [1] 0.55-0.59, [2] 0.69-0.73
 # Why the paper form loses: z(s') differs from z(s) by ~2-4% of z's spread (trivial MSE 0.01-0.06 vs
 # std ~1 per dim), so F = MLP([z, a]) must learn the identity more precisely than that (paper form with
 # w_wa 0: 1.1 jointly, 0.93 after 40 more epochs on a frozen encoder); and eq 7 at T = 0.1, weight 1,
