@@ -179,9 +179,9 @@ class RLSection:
     learning_starts: int = param(5_000, "uniform-random warm-up steps before the policy acts and updates", min=0)
     buffer_size: int = param(1_000_000, "replay buffer capacity (Fujimoto et al. 2018)", source="literature", min=1)
     reward_scale: float = param(
-        0.1, "multiplier on rewards stored in the replay buffer; MetaWorld's per-step rewards reach 10, and at 1.0 "
-        "the actor's tanh saturates (window-open: 100% of actions |a|>0.99 at 20k steps vs 47% at 0.1; reach 63% vs "
-        "12%; success at 20k, 1 seed: reach 20% vs 60%): benchmarks/learning_check.py", min=0.0)
+        1.0, "multiplier on rewards stored in the replay buffer; 0.1 lowered tanh saturation of the actor (window-open "
+        "100% -> 47% of |a|>0.99 at 20k steps) but not success within 25k steps (1 seed; benchmarks/learning_check.py)",
+        min=0.0)
     eval_every: int = param(5_000, "steps between evaluations (40 checkpoints in 200k, as Table 2 implies)",
                             source="paper", min=1)
     eval_episodes: int = param(10, "episodes of the deterministic policy per evaluation", min=1)
