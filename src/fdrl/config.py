@@ -187,8 +187,9 @@ class RLSection:
     eval_episodes: int = param(10, "episodes of the deterministic policy per evaluation", min=1)
     checkpoint_every: int = param(20_000, "steps between checkpoints of agents, optimisers, buffers and RNGs", min=1)
     precision: str = param("fp32", "matmul precision of TD3 updates: fp32 or bf16 (autocast); bf16 measured 3.0x "
-                           "faster per update at 21 agents on this 2-core AMX CPU, its effect on learning not "
-                           "yet measured", choices=("fp32", "bf16"))
+                           "faster per update at 21 agents on this 2-core AMX CPU; learning: a 20k->25k continuation "
+                           "matched fp32 on 6 of 8 agents (1 seed, docs/rl.md), not yet shown equivalent",
+                           choices=("fp32", "bf16"))
     terminate_on_success: bool = param(False, "end a training episode at its first success and treat it as "
                                        "terminal in the TD target (MetaWorld's optional termination)")
 
