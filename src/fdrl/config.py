@@ -69,7 +69,10 @@ class RunSection:
                         choices=("auto", "cpu", "cuda"))
     episode_steps: int = param(500, "steps per episode in collection, RL and evaluation (MetaWorld truncates at 500)",
                                source="paper", min=1, max=500)
-    torch_threads: int = param(0, "torch intra-op threads; 0 = all cores of this machine", min=0)
+    torch_threads: int = param(
+        1, "torch intra-op threads (0 = all cores); 1 because our small batched matmuls gain little from more "
+        "and OpenMP threads waiting for a busy core made steps 10-20x slower on a shared 2-core box (measured); "
+        "parallelism comes from federation.embedded_workers and batched agents instead", min=0)
 
 
 @dataclass
