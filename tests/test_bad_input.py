@@ -404,7 +404,7 @@ def _rewrite_checkpoint_agents(path: Path) -> None:
 def test_resume_from_damaged_rl_checkpoint_stops_with_one_line(capsys, pretrained_run, tmp_path, damage):
     root = tmp_path / "run"
     shutil.copytree(pretrained_run, root)
-    (root / "stages" / "train_raw.done").unlink()  # as if the run had been killed after its last checkpoint
+    (root / "stages" / "train-raw.done").unlink()  # as if the run had been killed after its last checkpoint
     checkpoint = root / "rl" / "raw" / "checkpoint.safetensors"
     change, needle = RL_CHECKPOINT_DAMAGE[damage]
     change(checkpoint, root)

@@ -158,7 +158,7 @@ def test_nan_loss_stops_training_keeps_the_checkpoint_and_resumes_after_a_fix(ca
     with safe_open(str(checkpoint), framework="pt") as fh:
         assert '"step": 100' in fh.metadata()["state"]  # the last checkpoint before the divergence
     assert all(bool(v.isfinite().all()) for v in load_tensors(checkpoint).values() if v.is_floating_point())
-    assert not (out / "stages" / "train_raw.done").exists()
+    assert not (out / "stages" / "train-raw.done").exists()
 
     config = out / "config.toml"
     config.write_text(config.read_text().replace("learning_rate = 1e+30", "learning_rate = 0.0003"))
@@ -215,7 +215,7 @@ def test_run_killed_during_training_resumes_to_identical_results(small_datasets,
         shutil.copytree(source.dataset("reach-v3"), root / "data" / "reach-v3")
     reference = start(args, ref)
     victim = start(args, killed)
-    kill_when(victim, killed / "rl" / "fdrl" / "checkpoint.safetensors", killed / "stages" / "train_fdrl.done")
+    kill_when(victim, killed / "rl" / "fdrl" / "checkpoint.safetensors", killed / "stages" / "train-fdrl.done")
     pretrained = {p: p.stat().st_mtime_ns for p in (killed / "pretrain").rglob("*") if p.is_file()}
     assert (killed / "stages" / "pretrain-fdrl.done").is_file() and pretrained
 
@@ -267,5 +267,5 @@ def test_ctrl_c_stops_with_one_line_and_the_rerun_resumes(tmp_path):
     text = output.decode(errors="replace")
     assert proc.returncode == 130, text[-2000:]
     assert "interrupted; rerun the same command to resume" in text and "Traceback" not in text
-    assert not (out / "stages" / "train_raw.done").exists()
+    assert not (out / "stages" / "train-raw.done").exists()
     assert "resuming 1 agents at step" in finish(start(args, out))

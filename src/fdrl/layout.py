@@ -2,13 +2,17 @@
 
 ```
 RUN_DIR/
-  config.toml                     the resolved config of the run
-  data/<task>/                    Minari dataset of one client (+ manifest.json)
-  pretrain/<method>/              encoders.safetensors per client, rounds/round_XXXX.json, losses
-  rl/<method>/<task>/seed<k>/     results.csv (method, task, seed, step, success, return), checkpoint
-  report/                         index.md, index.html, figures/*.png, tables/*.csv|md
-  tensorboard/                    event files for `tensorboard --logdir RUN_DIR`
-  stages/<stage>.done             completion markers written atomically at the end of each stage
+  config.toml                         the resolved config of the run (a rerun must match it)
+  data/<task>/                        one client: train/ and validation/ Minari datasets + manifest.json
+  pretrain/<method>/rounds/           round_0001.json ...: clients, similarity, weights, losses (section 4.5)
+  pretrain/<method>/state.npz         global params + every client's state after the last completed round
+  pretrain/<method>/encoders/<task>.safetensors   the frozen E_theta and F_phi a task's agents use
+  rl/<method>/<task>/seed<k>/results.csv          method, task, seed, step, success, return
+  rl/<method>/checkpoint.safetensors  every agent of the method: networks, Adam, buffers, RNGs, results
+  report/                             index.md, index.html, summary.json, figures/*.png, tables/*.csv|md
+  tensorboard/                        event files for `tensorboard --logdir RUN_DIR`
+  stages/<stage>.done                 completion markers (pretrain-<method>, train-<method>, report)
+  stages/timing.json                  wall time per stage
 ```
 """
 

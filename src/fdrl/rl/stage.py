@@ -3,7 +3,7 @@
 Writes ``layout.rl(method, task, seed)/results.csv`` per agent, a checkpoint of the whole batch in
 ``rl/<method>/checkpoint.safetensors`` every ``rl.checkpoint_every`` steps (a killed run resumes from
 it), TensorBoard scalars under ``tensorboard/rl/<method>/<task>/seed<k>`` and the marker
-``stages/train_<method>.done`` when complete.
+``stages/train-<method>.done`` when complete.
 """
 
 from __future__ import annotations
@@ -65,7 +65,7 @@ def checkpoint_path(layout: RunLayout, method: str) -> Path:
 
 def train(config: Config, layout: RunLayout, method: str, progress: Progress = NULL_PROGRESS) -> bool:
     """Train (or resume) every agent of ``method``; returns False if the method was already complete."""
-    marker = layout.stage_marker(f"train_{method}")
+    marker = layout.stage_marker(f"train-{method}")
     agents = make_agents(config, layout, method)
     if marker.is_file() and all((a.directory / "results.csv").is_file() for a in agents):
         return False  # (a deleted results.csv is rewritten from the final checkpoint, nothing retrained)
