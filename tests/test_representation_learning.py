@@ -22,14 +22,18 @@ ALONE = {"temporal": "weight_temporal", "proportionality": "weight_proportionali
          "dynamics": "weight_dynamics", "wrong_action": "weight_wrong_action"}
 
 
-@pytest.fixture(scope="module")
-def drawer():
-    """drawer-open-v3: 5 random + 5 noisy-expert episodes of 200 steps, split by whole episodes (1600 + 400)."""
+def _train_and_validation(task: str):
+    """5 random + 5 noisy-expert episodes of 200 steps of ``task``, split by whole episodes (1600 + 400)."""
     torch.set_num_threads(1)
-    episodes = collect_episodes("drawer-open-v3", CollectSection(random_episodes=5, expert_episodes=5), 0,
-                                episode_steps=200)
+    episodes = collect_episodes(task, CollectSection(random_episodes=5, expert_episodes=5), 0, episode_steps=200)
     splits = split_episodes(episodes, 0.2, 1)
     return episodes_to_transitions(episodes, splits["train"]), episodes_to_transitions(episodes, splits["validation"])
+
+
+@pytest.fixture(scope="module")
+def drawer():
+    """drawer-open-v3, collected and split by ``_train_and_validation``."""
+    return _train_and_validation("drawer-open-v3")
 
 
 def test_the_full_objective_falls(drawer):
@@ -100,11 +104,7 @@ RESIDUAL = {"dynamics_form": "residual", "weight_wrong_action": 0.1}
 @pytest.fixture(scope="module")
 def window():
     """window-open-v3, collected and split like ``drawer``."""
-    torch.set_num_threads(1)
-    episodes = collect_episodes("window-open-v3", CollectSection(random_episodes=5, expert_episodes=5), 0,
-                                episode_steps=200)
-    splits = split_episodes(episodes, 0.2, 1)
-    return episodes_to_transitions(episodes, splits["train"]), episodes_to_transitions(episodes, splits["validation"])
+    return _train_and_validation("window-open-v3")
 
 
 def _held_out_dynamics(data, seed: int, **overrides) -> dict[str, float]:
