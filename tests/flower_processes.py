@@ -34,32 +34,43 @@ def wait_for_port(port: int, process: subprocess.Popen, timeout: float = 60.0) -
     raise TimeoutError(f"nothing listens on 127.0.0.1:{port} after {timeout} s")
 
 
-def descendants(pid: int) -> set[int]:
-    """Every live process below ``pid`` (from /proc), so detached children are stopped too."""
-    parents: dict[int, list[int]] = {}
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            except (OSError, IndexError, ValueError):
-                continue
-            parents.setdefault(ppid, []).append(int(entry.name))
-    found, todo = set(), [pid]
-    while todo:
-        for child in parents.get(todo.pop(), []):
-            if child not in found:
-                found.add(child)
-                todo.append(child)
+def proc_stat(pid: int) -> list[str] | None:
+    """The fields of ``/proc/<pid>/stat`` after the command name (state, ppid, pgrp, session, ...), or None."""
+    try:
+        return (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+
+
+def _all_stats() -> dict[int, list[str]]:
+    return {int(p.name): s for p in Path("/proc").iterdir() if p.name.isdigit() and (s := proc_stat(int(p.name)))}
+
+
+def _below(roots: set[int], stats: dict[int, list[str]]) -> set[int]:
+    """Every process whose chain of parents reaches one of ``roots`` (``roots`` excluded)."""
+    found: set[int] = set()
+    frontier = set(roots)
+    while frontier:
+        frontier = {pid for pid, s in stats.items() if int(s[1]) in frontier} - found - roots
+        found |= frontier
     return found
 
 
+def descendants(pid: int) -> set[int]:
+    """Every live process below ``pid`` (from /proc), so detached children are stopped too."""
+    return _below({pid}, _all_stats())
+
+
+def process_tree(root: int) -> set[int]:
+    """``root``, its descendants and every process of its session (re-parented orphans included)."""
+    stats = _all_stats()
+    tree = {pid for pid, s in stats.items() if int(s[3]) == root} | {root}
+    return tree | _below(tree, stats)
+
+
 def alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    stat = Path(f"/proc/{pid}/stat")
-    return not (stat.exists() and stat.read_text().rsplit(")", 1)[1].split()[0] == "Z")
+    stat = proc_stat(pid)
+    return stat is not None and stat[0] != "Z"
 
 
 def send(pid: int, sig: int, group: bool = False) -> None:

@@ -24,6 +24,8 @@ import pytest
 from fdrl.cli import main
 from fdrl.io import load_arrays, load_tensors, read_json
 
+from .flower_processes import alive, process_tree
+
 FDRL = Path(sys.executable).with_name("fdrl")
 TASKS = ["reach-v3", "drawer-close-v3"]
 PRETRAIN = ["pretrain", "--preset", "smoke", "--set", f"run.tasks={','.join(TASKS)}", "--set", "run.torch_threads=1",
@@ -64,7 +66,7 @@ def kill_when(proc: subprocess.Popen, ready: Path, done: Path, timeout: float = 
             assert proc.poll() is None, proc.stdout.read().decode(errors="replace")[-3000:]
             assert time.monotonic() < deadline, f"{ready} did not appear"
             time.sleep(0.02)
-        tree = _process_tree(proc.pid)
+        tree = process_tree(proc.pid)
         os.killpg(proc.pid, signal.SIGKILL)
     finally:
         if proc.poll() is None:
@@ -75,27 +77,8 @@ def kill_when(proc: subprocess.Popen, ready: Path, done: Path, timeout: float = 
     return tree
 
 
-def _stat(pid: int) -> list[str] | None:
-    try:
-        return (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()
-    except (OSError, IndexError):
-        return None
-
-
-def _process_tree(root: int) -> set[int]:
-    """``root``, its descendants (by parent pid) and every process of its session."""
-    stats = {int(p.name): s for p in Path("/proc").iterdir() if p.name.isdigit() and (s := _stat(int(p.name)))}
-    tree = {pid for pid, s in stats.items() if int(s[3]) == root} | {root}
-    grew = True
-    while grew:
-        more = {pid for pid, s in stats.items() if int(s[1]) in tree} - tree
-        tree |= more
-        grew = bool(more)
-    return tree
-
-
-def alive(pids: set[int]) -> set[int]:
-    return {pid for pid in pids if (s := _stat(pid)) is not None and s[0] != "Z"}
+def alive_of(pids: set[int]) -> set[int]:
+    return {pid for pid in pids if alive(pid)}
 
 
 def files(root: Path, pattern: str) -> dict[str, bytes]:
@@ -241,9 +224,9 @@ def test_flower_engine_pretrain_killed_resumes_to_the_embedded_result(two_runs):
     tree = kill_when(victim, rounds / "round_0001.json", killed / "stages" / "pretrain-fdrl.done")
     assert len(tree) > 3, tree  # the driver and Ray's processes
     deadline = time.monotonic() + 30
-    while alive(tree) and time.monotonic() < deadline:
+    while alive_of(tree) and time.monotonic() < deadline:
         time.sleep(0.5)
-    assert not alive(tree), f"processes outlived the killed run: {alive(tree)}"
+    assert not alive_of(tree), f"processes outlived the killed run: {alive_of(tree)}"
 
     finish(start([*PRETRAIN, "--engine", "flower"], killed))
     finish(embedded)
