@@ -152,3 +152,30 @@ def test_frozen_encoders_unchanged_while_actor_gradient_flows_through_dynamics(e
     loss = -td3.critic.q1(td3.critic_input(s, pi, z)).mean(dim=1).sum()
     grads = torch.autograd.grad(loss, list(td3.actor.parameters()))
     assert all(torch.count_nonzero(g) > 0 for g in grads)
+
+
+def test_lean_adam_equals_torch_adam_and_restores_its_state():
+    from fdrl.rl.optim import Adam
+
+    g = torch.Generator().manual_seed(0)
+    params = [torch.randn(3, 5, generator=g), torch.randn(1, 5, generator=g)]
+    ours, theirs = [p.clone() for p in params], [p.clone().requires_grad_() for p in params]
+    adam, reference = Adam(ours, lr=1e-2), torch.optim.Adam(theirs, lr=1e-2, fused=True)
+    for _ in range(3):
+        grads = [torch.randn(p.shape, generator=g) for p in params]
+        adam.step(grads)
+        for p, grad in zip(theirs, grads, strict=True):
+            p.grad = grad.clone()
+        reference.step()
+    assert all(torch.equal(a, b.detach()) for a, b in zip(ours, theirs, strict=True))
+    assert all(not torch.equal(a, b) for a, b in zip(ours, params, strict=True))
+    # torch.optim.Adam's checkpoint names, and a restored copy continues identically
+    assert adam.state_dict()["1.step"] == 3 and set(adam.state_dict()) == {f"{i}.{k}" for i in range(2) for k in
+                                                                            ("exp_avg", "exp_avg_sq", "step")}
+    copy_params = [p.clone() for p in ours]
+    restored = Adam(copy_params, lr=1e-2)
+    restored.load_state_dict({k: v.clone() for k, v in adam.state_dict().items()})
+    grads = [torch.randn(p.shape, generator=g) for p in params]
+    adam.step(grads)
+    restored.step(grads)
+    assert all(torch.equal(a, b) for a, b in zip(ours, copy_params, strict=True))

@@ -1,8 +1,9 @@
 """Replay buffers of K agents stepping in lockstep, stored as stacked tensors ``[K, capacity, ...]``.
 
 All agents add one transition per step, so they share the fill level and write position; each agent
-samples its own indices from its own generator. ``dones`` holds terminations only: a time-limit
-truncation is not terminal in the TD target (the next state is real and stored).
+samples its own indices from its own generator. The fields are columns of one table ``[K * capacity, 84]``
+(``data[field]`` are views of it), so a minibatch of all agents is one ``index_select``. ``dones`` holds
+terminations only: a time-limit truncation is not terminal in the TD target (the next state is real and stored).
 """
 
 from __future__ import annotations
@@ -30,26 +31,34 @@ class StackedReplayBuffer:
 
     def __init__(self, agents: int, capacity: int, obs_dim: int, action_dim: int, device: torch.device | str):
         self.agents, self.capacity, self.device = agents, capacity, torch.device(device)
-        shapes = {"observations": (obs_dim,), "actions": (action_dim,), "rewards": (), "next_observations": (obs_dim,),
-                  "dones": ()}
-        self.data = {k: torch.zeros((agents, capacity, *shapes[k]), dtype=torch.float32, device=self.device)
-                     for k in FIELDS}
+        widths = {"observations": obs_dim, "actions": action_dim, "rewards": 1, "next_observations": obs_dim,
+                  "dones": 1}
+        self.table = torch.zeros((agents * capacity, sum(widths.values())), dtype=torch.float32, device=self.device)
+        self.columns: dict[str, slice | int] = {}  # a scalar field is one column (int: no trailing dimension)
+        start = 0
+        for key in FIELDS:
+            self.columns[key] = slice(start, start + widths[key]) if widths[key] > 1 else start
+            start += widths[key]
+        rows = self.table.view(agents, capacity, -1)
+        self.data = {k: rows[..., self.columns[k]] for k in FIELDS}
         self.position = 0
         self.size = 0
-        self._rows = torch.arange(agents, device=self.device)[:, None]
+        self._offsets = torch.arange(agents, device=self.device)[:, None] * capacity
 
     def add(self, observations: np.ndarray, actions: np.ndarray, rewards: np.ndarray, next_observations: np.ndarray,
             dones: np.ndarray) -> None:
         """Store one transition per agent (arrays with leading dimension K)."""
-        for key, value in zip(FIELDS, (observations, actions, rewards, next_observations, dones), strict=True):
-            self.data[key][:, self.position] = torch.as_tensor(np.asarray(value, dtype=np.float32), device=self.device)
+        row = np.concatenate([np.asarray(v, dtype=np.float32).reshape(self.agents, -1)
+                              for v in (observations, actions, rewards, next_observations, dones)], axis=1)
+        self.table[self.position :: self.capacity] = torch.from_numpy(row).to(self.device)
         self.position = (self.position + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
     def sample(self, indices: np.ndarray) -> Batch:
         """The rows ``indices [K, B]`` (agent k's row indices in ``indices[k]``)."""
         idx = torch.as_tensor(indices, device=self.device)
-        return Batch(*(self.data[k][self._rows, idx] for k in FIELDS))
+        rows = self.table.index_select(0, (idx + self._offsets).reshape(-1)).view(*idx.shape, -1)
+        return Batch(*(rows[..., self.columns[k]] for k in FIELDS))
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         """The filled rows, in storage order, and the write position (for checkpoints)."""

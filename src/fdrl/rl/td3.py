@@ -23,6 +23,7 @@ from fdrl.envs import ACTION_DIM, OBS_DIM
 from fdrl.rl.buffer import Batch
 from fdrl.rl.embeddings import StackedRepresentation
 from fdrl.rl.networks import StackedMLP, TwinCritic, agent_generators
+from fdrl.rl.optim import Adam
 
 AuxiliaryLoss = Callable[[Batch, torch.Tensor, torch.Tensor], torch.Tensor]
 """``(batch, z(s), z(s')) -> per-agent loss [K]`` added to the critic loss (the ``local`` representation loss)."""
@@ -73,12 +74,12 @@ class BatchedTD3:
         self.critic.to(self.device)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        critic_params = list(self.critic.parameters())
+        self.actor_params = list(self.actor.parameters())
+        self.critic_params = list(self.critic.parameters())
         if representation is not None and auxiliary_loss is not None:
-            critic_params += [p for p in representation.parameters() if p.requires_grad]
-        fused = {"fused": True} if self.device.type in ("cpu", "cuda") else {}
-        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=cfg.learning_rate, **fused)
-        self.critic_optimizer = torch.optim.Adam(critic_params, lr=cfg.learning_rate, **fused)
+            self.critic_params += [p for p in representation.parameters() if p.requires_grad]
+        self.actor_optimizer = Adam(self.actor_params, lr=cfg.learning_rate)
+        self.critic_optimizer = Adam(self.critic_params, lr=cfg.learning_rate)
         self.updates = 0
 
     # ------------------------------------------------------------------ inputs of the networks
@@ -103,9 +104,12 @@ class BatchedTD3:
 
     @torch.no_grad()
     def act(self, observations: torch.Tensor) -> torch.Tensor:
-        """The deterministic action pi(s, z(s)) of each agent for ``observations [K, N, 39] -> [K, N, 4]``."""
-        with self._autocast():
-            return self.actor(self.actor_input(observations, self.embed(observations))).float()
+        """The deterministic action pi(s, z(s)) of each agent for ``observations [K, N, 39] -> [K, N, 4]``.
+
+        Always fp32 (``rl.precision`` is the precision of the updates): one row per agent is too small for
+        bf16 to pay for its casts.
+        """
+        return self.actor(self.actor_input(observations, self.embed(observations)))
 
     # ------------------------------------------------------------------ one TD3 update of every agent
 
@@ -115,10 +119,28 @@ class BatchedTD3:
         ``target_noise [K, B, 4]`` is each agent's unclipped N(0, target_noise^2) draw. Returns the
         per-agent losses ``[K]`` (``actor_loss`` only on delayed updates).
         """
+        critic_loss, total, z = self.critic_losses(batch, target_noise)
+        self.critic_optimizer.step(torch.autograd.grad(total.sum(), self.critic_params))
+        losses = {"critic_loss": critic_loss.detach()}
+
+        self.updates += 1
+        if self.updates % self.cfg.policy_delay == 0:
+            actor_loss = self.actor_loss(batch.observations, z)
+            # gradients for the actor only: the critics' (and F_phi's) weight gradients are never computed
+            self.actor_optimizer.step(torch.autograd.grad(actor_loss.sum(), self.actor_params))
+            self.update_targets()
+            losses["actor_loss"] = actor_loss.detach()
+        return losses
+
+    def critic_losses(self, batch: Batch, target_noise: torch.Tensor
+                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """(critic loss [K], loss to minimise [K] (plus the auxiliary loss), z(s)), lines 13-18.
+
+        z(s) and z(s') are computed once per update; with a frozen representation no graph is built for them.
+        """
         cfg = self.cfg
         s, a, r, s_next, done = batch
         with self._autocast():
-            # z(s) and z(s') once per update; with a frozen representation no graph is built for them
             trains_rep = self.auxiliary_loss is not None
             with torch.set_grad_enabled(trains_rep):
                 z, z_next_graph = self.embed(s), self.embed(s_next)
@@ -134,26 +156,19 @@ class BatchedTD3:
             total = critic_loss
             if trains_rep:
                 total = total + self.auxiliary_loss(batch, z, z_next_graph)
-        self.critic_optimizer.zero_grad(set_to_none=True)
-        total.sum().backward()
-        self.critic_optimizer.step()
-        losses = {"critic_loss": critic_loss.detach()}
+        return critic_loss, total, z
 
-        self.updates += 1
-        if self.updates % cfg.policy_delay == 0:
-            with self._autocast():
-                z_actor = None if z is None else z.detach()
-                pi = self.actor(self.actor_input(s, z_actor))
-                actor_loss = -self.critic.q1(self.critic_input(s, pi, z_actor)).float().mean(dim=1)
-            # gradients for the actor only: the critics' (and F_phi's) weight gradients are never computed
-            actor_params = list(self.actor.parameters())
-            for p, g in zip(actor_params, torch.autograd.grad(actor_loss.sum(), actor_params), strict=True):
-                p.grad = g
-            self.actor_optimizer.step()
-            polyak_update(list(self.actor.parameters()), list(self.actor_target.parameters()), cfg.tau)
-            polyak_update(list(self.critic.parameters()), list(self.critic_target.parameters()), cfg.tau)
-            losses["actor_loss"] = actor_loss.detach()
-        return losses
+    def actor_loss(self, s: torch.Tensor, z: torch.Tensor | None) -> torch.Tensor:
+        """-Q1(s, pi(s)) per agent [K] on the inputs [s, pi(s), z(s), z(s, pi(s))] (line 20), z(s) detached."""
+        with self._autocast():
+            z_actor = None if z is None else z.detach()
+            pi = self.actor(self.actor_input(s, z_actor))
+            return -self.critic.q1(self.critic_input(s, pi, z_actor)).float().mean(dim=1)
+
+    def update_targets(self) -> None:
+        """Polyak averaging of both target networks (line 21)."""
+        polyak_update(self.actor_params, list(self.actor_target.parameters()), self.cfg.tau)
+        polyak_update(list(self.critic.parameters()), list(self.critic_target.parameters()), self.cfg.tau)
 
     # ------------------------------------------------------------------ checkpoints
 
@@ -163,8 +178,7 @@ class BatchedTD3:
         for name, module in self._modules().items():
             state.update({f"{name}.{k}": v for k, v in module.state_dict().items()})
         for name, opt in (("actor_optimizer", self.actor_optimizer), ("critic_optimizer", self.critic_optimizer)):
-            for i, param_state in opt.state_dict()["state"].items():
-                state.update({f"{name}.{i}.{k}": v for k, v in param_state.items()})
+            state.update({f"{name}.{k}": v for k, v in opt.state_dict().items()})
         state["updates"] = torch.tensor([self.updates], dtype=torch.int64)
         return state
 
@@ -173,11 +187,8 @@ class BatchedTD3:
             prefix = f"{name}."
             module.load_state_dict({k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)})
         for name, opt in (("actor_optimizer", self.actor_optimizer), ("critic_optimizer", self.critic_optimizer)):
-            saved = opt.state_dict()
-            for i in range(len(saved["param_groups"][0]["params"])):
-                keys = [k for k in state if k.startswith(f"{name}.{i}.")]
-                saved["state"][i] = {k.rsplit(".", 1)[1]: state[k].to(self.device) for k in keys}
-            opt.load_state_dict(saved)
+            prefix = f"{name}."
+            opt.load_state_dict({k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)})
         self.updates = int(state["updates"][0])
 
     def _modules(self) -> dict[str, torch.nn.Module]:
