@@ -7,12 +7,18 @@ ratios to one SB3 process measured in the same run.
 
     python benchmarks/td3_throughput.py                    # a few minutes
     python benchmarks/td3_throughput.py --agents 1,3,6,21 --steps 300 --repeats 3 --precision fp32,bf16
+    python benchmarks/td3_throughput.py --breakdown --agents 1,21 --precision fp32,bf16 --steps 40
+
+``--breakdown`` splits one step's CPU time (``time.process_time``, so other processes on a shared machine
+do not count) into the environment step, the minibatch draw and the phases of ``BatchedTD3.update``, and
+compares the update with the matmul floor: the same matmul shapes run alone in the same process.
 """
 
 from __future__ import annotations
 
 import argparse
 import multiprocessing as mp
+import os
 import statistics
 import time
 from pathlib import Path
@@ -58,18 +64,16 @@ def sb3_parallel(processes: int, steps: int, threads: int) -> float:
         return sum(pool.map(_sb3_worker, [(steps, threads, seed) for seed in range(processes)]))
 
 
-def our_trainer(agents: int, precision: str, adam: str):
+def our_trainer(agents: int, precision: str):
     """Our batched trainer with ``agents`` agents on the tasks in turn, its buffer warmed up."""
     from fdrl.config import load_config
     from fdrl.rl.td3 import BatchedTD3
     from fdrl.rl.train import AgentSpec, BatchedTrainer
 
-    cfg = load_config(None, ["rl.total_steps=100000", f"rl.learning_starts={WARMUP}", f"rl.precision={precision}"])
+    cfg = load_config(None, ["rl.total_steps=100000", f"rl.learning_starts={WARMUP}", f"rl.precision={precision}",
+                             "rl.eval_every=100000"])
     specs = [AgentSpec("raw", TASKS[k % len(TASKS)], 0, k, Path("/nonexistent")) for k in range(agents)]
     td3 = BatchedTD3([a.seed for a in specs], cfg.rl, None, "cpu")
-    if adam != "fused":
-        td3.actor_optimizer = torch.optim.Adam(td3.actor.parameters(), lr=cfg.rl.learning_rate, foreach=True)
-        td3.critic_optimizer = torch.optim.Adam(td3.critic.parameters(), lr=cfg.rl.learning_rate, foreach=True)
     trainer = BatchedTrainer(specs, cfg.rl, td3, 500, None)
     for _ in range(WARMUP + 20):
         trainer.env_step()
@@ -91,6 +95,137 @@ def time_ours(trainer, steps: int) -> tuple[float, float]:
     return agents * steps / total, 1e3 * update_s / (steps * agents)
 
 
+# ---------------------------------------------------------------------- --breakdown: where one step's time goes
+
+def matmul_shapes(agents: int, batch: int = 256, hidden: int = 256) -> list[tuple[int, int, int, int, float]]:
+    """(batch count, m, k, n, calls per step) of every matmul of one TD3 update of ``agents`` raw-state agents.
+
+    Forward of an MLP layer ``in -> out``: [B, in] x [in, out]; backward: dW = x^T g ([in, B] x [B, out]) and,
+    except for a first layer, dx = g W^T ([B, out] x [out, in]). The actor update runs every 2nd step.
+    """
+    actor, critic = [39, hidden, hidden, 4], [43, hidden, hidden, 1]
+
+    def forward(n: int, sizes: list[int], calls: float):
+        return [(n, batch, i, o, calls) for i, o in zip(sizes[:-1], sizes[1:], strict=True)]
+
+    def backward(n: int, sizes: list[int], calls: float, weights: bool = True):
+        out = []
+        for layer, (i, o) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
+            out += [(n, i, batch, o, calls)] if weights else []
+            out += [(n, batch, o, i, calls)] if layer > 0 or not weights else []
+        return out
+
+    K, K2 = agents, 2 * agents
+    return (forward(K, actor, 1) + forward(K2, critic, 1)  # TD target: actor' and both critics'
+            + forward(K2, critic, 1) + backward(K2, critic, 1)  # critic loss
+            + forward(K, actor, .5) + forward(K, critic, .5) + backward(K, critic, .5, weights=False)  # -Q1(s, pi(s))
+            + backward(K, actor, .5))
+
+
+def matmul_floor_ms(agents: int, dtype: torch.dtype, repeats: int = 5) -> tuple[float, float]:
+    """(CPU ms, GFLOP) of the update's matmuls alone: contiguous operands, preallocated outputs, no autograd."""
+    ops = [(torch.randn(n, m, k).to(dtype), torch.randn(n, k, o).to(dtype), torch.empty(n, m, o, dtype=dtype), c)
+           for n, m, k, o, c in matmul_shapes(agents)]
+    best = float("inf")
+    for _ in range(repeats):
+        total = 0.0
+        for a, b, out, calls in ops:
+            start = time.process_time()
+            torch.bmm(a, b, out=out)
+            total += calls * (time.process_time() - start)
+        best = min(best, total)
+    return 1e3 * best, sum(2 * n * m * k * o * c for n, m, k, o, c in matmul_shapes(agents)) / 1e9
+
+
+def step_phases(trainer) -> dict[str, float]:
+    """CPU seconds of each phase of one training-loop step (env step + the phases of ``BatchedTD3.update``)."""
+    td3, times = trainer.td3, {}
+    start = time.process_time()
+
+    def lap(name: str) -> None:
+        nonlocal start
+        now = time.process_time()
+        times[name] = times.get(name, 0.0) + now - start
+        start = now
+
+    trainer.env_step()
+    lap("env step (incl. acting, buffer add)")
+    batch, noise = trainer.sample_minibatch()
+    lap("minibatch + noise draw")
+    critic_loss, total, z = td3.critic_losses(batch, noise)
+    lap("critic fwd (target + online)")
+    grads = torch.autograd.grad(total.sum(), td3.critic_params)
+    lap("critic bwd")
+    td3.critic_optimizer.step(grads)
+    lap("Adam")
+    td3.updates += 1
+    if td3.updates % td3.cfg.policy_delay == 0:
+        actor_loss = td3.actor_loss(batch.observations, z)
+        lap("actor fwd")
+        grads = torch.autograd.grad(actor_loss.sum(), td3.actor_params)
+        lap("actor bwd")
+        td3.actor_optimizer.step(grads)
+        lap("Adam")
+        td3.update_targets()
+        lap("Polyak")
+    return times
+
+
+def print_breakdown(trainer, steps: int, repeats: int) -> None:
+    """Mean CPU ms per step of each phase, next to the matmul floor and to the alternatives we replaced."""
+    K, precision = len(trainer.agents), trainer.td3.cfg.precision
+    totals: dict[str, float] = {}
+    for _ in range(steps):
+        for name, seconds in step_phases(trainer).items():
+            totals[name] = totals.get(name, 0.0) + seconds
+    acting = time.process_time()
+    for _ in range(steps):
+        trainer._actions()
+    acting = time.process_time() - acting
+    step_ms = 1e3 * sum(totals.values()) / steps
+    update_ms = step_ms - 1e3 * totals["env step (incl. acting, buffer add)"] / steps
+    floor_ms, gflop = matmul_floor_ms(K, torch.bfloat16 if precision == "bf16" else torch.float32, repeats)
+    print(f"\nK={K} {precision}: {step_ms:.2f} CPU ms per step, {update_ms / K:.2f} per update per agent; matmul floor "
+          f"{floor_ms / K:.2f} ms per agent ({gflop / K:.3f} GFLOP, {gflop / floor_ms * 1e3:.0f} GFLOP/s): "
+          f"update / floor = {update_ms / floor_ms:.2f}; load average {os.getloadavg()[0]:.2f}")
+    for name, seconds in totals.items():
+        print(f"  {name:36s} {1e3 * seconds / steps:8.3f} ms  {100 * seconds / steps / step_ms * 1e3:5.1f}%")
+    print(f"  {'(of the env step: acting)':36s} {1e3 * acting / steps:8.3f} ms")
+    for name, ms in replaced_alternatives(trainer, repeats).items():
+        print(f"  {name:60s} {ms:8.3f} ms")
+
+
+def replaced_alternatives(trainer, repeats: int) -> dict[str, float]:
+    """CPU ms per call of what we replaced vs what we use, measured now: Adam, minibatch gather."""
+    from fdrl.rl.buffer import FIELDS, Batch
+
+    td3, buffer, out = trainer.td3, trainer.buffer, {}
+    grads = [torch.randn_like(p) * 1e-3 for p in td3.critic_params]
+    params = [p.detach().clone().requires_grad_() for p in td3.critic_params]
+    reference = torch.optim.Adam(params, lr=td3.cfg.learning_rate, fused=True)
+    ours = type(td3.critic_optimizer)([p.detach().clone() for p in params], lr=td3.cfg.learning_rate)
+
+    def torch_adam():
+        for p, g in zip(params, grads, strict=True):
+            p.grad = g
+        reference.step()
+
+    indices = np.stack([rng.integers(0, buffer.size, trainer.cfg.batch_size) for rng in trainer.rngs])
+    rows = torch.arange(len(trainer.agents))[:, None]
+    idx = torch.as_tensor(indices)
+    candidates = {"critic Adam: torch.optim.Adam(fused=True).step": torch_adam,
+                  "critic Adam: fdrl.rl.optim.Adam.step (used)": lambda: ours.step(grads),
+                  "minibatch: one gather per field": lambda: Batch(*(buffer.data[k][rows, idx] for k in FIELDS)),
+                  "minibatch: one index_select of the table (used)": lambda: buffer.sample(indices)}
+    for name, fn in candidates.items():
+        fn()
+        start = time.process_time()
+        for _ in range(10 * repeats):
+            fn()
+        out[name] = 1e3 * (time.process_time() - start) / (10 * repeats)
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--agents", default="1,3,6,21", help="batch sizes K of our trainer")
@@ -98,31 +233,39 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
     parser.add_argument("--precision", default="fp32", help="comma list of fp32, bf16")
-    parser.add_argument("--adam", default="fused", help="comma list of fused, foreach")
+    parser.add_argument("--breakdown", action="store_true",
+                        help="instead: CPU time per phase of one step, and the matmul floor of the same shapes")
     parser.add_argument("--no-sb3", action="store_true")
     args = parser.parse_args()
 
     torch.set_num_threads(args.threads)
+    if args.breakdown:
+        for k in (int(x) for x in args.agents.split(",")):
+            trainer = our_trainer(k, "fp32")
+            for precision in args.precision.split(","):
+                trainer.td3.cfg.precision = precision
+                print_breakdown(trainer, args.steps, args.repeats)
+        return
     configs: list[tuple[str, object]] = []
     if not args.no_sb3:
         sb3 = _sb3_model(0)
         configs += [("SB3 TD3, 1 process", lambda: (_time_sb3(sb3, args.steps), float("nan"))),
                     ("SB3 TD3, 2 processes", lambda: (sb3_parallel(2, args.steps, max(1, args.threads // 2)),
                                                       float("nan")))]
-    for adam in args.adam.split(","):
-        for k in (int(x) for x in args.agents.split(",")):
-            trainer = our_trainer(k, "fp32", adam)
-            for precision in args.precision.split(","):  # one trainer per K; the precision is switched per window
-                def window(t=trainer, p=precision):
-                    t.td3.cfg.precision = p
-                    return time_ours(t, args.steps)
-                configs.append((f"ours K={k} {precision} adam={adam}", window))
+    for k in (int(x) for x in args.agents.split(",")):
+        trainer = our_trainer(k, "fp32")
+        for precision in args.precision.split(","):  # one trainer per K; the precision is switched per window
+            def window(t=trainer, p=precision):
+                t.td3.cfg.precision = p
+                return time_ours(t, args.steps)
+            configs.append((f"ours K={k} {precision}", window))
     samples: dict[str, list[tuple[float, float]]] = {name: [] for name, _ in configs}
     for _ in range(args.repeats):  # interleaved, so load changes on the shared machine hit every row alike
         for name, fn in configs:
             samples[name].append(fn())
     base = statistics.median(s for s, _ in samples[configs[0][0]]) if not args.no_sb3 else float("nan")
-    print(f"threads={args.threads}, {args.steps} timed steps, median of {args.repeats} (min-max)")
+    print(f"threads={args.threads}, {args.steps} timed steps, median of {args.repeats} (min-max), "
+          f"load average {os.getloadavg()[0]:.2f} at the end")
     print(f"{'configuration':34s} {'agent-steps/s':>22s} {'ms/update/agent':>16s} {'x SB3 (1 proc)':>15s}")
     for name, _ in configs:
         rates = [s for s, _ in samples[name]]

@@ -45,7 +45,7 @@ class StackedMLP(nn.Module):
         for i, layer in enumerate(self.layers):
             x = layer(x)
             if i < len(self.layers) - 1:
-                x = torch.relu(x)
+                x = x.relu_()  # in place on the fresh matmul output (baddbmm's backward does not need it)
         return torch.tanh(x) if self.output == "tanh" else x
 
 
@@ -73,7 +73,7 @@ class TwinCritic(nn.Module):
         for i, layer in enumerate(layers):
             x = torch.baddbmm(layer.bias[:K], x, layer.weight[:K])
             if i < len(layers) - 1:
-                x = torch.relu(x)
+                x = x.relu_()
         return x.squeeze(-1)
 
 

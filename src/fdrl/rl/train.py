@@ -25,7 +25,7 @@ from fdrl.errors import DataError, check_finite
 from fdrl.io import atomic_path, write_text
 from fdrl.live import log_scalars
 from fdrl.progress import NULL_PROGRESS, Progress
-from fdrl.rl.buffer import StackedReplayBuffer
+from fdrl.rl.buffer import Batch, StackedReplayBuffer
 from fdrl.rl.td3 import BatchedTD3
 
 RESULT_COLUMNS = ("method", "task", "seed", "step", "success", "return")
@@ -126,13 +126,17 @@ class BatchedTrainer:
         for k in np.flatnonzero(ended):
             self.obs[k] = self._reset(k)
 
-    def train_step(self) -> None:
-        """Sample each agent's minibatch and target noise from its own generator; one batched update."""
+    def sample_minibatch(self) -> tuple[Batch, torch.Tensor]:
+        """Each agent's minibatch and target smoothing noise [K, B, 4], drawn from its own generator."""
         B = self.cfg.batch_size
         indices = np.stack([rng.integers(0, self.buffer.size, B) for rng in self.rngs])
         noise = np.stack([rng.standard_normal((B, ACTION_DIM), dtype=np.float32) for rng in self.rngs])
         noise = torch.as_tensor(noise * np.float32(self.cfg.target_noise), device=self.td3.device)
-        self.last_losses = self.td3.update(self.buffer.sample(indices), noise)
+        return self.buffer.sample(indices), noise
+
+    def train_step(self) -> None:
+        """One batched TD3 update of every agent on its own minibatch."""
+        self.last_losses = self.td3.update(*self.sample_minibatch())
 
     # ------------------------------------------------------------------ evaluation
 
