@@ -3,12 +3,15 @@
 1. Embedded, paper-sized: 7 clients x ``--epochs`` (20) local epochs at the default dataset size
    (10 random + 10 expert episodes of 500 steps per client). It times ``--rounds`` rounds of the real
    runner (``run_embedded``) and extrapolates the median round to 100 rounds; beside it, the same
-   round with the clients trained one after another (a stack of 1 each): the batching speedup; and
-   the same rounds split over ``federation.embedded_workers`` processes.
+   round with the clients trained one after another (a stack of 1 each): the batching speedup, and
+   whether each lone client's reply equals its row of the stack bit for bit; the same rounds split
+   over ``federation.embedded_workers`` processes; and each with ``representation.compile`` off (eager)
+   or on (the first round then includes the compile; the table's round time is the median).
 2. Flower vs embedded, same run, same small settings (7 clients, ``--flower-epochs`` epochs, smoke
    data): the start-up of the simulation and the median extra seconds per round.
 
-    python benchmarks/pretrain_speed.py --rounds 3   # prints tables; datasets are cached in runs/
+    python benchmarks/pretrain_speed.py --rounds 3 --setups 1:1:off,1:1:on,1:2:off,1:2:on
+    # prints tables; datasets are cached in runs/
 """
 
 from __future__ import annotations
@@ -24,11 +27,12 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from fdrl.config import TASKS, load_config
 from fdrl.data import load_client_data
-from fdrl.federation.client import client_round, create_stack, initial_global
+from fdrl.federation.client import client_round, create_stack, initial_global, use_compiled_step
 from fdrl.federation.inprocess import run_embedded
 from fdrl.pipeline import collect, prepare_run_dir
 from fdrl.progress import NullProgress
@@ -73,13 +77,15 @@ def dataset(cache: Path, overrides: list[str]) -> Path:
     return layout.data
 
 
-def embedded_paper(cache: Path, work: Path, rounds: int, epochs: int, threads: int, workers: int) -> dict[str, float]:
+def embedded_paper(cache: Path, work: Path, rounds: int, epochs: int, threads: int, workers: int,
+                   compile_mode: str) -> dict[str, float]:
     """Time ``rounds`` paper-sized rounds of the embedded runner (``threads`` torch threads, ``workers`` processes)."""
     torch.set_num_threads(threads)
     overrides = [f"representation.local_epochs={epochs}", f"federation.rounds={rounds}",
-                 f"federation.embedded_workers={workers}", f"run.torch_threads={threads}"]
+                 f"federation.embedded_workers={workers}", f"run.torch_threads={threads}",
+                 f"representation.compile={compile_mode}"]
     data = dataset(cache / "default", [])
-    config, layout = make_layout(data, work / f"embedded-{threads}-{workers}", overrides)
+    config, layout = make_layout(data, work / f"embedded-{threads}-{workers}-{compile_mode}", overrides)
     clock = Clock()
     run_embedded(config, layout, "fdrl", "cpu", clock)
     per_round = clock.rounds()
@@ -87,15 +93,22 @@ def embedded_paper(cache: Path, work: Path, rounds: int, epochs: int, threads: i
     clients = list(config.run.tasks)
     parts = [load_client_data(layout.dataset(t), t) for t in clients]
     theta0 = initial_global(config)
-    sequential = float("nan")
-    if workers == 1:  # the same-run baseline: one client after another, a stack of 1 each
-        start = time.perf_counter()
+    sequential, bitwise, stacked = float("nan"), float("nan"), None
+    if workers == 1:  # the same-run baseline: one client after another, a stack of 1 each (same step form)
+        compiled = use_compiled_step(config, "embedded", [len(p.train) for p in parts])
+        stacked = client_round(create_stack(config, len(clients), "cpu", compiled), clients, parts, theta0, 1, config)
+        seconds, alone = [], []
         for client, part in zip(clients, parts, strict=True):
-            client_round(create_stack(config, 1, "cpu"), [client], [part], theta0, 1, config)
-        sequential = time.perf_counter() - start
+            start = time.perf_counter()
+            alone += client_round(create_stack(config, 1, "cpu", compiled), [client], [part], theta0, 1, config)
+            seconds.append(time.perf_counter() - start)
+        sequential = len(clients) * statistics.median(seconds)  # the median skips a stack of 1's compile
+        bitwise = float(all(np.array_equal(a.arrays[k], b.arrays[k]) and np.array_equal(a.summary, b.summary)
+                            for a, b in zip(alone, stacked, strict=True) for k in a.arrays))
     median = statistics.median(per_round)
     return {"train_rows": statistics.mean(len(p.train) for p in parts), "round_s": median, "rounds": len(per_round),
-            "sequential_round_s": sequential, "paper_s": 100 * median * 20 / epochs}
+            "first_round_s": per_round[0], "sequential_round_s": sequential, "paper_s": 100 * median * 20 / epochs,
+            "bitwise": bitwise, "replies": stacked}
 
 
 def flower_overhead(cache: Path, work: Path, rounds: int, epochs: int) -> dict[str, float]:
@@ -121,12 +134,41 @@ def flower_overhead(cache: Path, work: Path, rounds: int, epochs: int) -> dict[s
             "overhead_per_round_s": later - emb_round}
 
 
+def print_paper_table(paper: dict, rounds: int, epochs: int) -> None:
+    baseline = next(iter(paper.values()))
+    print(f"embedded fdrl, {len(TASKS)} clients x {epochs} epochs, {baseline['train_rows']:.0f} train rows per "
+          f"client, median of {rounds} rounds; speed-up vs the first row, same run")
+    print("| torch threads | workers | compile | round (s) | first round (s) | one client after another (s) | "
+          "batching speedup | lone == stack row, bitwise | speed-up vs first row | 100 rounds, extrapolated (min) |"
+          "\n|---|---|---|---|---|---|---|---|---|---|")
+    for (threads, workers, mode), m in paper.items():
+        same = {1.0: "yes", 0.0: "NO"}.get(m["bitwise"], "-")
+        print(f"| {threads} | {workers} | {mode} | {m['round_s']:.2f} | {m['first_round_s']:.1f} | "
+              f"{m['sequential_round_s']:.2f} | {m['sequential_round_s'] / m['round_s']:.2f}x | {same} | "
+              f"{baseline['round_s'] / m['round_s']:.2f}x | {m['paper_s'] / 60:.1f} |")
+    eager, compiled = paper.get((1, 1, "off")), paper.get((1, 1, "on"))
+    if eager and compiled:
+        pairs = list(zip(eager["replies"], compiled["replies"], strict=True))
+        gap = max(float(np.abs(a.arrays[k] - b.arrays[k]).max()) for a, b in pairs for k in a.arrays)
+        loss = max(abs(b.losses[-1]["state_total"] / a.losses[-1]["state_total"] - 1) for a, b in pairs)
+        print(f"\ncompiled vs eager after round 1 ({len(pairs)} clients x {epochs} epochs): max |shared parameter "
+              f"gap| {gap:.2e} (learning rate {load_config(None, []).representation.learning_rate:g}); max relative "
+              f"gap of the last epoch's L_state {loss:.2e}")
+
+
+def _setup(text: str) -> tuple[int, int, str]:
+    """THREADS:WORKERS[:COMPILE] of ``--setups``."""
+    threads, workers, *mode = text.split(":")
+    return int(threads), int(workers), mode[0] if mode else "off"
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--rounds", type=int, default=3, help="embedded paper-sized rounds to time")
     parser.add_argument("--epochs", type=int, default=20, help="local epochs per round (paper: 20)")
-    parser.add_argument("--setups", default="1:1,1:2",
-                        help="THREADS:WORKERS pairs to compare (torch threads, federation.embedded_workers)")
+    parser.add_argument("--setups", default="1:1:off,1:1:on,1:2:off,1:2:on",
+                        help="THREADS:WORKERS:COMPILE to compare (torch threads, federation.embedded_workers, "
+                             "representation.compile)")
     parser.add_argument("--flower-rounds", type=int, default=4)
     parser.add_argument("--flower-epochs", type=int, default=1)
     parser.add_argument("--cache", type=Path, default=Path("runs/bench-pretrain"), help="collected datasets")
@@ -134,20 +176,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--skip-paper", action="store_true", help="only the Flower vs embedded comparison")
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="fdrl-bench-") as tmp:
-        setups = [tuple(int(v) for v in x.split(":")) for x in args.setups.split(",")] if not args.skip_paper else []
-        paper = {(t, w): embedded_paper(args.cache, Path(tmp), args.rounds, args.epochs, t, w) for t, w in setups}
+        setups = [_setup(x) for x in args.setups.split(",")] if not args.skip_paper else []
+        paper = {(t, w, c): embedded_paper(args.cache, Path(tmp), args.rounds, args.epochs, t, w, c)
+                 for t, w, c in setups}
         torch.set_num_threads(1)
         flower = None if args.skip_flower else flower_overhead(args.cache, Path(tmp), args.flower_rounds,
                                                                args.flower_epochs)
     if paper:
-        rows = next(iter(paper.values()))["train_rows"]
-        print(f"embedded fdrl, {len(TASKS)} clients x {args.epochs} epochs, {rows:.0f} train rows per client, "
-              f"median of {args.rounds} rounds")
-        print("| torch threads | workers | round, batched (s) | round, one client after another (s) | "
-              "batching speedup | 100 rounds, extrapolated (min) |\n|---|---|---|---|---|---|")
-        for (threads, workers), m in paper.items():
-            print(f"| {threads} | {workers} | {m['round_s']:.2f} | {m['sequential_round_s']:.2f} | "
-                  f"{m['sequential_round_s'] / m['round_s']:.2f}x | {m['paper_s'] / 60:.1f} |")
+        print_paper_table(paper, args.rounds, args.epochs)
     if flower:
         print(f"\nFlower simulation vs embedded (1 thread), {len(TASKS)} clients x {args.flower_epochs} epoch(s), "
               f"smoke data, {args.flower_rounds} rounds")

@@ -39,7 +39,14 @@ from flwr.serverapp.strategy import FedAvg
 from fdrl.config import Config, load_config, read_toml, to_toml
 from fdrl.errors import FederationError, NonFiniteError, check_finite
 from fdrl.federation import strategies
-from fdrl.federation.client import client_round, create_stack, finish_clients, initial_global, to_numpy
+from fdrl.federation.client import (
+    client_round,
+    create_stack,
+    finish_clients,
+    initial_global,
+    to_numpy,
+    use_compiled_step,
+)
 from fdrl.federation.methods import client_ids, encoder_path, load_client, publish_encoders, summary_dim
 from fdrl.federation.protocol import ClientReply, divergence_error, failed_epoch
 from fdrl.federation.records import ServerState, load_state, save_state, write_round
@@ -197,7 +204,7 @@ def make_client_app(fail_at: Mapping[str, int] | None = None, diverge_at: Mappin
         if failures.get(client) == round_number:
             raise RuntimeError(f"injected failure of {client} in round {round_number}")
         _set_threads(config)
-        stack = create_stack(config, 1, "cpu")
+        stack = create_stack(config, 1, "cpu", use_compiled_step(config, "flower"))
         state = _load_local_state(context, layout, method, client, round_number)
         if state is not None:
             stack.load_state_arrays(0, state)

@@ -23,7 +23,14 @@ import numpy as np
 from fdrl.config import Config
 from fdrl.data import ClientData
 from fdrl.errors import NonFiniteError
-from fdrl.federation.client import client_round, create_stack, finish_clients, initial_global, to_numpy
+from fdrl.federation.client import (
+    client_round,
+    create_stack,
+    finish_clients,
+    initial_global,
+    to_numpy,
+    use_compiled_step,
+)
 from fdrl.federation.methods import client_ids, encoder_paths, load_client, publish_encoders, summary_dim
 from fdrl.federation.protocol import ClientReply, divergence_error, failed_epoch
 from fdrl.federation.records import ServerState, client_states, load_state, restore_clients, save_state, write_round
@@ -50,7 +57,7 @@ def robust_client_round(stack, clients: Sequence[str], data: Sequence[ClientData
         pass
     replies, failures = [], {}
     for i, client in enumerate(clients):
-        single = create_stack(config, 1, device)
+        single = create_stack(config, 1, device, stack.compiled)
         single.load_state_arrays(0, before[client])
         try:
             replies += client_round(single, [client], [data[i]], global_params, round_number, config)
@@ -71,7 +78,8 @@ class ClientGroup:
         self.config, self.layout, self.method, self.device = config, layout, method, device
         self.clients = list(clients)
         self.data = [load_client(config, layout, method, c) for c in self.clients]
-        self.stack = create_stack(config, len(self.clients), device)
+        compiled = use_compiled_step(config, "embedded", [len(d.train) for d in self.data])
+        self.stack = create_stack(config, len(self.clients), device, compiled)
         if states:
             restore_clients(self.stack, self.clients, states)
 

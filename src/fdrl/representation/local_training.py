@@ -31,16 +31,11 @@ from fdrl.config import RepresentationSection
 from fdrl.data import Transitions, minibatch_indices
 from fdrl.envs import ACTION_DIM, OBS_DIM
 from fdrl.errors import DataError, check_finite
-from fdrl.representation.dynamics import STATE_ACTION_TERMS, cosine
+from fdrl.representation.dynamics import cosine
 from fdrl.representation.fingerprint import client_summary
-from fdrl.representation.fused import state_action_losses_and_grads, state_losses_and_grads
 from fdrl.representation.networks import DynamicsModule, StateEncoder, build_networks, save_representation
-from fdrl.representation.priors import STATE_TERMS
-from fdrl.representation.stacked import AdamState, ParamTable, StackedMLP, adam_step
-
-LOSS_TERMS = (*STATE_TERMS, "state_total", *STATE_ACTION_TERMS, "state_action_total")
-"""Keys of every per-epoch loss dict, in this order."""
-
+from fdrl.representation.stacked import AdamState, ParamTable, StackedMLP, adam_scalars, adam_step
+from fdrl.representation.step import LOSS_TERMS, compiled_train_step, objective_and_output_grads
 
 # ----------------------------------------------------------------------------- sampling
 
@@ -149,8 +144,9 @@ class ClientStack:
     """N clients' E_theta, F_phi and optimiser states as stacked tensors (client i = index i)."""
 
     def __init__(self, cfg: RepresentationSection, params: torch.Tensor, table: ParamTable, adam: AdamState,
-                 obs_mean: np.ndarray, obs_std: np.ndarray, device: torch.device | str = "cpu"):
+                 obs_mean: np.ndarray, obs_std: np.ndarray, device: torch.device | str = "cpu", compiled: bool = False):
         self.cfg = cfg
+        self.compiled = compiled  # train with step.compiled_train_step instead of the eager step
         self.params = params  # [N, P]
         self.table = table
         self.adam = adam
@@ -166,8 +162,12 @@ class ClientStack:
         self._batch_buffers: list[torch.Tensor] | None = None
 
     @classmethod
-    def create(cls, cfg: RepresentationSection, seeds: list[int], device: str | torch.device = "cpu") -> ClientStack:
-        """Client i initialised exactly as a lone client with ``seeds[i]`` (PyTorch's default init under that seed)."""
+    def create(cls, cfg: RepresentationSection, seeds: list[int], device: str | torch.device = "cpu",
+               compiled: bool = False) -> ClientStack:
+        """Client i initialised exactly as a lone client with ``seeds[i]`` (PyTorch's default init under that seed).
+
+        ``compiled``: train with the compiled whole step (``step.train_step``; equal to eager to float rounding).
+        """
         rows, table = [], None
         for seed in seeds:
             with torch.random.fork_rng(devices=[]):
@@ -179,7 +179,7 @@ class ClientStack:
         params = torch.stack(rows).to(device)
         n = len(seeds)
         return cls(cfg, params, table, AdamState.zeros(n, table.size, device),
-                   np.zeros((n, OBS_DIM), np.float32), np.ones((n, OBS_DIM), np.float32), device)
+                   np.zeros((n, OBS_DIM), np.float32), np.ones((n, OBS_DIM), np.float32), device, compiled)
 
     def __len__(self) -> int:
         return self.params.shape[0]
@@ -258,24 +258,19 @@ class ClientStack:
         states [N, 4B, 39] = (s_t1, s'_t1, s_t2, s'_t2), actions [N, 3B, 4] = (a_t1, a_t2, a~_t1),
         rewards [N, 2B] = (r_t1, r_t2). The gradients of eq 1-8 are the hand-derived ones of ``fused``.
         """
-        batch = self.cfg.batch_size
         z = self._encoder.forward(states)
-        z1, z1_next, z2, z2_next = z.split(batch, dim=1)
-        a1, a2, a_wrong = actions.split(batch, dim=1)
-        r1, r2 = rewards.split(batch, dim=1)
-        losses, grad_z = state_losses_and_grads(z1, z1_next, z2, z2_next, a1, a2, r1, r2, self.cfg)
-        # stop-gradient: F_phi sees z(s) and z(s') as constants, so eq 6-8 never reach theta
-        inputs, latent = self._dynamics_inputs, z1.shape[-1]
+        losses, grad_z, grad_pred = objective_and_output_grads(z, self._predict, actions, rewards, self.cfg)
+        self._encoder.backward(grad_z)
+        self._dynamics.backward(grad_pred)
+        return losses
+
+    def _predict(self, z1: torch.Tensor, a1: torch.Tensor, a_wrong: torch.Tensor) -> torch.Tensor:
+        """F_phi's MLP on [z1, a1] then [z1, a_wrong], through the reused input buffer."""
+        inputs, batch, latent = self._dynamics_inputs, z1.shape[1], z1.shape[-1]
         for half, action in ((inputs[:, :batch], a1), (inputs[:, batch:], a_wrong)):
             half[..., :latent].copy_(z1)
             half[..., latent:].copy_(action)
-        z_pred, z_pred_wrong = self._dynamics.forward(inputs).split(batch, dim=1)
-        if self.cfg.dynamics_form == "residual":
-            z_pred, z_pred_wrong = z_pred + z1, z_pred_wrong + z1
-        sa_losses, grad_out = state_action_losses_and_grads(z_pred, z_pred_wrong, z1_next, self.cfg)
-        self._encoder.backward(torch.cat(grad_z, dim=1))
-        self._dynamics.backward(torch.cat(grad_out, dim=1))
-        return losses | sa_losses
+        return self._dynamics.forward(inputs)
 
     def _client_tables(self, data: list[Transitions]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[int]]:
         """All clients' rows in one table: states [2T, 39] (s then s', standardised), actions [T, 4], rewards [T]."""
@@ -320,6 +315,20 @@ class ClientStack:
         return [torch.index_select(table, 0, idx[step].reshape(-1), out=buf.view(-1, *table.shape[1:]))
                 .view(buf.shape) for table, idx, buf in zip(tables, indices, self._batch_buffers, strict=True)]
 
+    @torch.no_grad()
+    def _step(self, tables: tuple[torch.Tensor, ...], indices: list[torch.Tensor], step: int, active: np.ndarray
+              ) -> torch.Tensor:
+        """One training step of every client (rows where ``active`` is False skip it); the losses [N, K]."""
+        if self.compiled:
+            step_size, bc2_sqrt = adam_scalars(self.adam, self.cfg.learning_rate, active, self.device)
+            keep = torch.as_tensor(active, device=self.device).unsqueeze(1)
+            return compiled_train_step()(self.params, self.adam.exp_avg, self.adam.exp_avg_sq, step_size, bc2_sqrt,
+                                         keep, tables, tuple(idx[step] for idx in indices), self.table, self.cfg,
+                                         self.adam.betas, self.adam.eps)
+        losses = self._losses_and_grads(*self._gather(tables, indices, step))
+        adam_step(self.params, self.grad, self.adam, self.cfg.learning_rate, None if active.all() else active)
+        return torch.stack([losses[k] for k in LOSS_TERMS], dim=1)
+
     def train_round(self, data: list[Transitions], epochs: int, seeds: list[int]) -> list[list[dict[str, float]]]:
         """``epochs`` passes over each client's training split; per client, per epoch, the mean of each loss term.
 
@@ -332,13 +341,8 @@ class ClientStack:
             plans = [epoch_plan(len(d), self.cfg.batch_size, rng, self.cfg.pair_sampling)
                      for d, rng in zip(data, rngs, strict=True)]
             indices, mask = self._epoch_indices(plans, offsets, len(actions))
-            step_losses = []
-            for step in range(len(mask)):
-                losses = self._losses_and_grads(*self._gather((states, actions, rewards), indices, step))
-                with torch.no_grad():
-                    adam_step(self.params, self.grad, self.adam, self.cfg.learning_rate,
-                              None if mask[step].all() else mask[step])
-                step_losses.append(torch.stack([losses[k] for k in LOSS_TERMS], dim=1))
+            step_losses = [self._step((states, actions, rewards), indices, step, mask[step])
+                           for step in range(len(mask))]
             table = torch.stack(step_losses).cpu().numpy().astype(np.float64)  # [S, N, K]
             for i, plan in enumerate(plans):
                 means = table[:len(plan.first), i].mean(axis=0)
