@@ -179,3 +179,40 @@ def test_lean_adam_equals_torch_adam_and_restores_its_state():
     adam.step(grads)
     restored.step(grads)
     assert all(torch.equal(a, b) for a, b in zip(ours, copy_params, strict=True))
+
+
+def test_cast_cache_recasts_only_after_an_in_place_change():
+    from fdrl.rl.networks import CastCache
+
+    p = torch.nn.Parameter(torch.tensor([1.0, 2.0 + 2**-10]))
+    cache = CastCache([p], torch.bfloat16, requires_grad=True)
+    first = cache.get()[0]
+    assert first.dtype == torch.bfloat16 and first.requires_grad and first.tolist() == [1.0, 2.0]
+    assert cache.get()[0] is first  # nothing changed: no recast
+    with torch.no_grad():
+        p.mul_(3.0)
+    assert cache.get()[0].tolist() == [3.0, 6.0]
+
+
+def test_bf16_copies_give_autocasts_gradients_and_follow_every_update():
+    cfg = RLSection(hidden=[16, 16], batch_size=8, learning_rate=1e-2, precision="bf16")
+    td3 = BatchedTD3([0, 1], cfg, None, "cpu")
+    batch, noise = _batch(2), torch.zeros(2, 8, 4)
+    for i in range(3):  # past an actor and target update
+        td3.update(_batch(2, seed=10 + i), noise)
+    for name in ("actor", "critic", "actor_target", "critic_target"):
+        params = list(getattr(td3, name).parameters())
+        assert all(torch.equal(c, p.detach().bfloat16()) for c, p in zip(td3.weights(name), params, strict=True))
+    _, total, _ = td3.critic_losses(batch, noise)
+    ours = td3.critic_gradients(total)
+    with torch.autocast("cpu", dtype=torch.bfloat16):  # the reference: autocast casting the fp32 parameters
+        s, a, r, s_next, done = batch
+        with torch.no_grad():
+            a_next = smoothed_target_action(td3.actor_target(s_next), noise, cfg.target_noise_clip)
+            y = td3_target(r, done, *(q.float() for q in td3.critic_target(td3.critic_input(s_next, a_next, None))),
+                           cfg.gamma)
+        q1, q2 = td3.critic(td3.critic_input(s, a, None))
+        loss = ((q1.float() - y) ** 2).mean(dim=1) + ((q2.float() - y) ** 2).mean(dim=1)
+    reference = torch.autograd.grad(loss.sum(), list(td3.critic.parameters()))
+    assert all(g.dtype == torch.float32 for g in ours)
+    assert all(torch.allclose(g, h, rtol=1e-5, atol=1e-7) for g, h in zip(ours, reference, strict=True))

@@ -34,17 +34,23 @@ class StackedLinear(nn.Module):
 
 
 class StackedMLP(nn.Module):
-    """K MLPs ``sizes[0] -> ... -> sizes[-1]`` with ReLU between layers and an optional output activation."""
+    """K MLPs ``sizes[0] -> ... -> sizes[-1]`` with ReLU between layers and an optional output activation.
+
+    ``forward(x, params)`` may be given other tensors in place of the parameters (``[w0, b0, w1, b1, ...]``,
+    the order of ``parameters()``), e.g. their bf16 copies (``CastCache``).
+    """
 
     def __init__(self, generators: Sequence[torch.Generator], sizes: Sequence[int], output: str = "linear") -> None:
         super().__init__()
         self.layers = nn.ModuleList(StackedLinear(generators, i, o) for i, o in zip(sizes[:-1], sizes[1:], strict=True))
         self.output = output
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        for i, layer in enumerate(self.layers):
-            x = layer(x)
-            if i < len(self.layers) - 1:
+    def forward(self, x: torch.Tensor, params: Sequence[torch.Tensor] | None = None) -> torch.Tensor:
+        weights = [(layer.weight, layer.bias) for layer in self.layers] if params is None else \
+            list(zip(params[0::2], params[1::2], strict=True))
+        for i, (weight, bias) in enumerate(weights):
+            x = torch.baddbmm(bias, x, weight)
+            if i < len(weights) - 1:
                 x = x.relu_()  # in place on the fresh matmul output (baddbmm's backward does not need it)
         return torch.tanh(x) if self.output == "tanh" else x
 
@@ -62,19 +68,38 @@ class TwinCritic(nn.Module):
         self.agents = len(generators_q1)
         self.net = StackedMLP([*generators_q1, *generators_q2], [in_features, *hidden, 1])
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, x: torch.Tensor, params: Sequence[torch.Tensor] | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
         """``x [K, B, in] -> (q1 [K, B], q2 [K, B])``."""
-        q = self.net(x.repeat(2, 1, 1)).squeeze(-1)
+        q = self.net(x.repeat(2, 1, 1), params).squeeze(-1)
         return q[: self.agents], q[self.agents :]
 
-    def q1(self, x: torch.Tensor) -> torch.Tensor:
+    def q1(self, x: torch.Tensor, params: Sequence[torch.Tensor] | None = None) -> torch.Tensor:
         """The first critics only: ``x [K, B, in] -> q1 [K, B]``."""
-        layers, K = self.net.layers, self.agents
-        for i, layer in enumerate(layers):
-            x = torch.baddbmm(layer.bias[:K], x, layer.weight[:K])
-            if i < len(layers) - 1:
-                x = x.relu_()
-        return x.squeeze(-1)
+        params = list(self.parameters()) if params is None else params
+        return self.net(x, [p[: self.agents] for p in params]).squeeze(-1)
+
+
+class CastCache:
+    """Copies of ``params`` in ``dtype``, recast only after a parameter changed in place (its version counter).
+
+    Under bf16 autocast every matmul would cast its fp32 weights again; with these copies each weight is
+    cast once per optimiser or Polyak step. Copies of trainable parameters are leaves requiring grad: the
+    gradient with respect to a copy, cast back to fp32, is autocast's gradient of the parameter.
+    """
+
+    def __init__(self, params: Sequence[torch.Tensor], dtype: torch.dtype, requires_grad: bool) -> None:
+        self.params = list(params)
+        self.copies = [p.detach().to(dtype).requires_grad_(requires_grad) for p in self.params]
+        self.versions = [p._version for p in self.params]
+
+    def get(self) -> list[torch.Tensor]:
+        versions = [p._version for p in self.params]
+        if versions != self.versions:
+            with torch.no_grad():
+                torch._foreach_copy_(self.copies, self.params)
+            self.versions = versions
+        return self.copies
 
 
 def agent_generators(seeds: Sequence[int], stream: int) -> list[torch.Generator]:

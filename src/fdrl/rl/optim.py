@@ -11,6 +11,7 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 
 import torch
+from torch.autograd.graph import increment_version
 
 
 class Adam:
@@ -32,6 +33,7 @@ class Adam:
         torch._fused_adam_(self.params, list(grads), self.exp_avgs, self.exp_avg_sqs, [], self.steps, lr=self.lr,
                            beta1=self.betas[0], beta2=self.betas[1], weight_decay=0.0, eps=self.eps, amsgrad=False,
                            maximize=False)
+        increment_version(self.params)  # the fused kernel does not mark its in-place writes (CastCache reads them)
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         state = {}

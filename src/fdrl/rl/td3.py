@@ -22,7 +22,7 @@ from fdrl.config import RLSection
 from fdrl.envs import ACTION_DIM, OBS_DIM
 from fdrl.rl.buffer import Batch
 from fdrl.rl.embeddings import StackedRepresentation
-from fdrl.rl.networks import StackedMLP, TwinCritic, agent_generators
+from fdrl.rl.networks import CastCache, StackedMLP, TwinCritic, agent_generators
 from fdrl.rl.optim import Adam
 
 AuxiliaryLoss = Callable[[Batch, torch.Tensor, torch.Tensor], torch.Tensor]
@@ -75,12 +75,13 @@ class BatchedTD3:
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.actor_params = list(self.actor.parameters())
-        self.critic_params = list(self.critic.parameters())
-        if representation is not None and auxiliary_loss is not None:
-            self.critic_params += [p for p in representation.parameters() if p.requires_grad]
+        self.trained_representation = [] if representation is None or auxiliary_loss is None else \
+            [p for p in representation.parameters() if p.requires_grad]
+        self.critic_params = list(self.critic.parameters()) + self.trained_representation
         self.actor_optimizer = Adam(self.actor_params, lr=cfg.learning_rate)
         self.critic_optimizer = Adam(self.critic_params, lr=cfg.learning_rate)
         self.updates = 0
+        self._casts: dict[str, CastCache] = {}
 
     # ------------------------------------------------------------------ inputs of the networks
 
@@ -88,6 +89,23 @@ class BatchedTD3:
         if self.cfg.precision == "bf16":
             return torch.autocast(self.device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
+
+    def weights(self, network: str) -> list[torch.Tensor] | None:
+        """The tensors ``network`` ("actor", "critic", "actor_target", "critic_target") computes with: its bf16
+        copies under ``rl.precision = bf16`` (cast once per change, not per matmul), else None (its parameters)."""
+        if self.cfg.precision != "bf16":
+            return None
+        if network not in self._casts:
+            module = getattr(self, network)
+            self._casts[network] = CastCache(list(module.parameters()), torch.bfloat16,
+                                             requires_grad=network in ("actor", "critic"))
+        return self._casts[network].get()
+
+    def gradients(self, loss: torch.Tensor, network: str, extra: Sequence[torch.Tensor] = ()) -> list[torch.Tensor]:
+        """fp32 gradients of ``loss.sum()`` for ``network``'s parameters (through their bf16 copies) and ``extra``."""
+        copies = self.weights(network)
+        leaves = [*(list(getattr(self, network).parameters()) if copies is None else copies), *extra]
+        return [g.float() for g in torch.autograd.grad(loss.sum(), leaves)]
 
     def actor_input(self, s: torch.Tensor, z: torch.Tensor | None) -> torch.Tensor:
         """[s, z(s)] (or s for raw states)."""
@@ -120,14 +138,14 @@ class BatchedTD3:
         per-agent losses ``[K]`` (``actor_loss`` only on delayed updates).
         """
         critic_loss, total, z = self.critic_losses(batch, target_noise)
-        self.critic_optimizer.step(torch.autograd.grad(total.sum(), self.critic_params))
+        self.critic_optimizer.step(self.critic_gradients(total))
         losses = {"critic_loss": critic_loss.detach()}
 
         self.updates += 1
         if self.updates % self.cfg.policy_delay == 0:
             actor_loss = self.actor_loss(batch.observations, z)
             # gradients for the actor only: the critics' (and F_phi's) weight gradients are never computed
-            self.actor_optimizer.step(torch.autograd.grad(actor_loss.sum(), self.actor_params))
+            self.actor_optimizer.step(self.gradients(actor_loss, "actor"))
             self.update_targets()
             losses["actor_loss"] = actor_loss.detach()
         return losses
@@ -146,24 +164,31 @@ class BatchedTD3:
                 z, z_next_graph = self.embed(s), self.embed(s_next)
             z_next = None if z_next_graph is None else z_next_graph.detach()
             with torch.no_grad():
-                a_next = smoothed_target_action(self.actor_target(self.actor_input(s_next, z_next)), target_noise,
-                                                cfg.target_noise_clip)
-                q1_next, q2_next = self.critic_target(self.critic_input(s_next, a_next, z_next))
+                a_next = smoothed_target_action(self.actor_target(self.actor_input(s_next, z_next),
+                                                                  self.weights("actor_target")),
+                                                target_noise, cfg.target_noise_clip)
+                q1_next, q2_next = self.critic_target(self.critic_input(s_next, a_next, z_next),
+                                                      self.weights("critic_target"))
                 y = td3_target(r, done, q1_next.float(), q2_next.float(), cfg.gamma)
 
-            q1, q2 = self.critic(self.critic_input(s, a, z))
+            q1, q2 = self.critic(self.critic_input(s, a, z), self.weights("critic"))
             critic_loss = per_agent_mse(q1.float(), y) + per_agent_mse(q2.float(), y)
             total = critic_loss
             if trains_rep:
                 total = total + self.auxiliary_loss(batch, z, z_next_graph)
         return critic_loss, total, z
 
+    def critic_gradients(self, total: torch.Tensor) -> list[torch.Tensor]:
+        """Gradients of the critic loss for the critic optimiser's parameters (the critics, plus ``local``'s
+        representation)."""
+        return self.gradients(total, "critic", self.trained_representation)
+
     def actor_loss(self, s: torch.Tensor, z: torch.Tensor | None) -> torch.Tensor:
         """-Q1(s, pi(s)) per agent [K] on the inputs [s, pi(s), z(s), z(s, pi(s))] (line 20), z(s) detached."""
         with self._autocast():
             z_actor = None if z is None else z.detach()
-            pi = self.actor(self.actor_input(s, z_actor))
-            return -self.critic.q1(self.critic_input(s, pi, z_actor)).float().mean(dim=1)
+            pi = self.actor(self.actor_input(s, z_actor), self.weights("actor"))
+            return -self.critic.q1(self.critic_input(s, pi, z_actor), self.weights("critic")).float().mean(dim=1)
 
     def update_targets(self) -> None:
         """Polyak averaging of both target networks (line 21)."""
