@@ -154,7 +154,7 @@ def step_phases(trainer) -> dict[str, float]:
     lap("minibatch + noise draw")
     critic_loss, total, z = td3.critic_losses(batch, noise)
     lap("critic fwd (target + online)")
-    grads = torch.autograd.grad(total.sum(), td3.critic_params)
+    grads = td3.critic_gradients(total)
     lap("critic bwd")
     td3.critic_optimizer.step(grads)
     lap("Adam")
@@ -162,7 +162,7 @@ def step_phases(trainer) -> dict[str, float]:
     if td3.updates % td3.cfg.policy_delay == 0:
         actor_loss = td3.actor_loss(batch.observations, z)
         lap("actor fwd")
-        grads = torch.autograd.grad(actor_loss.sum(), td3.actor_params)
+        grads = td3.gradients(actor_loss, "actor")
         lap("actor bwd")
         td3.actor_optimizer.step(grads)
         lap("Adam")
