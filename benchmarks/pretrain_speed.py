@@ -39,21 +39,24 @@ from fdrl.progress import NullProgress
 
 
 class Clock(NullProgress):
-    """Records the wall time at each completed round."""
+    """Records the wall time and this process's CPU time at each completed round."""
 
     def __init__(self) -> None:
         self.started = time.perf_counter()
         self.stamps: list[float] = []
+        self.cpu: list[float] = []
 
     def start(self, name: str, total: int | None) -> None:
-        self.stamps = [time.perf_counter()]
+        self.stamps, self.cpu = [time.perf_counter()], [time.process_time()]
 
     def advance(self, name: str, n: int = 1) -> None:
         if n:
             self.stamps.append(time.perf_counter())
+            self.cpu.append(time.process_time())
 
-    def rounds(self) -> list[float]:
-        return [b - a for a, b in zip(self.stamps, self.stamps[1:], strict=False)]
+    def rounds(self, stamps: list[float] | None = None) -> list[float]:
+        stamps = self.stamps if stamps is None else stamps
+        return [b - a for a, b in zip(stamps, stamps[1:], strict=False)]
 
 
 def make_layout(data: Path, out: Path, overrides: list[str]):
@@ -106,7 +109,9 @@ def embedded_paper(cache: Path, work: Path, rounds: int, epochs: int, threads: i
         bitwise = float(all(np.array_equal(a.arrays[k], b.arrays[k]) and np.array_equal(a.summary, b.summary)
                             for a, b in zip(alone, stacked, strict=True) for k in a.arrays))
     median = statistics.median(per_round)
+    cpu = statistics.median(clock.rounds(clock.cpu)) if workers == 1 else float("nan")  # workers' CPU is not ours
     return {"train_rows": statistics.mean(len(p.train) for p in parts), "round_s": median, "rounds": len(per_round),
+            "round_cpu_s": cpu, "paper_cpu_s": 100 * cpu * 20 / epochs,
             "first_round_s": per_round[0], "sequential_round_s": sequential, "paper_s": 100 * median * 20 / epochs,
             "bitwise": bitwise, "replies": stacked}
 
@@ -137,15 +142,18 @@ def flower_overhead(cache: Path, work: Path, rounds: int, epochs: int) -> dict[s
 def print_paper_table(paper: dict, rounds: int, epochs: int) -> None:
     baseline = next(iter(paper.values()))
     print(f"embedded fdrl, {len(TASKS)} clients x {epochs} epochs, {baseline['train_rows']:.0f} train rows per "
-          f"client, median of {rounds} rounds; speed-up vs the first row, same run")
-    print("| torch threads | workers | compile | round (s) | first round (s) | one client after another (s) | "
-          "batching speedup | lone == stack row, bitwise | speed-up vs first row | 100 rounds, extrapolated (min) |"
-          "\n|---|---|---|---|---|---|---|---|---|---|")
+          f"client, median of {rounds} rounds; speed-up vs the first row, same run; CPU: this process's CPU time "
+          f"(workers = 1), i.e. the wall time on an otherwise idle core")
+    print("| torch threads | workers | compile | round (s) | round CPU (s) | first round (s) | "
+          "one client after another (s) | batching speedup | lone == stack row, bitwise | speed-up vs first row | "
+          "100 rounds, extrapolated (min) | 100 rounds from CPU time (min) |"
+          "\n|---|---|---|---|---|---|---|---|---|---|---|---|")
     for (threads, workers, mode), m in paper.items():
         same = {1.0: "yes", 0.0: "NO"}.get(m["bitwise"], "-")
-        print(f"| {threads} | {workers} | {mode} | {m['round_s']:.2f} | {m['first_round_s']:.1f} | "
-              f"{m['sequential_round_s']:.2f} | {m['sequential_round_s'] / m['round_s']:.2f}x | {same} | "
-              f"{baseline['round_s'] / m['round_s']:.2f}x | {m['paper_s'] / 60:.1f} |")
+        print(f"| {threads} | {workers} | {mode} | {m['round_s']:.2f} | {m['round_cpu_s']:.2f} | "
+              f"{m['first_round_s']:.1f} | {m['sequential_round_s']:.2f} | "
+              f"{m['sequential_round_s'] / m['round_s']:.2f}x | {same} | {baseline['round_s'] / m['round_s']:.2f}x | "
+              f"{m['paper_s'] / 60:.1f} | {m['paper_cpu_s'] / 60:.1f} |")
     eager, compiled = paper.get((1, 1, "off")), paper.get((1, 1, "on"))
     if eager and compiled:
         pairs = list(zip(eager["replies"], compiled["replies"], strict=True))

@@ -1,6 +1,6 @@
 """Throughput of local representation learning: naive per-client loop vs the batched ClientStack.
 
-    .venv/bin/python benchmarks/representation_throughput.py [--threads 1] [--repeats 3] [--synthetic]
+    .venv/bin/python benchmarks/representation_throughput.py [--threads 1] [--repeats 3] [--synthetic] [--compiled]
 
 Data: one client's default-sized dataset (10 random + 10 noisy-expert episodes of 500 steps of
 drawer-open-v3, 80/20 split by episode, ~8k training transitions), given to every client of the
@@ -63,6 +63,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--synthetic", action="store_true")
+    parser.add_argument("--compiled", action="store_true", help="also the compiled step (representation.compile)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     cfg = RepresentationSection()
@@ -77,10 +78,13 @@ def main() -> None:
     naive = median_of(args.repeats, lambda: train_modules_epoch(encoder, dynamics, optimizer, train, plan, cfg))
 
     stacks = {n: ClientStack.create(cfg, list(range(n))) for n in (1, CLIENTS)}
+    if args.compiled:  # representation.compile = on: the whole step under torch.compile
+        stacks |= {-n: ClientStack.create(cfg, list(range(n)), compiled=True) for n in (1, CLIENTS)}
     results = {}
-    for n, stack in stacks.items():
-        stack.train_round([train] * n, 1, list(range(n)))  # warm-up
-        results[n] = median_of(args.repeats, lambda s=stack, n=n: s.train_round([train] * n, 1, list(range(n))))
+    for key, stack in stacks.items():
+        n = abs(key)
+        stack.train_round([train] * n, 1, list(range(n)))  # warm-up (and the compile)
+        results[key] = median_of(args.repeats, lambda s=stack, n=n: s.train_round([train] * n, 1, list(range(n))))
     summaries = median_of(args.repeats, lambda: stacks[CLIENTS].summaries([validation] * CLIENTS,
                                                                           list(range(CLIENTS))))
     paper_round = timed(lambda: stacks[1].train_round([train], EPOCHS, [0]))
@@ -99,6 +103,9 @@ def main() -> None:
     row("naive loop (nn.Module + torch Adam)", 1, naive)
     row("ClientStack, 1 client", 1, results[1])
     row(f"ClientStack, {CLIENTS} clients in one step", CLIENTS, results[CLIENTS])
+    if args.compiled:
+        row("ClientStack compiled, 1 client", 1, results[-1])
+        row(f"ClientStack compiled, {CLIENTS} clients", CLIENTS, results[-CLIENTS])
     total_stack = ROUNDS * (EPOCHS * results[CLIENTS][0] + summaries[0])
     total_naive = ROUNDS * EPOCHS * CLIENTS * naive[0]
     print()

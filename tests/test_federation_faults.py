@@ -193,3 +193,49 @@ def test_a_corrupt_round_log_names_the_real_fix(tmp_path, content):
     for needle in (str(layout.pretrain("fedavg")), "stages/pretrain-fedavg.done", "fdrl pretrain --method fedavg"):
         assert needle in message, (needle, message)
     assert "rerun the stage that writes it" not in message
+
+
+# ----------------------------------------------------------------------------- 5. a stuck embedded worker
+
+
+def _is_worker(pid: int) -> bool:
+    """A multiprocessing worker (not its resource tracker)."""
+    try:
+        cmdline = Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return False
+    return b"spawn_main" in cmdline
+
+
+@pytest.mark.slow
+def test_a_stuck_embedded_worker_is_left_out_of_the_round_and_restarted(small_datasets, tmp_path):
+    """SIGSTOP one of two workers: its client is excluded after federation.client_timeout_s, then rejoins."""
+    out = run_dir(small_datasets, tmp_path / "run")
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    proc = subprocess.Popen([str(FDRL), "pretrain", *SMOKE, "--set", "federation.rounds=6", "--set",
+                             "federation.embedded_workers=2", "--set", "federation.client_timeout_s=4",
+                             "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env,
+                            start_new_session=True)
+    rounds = out / "pretrain" / "fdrl" / "rounds"
+    stopped = None
+    try:
+        deadline = time.monotonic() + 300
+        while not (rounds / "round_0001.json").exists():
+            assert proc.poll() is None and time.monotonic() < deadline, "the run stopped before its first round"
+            time.sleep(0.02)
+        stopped = min(pid for pid in descendants(proc.pid) if _is_worker(pid))
+        os.kill(stopped, signal.SIGSTOP)
+        _, err = proc.communicate(timeout=300)
+        assert proc.returncode == 0, err.decode()[-2000:]
+    finally:
+        for pid in {proc.pid, *descendants(proc.pid)}:
+            send(pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    logs = [read_json(rounds / f"round_{r:04d}.json") for r in range(1, 7)]
+    hit = [r for r, log in enumerate(logs) if log["excluded"]]
+    assert len(hit) == 1 and 1 <= hit[0] < 5, [log["excluded"] for log in logs]  # one round, not the last
+    (client, reason), = logs[hit[0]]["excluded"].items()
+    assert "federation.client_timeout_s=4 s" in reason and logs[hit[0]]["participants"] == [t for t in TASKS
+                                                                                           if t != client]
+    assert all(log["participants"] == TASKS for log in logs[hit[0] + 1:])  # restarted, it rejoins
+    assert not alive(stopped)

@@ -5,7 +5,10 @@ the same client function (``client.client_round``) and server function (``strate
 as the Flower app. If the batched step raises, each client is retried alone from its state before
 the round, so one failing client is excluded (and logged) instead of stopping the run. With
 ``federation.embedded_workers`` > 1 the clients are split over that many worker processes (one
-stack each), which only pays off on otherwise idle cores.
+stack each), which only pays off on otherwise idle cores. There a worker that does not answer within
+``federation.client_timeout_s`` (or dies) is killed, its clients are left out of that round, and it is
+restarted from their states before the round; with one process the round is one batched step that
+cannot be pre-empted, so no timeout applies (a client error still excludes only that client).
 """
 
 from __future__ import annotations
@@ -17,6 +20,8 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
+from concurrent.futures import TimeoutError as FutureTimeout
+from concurrent.futures.process import BrokenProcessPool
 
 import numpy as np
 
@@ -145,18 +150,35 @@ def _worker_finish(global_params: dict[str, np.ndarray]) -> None:
 class WorkerGroup:
     """A ``ClientGroup`` in its own process (one torch thread), for ``federation.embedded_workers`` > 1.
 
-    The worker dies with this process (``watch_parent``), also when this one is SIGKILLed."""
+    The worker dies with this process (``watch_parent``), also when this one is SIGKILLed. A round is
+    submitted once the worker has started and loaded its data, so its timeout counts only the round.
+    """
 
-    def __init__(self, *args) -> None:
+    def __init__(self, config: Config, layout: RunLayout, method: str, clients: Sequence[str], device: str,
+                 states: dict[str, dict[str, np.ndarray]] | None) -> None:
+        self.args = (config, layout, method, list(clients), device)
+        self.clients = list(clients)
+        self._start(states)
+
+    def _start(self, states: dict[str, dict[str, np.ndarray]] | None) -> None:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 
-        config = args[0]
-        threads = config.run.torch_threads or 1
+        threads = self.args[0].run.torch_threads or 1
         self.executor = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
-                                            initializer=_init_worker, initargs=(os.getpid(), threads, *args))
+                                            initializer=_init_worker,
+                                            initargs=(os.getpid(), threads, *self.args, states))
+        self.ready = self.executor.submit(os.getpid)  # starts the worker now
+
+    def restart(self, states: dict[str, dict[str, np.ndarray]]) -> None:
+        """Kill the worker (e.g. stuck in a round) and start a fresh one holding ``states``."""
+        for process in list(getattr(self.executor, "_processes", {}).values()):  # no public kill before 3.14
+            process.kill()
+        self.executor.shutdown(wait=True, cancel_futures=True)
+        self._start(states)
 
     def submit_round(self, global_params, round_number):
+        self.ready.result()
         return self.executor.submit(_worker_round, global_params, round_number)
 
     def finish(self, global_params) -> None:
@@ -172,7 +194,7 @@ class _Done:
     def __init__(self, value) -> None:
         self.value = value
 
-    def result(self):
+    def result(self, timeout: float | None = None):
         return self.value
 
 
@@ -187,6 +209,24 @@ class LocalGroup(ClientGroup):
 def split_clients(clients: Sequence[str], workers: int) -> list[list[str]]:
     """Contiguous, near-equal groups in client order (``workers`` of them at most)."""
     return [list(part) for part in np.array_split(np.array(clients, dtype=object), min(workers, len(clients)))]
+
+
+def fresh_states(config: Config, clients: Sequence[str], device: str) -> dict[str, dict[str, np.ndarray]]:
+    """Every client's state before its first round (all clients start from theta^0)."""
+    fresh = client_states(create_stack(config, 1, device), ["client"])["client"]
+    return {c: fresh for c in clients}
+
+
+def _group_result(group, future, deadline: float, before: dict[str, dict[str, np.ndarray]], timeout_s: float):
+    """A group's (replies, failures, states) for the round; a worker past the deadline or dead is left out."""
+    try:
+        return future.result(timeout=max(0.0, deadline - time.monotonic()))
+    except (FutureTimeout, BrokenProcessPool) as exc:
+        reason = (f"no reply within federation.client_timeout_s={timeout_s:g} s" if isinstance(exc, FutureTimeout)
+                  else "its worker process died")
+        states = {c: before[c] for c in group.clients}
+        group.restart(states)
+        return [], dict.fromkeys(group.clients, reason), states
 
 
 def run_embedded(config: Config, layout: RunLayout, method: str, device: str = "cpu",
@@ -214,14 +254,18 @@ def run_embedded(config: Config, layout: RunLayout, method: str, device: str = "
         progress.start(name, rounds)
         progress.advance(name, state.round)
         global_params = state.global_params
+        before = state.clients or fresh_states(config, clients, device)  # every client's state before a round
         for round_number in range(state.round + 1, rounds + 1):
             futures = [g.submit_round(global_params, round_number) for g in groups]
+            deadline = time.monotonic() + config.federation.client_timeout_s
             replies, failures, states = [], {}, {}
-            for future in futures:
-                group_replies, group_failures, group_states = future.result()
+            for group, future in zip(groups, futures, strict=True):
+                group_replies, group_failures, group_states = _group_result(group, future, deadline, before,
+                                                                            config.federation.client_timeout_s)
                 replies += group_replies
                 failures |= group_failures
                 states |= group_states
+            before = states
             outcome = server_round(method, round_number, clients, replies, failures, global_params, spec,
                                    config.federation)
             global_params = outcome.global_params

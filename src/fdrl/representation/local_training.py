@@ -16,7 +16,10 @@ Speed: layers are ``baddbmm`` over the stack with a hand-written backward (``sta
 gradients of eq 1-8 are hand-derived (``fused``, tested against autograd on ``priors``/``dynamics``),
 Adam is elementwise on one flat [N, P] table, and every step reuses the same buffers. On a shared
 machine use one torch thread (``run.torch_threads = 1``): OpenMP threads that wait for a busy core
-make every op many times slower. ``benchmarks/representation_throughput.py`` measures it.
+make every op many times slower. ``benchmarks/representation_throughput.py`` measures it. That eager
+step is the default; ``compiled=True`` (``representation.compile``) runs the whole step as one function
+under ``torch.compile`` instead (``step.train_step``): less CPU per step, results equal to eager only
+to float rounding (still no operation mixes clients).
 """
 
 from __future__ import annotations
