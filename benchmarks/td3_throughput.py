@@ -22,6 +22,7 @@ import os
 import statistics
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -46,22 +47,38 @@ def _sb3_model(seed: int):
     return model
 
 
-def _time_sb3(model, steps: int) -> float:
-    start = time.perf_counter()
+class Sample(NamedTuple):
+    """One timed window: agent-steps per wall second and per CPU second of the processes doing them, CPU ms
+    per update per agent (ours only). On a shared machine the CPU-time figures do not count other processes."""
+
+    rate: float
+    cpu_rate: float
+    update_ms: float = float("nan")
+
+
+def _time_sb3(model, steps: int) -> tuple[float, float]:
+    """(wall, CPU) seconds of ``steps`` SB3 training steps."""
+    start, cpu = time.perf_counter(), time.process_time()
     model.learn(total_timesteps=steps, reset_num_timesteps=False)
-    return steps / (time.perf_counter() - start)
+    return time.perf_counter() - start, time.process_time() - cpu
 
 
-def _sb3_worker(args: tuple[int, int, int]) -> float:
+def sb3_sample(model, steps: int) -> Sample:
+    wall, cpu = _time_sb3(model, steps)
+    return Sample(steps / wall, steps / cpu)
+
+
+def _sb3_worker(args: tuple[int, int, int]) -> tuple[float, float]:
     steps, threads, seed = args
     torch.set_num_threads(threads)
     return _time_sb3(_sb3_model(seed), steps)
 
 
-def sb3_parallel(processes: int, steps: int, threads: int) -> float:
-    """Aggregate agent-steps per second of ``processes`` SB3 runs side by side (each timed after its warm-up)."""
+def sb3_parallel(processes: int, steps: int, threads: int) -> Sample:
+    """``processes`` SB3 runs side by side (each timed after its warm-up): aggregate agent-steps per second."""
     with mp.get_context("spawn").Pool(processes) as pool:
-        return sum(pool.map(_sb3_worker, [(steps, threads, seed) for seed in range(processes)]))
+        times = pool.map(_sb3_worker, [(steps, threads, seed) for seed in range(processes)])
+    return Sample(sum(steps / wall for wall, _ in times), processes * steps / sum(cpu for _, cpu in times))
 
 
 def our_trainer(agents: int, precision: str):
@@ -82,17 +99,17 @@ def our_trainer(agents: int, precision: str):
     return trainer
 
 
-def time_ours(trainer, steps: int) -> tuple[float, float]:
-    """(agent-steps per second, ms per update per agent) over ``steps`` steps of the full loop."""
-    update_s, start = 0.0, time.perf_counter()
+def time_ours(trainer, steps: int) -> Sample:
+    """``steps`` steps of the full loop (env step + update) of every agent."""
+    update_cpu, start, cpu = 0.0, time.perf_counter(), time.process_time()
     for _ in range(steps):
         trainer.env_step()
-        t = time.perf_counter()
+        t = time.process_time()
         trainer.train_step()
-        update_s += time.perf_counter() - t
-    total = time.perf_counter() - start
+        update_cpu += time.process_time() - t
+    wall, cpu = time.perf_counter() - start, time.process_time() - cpu
     agents = len(trainer.agents)
-    return agents * steps / total, 1e3 * update_s / (steps * agents)
+    return Sample(agents * steps / wall, agents * steps / cpu, 1e3 * update_cpu / (steps * agents))
 
 
 # ---------------------------------------------------------------------- --breakdown: where one step's time goes
@@ -249,9 +266,8 @@ def main() -> None:
     configs: list[tuple[str, object]] = []
     if not args.no_sb3:
         sb3 = _sb3_model(0)
-        configs += [("SB3 TD3, 1 process", lambda: (_time_sb3(sb3, args.steps), float("nan"))),
-                    ("SB3 TD3, 2 processes", lambda: (sb3_parallel(2, args.steps, max(1, args.threads // 2)),
-                                                      float("nan")))]
+        configs += [("SB3 TD3, 1 process", lambda: sb3_sample(sb3, args.steps)),
+                    ("SB3 TD3, 2 processes", lambda: sb3_parallel(2, args.steps, max(1, args.threads // 2)))]
     for k in (int(x) for x in args.agents.split(",")):
         trainer = our_trainer(k, "fp32")
         for precision in args.precision.split(","):  # one trainer per K; the precision is switched per window
@@ -259,20 +275,25 @@ def main() -> None:
                 t.td3.cfg.precision = p
                 return time_ours(t, args.steps)
             configs.append((f"ours K={k} {precision}", window))
-    samples: dict[str, list[tuple[float, float]]] = {name: [] for name, _ in configs}
+    samples: dict[str, list[Sample]] = {name: [] for name, _ in configs}
     for _ in range(args.repeats):  # interleaved, so load changes on the shared machine hit every row alike
         for name, fn in configs:
             samples[name].append(fn())
-    base = statistics.median(s for s, _ in samples[configs[0][0]]) if not args.no_sb3 else float("nan")
+
+    def median(name: str, field: str) -> float:
+        return statistics.median(getattr(x, field) for x in samples[name])
+
+    first = configs[0][0]
+    base, cpu_base = (median(first, "rate"), median(first, "cpu_rate")) if not args.no_sb3 else (float("nan"),) * 2
     print(f"threads={args.threads}, {args.steps} timed steps, median of {args.repeats} (min-max), "
           f"load average {os.getloadavg()[0]:.2f} at the end")
-    print(f"{'configuration':34s} {'agent-steps/s':>22s} {'ms/update/agent':>16s} {'x SB3 (1 proc)':>15s}")
+    print(f"{'configuration':24s} {'agent-steps/s':>22s} {'x SB3':>6s} {'per CPU-s':>10s} {'x SB3':>6s} "
+          f"{'CPU ms/update/agent':>20s}")
     for name, _ in configs:
-        rates = [s for s, _ in samples[name]]
-        ms = statistics.median(m for _, m in samples[name])
-        rate = statistics.median(rates)
-        print(f"{name:34s} {rate:8.1f} ({min(rates):5.1f}-{max(rates):5.1f}) {ms:16.2f} {rate / base:15.2f}")
-
+        rates = [x.rate for x in samples[name]]
+        rate, cpu_rate = median(name, "rate"), median(name, "cpu_rate")
+        print(f"{name:24s} {rate:8.1f} ({min(rates):5.1f}-{max(rates):5.1f}) {rate / base:6.2f} {cpu_rate:10.1f} "
+              f"{cpu_rate / cpu_base:6.2f} {median(name, 'update_ms'):20.2f}")
 
 if __name__ == "__main__":
     main()

@@ -85,7 +85,9 @@ class CastCache:
 
     Under bf16 autocast every matmul would cast its fp32 weights again; with these copies each weight is
     cast once per optimiser or Polyak step. Copies of trainable parameters are leaves requiring grad: the
-    gradient with respect to a copy, cast back to fp32, is autocast's gradient of the parameter.
+    gradient with respect to a copy, cast back to fp32, is autocast's gradient of the parameter. Writes that
+    bypass the version counter (through ``.data``, or kernels that do not mark them: ``fdrl.rl.optim.Adam``
+    marks its own) are not seen.
     """
 
     def __init__(self, params: Sequence[torch.Tensor], dtype: torch.dtype, requires_grad: bool) -> None:
