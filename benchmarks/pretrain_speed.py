@@ -12,6 +12,23 @@
 
     python benchmarks/pretrain_speed.py --rounds 3 --setups 1:1:off,1:1:on,1:2:off,1:2:on
     # prints tables; datasets are cached in runs/
+
+Measured 2026-12-14, --rounds 3 --skip-flower, this 2-core box under load 4-5 (two learning checks and
+other work running; one torch thread; the last two columns in minutes):
+
+| workers | compile | round (s) | round CPU (s) | first round (s) | lone == stack row | 100 rounds | from CPU |
+|---|---|---|---|---|---|---|---|
+| 1 | off | 15.86 | 10.54 | 14.1 | yes | 26.4 | 17.6 |
+| 1 | on  | 10.49 |  6.96 | 22.9 | yes | 17.5 | 11.6 |
+| 2 | off | 22.80 |   -   | 27.1 |  -  | 38.0 |  -   |
+| 2 | on  | 21.63 |   -   | 50.3 |  -  | 36.0 |  -   |
+
+compile on vs off, same run: 1.51x per round (wall and CPU). After round 1 (1240 Adam steps) compiled
+and eager parameters differ by up to 6e-2 and L_state by 0.25%: Adam turns rounding-level gradient
+differences into +-lr steps, and the runs drift apart (tests/test_representation_compile.py). Two
+workers only pay off on free cores: under this load they were slower. Per step (benchmarks/
+representation_throughput.py --synthetic --compiled, 7 clients, CPU ms; load ~2-3 then ~4.5): eager 7.35, 9.31;
+compiled 4.51, 6.65 (1.68x, 1.40x); the fp32 matmul floor is ~2.4 ms.
 """
 
 from __future__ import annotations
