@@ -49,10 +49,11 @@ import torch
 
 from fdrl.config import TASKS, load_config
 from fdrl.data import load_client_data
-from fdrl.federation.client import client_round, create_stack, initial_global, use_compiled_step
+from fdrl.federation.client import client_round, create_stack, initial_global
 from fdrl.federation.inprocess import run_embedded
 from fdrl.pipeline import collect, prepare_run_dir
 from fdrl.progress import NullProgress
+from fdrl.representation.step import use_compiled_step
 
 
 class Clock(NullProgress):

@@ -14,8 +14,8 @@ import torch
 
 from fdrl.config import CollectSection, load_config
 from fdrl.data import collect_episodes, episodes_to_transitions
-from fdrl.federation.client import use_compiled_step
 from fdrl.representation.local_training import ClientStack, epoch_plan
+from fdrl.representation.step import use_compiled_step
 from tests.test_representation_stack import CFG, assert_same_state, client_data
 
 

@@ -37,26 +37,11 @@ def pooled_data(parts: Sequence[ClientData]) -> ClientData:
 def create_stack(config: Config, size: int, device: str, compiled: bool = False):
     """A ``ClientStack`` of ``size`` clients that all start from theta^0 (the same init seed).
 
-    ``compiled``: train with the compiled step (decide with ``use_compiled_step``).
+    ``compiled``: train with the compiled step (decide with ``representation.step.use_compiled_step``).
     """
     from fdrl.representation.local_training import ClientStack
 
     return ClientStack.create(config.representation, [init_seed(config.run.seed)] * size, device, compiled)
-
-
-def use_compiled_step(config: Config, engine: str, train_rows: Sequence[int] = ()) -> bool:
-    """``representation.compile`` for one stack: on, off, or (auto) on for a big enough embedded run.
-
-    auto compiles when the stack's planned optimiser steps, rounds x local epochs x the largest
-    client's minibatches per epoch (``train_rows``: training-split sizes), reach
-    ``representation.compile_min_steps``. A Flower client compiles only with ``on``: a process per
-    message (deployment) would pay the compile in every round.
-    """
-    mode, rep = config.representation.compile, config.representation
-    if mode != "auto":
-        return mode == "on"
-    steps = config.federation.rounds * rep.local_epochs * (max(train_rows, default=0) // rep.batch_size)
-    return engine == "embedded" and steps >= rep.compile_min_steps
 
 
 def initial_global(config: Config, device: str = "cpu") -> dict[str, np.ndarray]:

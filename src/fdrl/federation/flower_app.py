@@ -39,14 +39,7 @@ from flwr.serverapp.strategy import FedAvg
 from fdrl.config import Config, load_config, read_toml, to_toml
 from fdrl.errors import FederationError, NonFiniteError, check_finite
 from fdrl.federation import strategies
-from fdrl.federation.client import (
-    client_round,
-    create_stack,
-    finish_clients,
-    initial_global,
-    to_numpy,
-    use_compiled_step,
-)
+from fdrl.federation.client import client_round, create_stack, finish_clients, initial_global, to_numpy
 from fdrl.federation.methods import client_ids, encoder_path, load_client, publish_encoders, summary_dim
 from fdrl.federation.protocol import ClientReply, divergence_error, failed_epoch
 from fdrl.federation.records import ServerState, load_state, save_state, write_round
@@ -54,6 +47,7 @@ from fdrl.federation.validation import ReplySpec
 from fdrl.io import load_arrays, save_arrays
 from fdrl.layout import RunLayout
 from fdrl.progress import NULL_PROGRESS, Progress
+from fdrl.representation.step import use_compiled_step
 
 STATE_KEY = "fdrl-local-state"
 ROUND_KEY = "fdrl-local-round"

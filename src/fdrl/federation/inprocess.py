@@ -28,14 +28,7 @@ import numpy as np
 from fdrl.config import Config
 from fdrl.data import ClientData
 from fdrl.errors import NonFiniteError
-from fdrl.federation.client import (
-    client_round,
-    create_stack,
-    finish_clients,
-    initial_global,
-    to_numpy,
-    use_compiled_step,
-)
+from fdrl.federation.client import client_round, create_stack, finish_clients, initial_global, to_numpy
 from fdrl.federation.methods import client_ids, encoder_paths, load_client, publish_encoders, summary_dim
 from fdrl.federation.protocol import ClientReply, divergence_error, failed_epoch
 from fdrl.federation.records import ServerState, client_states, load_state, restore_clients, save_state, write_round
@@ -43,6 +36,7 @@ from fdrl.federation.strategies import server_round
 from fdrl.federation.validation import ReplySpec
 from fdrl.layout import RunLayout
 from fdrl.progress import NULL_PROGRESS, Progress
+from fdrl.representation.step import use_compiled_step
 
 
 def robust_client_round(stack, clients: Sequence[str], data: Sequence[ClientData], global_params: dict,

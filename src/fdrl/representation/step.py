@@ -13,11 +13,11 @@ arithmetic; ``tests/test_representation_compile.py`` measures the deviation).
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import torch
 
-from fdrl.config import RepresentationSection
+from fdrl.config import Config, RepresentationSection
 from fdrl.representation.dynamics import STATE_ACTION_TERMS
 from fdrl.representation.fused import state_action_losses_and_grads, state_losses_and_grads
 from fdrl.representation.priors import STATE_TERMS
@@ -93,3 +93,18 @@ def compiled_train_step() -> Callable[..., torch.Tensor]:
     if _COMPILED is None:
         _COMPILED = torch.compile(train_step, dynamic=False, fullgraph=True)
     return _COMPILED
+
+
+def use_compiled_step(config: Config, engine: str, train_rows: Sequence[int] = ()) -> bool:
+    """``representation.compile`` for one stack: on, off, or (auto) on for a big enough embedded run.
+
+    auto compiles when the stack's planned optimiser steps, rounds x local epochs x the largest
+    client's minibatches per epoch (``train_rows``: training-split sizes), reach
+    ``representation.compile_min_steps``. A Flower client compiles only with ``on``: a process per
+    message (deployment) would pay the compile in every round.
+    """
+    mode, rep = config.representation.compile, config.representation
+    if mode != "auto":
+        return mode == "on"
+    steps = config.federation.rounds * rep.local_epochs * (max(train_rows, default=0) // rep.batch_size)
+    return engine == "embedded" and steps >= rep.compile_min_steps
