@@ -14,8 +14,9 @@ import torch
 
 from fdrl.config import CollectSection, load_config
 from fdrl.data import collect_episodes, episodes_to_transitions
+from fdrl.errors import ConfigError
 from fdrl.representation.local_training import ClientStack, epoch_plan
-from fdrl.representation.step import use_compiled_step
+from fdrl.representation.step import has_cpp_compiler, use_compiled_step
 from tests.test_representation_stack import CFG, assert_same_state, client_data
 
 
@@ -35,12 +36,25 @@ def train():
     ("auto", "flower", 100, [8000], False),      # a Flower client compiles only with "on"
 ])
 def test_use_compiled_step_follows_mode_engine_and_run_size(mode, engine, rounds, rows, expected):
+    if mode != "off" and not has_cpp_compiler():
+        pytest.skip("no C++ compiler: torch.compile cannot run here")
     config = load_config(None, [f"representation.compile={mode}", f"federation.rounds={rounds}"])
     assert use_compiled_step(config, engine, rows) is expected
 
 
+def test_without_a_cpp_compiler_auto_stays_eager_and_on_says_what_to_do(monkeypatch, tmp_path):
+    monkeypatch.setenv("PATH", str(tmp_path))  # an empty directory: no g++, clang++ or c++
+    monkeypatch.delenv("CXX", raising=False)
+    auto = load_config(None, ["representation.compile=auto"])
+    assert use_compiled_step(auto, "embedded", [8000]) is False
+    with pytest.raises(ConfigError, match="representation.compile=on needs a C\\+\\+ compiler") as info:
+        use_compiled_step(load_config(None, ["representation.compile=on"]), "embedded", [8000])
+    assert "representation.compile=off" in str(info.value) and "\n" not in str(info.value)
+
+
 @pytest.mark.slow
 @pytest.mark.compile
+@pytest.mark.skipif(not has_cpp_compiler(), reason="no C++ compiler: torch.compile cannot run here")
 def test_compiled_step_equals_eager_to_float_rounding_and_keeps_clients_apart(train):
     data, seeds = client_data(train)[:2], [11, 12]  # 9 and 6 batches of 32: the last 3 steps are masked for one
     eager, compiled = ClientStack.create(CFG, seeds), ClientStack.create(CFG, seeds, compiled=True)

@@ -13,11 +13,14 @@ arithmetic; ``tests/test_representation_compile.py`` measures the deviation).
 
 from __future__ import annotations
 
+import os
+import shutil
 from collections.abc import Callable, Sequence
 
 import torch
 
 from fdrl.config import Config, RepresentationSection
+from fdrl.errors import ConfigError
 from fdrl.representation.dynamics import STATE_ACTION_TERMS
 from fdrl.representation.fused import state_action_losses_and_grads, state_losses_and_grads
 from fdrl.representation.priors import STATE_TERMS
@@ -101,10 +104,23 @@ def use_compiled_step(config: Config, engine: str, train_rows: Sequence[int] = (
     auto compiles when the stack's planned optimiser steps, rounds x local epochs x the largest
     client's minibatches per epoch (``train_rows``: training-split sizes), reach
     ``representation.compile_min_steps``. A Flower client compiles only with ``on``: a process per
-    message (deployment) would pay the compile in every round.
+    message (deployment) would pay the compile in every round. Without a C++ compiler auto stays eager
+    and on raises ``ConfigError``.
     """
     mode, rep = config.representation.compile, config.representation
-    if mode != "auto":
-        return mode == "on"
+    if mode == "off":
+        return False
+    if not has_cpp_compiler():
+        if mode == "on":
+            raise ConfigError("representation.compile=on needs a C++ compiler for torch.compile (g++ or clang++, "
+                              "or CXX set); install one or set representation.compile=off")
+        return False
+    if mode == "on":
+        return True
     steps = config.federation.rounds * rep.local_epochs * (max(train_rows, default=0) // rep.batch_size)
     return engine == "embedded" and steps >= rep.compile_min_steps
+
+
+def has_cpp_compiler() -> bool:
+    """Whether inductor can find a C++ compiler (``$CXX``, g++, clang++ or c++ on the PATH)."""
+    return any(shutil.which(c) for c in (os.environ.get("CXX", ""), "g++", "clang++", "c++") if c)
