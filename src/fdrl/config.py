@@ -197,9 +197,10 @@ class RLSection:
                             source="paper", min=1)
     eval_episodes: int = param(10, "episodes of the deterministic policy per evaluation", min=1)
     checkpoint_every: int = param(20_000, "steps between checkpoints of agents, optimisers, buffers and RNGs", min=1)
-    precision: str = param("fp32", "matmul precision of TD3 updates: fp32 or bf16 (autocast); bf16 measured 3.0x "
-                           "faster per update at 21 agents on this 2-core AMX CPU; learning: a 20k->25k continuation "
-                           "matched fp32 on 6 of 8 agents (1 seed, docs/rl.md), not yet shown equivalent",
+    precision: str = param("fp32", "matmul precision of TD3 updates: fp32 or bf16 (autocast, weights cast once per "
+                           "step; acting and evaluation stay fp32); bf16 measured 2.1x less CPU per update at 21 "
+                           "agents on this 2-core AMX CPU (docs/rl.md); learning: a 20k->25k continuation (then with "
+                           "bf16 acting) matched fp32 on 6 of 8 agents (1 seed), not yet shown equivalent",
                            choices=("fp32", "bf16"))
     terminate_on_success: bool = param(False, "end a training episode at its first success and treat it as "
                                        "terminal in the TD target (MetaWorld's optional termination)")
