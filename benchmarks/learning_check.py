@@ -29,12 +29,19 @@ from fdrl.rl.train import AgentSpec, BatchedTrainer, agent_seed
 TASKS = ("reach-v3", "drawer-close-v3", "drawer-open-v3", "window-open-v3")
 
 
-def run_ours(cfg, tasks, seed_index: int, reward_scales: list[float], out: Path) -> list[tuple[str, str, list]]:
-    """One batched trainer: every task at every reward scale (same seeds), results under ``out/ours``."""
+def run_ours(cfg, tasks, seed_index: int, reward_scales: list[float], out: Path, actor_lr: float | None = None,
+             critic_lr: float | None = None) -> list[tuple[str, str, list]]:
+    """One batched trainer: every task at every reward scale (same seeds), results under ``out/ours``.
+
+    ``actor_lr`` / ``critic_lr`` override ``rl.learning_rate`` for one network's Adam (an experiment: the
+    library has one learning rate for both, as Fujimoto et al.'s reference TD3).
+    """
     variants = [(t, rs) for rs in reward_scales for t in tasks]
     agents = [AgentSpec("raw", t, seed_index, agent_seed(cfg.run.seed, t, seed_index), out / "ours" / f"rs{rs:g}" / t)
               for t, rs in variants]
     td3 = BatchedTD3([a.seed for a in agents], cfg.rl, None, "cpu")
+    td3.actor_optimizer.lr = actor_lr or cfg.rl.learning_rate
+    td3.critic_optimizer.lr = critic_lr or cfg.rl.learning_rate
     checkpoint = out / "ours" / "checkpoint.safetensors"
     trainer = BatchedTrainer(agents, cfg.rl, td3, cfg.run.episode_steps, checkpoint, cfg.rl.terminate_on_success)
     trainer.reward_scale[:] = [rs for _, rs in variants]
@@ -78,18 +85,23 @@ def run_sb3(cfg, task: str, seed: int, steps: int) -> list[tuple[int, float, flo
     return rows
 
 
-def saturation(checkpoint: Path, hidden: list[int]) -> list[float]:
-    """Per agent of a raw-TD3 checkpoint: the fraction of action components with |pi(s)| > 0.99 on its replay states."""
+def saturation(checkpoint: Path, hidden: list[int]) -> list[tuple[float, list[float]]]:
+    """Per agent of a raw-TD3 checkpoint, on its last 5,000 replay states: the fraction of action components
+    with |pi(s)| > 0.99, and the median |pre-tanh activation| of each action dimension (above ~10 the tanh's
+    derivative is below 1e-8, Adam's epsilon: that dimension no longer learns)."""
     from fdrl.io import load_tensors
     from fdrl.rl.networks import StackedMLP
 
     tensors = load_tensors(checkpoint)
     K = tensors["actor.layers.0.weight"].shape[0]
-    actor = StackedMLP([torch.Generator() for _ in range(K)], [39, *hidden, 4], "tanh")
+    actor = StackedMLP([torch.Generator() for _ in range(K)], [39, *hidden, 4], "linear")  # pre-tanh outputs
     actor.load_state_dict({k[len("actor."):]: v for k, v in tensors.items() if k.startswith("actor.")})
+    end = int(tensors["buffer.position"].reshape(-1)[0]) if "buffer.position" in tensors else None
+    observations = tensors["buffer.observations"][:, :end][:, -5000:]
     with torch.no_grad():
-        actions = actor(tensors["buffer.observations"][:, -5000:])
-    return (actions.abs() > 0.99).float().mean(dim=(1, 2)).tolist()
+        pre = actor(observations)
+    saturated = (pre.tanh().abs() > 0.99).float().mean(dim=(1, 2)).tolist()
+    return [(f, pre[k].abs().median(dim=0).values.tolist()) for k, f in enumerate(saturated)]
 
 
 def main() -> None:
@@ -102,10 +114,14 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--set", action="append", default=[], help="config override, e.g. rl.reward_scale=0.1")
     parser.add_argument("--out", type=Path, default=Path("runs/learning_check"))
+    parser.add_argument("--actor-lr", type=float, help="the actor's Adam learning rate (default rl.learning_rate)")
+    parser.add_argument("--critic-lr", type=float, help="the critics' Adam learning rate (default rl.learning_rate)")
     parser.add_argument("--saturation", type=Path, help="only print the actor saturation of this checkpoint")
     args = parser.parse_args()
     if args.saturation:
-        print("fraction of |pi(s)| > 0.99 per agent:", [f"{x:.2f}" for x in saturation(args.saturation, [256, 256])])
+        for k, (fraction, pre) in enumerate(saturation(args.saturation, [256, 256])):
+            print(f"agent {k}: |pi(s)| > 0.99 for {fraction:.2f} of action components; median |pre-tanh| per "
+                  f"dimension " + " ".join(f"{x:.1f}" for x in pre))
         return
     torch.set_num_threads(args.threads)
     tasks = args.tasks.split(",")
@@ -114,7 +130,7 @@ def main() -> None:
     start = time.perf_counter()
     if args.steps:
         scales = [float(x) for x in args.reward_scales.split(",")] if args.reward_scales else [cfg.rl.reward_scale]
-        for impl, task, rows in run_ours(cfg, tasks, args.seed_index, scales, args.out):
+        for impl, task, rows in run_ours(cfg, tasks, args.seed_index, scales, args.out, args.actor_lr, args.critic_lr):
             curves += [(impl, task, *row) for row in rows]
     ours_s = time.perf_counter() - start
     if args.sb3_steps:
