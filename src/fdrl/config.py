@@ -135,10 +135,10 @@ class RepresentationSection:
     fingerprint_batches: int = param(50, "validation batches averaged into summary e_i", source="paper", min=1)
     fingerprint_batch_size: int = param(64, "size of each fingerprint batch", source="paper", min=1)
     compile: str = param(
-        "auto", "training step: off = eager (bit-identical across stacks and engines); on = the whole step under "
-        "torch.compile (needs a C++ compiler; ~1.5-1.7x less CPU per step, 20-80 s to compile, equal to eager only "
-        "to float rounding, still deterministic per seed); auto = on for embedded runs of >= compile_min_steps "
-        "steps per stack (paper-sized runs), eager otherwise and without a C++ compiler",
+        "off", "training step: off = eager (bit-identical across stacks and engines); on = the whole step under "
+        "torch.compile (needs a C++ compiler; 20-80 s to compile, equal to eager only to float rounding, still "
+        "deterministic per seed; measured 1.5x faster per round on a loaded box, 0.82x with a free core: "
+        "benchmarks/pretrain_speed.py); auto = on for embedded runs of >= compile_min_steps steps per stack",
         choices=("off", "on", "auto"))
     compile_min_steps: int = param(20_000, "optimiser steps per stack from which compile = auto compiles (at ~3 ms "
                                    "saved per step, 20k steps repay a slow compile)", min=1)
