@@ -29,6 +29,13 @@ differences into +-lr steps, and the runs drift apart (tests/test_representation
 workers only pay off on free cores: under this load they were slower. Per step (benchmarks/
 representation_throughput.py --synthetic --compiled, 7 clients, CPU ms; load ~2-3 then ~4.5): eager 7.35, 9.31;
 compiled 4.51, 6.65 (1.68x, 1.40x); the fp32 matmul floor is ~2.4 ms.
+
+Measured again 03:46-03:49 UTC, --rounds 2 --setups 1:1:off,1:1:on, with one core free (one learning check on
+the other, load 2.0): eager 8.37 s per round (8.34 s CPU) -> 14.0 min for 100 rounds; compiled 10.17 s (9.11 s
+CPU) -> 17.0 min, i.e. 0.82x; a rerun of the compiled row alone gave 10.38 s (no recompiles, no graph
+breaks: TORCH_LOGS=recompiles,graph_breaks). In the same minutes representation_throughput.py --synthetic
+--compiled gave 8.55 (eager) vs 4.97 (compiled) ms per 7-client step: the compiled step's gain on synthetic
+data does not carry over to the real datasets, for a reason not yet found, so representation.compile stays off.
 """
 
 from __future__ import annotations
