@@ -30,12 +30,11 @@ workers only pay off on free cores: under this load they were slower. Per step (
 representation_throughput.py --synthetic --compiled, 7 clients, CPU ms; load ~2-3 then ~4.5): eager 7.35, 9.31;
 compiled 4.51, 6.65 (1.68x, 1.40x); the fp32 matmul floor is ~2.4 ms.
 
-Measured again 03:46-03:49 UTC, --rounds 2 --setups 1:1:off,1:1:on, with one core free (one learning check on
-the other, load 2.0): eager 8.37 s per round (8.34 s CPU) -> 14.0 min for 100 rounds; compiled 10.17 s (9.11 s
-CPU) -> 17.0 min, i.e. 0.82x; a rerun of the compiled row alone gave 10.38 s (no recompiles, no graph
-breaks: TORCH_LOGS=recompiles,graph_breaks). In the same minutes representation_throughput.py --synthetic
---compiled gave 8.55 (eager) vs 4.97 (compiled) ms per 7-client step: the compiled step's gain on synthetic
-data does not carry over to the real datasets, for a reason not yet found, so representation.compile stays off.
+Measured again on a quiet box (load ~1, 04:04-04:07 UTC). Each step form in its own process (the runner with
+federation.rounds=2, 20 epochs, one torch thread): eager 10.51 s per round -> 17.5 min for 100 rounds,
+compiled 7.56 s -> 12.6 min (1.39x). This script's rows run in ONE process, eager first, and that penalises the
+compiled row: --rounds 3 --setups 1:1:off,1:1:on gave 9.68 vs 8.47 s (1.14x), and with one core busy
+elsewhere 8.37 vs 10.17 s (0.82x). Compare step forms in separate processes (--setups 1:1:on alone).
 """
 
 from __future__ import annotations

@@ -137,7 +137,7 @@ class RepresentationSection:
     compile: str = param(
         "off", "training step: off = eager (bit-identical across stacks and engines); on = the whole step under "
         "torch.compile (needs a C++ compiler; 20-80 s to compile, equal to eager only to float rounding, still "
-        "deterministic per seed; measured 1.5x faster per round on a loaded box, 0.82x with a free core: "
+        "deterministic per seed; paper-sized round 1.39x faster than eager on a quiet box, 1.51x on a loaded one: "
         "benchmarks/pretrain_speed.py); auto = on for embedded runs of >= compile_min_steps steps per stack",
         choices=("off", "on", "auto"))
     compile_min_steps: int = param(20_000, "optimiser steps per stack from which compile = auto compiles (at ~3 ms "
