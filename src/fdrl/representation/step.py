@@ -5,10 +5,10 @@ eq 1-5 on z (``fused.state_losses_and_grads``), F_phi on the detached z(s) (stop
 (``fused.state_action_losses_and_grads``). The eager step (``ClientStack._losses_and_grads`` then
 ``stacked.adam_step``) runs it with preallocated buffers; ``train_step`` runs the whole step -- gather,
 forward, hand-derived gradients, backward, Adam -- as one pure function of tensors, which
-``torch.compile`` (inductor) turns into a few fused C++ loops around the matmuls: ~1.7x less CPU
-time per step than eager (``benchmarks/pretrain_speed.py``). Compiled results equal eager ones
-to float rounding, not bit for bit (inductor fuses and reorders the elementwise and reduction
-arithmetic; ``tests/test_representation_compile.py`` measures the deviation).
+``torch.compile`` (inductor) turns into a few fused C++ loops around the matmuls: a paper-sized round
+ran 1.39x faster than eager on a quiet box (7 clients, real data, ``benchmarks/pretrain_speed.py``).
+Compiled results equal eager ones to float rounding, not bit for bit (inductor fuses and reorders the
+elementwise and reduction arithmetic; ``tests/test_representation_compile.py`` measures the deviation).
 """
 
 from __future__ import annotations
