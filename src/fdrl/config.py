@@ -42,6 +42,16 @@ METHODS: tuple[str, ...] = (*PRETRAIN_METHODS, "local", "raw")
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
 
 
+class _NotInPaper:
+    """Marker: the paper gives no value for this key."""
+
+    def __repr__(self) -> str:
+        return "not in the paper"
+
+
+NOT_IN_PAPER: Any = _NotInPaper()
+
+
 def param(
     default: Any,
     help: str,
@@ -50,9 +60,16 @@ def param(
     min: float | None = None,
     max: float | None = None,
     choices: tuple[Any, ...] | None = None,
+    paper: Any = NOT_IN_PAPER,
 ) -> Any:
-    """A config field: its default, a one-line meaning, where the default comes from, its range."""
-    meta = {"help": help, "source": source, "min": min, "max": max, "choices": choices}
+    """A config field: its default, a one-line meaning, where the default comes from, its range.
+
+    ``paper``: the value the paper states (or, for an algorithm it names, the value "as written") when our
+    default differs from it; a ``source="paper"`` field's default is the paper's value.
+    """
+    if source == "paper" and paper is NOT_IN_PAPER:
+        paper = default
+    meta = {"help": help, "source": source, "min": min, "max": max, "choices": choices, "paper": paper}
     if isinstance(default, (list, dict)):
         return field(default_factory=lambda: type(default)(default), metadata=meta)
     return field(default=default, metadata=meta)
@@ -124,6 +141,10 @@ class RepresentationSection:
     causality_variant: str = param(
         "paper", "eq 4 as written (paper) or only over pairs with different rewards "
         "(reward_masked, Jonschkowski & Brock 2015)", source="paper", choices=("paper", "reward_masked"))
+    final_dynamics_epochs: int = param(
+        20, "after the last round, epochs of eq 6-8 fitting each client's F_phi to its frozen exported encoder "
+        "E_theta^(R) (which F_phi never met: it trained against the pre-aggregation local encoder); 0 = export "
+        "the pair as trained", min=0, paper=0)
     weight_dynamics: float = param(1.0, "w_dyn in eq 8", min=0.0)
     weight_wrong_action: float = param(1.0, "w_wa in eq 8; at T 0.1 it outweighs eq 6 and makes F worse than the "
                                        "trivial z(s) (measured; 0.1 with the residual form)", min=0.0)
@@ -151,14 +172,25 @@ class FederationSection:
 
     rounds: int = param(100, "federated rounds R", source="paper", min=1)
     similarity_temperature: float = param(
-        0.01, "T of eq 12's softmax over similarity scores; summaries are nearly collinear (cosines "
-        "0.98-0.999), so T >= 0.1 gives uniform weights: 0.01 keeps them selective (measured)", min=1e-8)
+        1.0, "T of eq 12's softmax over the similarity scores; with similarity_normalisation = zscore it counts in "
+        "units of the round's std of sim_i (1: a client one std above the mean gets e times the weight of an average "
+        "one); with none it is eq 12's T on raw cosines, where 0.01 kept weights selective at demo size (raw cosines "
+        "are 0.98-0.999)", min=1e-8)
     uniform_mix: float = param(0.5, "alpha of eq 12: weight of the similarity softmax vs the uniform prior 1/N",
                                min=0.0, max=1.0)
     global_mix: float = param(1.0, "alpha of eq 14: 1 = overwrite local theta by the global one (FedAvg), "
                               "0 = keep local", min=0.0, max=1.0)
     share_dynamics: bool = param(False, "also aggregate F_phi (the paper shares only the state encoder theta)",
                                  source="paper")
+    similarity_normalisation: str = param(
+        "zscore", "scores fed to eq 12's softmax: none = sim_i as written (eq 12 exactly); zscore = sim_i "
+        "standardised over the round's clients, (sim_i - mean) / std, so T counts in units of that round's spread "
+        "(scale-free: the spread of sim_i falls to ~0.002 at the paper's size, where a fixed T gives uniform weights)",
+        choices=("none", "zscore"), paper="none")
+    pretrain_per_seed: bool = param(
+        True, "RL seed k of fdrl/fedavg/centralized uses representations pretrained with seed k (all seeds in one "
+        "batched job), so a seed's std covers the whole pipeline as local's does; false = one pretraining for all "
+        "RL seeds (the cheaper reading of the paper)")
     engine: str = param("embedded", "embedded (in-process, fast) or flower (Flower simulation engine)",
                         choices=("embedded", "flower"))
     client_timeout_s: float = param(600.0, "seconds the server waits for a client's reply in a round", min=1.0)
@@ -179,6 +211,8 @@ class FederationSection:
 class RLSection:
     """Downstream TD3 with frozen embeddings (section 3.5, 4.1, Algorithm 2)."""
 
+    tasks: list[str] = param([], "tasks that train TD3 downstream, each one of run.tasks (every client still "
+                             "pretrains); empty = all of run.tasks")
     total_steps: int = param(200_000, "environment steps per (method, task, seed)", source="paper", min=1)
     seeds: int = param(3, "independent RL seeds per (method, task)", source="paper", min=1)
     hidden: list[int] = param([256, 256], "hidden layers of the actor and each critic", source="paper")
@@ -245,6 +279,11 @@ class Config:
     federation: FederationSection = field(default_factory=FederationSection)
     rl: RLSection = field(default_factory=RLSection)
     report: ReportSection = field(default_factory=ReportSection)
+
+
+def downstream_tasks(config: Config) -> list[str]:
+    """The tasks that train TD3 (``rl.tasks``, in ``run.tasks`` order; empty = every client)."""
+    return [t for t in config.run.tasks if t in config.rl.tasks] if config.rl.tasks else list(config.run.tasks)
 
 
 # ----------------------------------------------------------------------------- validation
@@ -377,6 +416,12 @@ def _check_consistency(config: Config) -> None:
             nearest = difflib.get_close_matches(method, METHODS, n=1)
             hint = f" (did you mean {nearest[0]}?)" if nearest else ""
             raise ConfigError(f"unknown method {method!r}{hint}; valid methods: {', '.join(METHODS)}")
+    for task in config.rl.tasks:
+        if task not in config.run.tasks:
+            raise ConfigError(f"rl.tasks lists {task!r}, which is not a client (run.tasks: "
+                              f"{', '.join(config.run.tasks)}); every downstream task must be a client")
+    if len(set(config.rl.tasks)) != len(config.rl.tasks):
+        raise ConfigError("rl.tasks lists a task twice; list each downstream task once")
     if config.collect.random_episodes + config.collect.expert_episodes < 2:
         raise ConfigError("collect.random_episodes + collect.expert_episodes must be at least 2 "
                           "(one training and one validation episode)")
