@@ -50,6 +50,8 @@ class _NotInPaper:
 
 
 NOT_IN_PAPER: Any = _NotInPaper()
+EFFECTS = ("result", "rounding", "execution", "report")
+"""What changing a config key does to a run (``param``'s ``effect``)."""
 
 
 def param(
@@ -61,15 +63,22 @@ def param(
     max: float | None = None,
     choices: tuple[Any, ...] | None = None,
     paper: Any = NOT_IN_PAPER,
+    effect: str = "result",
 ) -> Any:
     """A config field: its default, a one-line meaning, where the default comes from, its range.
 
     ``paper``: the value the paper states (or, for an algorithm it names, the value "as written") when our
     default differs from it; a ``source="paper"`` field's default is the paper's value.
+    ``effect``: what changing the key does to a run's results. ``result`` = changes them; ``rounding`` = equal
+    to float rounding only (device, threads, compiled step); ``execution`` = bit-identical (how a run is spread
+    over processes and machines, when it checkpoints); ``report`` = only what the report shows.
     """
+    if effect not in EFFECTS:
+        raise ValueError(f"effect {effect!r} is not one of {EFFECTS}")
     if source == "paper" and paper is NOT_IN_PAPER:
         paper = default
-    meta = {"help": help, "source": source, "min": min, "max": max, "choices": choices, "paper": paper}
+    meta = {"help": help, "source": source, "min": min, "max": max, "choices": choices, "paper": paper,
+            "effect": effect}
     if isinstance(default, (list, dict)):
         return field(default_factory=lambda: type(default)(default), metadata=meta)
     return field(default=default, metadata=meta)
@@ -83,13 +92,13 @@ class RunSection:
     methods: list[str] = param(list(METHODS), "methods compared downstream (section 4.2)", source="paper")
     seed: int = param(0, "master seed: datasets, pretraining and the first RL seed derive from it", min=0)
     device: str = param("auto", "torch device for training: auto (cuda if available), cpu or cuda",
-                        choices=("auto", "cpu", "cuda"))
+                        choices=("auto", "cpu", "cuda"), effect="rounding")
     episode_steps: int = param(500, "steps per episode in collection, RL and evaluation (MetaWorld truncates at 500)",
                                source="paper", min=1, max=500)
     torch_threads: int = param(
         1, "torch intra-op threads (0 = all cores); 1 because our small batched matmuls gain little from more "
         "and OpenMP threads waiting for a busy core made steps 10-20x slower on a shared 2-core box (measured); "
-        "parallelism comes from federation.embedded_workers and batched agents instead", min=0)
+        "parallelism comes from federation.embedded_workers and batched agents instead", min=0, effect="rounding")
 
 
 @dataclass
@@ -161,9 +170,9 @@ class RepresentationSection:
         "deterministic per seed; paper-sized round 1.39x faster than eager on a quiet box, 1.51x on a loaded one: "
         "benchmarks/pretrain_speed.py); auto = on for embedded runs of >= compile_min_steps steps per stack "
         "(the paper's sizes: yes; smoke and demo: no) where a C++ compiler exists",
-        choices=("off", "on", "auto"))
+        choices=("off", "on", "auto"), effect="rounding")
     compile_min_steps: int = param(20_000, "optimiser steps per stack from which compile = auto compiles (at ~3 ms "
-                                   "saved per step, 20k steps repay a slow compile)", min=1)
+                                   "saved per step, 20k steps repay a slow compile)", min=1, effect="rounding")
 
 
 @dataclass
@@ -192,19 +201,21 @@ class FederationSection:
         "batched job), so a seed's std covers the whole pipeline as local's does; false = one pretraining for all "
         "RL seeds (the cheaper reading of the paper)")
     engine: str = param("embedded", "embedded (in-process, fast) or flower (Flower simulation engine)",
-                        choices=("embedded", "flower"))
-    client_timeout_s: float = param(600.0, "seconds the server waits for a client's reply in a round", min=1.0)
+                        choices=("embedded", "flower"), effect="execution")
+    client_timeout_s: float = param(600.0, "seconds the server waits for a client's reply in a round", min=1.0,
+                                    effect="execution")
     update_norm_bound: float = param(0.0, "if > 0, reject a client update whose L2 distance from the last "
                                      "global encoder exceeds this bound; 0 = no bound", min=0.0)
     embedded_workers: int = param(
         0, "processes the embedded engine splits the clients over (one batched stack and one torch thread each; "
         "results are bit-identical for any value); 0 = auto: one per usable CPU core, at most one per client, for "
         "CPU runs of >= auto_workers_min_steps planned steps per stack, else 1 (paper-sized pretraining on this "
-        "2-core box: 2 workers 1.41x one, compiled; on a busy machine set 1)", min=0)
+        "2-core box: 2 workers 1.41x one, compiled; on a busy machine set 1)", min=0, effect="execution")
     auto_workers_min_steps: int = param(5_000, "planned optimiser steps per stack from which embedded_workers = 0 "
-                                        "starts worker processes (a worker's start costs ~5 s)", min=1)
+                                        "starts worker processes (a worker's start costs ~5 s)", min=1,
+                                        effect="execution")
     client_cpus: int = param(1, "CPUs per virtual client in the Flower simulation engine (Ray); more than the "
-                             "machine has hangs Ray, so it is capped at the machine's count", min=1)
+                             "machine has hangs Ray, so it is capped at the machine's count", min=1, effect="execution")
 
 
 @dataclass
@@ -236,7 +247,7 @@ class RLSection:
     parallel_methods: int = param(
         0, "methods whose train stages run at once (`fdrl train`, `fdrl run`), one worker process each; 0 = auto: "
         "one per usable CPU core, at most one per method, on the CPU (1 on a GPU); results are identical for any "
-        "value (each method is its own trainer)", min=0)
+        "value (each method is its own trainer)", min=0, effect="execution")
     reward_scale: float = param(
         1.0, "multiplier on rewards stored in the replay buffer; 0.1 lowered tanh saturation of the actor (window-open "
         "100% -> 47% of |a|>0.99 at 20k steps) but not success within 25k steps (1 seed; benchmarks/learning_check.py)",
@@ -244,7 +255,8 @@ class RLSection:
     eval_every: int = param(5_000, "steps between evaluations (40 checkpoints in 200k, as Table 2 implies)",
                             source="paper", min=1)
     eval_episodes: int = param(10, "episodes of the deterministic policy per evaluation", min=1)
-    checkpoint_every: int = param(20_000, "steps between checkpoints of agents, optimisers, buffers and RNGs", min=1)
+    checkpoint_every: int = param(20_000, "steps between checkpoints of agents, optimisers, buffers and RNGs", min=1,
+                                  effect="execution")
     precision: str = param("fp32", "matmul precision of TD3 updates: fp32 or bf16 (autocast, weights cast once per "
                            "step; acting and evaluation stay fp32); bf16 measured 2.1x less CPU per update at 21 "
                            "agents on this 2-core AMX CPU (docs/rl.md); learning: a 20k->25k continuation (then with "
@@ -259,14 +271,15 @@ class ReportSection:
     """Evaluation and report (section 4.3-4.5)."""
 
     stability_window: float = param(0.7, "fraction of checkpoints in the stability window (section 4.4)",
-                                    source="paper", min=0.0, max=1.0)
-    std_ddof: int = param(0, "delta degrees of freedom of the std across seeds", min=0, max=1)
-    ci_method: str = param("t", "95% CI of the mean curve: t (Student) or bootstrap", choices=("t", "bootstrap"))
+                                    source="paper", min=0.0, max=1.0, effect="report")
+    std_ddof: int = param(0, "delta degrees of freedom of the std across seeds", min=0, max=1, effect="report")
+    ci_method: str = param("t", "95% CI of the mean curve: t (Student) or bootstrap", choices=("t", "bootstrap"),
+                           effect="report")
     saturation_threshold: float = param(95.0, "a task is saturated when every method reaches this success (%) "
-                                        "within the first quarter of checkpoints", min=0.0, max=100.0)
+                                        "within the first quarter of checkpoints", min=0.0, max=100.0, effect="report")
     bootstrap_samples: int = param(2000, "bootstrap resamples for report.ci_method=bootstrap and for rliable's "
                                    "stratified-bootstrap IQM intervals (rliable defaults to 50000; fewer keeps "
-                                   "the report fast)", min=100)
+                                   "the report fast)", min=100, effect="report")
 
 
 @dataclass
