@@ -128,7 +128,7 @@ def _main(args: argparse.Namespace, console) -> int:
             pipeline.check_method(args.method, PRETRAIN_METHODS, "pretraining")  # before any collection
             pipeline.collect(config, layout, progress)
             did = pipeline.pretrain(config, layout, args.method, progress)
-            console.print(f"pretrained {args.method} in {layout.pretrain(args.method)}" if did
+            console.print(f"pretrained {args.method} in {layout.pretrain_method(args.method)}" if did
                           else f"nothing to do: {args.method} pretraining is complete")
         elif args.command == "train":
             methods = [pipeline.check_method(args.method, METHODS, "training")] if args.method else config.run.methods

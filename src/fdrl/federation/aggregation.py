@@ -59,13 +59,37 @@ def mix_with_uniform(weights: np.ndarray, uniform_mix: float) -> np.ndarray:
     return uniform_mix * weights + (1.0 - uniform_mix) / len(weights)
 
 
-def similarity_weights(summaries: np.ndarray, temperature: float, uniform_mix: float) -> np.ndarray:
+SCORE_NORMALISATIONS = ("none", "zscore")
+
+
+def standardise_scores(scores: np.ndarray) -> np.ndarray:
+    """(sim_i - mean) / std over the round's clients (population std); all zeros when every score is equal.
+
+    Softmax ignores the mean shift, so softmax(zscore(sim) / T) = softmax(sim / (T std)): eq 12 with a
+    temperature that follows the round's spread of the scores.
+    """
+    scores = np.asarray(scores, dtype=np.float64)
+    spread = scores.std()
+    if not spread > 1e-12 * max(1.0, float(np.abs(scores).max(initial=0.0))):
+        return np.zeros_like(scores)
+    return (scores - scores.mean()) / spread
+
+
+def similarity_weights(summaries: np.ndarray, temperature: float, uniform_mix: float,
+                       normalisation: str = "none") -> np.ndarray:
     """Eq 9-12: aggregation weights ``[N]`` (summing to 1) from client summaries ``[N, m]``.
 
     ``temperature`` is T of eq 12's softmax, ``uniform_mix`` its alpha (1 = pure softmax, 0 = uniform).
-    Every weight is at least ``(1 - uniform_mix) / N``.
+    Every weight is at least ``(1 - uniform_mix) / N``. ``normalisation``: ``none`` is eq 12 as written;
+    ``zscore`` standardises the scores over the round first (``standardise_scores``), so T counts in units of
+    the round's std of sim_i.
     """
-    return mix_with_uniform(softmax(similarity_scores(summaries), temperature), uniform_mix)
+    if normalisation not in SCORE_NORMALISATIONS:
+        raise ValueError(f"normalisation must be one of {SCORE_NORMALISATIONS}, got {normalisation!r}")
+    scores = similarity_scores(summaries)
+    if normalisation == "zscore":
+        scores = standardise_scores(scores)
+    return mix_with_uniform(softmax(scores, temperature), uniform_mix)
 
 
 def equal_weights(n: int) -> np.ndarray:

@@ -1,7 +1,8 @@
 """One client's round (Algorithm 1, lines 3-7, and eq 14), for any number of clients in one stack.
 
-The embedded runner passes all N clients of a round in one ``ClientStack`` (one batched network step);
-a Flower ``ClientApp`` passes a stack of one. Both call ``client_round`` and ``finish_clients``, so
+A stack row is a ``Member``: one client of one pretraining seed (``fdrl.federation.seeds``). The embedded
+runner passes every member of a round, all seeds of a method, in one ``ClientStack`` (one batched network
+step); a Flower ``ClientApp`` passes a stack of one. Both call ``client_round`` and ``finish_clients``, so
 the two engines train every client identically for the same seeds.
 """
 
@@ -15,7 +16,16 @@ import numpy as np
 from fdrl.config import Config
 from fdrl.data import ClientData, Transitions
 from fdrl.federation.aggregation import interpolate
-from fdrl.federation.protocol import POOLED_CLIENT, ClientReply, init_seed, round_seed, shared_names
+from fdrl.federation.protocol import (
+    POOLED_CLIENT,
+    ClientReply,
+    Member,
+    final_fit_seed,
+    init_seed,
+    round_seed,
+    shared_names,
+)
+from fdrl.federation.seeds import pretraining_seed
 
 
 def to_numpy(params: Mapping[str, object]) -> dict[str, np.ndarray]:
@@ -34,49 +44,75 @@ def pooled_data(parts: Sequence[ClientData]) -> ClientData:
                       Transitions.concatenate([p.validation for p in parts]))
 
 
-def create_stack(config: Config, size: int, device: str, compiled: bool = False):
-    """A ``ClientStack`` of ``size`` clients that all start from theta^0 (the same init seed).
+def create_stack(config: Config, seeds: Sequence[int], device: str, compiled: bool = False):
+    """A ``ClientStack`` with one row per entry of ``seeds`` (pretraining seed indices): row i starts from
+    theta^0 of its pretraining seed (every client of a seed starts from the same networks, Algorithm 1).
 
     ``compiled``: train with the compiled step (decide with ``representation.step.use_compiled_step``).
     """
     from fdrl.representation.local_training import ClientStack
 
-    return ClientStack.create(config.representation, [init_seed(config.run.seed)] * size, device, compiled)
+    inits = [init_seed(pretraining_seed(config.run.seed, k)) for k in seeds]
+    return ClientStack.create(config.representation, inits, device, compiled)
 
 
-def initial_global(config: Config, device: str = "cpu") -> dict[str, np.ndarray]:
-    """theta^0: the shared parameters every client starts from (what the server broadcasts in round 1)."""
-    stack = create_stack(config, 1, device)
+def initial_global(config: Config, device: str = "cpu", seed: int = 0) -> dict[str, np.ndarray]:
+    """theta^0 of pretraining seed ``seed``: the shared parameters the server broadcasts in its round 1."""
+    stack = create_stack(config, [seed], device)
     params = to_numpy(stack.get_params(0))
     return {n: params[n] for n in shared_names(params, config.federation.share_dynamics)}
 
 
-def client_round(stack, clients: Sequence[str], data: Sequence[ClientData], global_params: Mapping[str, np.ndarray],
-                 round_number: int, config: Config) -> list[ClientReply]:
+def client_round(stack, members: Sequence[Member], data: Sequence[ClientData],
+                 global_params: Mapping[int, Mapping[str, np.ndarray]], round_number: int,
+                 config: Config) -> list[ClientReply]:
     """Eq 14 with the received global parameters, ``local_epochs`` of local training, the summary e_i.
 
-    ``stack`` holds ``len(clients)`` clients in the order of ``clients``; after the call it holds
-    each client's new local state. Returns one reply per client (shared arrays, summary, losses).
+    ``stack`` holds ``len(members)`` clients in the order of ``members``; ``global_params`` maps each
+    pretraining seed to its global parameters. After the call the stack holds each client's new local state.
+    Returns one reply per member (shared arrays, summary, losses, held-out diagnostics).
     """
-    seeds = [round_seed(config.run.seed, client, round_number) for client in clients]
-    for i in range(len(clients)):
+    seeds = [round_seed(pretraining_seed(config.run.seed, m.seed), m.client, round_number) for m in members]
+    for i, member in enumerate(members):
         local = to_numpy(stack.get_params(i))
-        stack.set_params(i, interpolate(global_params, local, config.federation.global_mix))
+        stack.set_params(i, interpolate(global_params[member.seed], local, config.federation.global_mix))
     losses = stack.train_round([d.train for d in data], config.representation.local_epochs, seeds)
-    summaries = np.asarray(stack.summaries([d.validation for d in data], seeds), dtype=np.float64)
+    validation = [d.validation for d in data]
+    summaries = np.asarray(stack.summaries(validation, seeds), dtype=np.float64)
+    diagnostics = stack.validation_diagnostics(validation, seeds)
     replies = []
-    for i, client in enumerate(clients):
+    for i, member in enumerate(members):
         params = to_numpy(stack.get_params(i))
         names = shared_names(params, config.federation.share_dynamics)
-        replies.append(ClientReply(client, {n: params[n] for n in names}, summaries[i],
+        replies.append(ClientReply(member.client, {n: params[n] for n in names}, summaries[i],
                                    [{k: float(v) for k, v in epoch.items()} for epoch in losses[i]],
-                                   len(data[i].train)))
+                                   len(data[i].train), diagnostics[i]))
     return replies
 
 
-def finish_clients(stack, paths: Sequence[Path], global_params: Mapping[str, np.ndarray], config: Config) -> None:
-    """After the last round: eq 14 with the final global parameters, then each client's encoder file."""
-    for i, path in enumerate(paths):
+def finish_clients(stack, members: Sequence[Member], data: Sequence[ClientData], paths: Sequence[Path],
+                   global_params: Mapping[int, Mapping[str, np.ndarray]], config: Config
+                   ) -> list[dict[str, dict[str, float]]]:
+    """After the last round: eq 14 with the final global parameters, the final F_phi fit, each encoder file.
+
+    The final fit (``representation.final_dynamics_epochs``, ``fdrl.representation.final_fit``) trains F_phi
+    on the frozen exported encoder; the exported E_theta is exactly eq 14's. Returns, per member, the held-out
+    diagnostics of the exported pair before and after the fit (the same wrong-action draw for both).
+    """
+    from fdrl.representation.final_fit import fit_dynamics
+    from fdrl.representation.local_training import validation_diagnostics
+    from fdrl.representation.networks import save_representation
+
+    rep = config.representation
+    out = []
+    for i, (member, part, path) in enumerate(zip(members, data, paths, strict=True)):
         local = to_numpy(stack.get_params(i))
-        stack.set_params(i, interpolate(global_params, local, config.federation.global_mix))
-        stack.export(i, path)
+        stack.set_params(i, interpolate(global_params[member.seed], local, config.federation.global_mix))
+        encoder, dynamics = stack.modules(i)
+        seed = final_fit_seed(pretraining_seed(config.run.seed, member.seed), member.client)
+        before = validation_diagnostics(encoder, dynamics, part.validation, np.random.default_rng(seed))
+        fit_dynamics(encoder, dynamics, part.train, rep, rep.final_dynamics_epochs, np.random.default_rng(seed + 1))
+        after = validation_diagnostics(encoder, dynamics, part.validation, np.random.default_rng(seed))
+        save_representation(path, encoder, dynamics)
+        out.append({"before": before, "after": after})
+    return out

@@ -37,14 +37,16 @@ from flwr.serverapp import Grid, ServerApp
 from flwr.serverapp.strategy import FedAvg
 
 from fdrl.config import Config, load_config, read_toml, to_toml
+from fdrl.data import ClientData
 from fdrl.errors import FederationError, NonFiniteError, check_finite
 from fdrl.federation import strategies
 from fdrl.federation.client import client_round, create_stack, finish_clients, initial_global, to_numpy
 from fdrl.federation.methods import client_ids, encoder_path, load_client, publish_encoders, summary_dim
-from fdrl.federation.protocol import ClientReply, divergence_error, failed_epoch
+from fdrl.federation.protocol import ClientReply, Member, divergence_error, failed_epoch
 from fdrl.federation.records import ServerState, load_state, save_state, write_round
+from fdrl.federation.seeds import pretrain_seeds
 from fdrl.federation.validation import ReplySpec
-from fdrl.io import load_arrays, save_arrays
+from fdrl.io import load_arrays, save_arrays, write_json
 from fdrl.layout import RunLayout
 from fdrl.progress import NULL_PROGRESS, Progress
 from fdrl.representation.step import use_compiled_step
@@ -65,11 +67,13 @@ def from_record(record: ArrayRecord) -> dict[str, np.ndarray]:
 
 
 def reply_to_records(reply: ClientReply, partition_id: int) -> RecordDict:
-    """A ``ClientReply`` as Flower records: arrays, metrics (summary, losses per epoch), the client id."""
+    """A ``ClientReply`` as Flower records: arrays, metrics (summary, losses per epoch, held-out diagnostics),
+    the client id."""
     terms = sorted(reply.losses[0]) if reply.losses else []
     metrics: dict[str, Any] = {"num-examples": int(reply.num_examples), "partition-id": int(partition_id),
                                "summary": [float(x) for x in reply.summary]}
     metrics |= {f"loss.{t}": [float(epoch[t]) for epoch in reply.losses] for t in terms}
+    metrics |= {f"diag.{k}": float(v) for k, v in reply.diagnostics.items()}
     return RecordDict({"arrays": to_record(reply.arrays), "metrics": MetricRecord(metrics),
                        "info": ConfigRecord({"client": reply.client})})
 
@@ -80,16 +84,18 @@ def records_to_reply(content: RecordDict) -> ClientReply:
     terms = [k.removeprefix("loss.") for k in metrics if k.startswith("loss.")]
     epochs = len(metrics[f"loss.{terms[0]}"]) if terms else 0
     losses = [{t: float(metrics[f"loss.{t}"][e]) for t in terms} for e in range(epochs)]
+    diagnostics = {k.removeprefix("diag."): float(metrics[k]) for k in metrics if k.startswith("diag.")}
     return ClientReply(str(content["info"]["client"]), from_record(content["arrays"]),
-                       np.asarray(metrics["summary"], dtype=np.float64), losses, int(metrics["num-examples"]))
+                       np.asarray(metrics["summary"], dtype=np.float64), losses, int(metrics["num-examples"]),
+                       diagnostics)
 
 
 # ----------------------------------------------------------------------------- client side
 
 
 def _client_context(message: Message, context: Context,
-                    server_paths: bool = False) -> tuple[Config, RunLayout, str, str, int]:
-    """The server's config, this node's run directory, the method, this client's id and round.
+                    server_paths: bool = False) -> tuple[Config, RunLayout, str, Member, int]:
+    """The server's config, this node's run directory, the method, this client (and pretraining seed) and round.
 
     The run directory comes from this node's own config (``run-dir``); only with ``server_paths``
     (the simulation engine) may the server's ``run-dir`` stand in for a missing one.
@@ -110,7 +116,8 @@ def _client_context(message: Message, context: Context,
     if not 0 <= partition < len(clients):
         raise FederationError(f"node partition-id {partition} has no client: {method} has {len(clients)} "
                               f"(set --node-config partition-id=0..{len(clients) - 1})")
-    return config, RunLayout(Path(str(run_dir))), method, clients[partition], int(cfg.get("fdrl-round", 0))
+    member = Member(int(cfg.get("fdrl-seed", 0)), clients[partition])
+    return config, RunLayout(Path(str(run_dir))), method, member, int(cfg.get("fdrl-round", 0))
 
 
 def _config_from_text(text: str) -> Config:
@@ -125,7 +132,7 @@ def _config_from_text(text: str) -> Config:
 _DATA_CACHE: dict[tuple[str, str, str], Any] = {}
 
 
-def _client_data(config: Config, layout: RunLayout, method: str, client: str):
+def _client_data(config: Config, layout: RunLayout, method: str, client: str) -> ClientData:
     """This client's data, read once per process (a simulation actor serves many rounds)."""
     key = (str(layout.root), method, client)
     if key not in _DATA_CACHE:
@@ -133,34 +140,41 @@ def _client_data(config: Config, layout: RunLayout, method: str, client: str):
     return _DATA_CACHE[key]
 
 
-def client_checkpoint(layout: RunLayout, method: str, client: str, round_number: int) -> Path:
-    return layout.pretrain(method) / "clients" / client / f"round_{round_number:04d}.npz"
+def client_checkpoint(layout: RunLayout, method: str, member: Member, round_number: int) -> Path:
+    return layout.pretrain(method, member.seed) / "clients" / member.client / f"round_{round_number:04d}.npz"
 
 
-def _load_local_state(context: Context, layout: RunLayout, method: str, client: str, round_number: int):
+def _state_keys(member: Member) -> tuple[str, str]:
+    """This client's ``context.state`` keys for its pretraining seed (a node serves every seed in turn)."""
+    return f"{STATE_KEY}-seed{member.seed}", f"{ROUND_KEY}-seed{member.seed}"
+
+
+def _load_local_state(context: Context, layout: RunLayout, method: str, member: Member, round_number: int):
     """This client's latest state from before round ``round_number``, or None if it has none yet.
 
     ``context.state`` holds it while the run lives; after a restart it comes from the client's own
     checkpoint files. A client whose round failed keeps its older state, as in the embedded runner.
     """
-    if STATE_KEY in context.state:
-        saved = int(context.state[ROUND_KEY]["round"])
+    state_key, round_key = _state_keys(member)
+    if state_key in context.state:
+        saved = int(context.state[round_key]["round"])
         if saved < round_number:
-            return from_record(context.state[STATE_KEY])
-    directory = client_checkpoint(layout, method, client, 0).parent
+            return from_record(context.state[state_key])
+    directory = client_checkpoint(layout, method, member, 0).parent
     done = sorted(r for r in (_round_of(p) for p in directory.glob("round_*.npz")) if r < round_number)
-    return load_arrays(client_checkpoint(layout, method, client, done[-1])) if done else None
+    return load_arrays(client_checkpoint(layout, method, member, done[-1])) if done else None
 
 
 def _round_of(path: Path) -> int:
     return int(path.stem.split("_")[1])
 
 
-def _save_local_state(context: Context, layout: RunLayout, method: str, client: str, round_number: int,
+def _save_local_state(context: Context, layout: RunLayout, method: str, member: Member, round_number: int,
                       state: dict[str, np.ndarray]) -> None:
-    context.state[STATE_KEY] = to_record(state)
-    context.state[ROUND_KEY] = ConfigRecord({"round": round_number})
-    path = client_checkpoint(layout, method, client, round_number)
+    state_key, round_key = _state_keys(member)
+    context.state[state_key] = to_record(state)
+    context.state[round_key] = ConfigRecord({"round": round_number})
+    path = client_checkpoint(layout, method, member, round_number)
     save_arrays(path, state)
     for old in path.parent.glob("round_*.npz"):
         if _round_of(old) < round_number - 1:
@@ -194,37 +208,42 @@ def make_client_app(fail_at: Mapping[str, int] | None = None, diverge_at: Mappin
 
     @app.train()
     def train(message: Message, context: Context) -> Message:
-        config, layout, method, client, round_number = _client_context(message, context, simulation)
+        config, layout, method, member, round_number = _client_context(message, context, simulation)
+        client = member.client
         if failures.get(client) == round_number:
             raise RuntimeError(f"injected failure of {client} in round {round_number}")
         _set_threads(config)
-        stack = create_stack(config, 1, "cpu", use_compiled_step(config, "flower"))
-        state = _load_local_state(context, layout, method, client, round_number)
+        stack = create_stack(config, [member.seed], "cpu", use_compiled_step(config, "flower"))
+        state = _load_local_state(context, layout, method, member, round_number)
         if state is not None:
             stack.load_state_arrays(0, state)
-        global_params = from_record(message.content["arrays"])
+        global_params = {member.seed: from_record(message.content["arrays"])}
         data = _client_data(config, layout, method, client)
         try:
             if divergences.get(client) == round_number:
                 check_finite(float("nan"), what="representation loss state_total", where="client 0, epoch 0")
-            (reply,) = client_round(stack, [client], [data], global_params, round_number, config)
+            (reply,) = client_round(stack, [member], [data], global_params, round_number, config)
         except NonFiniteError as exc:  # the server stops the run; this client's state stays at the last round
             return Message(divergence_to_records(client, exc), reply_to=message)
-        _save_local_state(context, layout, method, client, round_number, to_numpy(stack.state_arrays(0)))
+        _save_local_state(context, layout, method, member, round_number, to_numpy(stack.state_arrays(0)))
         return Message(reply_to_records(reply, int(context.node_config["partition-id"])), reply_to=message)
 
     @app.query("export")
     def export(message: Message, context: Context) -> Message:
-        config, layout, method, client, round_number = _client_context(message, context, simulation)
-        stack = create_stack(config, 1, "cpu")
-        state = _load_local_state(context, layout, method, client, round_number)
+        config, layout, method, member, round_number = _client_context(message, context, simulation)
+        stack = create_stack(config, [member.seed], "cpu")
+        state = _load_local_state(context, layout, method, member, round_number)
         if state is None:
-            raise FederationError(f"client {client} has no local state to export; no round ran")
+            raise FederationError(f"client {member.client} has no local state to export; no round ran")
         stack.load_state_arrays(0, state)
-        path = encoder_path(layout, method, client)
-        finish_clients(stack, [path], from_record(message.content["arrays"]), config)
-        publish_encoders(config, layout, method)
-        return Message(RecordDict({"info": ConfigRecord({"client": client, "path": str(path)})}), reply_to=message)
+        path = encoder_path(layout, method, member.client, member.seed)
+        data = _client_data(config, layout, method, member.client)
+        (fit,) = finish_clients(stack, [member], [data], [path], {member.seed: from_record(message.content["arrays"])},
+                                config)
+        publish_encoders(config, layout, method, member.seed)
+        metrics = {f"{when}.{k}": float(v) for when, diag in fit.items() for k, v in diag.items()}
+        return Message(RecordDict({"info": ConfigRecord({"client": member.client, "path": str(path)}),
+                                   "metrics": MetricRecord(metrics)}), reply_to=message)
 
     return app
 
@@ -250,11 +269,11 @@ class FdrlStrategy(FedAvg):
     """FedAvg with our server round: every node sampled, replies validated, eq 9-13, logs on disk."""
 
     def __init__(self, config: Config, layout: RunLayout, method: str, start_round: int,
-                 global_params: dict[str, np.ndarray], progress: Progress = NULL_PROGRESS) -> None:
+                 global_params: dict[str, np.ndarray], progress: Progress = NULL_PROGRESS, seed: int = 0) -> None:
         self.clients = client_ids(config, method)
         n = len(self.clients)
         super().__init__(fraction_train=1.0, fraction_evaluate=0.0, min_train_nodes=n, min_available_nodes=n)
-        self.config, self.layout, self.method = config, layout, method
+        self.config, self.layout, self.method, self.seed = config, layout, method, seed
         self.start_round = start_round
         self.global_params = global_params
         self.spec = ReplySpec.from_params(global_params, summary_dim(config), config.federation.update_norm_bound)
@@ -270,6 +289,7 @@ class FdrlStrategy(FedAvg):
                         grid: Grid) -> Iterable[Message]:
         config = ConfigRecord(dict(config))
         config["fdrl-round"] = self.fdrl_round(server_round)
+        config["fdrl-seed"] = self.seed
         return super().configure_train(server_round, arrays, config, grid)
 
     def aggregate_train(self, server_round: int,
@@ -298,7 +318,8 @@ class FdrlStrategy(FedAvg):
             parsed.append(reply)
         first = next((diverged[c] for c in self.clients if c in diverged), None)
         if first is not None:  # a numerical failure stops the run (embedded engine: the same error)
-            self.error = divergence_error(self.method, first[0], round_number, first[1], first[2], first[3])
+            self.error = divergence_error(self.method, first[0], round_number, first[1], first[2], first[3],
+                                          self.seed)
             raise self.error
         try:
             outcome = strategies.server_round(self.method, round_number, self.clients, parsed, failures,
@@ -307,9 +328,10 @@ class FdrlStrategy(FedAvg):
             self.error = exc
             raise
         outcome.log["excluded"] |= unattributed
+        outcome.log["seed"] = self.seed
         self.global_params = outcome.global_params
-        write_round(self.layout, self.method, outcome.log)
-        save_state(self.layout, self.method, ServerState(round_number, self.global_params))
+        write_round(self.layout, self.method, outcome.log, self.seed)
+        save_state(self.layout, self.method, ServerState(round_number, self.global_params), self.seed)
         self.progress.advance(f"pretrain {self.method}")
         return to_record(self.global_params), MetricRecord({"effective-clients": outcome.log["effective_clients"]})
 
@@ -319,14 +341,26 @@ def _train_config(config: Config, layout: RunLayout, method: str) -> ConfigRecor
 
 
 def serve(grid: Grid, config: Config, layout: RunLayout, method: str, progress: Progress = NULL_PROGRESS) -> None:
-    """The server's whole run: resume point, the remaining rounds, then the clients' encoder export."""
-    state = load_state(layout, method)
-    start_round, global_params = (0, initial_global(config)) if state is None else (state.round, state.global_params)
+    """The server's whole run: every pretraining seed in turn (resume point, remaining rounds, the clients'
+    encoder export and ``final_fit.json``)."""
+    seeds = pretrain_seeds(config)
     rounds = config.federation.rounds
-    progress.start(f"pretrain {method}", rounds)
+    progress.start(f"pretrain {method}", rounds * len(seeds))
+    for seed in seeds:
+        serve_seed(grid, config, layout, method, seed, progress)
+
+
+def serve_seed(grid: Grid, config: Config, layout: RunLayout, method: str, seed: int,
+               progress: Progress = NULL_PROGRESS) -> None:
+    """Pretraining seed ``seed``: its resume point, the remaining rounds, then the clients' encoder export."""
+    state = load_state(layout, method, seed)
+    start_round, global_params = ((0, initial_global(config, "cpu", seed)) if state is None
+                                  else (state.round, state.global_params))
+    rounds = config.federation.rounds
     progress.advance(f"pretrain {method}", start_round)
-    strategy = FdrlStrategy(config, layout, method, start_round, global_params, progress)
+    strategy = FdrlStrategy(config, layout, method, start_round, global_params, progress, seed)
     train_config = _train_config(config, layout, method)
+    train_config["fdrl-seed"] = seed
     if start_round < rounds:
         strategy.start(grid, to_record(global_params), num_rounds=rounds - start_round,
                        timeout=config.federation.client_timeout_s, train_config=train_config)
@@ -335,12 +369,25 @@ def serve(grid: Grid, config: Config, layout: RunLayout, method: str, progress: 
     record = RecordDict({"arrays": to_record(strategy.global_params), "config": export_config})
     nodes = list(grid.get_node_ids())
     messages = [Message(RecordDict(dict(record)), node, EXPORT) for node in nodes]
-    replies = list(grid.send_and_receive(messages, timeout=config.federation.client_timeout_s))
-    exported = {str(m.content["info"]["client"]) for m in replies if not m.has_error()}
-    missing = sorted(set(strategy.clients) - exported)
+    replies = [m for m in grid.send_and_receive(messages, timeout=config.federation.client_timeout_s)
+               if not m.has_error()]
+    fits = {str(m.content["info"]["client"]): _fit_from_metrics(m.content["metrics"]) for m in replies}
+    missing = sorted(set(strategy.clients) - set(fits))
     if missing:
-        raise FederationError(f"clients {', '.join(missing)} did not write their encoder files after round {rounds}; "
-                              f"the global model is saved in {layout.pretrain(method)}, rerun to retry the export")
+        raise FederationError(f"clients {', '.join(missing)} did not write their encoder files after round {rounds} "
+                              f"of pretraining seed {seed}; the global model is saved in "
+                              f"{layout.pretrain(method, seed)}, rerun to retry the export")
+    write_json(layout.final_fit(method, seed), {"epochs": config.representation.final_dynamics_epochs,
+                                               "clients": {c: fits[c] for c in strategy.clients}})
+
+
+def _fit_from_metrics(metrics: MetricRecord) -> dict[str, dict[str, float]]:
+    """The export reply's ``before.<key>``/``after.<key>`` metrics as ``{"before": {...}, "after": {...}}``."""
+    out: dict[str, dict[str, float]] = {"before": {}, "after": {}}
+    for key in metrics:
+        when, _, name = key.partition(".")
+        out[when][name] = float(metrics[key])
+    return out
 
 
 def make_server_app(config: Config | None = None, layout: RunLayout | None = None, method: str | None = None,
@@ -417,13 +464,16 @@ def run_simulation(config: Config, layout: RunLayout, method: str, progress: Pro
             _shutdown_ray()
     if server.errors:  # type: ignore[attr-defined]
         raise server.errors[0]  # type: ignore[attr-defined]
-    state = load_state(layout, method)
-    if state is None or state.round < config.federation.rounds:
-        done = 0 if state is None else state.round
-        raise FederationError(f"the Flower simulation of {method} stopped after round {done} of "
-                              f"{config.federation.rounds}; see the log above, then rerun to resume")
-    if not all(encoder_path(layout, method, c).is_file() for c in client_ids(config, method)):
-        raise FederationError(f"the Flower simulation of {method} finished without every encoder file; rerun")
+    for seed in pretrain_seeds(config):
+        state = load_state(layout, method, seed)
+        if state is None or state.round < config.federation.rounds:
+            done = 0 if state is None else state.round
+            raise FederationError(f"the Flower simulation of {method} stopped after round {done} of "
+                                  f"{config.federation.rounds} (pretraining seed {seed}); see the log above, then "
+                                  f"rerun to resume")
+        if not all(encoder_path(layout, method, c, seed).is_file() for c in client_ids(config, method)):
+            raise FederationError(f"the Flower simulation of {method} finished without every encoder file of "
+                                  f"pretraining seed {seed}; rerun")
 
 
 def _shutdown_ray() -> None:

@@ -1,22 +1,25 @@
 """The embedded engine (default): every client of a round trained in one batched ``ClientStack``.
 
-Deterministic for a seed, resumable after every round, and the fast path on one machine. It calls
-the same client function (``client.client_round``) and server function (``strategies.server_round``)
-as the Flower app. If the batched step raises, each client is retried alone from its state before
-the round, so one failing client is excluded (and logged) instead of stopping the run. With
-more than one worker (``federation.embedded_workers``; 0, the default, is one per usable core for
-long CPU runs) the clients are split over that many worker processes (one stack each), which only
-pays off on otherwise idle cores. There a worker that does not answer within
-``federation.client_timeout_s`` (or dies) is killed, its clients are left out of that round, and it is
-restarted from their states before the round; with one process the round is one batched step that
-cannot be pre-empted, so no timeout applies (a client error still excludes only that client).
+A stack row is a ``Member``, one client of one pretraining seed: with ``federation.pretrain_per_seed`` all
+seeds of a method train as one batched job (the clients of every seed in one stack, or spread over the
+workers), each seed its own federation with its own server state, round logs and encoders. Deterministic
+for a seed, resumable after every round, and the fast path on one machine. It calls the same client
+functions (``client.client_round``, ``client.finish_clients``) and server function
+(``strategies.server_round``) as the Flower app. If the batched step raises, each client is retried alone
+from its state before the round, so one failing client is excluded (and logged) instead of stopping the
+run. With more than one worker (``federation.embedded_workers``; 0, the default, is one per usable core for
+long CPU runs) the members are split over that many worker processes (one stack each), which only pays
+off on otherwise idle cores. There a worker that does not answer within ``federation.client_timeout_s``
+(or dies) is killed, its clients are left out of that round, and it is restarted from their states before
+the round; with one process the round is one batched step that cannot be pre-empted, so no timeout
+applies (a client error still excludes only that client).
 """
 
 from __future__ import annotations
 
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from concurrent.futures import TimeoutError as FutureTimeout
 from concurrent.futures.process import BrokenProcessPool
 
@@ -27,72 +30,83 @@ from fdrl.data import ClientData
 from fdrl.errors import NonFiniteError
 from fdrl.federation.client import client_round, create_stack, finish_clients, initial_global, to_numpy
 from fdrl.federation.methods import client_ids, encoder_paths, load_client, publish_encoders, summary_dim
-from fdrl.federation.protocol import ClientReply, divergence_error, failed_epoch
+from fdrl.federation.protocol import ClientReply, Member, divergence_error, failed_epoch
 from fdrl.federation.records import ServerState, client_states, load_state, restore_clients, save_state, write_round
+from fdrl.federation.seeds import pretrain_seeds
 from fdrl.federation.strategies import server_round
 from fdrl.federation.validation import ReplySpec
+from fdrl.io import write_json
 from fdrl.layout import RunLayout
 from fdrl.progress import NULL_PROGRESS, Progress
 from fdrl.representation.step import planned_steps, use_compiled_step
 from fdrl.workers import kill_workers, usable_cores, watch_parent
 
 
-def robust_client_round(stack, clients: Sequence[str], data: Sequence[ClientData], global_params: dict,
-                        round_number: int, config: Config, device: str,
-                        method: str) -> tuple[list[ClientReply], dict[str, str]]:
-    """``client_round`` over the whole stack; if it raises, each client alone, excluding those that raise.
+def robust_client_round(stack, group: Sequence[Member], data: Sequence[ClientData],
+                        global_params: Mapping[int, dict[str, np.ndarray]], round_number: int, config: Config,
+                        device: str, method: str) -> tuple[dict[Member, ClientReply], dict[Member, str]]:
+    """``client_round`` over the whole stack; if it raises, each member alone, excluding those that raise.
 
-    Returns the replies and ``client -> reason`` for the clients that failed; a failed client keeps
-    its state from before the round. Client i alone is bitwise identical to client i in the stack.
-    A client whose loss becomes NaN or inf is not excluded: ``TrainingError`` (``divergence_error``)
-    stops the run, as in the Flower app.
+    Returns the replies and ``member -> reason`` for the members that failed; a failed member keeps its
+    state from before the round. Member i alone is bitwise identical to member i in the stack. A member
+    whose loss becomes NaN or inf is not excluded: ``TrainingError`` (``divergence_error``) stops the run,
+    as in the Flower app.
     """
-    before = client_states(stack, list(clients))
+    before = client_states(stack, list(group))
     try:
-        return client_round(stack, clients, data, global_params, round_number, config), {}
+        replies = client_round(stack, group, data, global_params, round_number, config)
+        return dict(zip(group, replies, strict=True)), {}
     except Exception:  # noqa: BLE001 - any client-side error: find which client raised
         pass
-    replies, failures = [], {}
-    for i, client in enumerate(clients):
-        single = create_stack(config, 1, device, stack.compiled)
-        single.load_state_arrays(0, before[client])
+    replies, failures = {}, {}
+    for i, member in enumerate(group):
+        single = create_stack(config, [member.seed], device, stack.compiled)
+        single.load_state_arrays(0, before[member])
         try:
-            replies += client_round(single, [client], [data[i]], global_params, round_number, config)
+            (replies[member],) = client_round(single, [member], [data[i]], global_params, round_number, config)
             stack.load_state_arrays(i, to_numpy(single.state_arrays(0)))
         except NonFiniteError as exc:
-            raise divergence_error(method, client, round_number, exc.what, exc.value, failed_epoch(exc)) from None
+            raise divergence_error(method, member.client, round_number, exc.what, exc.value, failed_epoch(exc),
+                                   member.seed) from None
         except Exception as exc:  # noqa: BLE001
-            failures[client] = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
-            stack.load_state_arrays(i, before[client])
+            failures[member] = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+            stack.load_state_arrays(i, before[member])
     return replies, failures
 
 
 class ClientGroup:
-    """Some clients of the run in one ``ClientStack``, with their data; lives in this or a worker process."""
+    """Some members of the run in one ``ClientStack``, with their data; lives in this or a worker process."""
 
-    def __init__(self, config: Config, layout: RunLayout, method: str, clients: Sequence[str], device: str,
-                 states: dict[str, dict[str, np.ndarray]] | None) -> None:
+    def __init__(self, config: Config, layout: RunLayout, method: str, group: Sequence[Member], device: str,
+                 states: Mapping[Member, dict[str, np.ndarray]] | None) -> None:
         self.config, self.layout, self.method, self.device = config, layout, method, device
-        self.clients = list(clients)
-        self.data = [load_client(config, layout, method, c) for c in self.clients]
+        self.members = list(group)
+        loaded: dict[str, ClientData] = {}  # a client's data is shared by its seeds
+        for m in self.members:
+            if m.client not in loaded:
+                loaded[m.client] = load_client(config, layout, method, m.client)
+        self.data = [loaded[m.client] for m in self.members]
         compiled = use_compiled_step(config, "embedded", [len(d.train) for d in self.data])
-        self.stack = create_stack(config, len(self.clients), device, compiled)
+        self.stack = create_stack(config, [m.seed for m in self.members], device, compiled)
         if states:
-            restore_clients(self.stack, self.clients, states)
+            restore_clients(self.stack, self.members, states)
 
     @property
     def compiled(self) -> bool:
         """Whether this group trains with the compiled step (``representation.compile``)."""
         return self.stack.compiled
 
-    def round(self, global_params: dict[str, np.ndarray], round_number: int):
-        """One round of these clients: replies, failures and their new states."""
-        replies, failures = robust_client_round(self.stack, self.clients, self.data, global_params, round_number,
+    def round(self, global_params: Mapping[int, dict[str, np.ndarray]], round_number: int):
+        """One round of these members: replies, failures and their new states."""
+        replies, failures = robust_client_round(self.stack, self.members, self.data, global_params, round_number,
                                                 self.config, self.device, self.method)
-        return replies, failures, client_states(self.stack, self.clients)
+        return replies, failures, client_states(self.stack, self.members)
 
-    def finish(self, global_params: dict[str, np.ndarray]) -> None:
-        finish_clients(self.stack, encoder_paths(self.layout, self.method, self.clients), global_params, self.config)
+    def finish(self, global_params: Mapping[int, dict[str, np.ndarray]]) -> dict[Member, dict]:
+        """Eq 14, the final F_phi fit and the encoder files of these members; the fit's diagnostics."""
+        fits = finish_clients(self.stack, self.members, self.data,
+                              encoder_paths(self.layout, self.method, self.members), global_params, self.config)
+        return dict(zip(self.members, fits, strict=True))
 
 
 _GROUP: ClientGroup | None = None
@@ -116,8 +130,8 @@ def _worker_round(global_params: dict[str, np.ndarray], round_number: int):
     return _GROUP.round(global_params, round_number)
 
 
-def _worker_finish(global_params: dict[str, np.ndarray]) -> None:
-    _GROUP.finish(global_params)
+def _worker_finish(global_params):
+    return _GROUP.finish(global_params)
 
 
 class WorkerGroup:
@@ -127,13 +141,13 @@ class WorkerGroup:
     submitted once the worker has started and loaded its data, so its timeout counts only the round.
     """
 
-    def __init__(self, config: Config, layout: RunLayout, method: str, clients: Sequence[str], device: str,
-                 states: dict[str, dict[str, np.ndarray]] | None) -> None:
-        self.args = (config, layout, method, list(clients), device)
-        self.clients = list(clients)
+    def __init__(self, config: Config, layout: RunLayout, method: str, group: Sequence[Member], device: str,
+                 states: Mapping[Member, dict[str, np.ndarray]] | None) -> None:
+        self.args = (config, layout, method, list(group), device)
+        self.members = list(group)
         self._start(states)
 
-    def _start(self, states: dict[str, dict[str, np.ndarray]] | None) -> None:
+    def _start(self, states: Mapping[Member, dict[str, np.ndarray]] | None) -> None:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
 
@@ -143,7 +157,7 @@ class WorkerGroup:
                                             initargs=(os.getpid(), threads, *self.args, states))
         self.ready = self.executor.submit(_worker_compiled)  # starts the worker now
 
-    def restart(self, states: dict[str, dict[str, np.ndarray]]) -> None:
+    def restart(self, states: Mapping[Member, dict[str, np.ndarray]]) -> None:
         """Kill the worker (e.g. stuck in a round) and start a fresh one holding ``states``."""
         kill_workers(self.executor)
         self.executor.shutdown(wait=True, cancel_futures=True)
@@ -157,8 +171,8 @@ class WorkerGroup:
         self.ready.result()
         return self.executor.submit(_worker_round, global_params, round_number)
 
-    def finish(self, global_params) -> None:
-        self.executor.submit(_worker_finish, global_params).result()
+    def finish(self, global_params) -> dict[Member, dict]:
+        return self.executor.submit(_worker_finish, global_params).result()
 
     def close(self) -> None:
         self.executor.shutdown(wait=True, cancel_futures=True)
@@ -182,96 +196,165 @@ class LocalGroup(ClientGroup):
         pass
 
 
-def worker_count(config: Config, clients: int, device: str) -> int:
+def worker_count(config: Config, rows: int, device: str) -> int:
     """Worker processes of a run: ``federation.embedded_workers``, or for 0 (auto) one per usable CPU core.
 
-    Auto starts workers (at most one per client) only on the CPU and only when each stack plans at least
-    ``federation.auto_workers_min_steps`` optimiser steps (estimated from the collect section), so short
-    runs do not pay the workers' start. Any count gives bit-identical results: no operation mixes clients.
+    ``rows`` is the number of members (clients x pretraining seeds). Auto starts workers (at most one per
+    member) only on the CPU and only when each stack plans at least ``federation.auto_workers_min_steps``
+    optimiser steps (estimated from the collect section), so short runs do not pay the workers' start. Any
+    count gives bit-identical results: no operation mixes clients.
     """
     if config.federation.embedded_workers > 0:
-        return min(config.federation.embedded_workers, clients)
+        return min(config.federation.embedded_workers, rows)
     collect = config.collect
     episodes = collect.random_episodes + collect.expert_episodes
     train_rows = round(episodes * (1.0 - collect.validation_fraction)) * config.run.episode_steps
     short_run = planned_steps(config, [train_rows]) < config.federation.auto_workers_min_steps
     if short_run or not str(device).startswith("cpu"):
         return 1
-    return max(1, min(usable_cores(), clients))
+    return max(1, min(usable_cores(), rows))
 
 
-def split_clients(clients: Sequence[str], workers: int) -> list[list[str]]:
-    """Contiguous, near-equal groups in client order (``workers`` of them at most)."""
-    return [list(part) for part in np.array_split(np.array(clients, dtype=object), min(workers, len(clients)))]
+def split_members(group: Sequence[Member], workers: int) -> list[list[Member]]:
+    """Contiguous, near-equal groups in stack order (``workers`` of them at most)."""
+    bounds = np.array_split(np.arange(len(group)), min(workers, len(group)))
+    return [[group[i] for i in part] for part in bounds]
 
 
-def fresh_states(config: Config, clients: Sequence[str], device: str) -> dict[str, dict[str, np.ndarray]]:
-    """Every client's state before its first round (all clients start from theta^0)."""
-    fresh = client_states(create_stack(config, 1, device), ["client"])["client"]
-    return {c: fresh for c in clients}
+def fresh_states(config: Config, group: Sequence[Member], device: str) -> dict[Member, dict[str, np.ndarray]]:
+    """Every member's state before its first round (the clients of a seed start from its theta^0)."""
+    fresh = {k: to_numpy(create_stack(config, [k], device).state_arrays(0)) for k in {m.seed for m in group}}
+    return {m: fresh[m.seed] for m in group}
 
 
-def _group_result(group, future, deadline: float, before: dict[str, dict[str, np.ndarray]], timeout_s: float):
+def _group_result(group, future, deadline: float, before: Mapping[Member, dict[str, np.ndarray]], timeout_s: float):
     """A group's (replies, failures, states) for the round; a worker past the deadline or dead is left out."""
     try:
         return future.result(timeout=max(0.0, deadline - time.monotonic()))
     except (FutureTimeout, BrokenProcessPool) as exc:
         reason = (f"no reply within federation.client_timeout_s={timeout_s:g} s" if isinstance(exc, FutureTimeout)
                   else "its worker process died")
-        states = {c: before[c] for c in group.clients}
+        states = {m: before[m] for m in group.members}
         group.restart(states)
-        return [], dict.fromkeys(group.clients, reason), states
+        return {}, dict.fromkeys(group.members, reason), states
+
+
+class _Groups:
+    """The groups (one stack in this process, or worker processes) that train some members of a run."""
+
+    def __init__(self, config: Config, layout: RunLayout, method: str, group: list[Member], device: str,
+                 states: Mapping[Member, dict[str, np.ndarray]]) -> None:
+        self.members = group
+        self.before = dict(states)  # every member's state before the next round (a killed worker restarts from it)
+        parts = split_members(group, worker_count(config, len(group), device))
+        self.kind = LocalGroup if len(parts) == 1 else WorkerGroup
+        self.groups: list = []
+        try:
+            for part in parts:
+                self.groups.append(self.kind(config, layout, method, part, device, {m: states[m] for m in part}))
+        except BaseException:
+            self.close()
+            raise
+
+    def describe(self) -> str:
+        where = ("one batched stack in this process" if self.kind is LocalGroup
+                 else f"{len(self.groups)} worker processes")
+        step = "compiled" if all(g.compiled for g in self.groups) else "eager"
+        return f"{where}, {step} training step"
+
+    def round(self, global_params, round_number: int, timeout_s: float):
+        """Every member's round: replies, failures and new states (also kept as the next round's ``before``)."""
+        futures = [g.submit_round(global_params, round_number) for g in self.groups]
+        deadline = time.monotonic() + timeout_s
+        replies, failures, states = {}, {}, {}
+        for group, future in zip(self.groups, futures, strict=True):
+            group_replies, group_failures, group_states = _group_result(group, future, deadline, self.before,
+                                                                        timeout_s)
+            replies |= group_replies
+            failures |= group_failures
+            states |= group_states
+        self.before = states
+        return replies, failures, states
+
+    def finish(self, global_params) -> dict[Member, dict]:
+        fits: dict[Member, dict] = {}
+        for group in self.groups:
+            fits |= group.finish(global_params)
+        return fits
+
+    def close(self) -> None:
+        for group in self.groups:
+            group.close()
 
 
 def run_embedded(config: Config, layout: RunLayout, method: str, device: str = "cpu",
-                 progress: Progress = NULL_PROGRESS) -> None:
-    """Run (or resume) ``method``'s rounds and write every client's encoder file.
+                 progress: Progress = NULL_PROGRESS, seeds: Sequence[int] | None = None) -> None:
+    """Run (or resume) ``method``'s rounds for pretraining ``seeds`` (default: ``seeds.pretrain_seeds``) and
+    write every client's encoder file and each seed's ``final_fit.json``.
 
-    With ``federation.embedded_workers`` = 1 every client trains in one stack in this process; with
-    more, the clients are split into that many worker processes (bit-identical results: no operation
-    mixes clients).
+    All seeds train in one batched job. Seeds whose saved states stand at different rounds (a run killed
+    between two seeds' checkpoints) first catch up, the lowest first, then continue together: no round is
+    redone and none skipped, so the results equal an uninterrupted run's.
     """
+    seeds = list(pretrain_seeds(config) if seeds is None else seeds)
     clients = client_ids(config, method)
-    state = load_state(layout, method)
-    if state is None:
-        state = ServerState(0, initial_global(config, device))
-    groups_clients = split_clients(clients, worker_count(config, len(clients), device))
-    kind = LocalGroup if len(groups_clients) == 1 else WorkerGroup
-    groups = []
+    rounds = config.federation.rounds
+    servers = {k: load_state(layout, method, k) or ServerState(0, initial_global(config, device, k)) for k in seeds}
+    name = f"pretrain {method}"
+    progress.start(name, rounds * len(seeds))
+    progress.advance(name, sum(s.round for s in servers.values()))
+    groups: _Groups | None = None
     try:
-        for part in groups_clients:
-            states = {c: state.clients[c] for c in part} if state.clients else None
-            groups.append(kind(config, layout, method, part, device, states))
-        spec = ReplySpec.from_params(state.global_params, summary_dim(config), config.federation.update_norm_bound)
-        rounds = config.federation.rounds
-        name = f"pretrain {method}"
-        where = "one batched stack in this process" if kind is LocalGroup else f"{len(groups)} worker processes"
-        step = "compiled" if all(g.compiled for g in groups) else "eager"
-        progress.info(f"{name}: {len(clients)} client(s), {where}, {step} training step")
-        progress.start(name, rounds)
-        progress.advance(name, state.round)
-        global_params = state.global_params
-        before = state.clients or fresh_states(config, clients, device)  # every client's state before a round
-        for round_number in range(state.round + 1, rounds + 1):
-            futures = [g.submit_round(global_params, round_number) for g in groups]
-            deadline = time.monotonic() + config.federation.client_timeout_s
-            replies, failures, states = [], {}, {}
-            for group, future in zip(groups, futures, strict=True):
-                group_replies, group_failures, group_states = _group_result(group, future, deadline, before,
-                                                                            config.federation.client_timeout_s)
-                replies += group_replies
-                failures |= group_failures
-                states |= group_states
-            before = states
-            outcome = server_round(method, round_number, clients, replies, failures, global_params, spec,
-                                   config.federation)
-            global_params = outcome.global_params
-            write_round(layout, method, outcome.log)
-            save_state(layout, method, ServerState(round_number, global_params, states))
-            progress.advance(name)
-        for group in groups:
-            group.finish(global_params)
+        while pending := {k: s.round for k, s in servers.items() if s.round < rounds}:
+            low = min(pending.values())
+            cohort = [k for k in seeds if pending.get(k) == low]
+            stop = min((r for r in pending.values() if r > low), default=rounds)
+            if groups is not None:
+                groups.close()
+            groups = _open(config, layout, method, cohort, clients, servers, device)
+            progress.info(f"{name}: {len(cohort)} seed(s) x {len(clients)} client(s), {groups.describe()}")
+            _train_rounds(config, layout, method, cohort, clients, servers, groups, low + 1, stop, progress)
+        if groups is None or len(groups.members) != len(seeds) * len(clients):
+            if groups is not None:
+                groups.close()
+            groups = _open(config, layout, method, seeds, clients, servers, device)
+        fits = groups.finish({k: servers[k].global_params for k in seeds})
     finally:
-        for group in groups:
-            group.close()
-    publish_encoders(config, layout, method)
+        if groups is not None:
+            groups.close()
+    for k in seeds:
+        publish_encoders(config, layout, method, k)
+        write_json(layout.final_fit(method, k), {
+            "epochs": config.representation.final_dynamics_epochs,
+            "clients": {c: fits[Member(k, c)] for c in clients}})
+
+
+def _open(config: Config, layout: RunLayout, method: str, seeds: list[int], clients: list[str],
+          servers: dict[int, ServerState], device: str) -> _Groups:
+    group = [Member(k, c) for k in seeds for c in clients]
+    saved = {m: servers[m.seed].clients[m.client] for m in group if m.client in servers[m.seed].clients}
+    fresh = fresh_states(config, [m for m in group if m not in saved], device)
+    return _Groups(config, layout, method, group, device, fresh | saved)
+
+
+def _train_rounds(config: Config, layout: RunLayout, method: str, seeds: list[int], clients: list[str],
+                  servers: dict[int, ServerState], groups: _Groups, first: int, last: int,
+                  progress: Progress) -> None:
+    """Rounds ``first..last`` of pretraining ``seeds``: every member in one batched job, then each seed's server
+    round (eq 9-13), round log and resume state."""
+    spec = ReplySpec.from_params(servers[seeds[0]].global_params, summary_dim(config),
+                                 config.federation.update_norm_bound)
+    for round_number in range(first, last + 1):
+        global_params = {k: servers[k].global_params for k in seeds}
+        replies, failures, states = groups.round(global_params, round_number, config.federation.client_timeout_s)
+        for k in seeds:
+            outcome = server_round(method, round_number, clients,
+                                   [replies[Member(k, c)] for c in clients if Member(k, c) in replies],
+                                   {m.client: why for m, why in failures.items() if m.seed == k},
+                                   servers[k].global_params, spec, config.federation)
+            outcome.log["seed"] = k
+            write_round(layout, method, outcome.log, k)
+            servers[k] = ServerState(round_number, outcome.global_params,
+                                     {c: states[Member(k, c)] for c in clients})
+            save_state(layout, method, servers[k], k)
+        progress.advance(f"pretrain {method}", len(seeds))

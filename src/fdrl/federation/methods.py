@@ -13,7 +13,7 @@ from fdrl.config import PRETRAIN_METHODS, Config
 from fdrl.data import ClientData, load_client_data
 from fdrl.errors import ConfigError
 from fdrl.federation.client import pooled_data
-from fdrl.federation.protocol import POOLED_CLIENT
+from fdrl.federation.protocol import POOLED_CLIENT, Member
 from fdrl.io import write_bytes
 from fdrl.layout import RunLayout
 
@@ -29,6 +29,11 @@ def client_ids(config: Config, method: str) -> list[str]:
     return [POOLED_CLIENT] if check_method(method) == "centralized" else list(config.run.tasks)
 
 
+def members(config: Config, method: str, seeds: list[int]) -> list[Member]:
+    """Every (pretraining seed, client) of ``method`` for ``seeds``, seed-major (the order of a stack's rows)."""
+    return [Member(k, c) for k in seeds for c in client_ids(config, method)]
+
+
 def load_client(config: Config, layout: RunLayout, method: str, client: str) -> ClientData:
     """One client's offline data: its own task's dataset, or every task's for the pooled client."""
     if client == POOLED_CLIENT and method == "centralized":
@@ -42,19 +47,22 @@ def summary_dim(config: Config) -> int:
     return d * (d + 1) // 2
 
 
-def encoder_path(layout: RunLayout, method: str, client: str) -> Path:
-    """Where ``client`` writes its final encoder file (the pooled one beside the per-task files)."""
-    return layout.encoder(method, client) if client != POOLED_CLIENT else layout.pretrain(method) / "pooled.safetensors"
+def encoder_path(layout: RunLayout, method: str, client: str, seed: int) -> Path:
+    """Where ``client`` of pretraining seed ``seed`` writes its final encoder file (the pooled one beside the
+    per-task files)."""
+    if client == POOLED_CLIENT:
+        return layout.pretrain(method, seed) / "pooled.safetensors"
+    return layout.encoder(method, client, seed)
 
 
-def encoder_paths(layout: RunLayout, method: str, clients: list[str]) -> list[Path]:
-    return [encoder_path(layout, method, c) for c in clients]
+def encoder_paths(layout: RunLayout, method: str, group: list[Member]) -> list[Path]:
+    return [encoder_path(layout, method, m.client, m.seed) for m in group]
 
 
-def publish_encoders(config: Config, layout: RunLayout, method: str) -> None:
-    """Centralized: copy the pooled encoder file to every task's encoder path (atomically)."""
+def publish_encoders(config: Config, layout: RunLayout, method: str, seed: int) -> None:
+    """Centralized: copy seed ``seed``'s pooled encoder file to every task's encoder path (atomically)."""
     if method != "centralized":
         return
-    data = encoder_path(layout, method, POOLED_CLIENT).read_bytes()
+    data = encoder_path(layout, method, POOLED_CLIENT, seed).read_bytes()
     for task in config.run.tasks:
-        write_bytes(layout.encoder(method, task), data)
+        write_bytes(layout.encoder(method, task, seed), data)

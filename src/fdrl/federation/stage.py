@@ -1,7 +1,8 @@
 """The pretrain stage: run a method's federated (or pooled) rounds with the configured engine.
 
 ``fdrl.pipeline.pretrain`` calls ``pretrain``. It is complete when ``stages/pretrain-<method>.done``
-exists; until then a rerun resumes from the last completed round (``pretrain/<method>/state.npz``).
+exists; until then a rerun resumes every pretraining seed from its last completed round
+(``pretrain/<method>/seed<k>/state.npz``).
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ import time
 
 from fdrl.config import Config
 from fdrl.federation.methods import check_method
+from fdrl.federation.seeds import pretrain_seeds
 from fdrl.io import write_json
 from fdrl.layout import RunLayout
 from fdrl.progress import NULL_PROGRESS, Progress
@@ -32,7 +34,8 @@ def pretrain(config: Config, layout: RunLayout, method: str, progress: Progress 
     """Pretrain ``method`` (fdrl, fedavg or centralized); False if it was already complete."""
     check_method(method)
     done = marker(layout, method)
-    if done.is_file() and all(layout.encoder(method, task).is_file() for task in config.run.tasks):
+    if done.is_file() and all(layout.encoder(method, task, k).is_file()
+                              for task in config.run.tasks for k in pretrain_seeds(config)):
         return False  # (a deleted encoder file is written again from the saved state, rounds not redone)
     start = time.perf_counter()
     engine = config.federation.engine
@@ -46,5 +49,5 @@ def pretrain(config: Config, layout: RunLayout, method: str, progress: Progress 
         run_embedded(config, layout, method, resolve_device(config.run.device), progress)
     seconds = time.perf_counter() - start
     write_json(done, {"method": method, "engine": engine, "rounds": config.federation.rounds,
-                      "clients": len(config.run.tasks), "seconds": seconds})
+                      "clients": len(config.run.tasks), "seeds": pretrain_seeds(config), "seconds": seconds})
     return True

@@ -41,7 +41,8 @@ class RoundOutcome:
 def aggregation_weights(method: str, summaries: np.ndarray, cfg: FederationSection) -> np.ndarray:
     """The weights of one round's valid replies: eq 9-12 for ``fdrl``, 1/N otherwise."""
     if method == "fdrl":
-        return similarity_weights(summaries, cfg.similarity_temperature, cfg.uniform_mix)
+        return similarity_weights(summaries, cfg.similarity_temperature, cfg.uniform_mix,
+                                  cfg.similarity_normalisation)
     if method in ("fedavg", "centralized"):
         return equal_weights(len(summaries))
     raise ValueError(f"unknown pretraining method {method!r}")
@@ -108,6 +109,8 @@ def server_round(
         "num_examples": {r.client: int(r.num_examples) for r in valid},
         "losses": {r.client: [{k: float(v) for k, v in epoch.items()} for epoch in r.losses] for r in valid},
         "summary_norms": {r.client: float(np.linalg.norm(r.summary)) for r in valid},
+        # held-out F_phi after local training: MSE ratio to the trivial z(s') ~ z(s), wrong-action accuracy
+        "diagnostics": {r.client: dict(r.diagnostics) for r in valid},
         # L2 distance of each valid update from the round's starting global encoder: what
         # federation.update_norm_bound is compared with (choose a bound from these)
         "update_distances": {r.client: update_distance(r.arrays, global_params) for r in valid},
