@@ -69,6 +69,7 @@ from fdrl.config import TASKS, load_config
 from fdrl.data import load_client_data
 from fdrl.federation.client import client_round, create_stack, initial_global
 from fdrl.federation.inprocess import run_embedded
+from fdrl.federation.protocol import Member
 from fdrl.pipeline import collect, prepare_run_dir
 from fdrl.progress import NullProgress
 from fdrl.representation.step import use_compiled_step
@@ -117,29 +118,32 @@ def dataset(cache: Path, overrides: list[str]) -> Path:
 
 
 def embedded_paper(cache: Path, work: Path, rounds: int, epochs: int, threads: int, workers: int,
-                   compile_mode: str) -> dict[str, float]:
-    """Time ``rounds`` paper-sized rounds of the embedded runner (``threads`` torch threads, ``workers`` processes)."""
+                   compile_mode: str, seeds: int = 1) -> dict[str, float]:
+    """Time ``rounds`` paper-sized rounds of the embedded runner (``threads`` torch threads, ``workers`` processes,
+    ``seeds`` pretraining seeds batched in one job)."""
     torch.set_num_threads(threads)
     overrides = [f"representation.local_epochs={epochs}", f"federation.rounds={rounds}",
                  f"federation.embedded_workers={workers}", f"run.torch_threads={threads}",
-                 f"representation.compile={compile_mode}"]
+                 f"representation.compile={compile_mode}", f"rl.seeds={seeds}", "federation.pretrain_per_seed=true"]
     data = dataset(cache / "default", [])
-    config, layout = make_layout(data, work / f"embedded-{threads}-{workers}-{compile_mode}", overrides)
+    config, layout = make_layout(data, work / f"embedded-{threads}-{workers}-{compile_mode}-{seeds}", overrides)
     clock = Clock()
     run_embedded(config, layout, "fdrl", "cpu", clock)
     per_round = clock.rounds()
 
     clients = list(config.run.tasks)
     parts = [load_client_data(layout.dataset(t), t) for t in clients]
-    theta0 = initial_global(config)
+    theta0 = {0: initial_global(config)}
+    members = [Member(0, c) for c in clients]
     sequential, bitwise, stacked = float("nan"), float("nan"), None
-    if workers == 1:  # the same-run baseline: one client after another, a stack of 1 each (same step form)
+    if workers == 1 and seeds == 1:  # the same-run baseline: one client after another, a stack of 1 each
         compiled = use_compiled_step(config, "embedded", [len(p.train) for p in parts])
-        stacked = client_round(create_stack(config, len(clients), "cpu", compiled), clients, parts, theta0, 1, config)
+        stacked = client_round(create_stack(config, [0] * len(clients), "cpu", compiled), members, parts, theta0, 1,
+                               config)
         seconds, alone = [], []
-        for client, part in zip(clients, parts, strict=True):
+        for member, part in zip(members, parts, strict=True):
             start = time.perf_counter()
-            alone += client_round(create_stack(config, 1, "cpu", compiled), [client], [part], theta0, 1, config)
+            alone += client_round(create_stack(config, [0], "cpu", compiled), [member], [part], theta0, 1, config)
             seconds.append(time.perf_counter() - start)
         sequential = len(clients) * statistics.median(seconds)  # the median skips a stack of 1's compile
         bitwise = float(all(np.array_equal(a.arrays[k], b.arrays[k]) and np.array_equal(a.summary, b.summary)
@@ -180,17 +184,17 @@ def print_paper_table(paper: dict, rounds: int, epochs: int) -> None:
     print(f"embedded fdrl, {len(TASKS)} clients x {epochs} epochs, {baseline['train_rows']:.0f} train rows per "
           f"client, median of {rounds} rounds; speed-up vs the first row, same run; CPU: this process's CPU time "
           f"(workers = 1), i.e. the wall time on an otherwise idle core")
-    print("| torch threads | workers | compile | round (s) | round CPU (s) | first round (s) | "
+    print("| torch threads | workers | compile | seeds | round (s) | round CPU (s) | first round (s) | "
           "one client after another (s) | batching speedup | lone == stack row, bitwise | speed-up vs first row | "
           "100 rounds, extrapolated (min) | 100 rounds from CPU time (min) |"
-          "\n|---|---|---|---|---|---|---|---|---|---|---|---|")
-    for (threads, workers, mode), m in paper.items():
+          "\n|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for (threads, workers, mode, seeds), m in paper.items():
         same = {1.0: "yes", 0.0: "NO"}.get(m["bitwise"], "-")
-        print(f"| {threads} | {workers} | {mode} | {m['round_s']:.2f} | {m['round_cpu_s']:.2f} | "
+        print(f"| {threads} | {workers} | {mode} | {seeds} | {m['round_s']:.2f} | {m['round_cpu_s']:.2f} | "
               f"{m['first_round_s']:.1f} | {m['sequential_round_s']:.2f} | "
               f"{m['sequential_round_s'] / m['round_s']:.2f}x | {same} | {baseline['round_s'] / m['round_s']:.2f}x | "
               f"{m['paper_s'] / 60:.1f} | {m['paper_cpu_s'] / 60:.1f} |")
-    eager, compiled = paper.get((1, 1, "off")), paper.get((1, 1, "on"))
+    eager, compiled = paper.get((1, 1, "off", 1)), paper.get((1, 1, "on", 1))
     if eager and compiled:
         pairs = list(zip(eager["replies"], compiled["replies"], strict=True))
         gap = max(float(np.abs(a.arrays[k] - b.arrays[k]).max()) for a, b in pairs for k in a.arrays)
@@ -200,10 +204,10 @@ def print_paper_table(paper: dict, rounds: int, epochs: int) -> None:
               f"gap of the last epoch's L_state {loss:.2e}")
 
 
-def _setup(text: str) -> tuple[int, int, str]:
-    """THREADS:WORKERS[:COMPILE] of ``--setups``."""
-    threads, workers, *mode = text.split(":")
-    return int(threads), int(workers), mode[0] if mode else "off"
+def _setup(text: str) -> tuple[int, int, str, int]:
+    """THREADS:WORKERS[:COMPILE[:SEEDS]] of ``--setups``."""
+    threads, workers, *rest = text.split(":")
+    return int(threads), int(workers), rest[0] if rest else "off", int(rest[1]) if len(rest) > 1 else 1
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -211,8 +215,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, default=3, help="embedded paper-sized rounds to time")
     parser.add_argument("--epochs", type=int, default=20, help="local epochs per round (paper: 20)")
     parser.add_argument("--setups", default="1:1:off,1:1:on,1:2:off,1:2:on",
-                        help="THREADS:WORKERS:COMPILE to compare (torch threads, federation.embedded_workers, "
-                             "representation.compile)")
+                        help="THREADS:WORKERS:COMPILE[:SEEDS] to compare (torch threads, federation.embedded_workers, "
+                             "representation.compile, pretraining seeds batched in one job)")
     parser.add_argument("--flower-rounds", type=int, default=4)
     parser.add_argument("--flower-epochs", type=int, default=1)
     parser.add_argument("--cache", type=Path, default=Path("runs/bench-pretrain"), help="collected datasets")
@@ -221,8 +225,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="fdrl-bench-") as tmp:
         setups = [_setup(x) for x in args.setups.split(",")] if not args.skip_paper else []
-        paper = {(t, w, c): embedded_paper(args.cache, Path(tmp), args.rounds, args.epochs, t, w, c)
-                 for t, w, c in setups}
+        paper = {(t, w, c, k): embedded_paper(args.cache, Path(tmp), args.rounds, args.epochs, t, w, c, k)
+                 for t, w, c, k in setups}
         torch.set_num_threads(1)
         flower = None if args.skip_flower else flower_overhead(args.cache, Path(tmp), args.flower_rounds,
                                                                args.flower_epochs)

@@ -178,25 +178,27 @@ def test_a_client_that_raises_is_excluded_and_the_others_are_unchanged(data_dir,
     from fdrl.data import load_client_data
     from fdrl.federation.client import client_round, create_stack, initial_global
     from fdrl.federation.inprocess import robust_client_round
+    from fdrl.federation.protocol import Member
 
     config, layout = make_run(data_dir, tmp_path / "run")
     data = [load_client_data(layout.dataset(t), t) for t in TASKS]
     broken = load_client_data(layout.dataset(TASKS[1]), TASKS[1])
     broken.train = broken.train.take(np.arange(10))  # fewer rows than a minibatch: local training raises
-    theta0 = initial_global(config)
-    stack = create_stack(config, 3, "cpu")
-    replies, failures = robust_client_round(stack, TASKS, [data[0], broken, data[2]], theta0, 1, config, "cpu",
+    theta0 = {0: initial_global(config)}
+    members = [Member(0, t) for t in TASKS]
+    stack = create_stack(config, [0, 0, 0], "cpu")
+    replies, failures = robust_client_round(stack, members, [data[0], broken, data[2]], theta0, 1, config, "cpu",
                                             "fdrl")
-    assert [r.client for r in replies] == [TASKS[0], TASKS[2]]
-    assert list(failures) == [TASKS[1]] and "DataError" in failures[TASKS[1]]
-    pair = create_stack(config, 2, "cpu")
-    expected = client_round(pair, [TASKS[0], TASKS[2]], [data[0], data[2]], theta0, 1, config)
-    for got, want in zip(replies, expected, strict=True):
+    assert [r.client for r in replies.values()] == [TASKS[0], TASKS[2]]
+    assert list(failures) == [members[1]] and "DataError" in failures[members[1]]
+    pair = create_stack(config, [0, 0], "cpu")
+    expected = client_round(pair, [members[0], members[2]], [data[0], data[2]], theta0, 1, config)
+    for got, want in zip(replies.values(), expected, strict=True):
         np.testing.assert_array_equal(got.summary, want.summary)
         for name in want.arrays:
             np.testing.assert_array_equal(got.arrays[name], want.arrays[name])
     # the failed client keeps its state from before the round
-    fresh = create_stack(config, 1, "cpu")
+    fresh = create_stack(config, [0], "cpu")
     np.testing.assert_array_equal(stack.state_arrays(1)["adam.exp_avg"], fresh.state_arrays(0)["adam.exp_avg"])
 
 

@@ -116,7 +116,8 @@ def nan_in_round(monkeypatch, client: str, round_number: int, seed: int = 0) -> 
 
 
 NEEDLES = ["representation loss state_total became nan in stage 'pretrain'",
-           f"method fdrl, client {TASKS[1]}, round 2, epoch", "pretrain/fdrl/state.npz keeps round 1",
+           f"method fdrl, client {TASKS[1]}, pretraining seed 0, round 2, epoch",
+           "pretrain/fdrl/seed0/state.npz keeps round 1",
            "representation.learning_rate", "fdrl pretrain --method fdrl"]
 
 

@@ -85,7 +85,7 @@ def test_loopback_superlink_and_two_supernodes(small_datasets, tmp_path):
     assert (server.rounds("fdrl") / "round_0001.json").read_bytes() == \
         (reference.rounds("fdrl") / "round_0001.json").read_bytes()
     for directory, task in zip(client_dirs, TASKS, strict=True):
-        got = load_tensors(directory / "pretrain" / "fdrl" / "encoders" / f"{task}.safetensors")
+        got = load_tensors(directory / "pretrain" / "fdrl" / "seed0" / "encoders" / f"{task}.safetensors")
         want = load_tensors(reference.encoder("fdrl", task))
         assert sorted(got) == sorted(want)
         assert all(np.array_equal(got[k].numpy(), want[k].numpy()) for k in want)

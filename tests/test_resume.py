@@ -119,11 +119,12 @@ def test_pretrain_killed_mid_run_resumes_to_identical_outputs(two_runs):
     finish(start(PRETRAIN, killed))  # the same command again
     finish(reference)
 
-    for pattern in ("pretrain/fdrl/rounds/*.json", "pretrain/fdrl/encoders/*.safetensors"):
+    for pattern in ("pretrain/fdrl/seed*/rounds/*.json", "pretrain/fdrl/seed*/encoders/*.safetensors"):
         got, want = files(killed, pattern), files(ref, pattern)
         assert got.keys() == want.keys() and got == want, pattern
-    assert len(files(ref, "pretrain/fdrl/rounds/*.json")) == 8
-    got, want = load_arrays(killed / "pretrain/fdrl/state.npz"), load_arrays(ref / "pretrain/fdrl/state.npz")
+    assert len(files(ref, "pretrain/fdrl/seed*/rounds/*.json")) == 8
+    state = "pretrain/fdrl/seed0/state.npz"
+    got, want = load_arrays(killed / state), load_arrays(ref / state)
     assert got.keys() == want.keys() and all(np.array_equal(got[k], want[k]) for k in want)
     for name, (content, mtime) in complete.items():  # rounds complete before the kill were not redone
         assert (rounds / name).read_bytes() == content and (rounds / name).stat().st_mtime_ns == mtime
@@ -236,7 +237,7 @@ def test_flower_engine_pretrain_killed_resumes_to_the_embedded_result(two_runs):
 
     finish(start([*PRETRAIN, "--engine", "flower"], killed))
     finish(embedded)
-    for pattern in ("pretrain/fdrl/rounds/*.json", "pretrain/fdrl/encoders/*.safetensors"):
+    for pattern in ("pretrain/fdrl/seed*/rounds/*.json", "pretrain/fdrl/seed*/encoders/*.safetensors"):
         got, want = files(killed, pattern), files(ref, pattern)
         assert got.keys() == want.keys() and got == want, pattern
 
