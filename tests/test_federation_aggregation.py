@@ -152,11 +152,12 @@ def test_server_round_excludes_bad_failed_and_missing_replies_and_renormalises()
     assert log["similarity"][2] is None and log["similarity"][0] == pytest.approx(1.0)
 
 
-def test_server_round_fdrl_weights_match_eq_12_over_valid_replies():
-    cfg = FederationSection(similarity_temperature=0.5, uniform_mix=0.5)
+@pytest.mark.parametrize("normalisation", ["none", "zscore"])
+def test_server_round_fdrl_weights_match_eq_12_over_valid_replies(normalisation):
+    cfg = FederationSection(similarity_temperature=0.5, uniform_mix=0.5, similarity_normalisation=normalisation)
     replies = [_reply("a", 1.0, (1, 0, 0)), _reply("b", 2.0, (0, 1, 0)), _reply("c", 4.0, (2, 0, 0))]
     outcome = server_round("fdrl", 1, ["a", "b", "c"], replies, {}, GLOBAL, SPEC, cfg)
-    w = similarity_weights(E, 0.5, 0.5)
+    w = similarity_weights(E, 0.5, 0.5, normalisation)
     np.testing.assert_allclose(outcome.log["weights"], w, rtol=1e-12)
     expected = np.float32(w[0] * 1.0 + w[1] * 2.0 + w[2] * 4.0)
     np.testing.assert_allclose(outcome.global_params["encoder.net.0.bias"], [expected, expected], rtol=1e-6)
@@ -167,3 +168,39 @@ def test_server_round_without_valid_replies_raises_one_clear_error():
     with pytest.raises(FederationError, match="no valid client reply") as info:
         server_round("fdrl", 2, ["a", "b"], [], {"a": "timeout"}, GLOBAL, SPEC, cfg)
     assert "\n" not in str(info.value) and "resume" in str(info.value)
+
+
+# ----------------------------------------------------------------------------- scale-free (zscore) scores
+
+
+def test_zscore_weights_by_hand():
+    # sims 2/sqrt5, 1/sqrt5, 2/sqrt5: mean 5/(3 sqrt5), population std sqrt(2)/(3 sqrt5) -> z = 1/sqrt2, -sqrt2, 1/sqrt2
+    T, alpha = 1.0, 0.5
+    z = np.array([1 / math.sqrt(2), -math.sqrt(2), 1 / math.sqrt(2)])
+    soft = np.exp(z / T) / np.exp(z / T).sum()
+    np.testing.assert_allclose(similarity_weights(E, T, alpha, "zscore"), alpha * soft + (1 - alpha) / 3, rtol=1e-12)
+    # by hand: e^0.707107 = 2.028115, e^-1.414214 = 0.243117, sum 4.299347; softmax 0.471726, 0.056547;
+    # mixed with 1/3: 0.5 x 0.471726 + 1/6 = 0.402530, 0.5 x 0.056547 + 1/6 = 0.194940
+    np.testing.assert_allclose(similarity_weights(E, T, alpha, "zscore"), [0.402530, 0.194940, 0.402530], atol=1e-6)
+
+
+def test_zscore_is_eq12_with_the_temperature_times_the_rounds_std():
+    rng = np.random.default_rng(3)
+    e = rng.normal(size=(7, 136)) + 5.0  # nearly collinear summaries: sims close to 1, tiny spread
+    std = similarity_scores(e).std()
+    np.testing.assert_allclose(similarity_weights(e, 0.7, 0.5, "zscore"), similarity_weights(e, 0.7 * std, 0.5),
+                               rtol=1e-10)
+    # "none" is eq 12 exactly (the default argument)
+    np.testing.assert_array_equal(similarity_weights(e, 0.01, 0.5, "none"), similarity_weights(e, 0.01, 0.5))
+
+
+def test_zscore_weights_do_not_depend_on_the_spread_of_the_scores():
+    from fdrl.federation.aggregation import standardise_scores
+
+    sims = np.array([0.999, 0.998, 0.9995, 0.997, 0.9991])
+    shrunk = 0.999 + (sims - 0.999) * 1e-3  # the same ranking, a thousand times less spread
+    np.testing.assert_allclose(standardise_scores(shrunk), standardise_scores(sims), rtol=1e-6)
+    assert np.allclose(standardise_scores(np.full(4, 0.9)), 0.0)  # equal scores: uniform weights, no division by 0
+    np.testing.assert_allclose(similarity_weights(np.tile([[1.0, 2.0]], (4, 1)), 0.5, 1.0, "zscore"), 0.25)
+    with pytest.raises(ValueError, match="normalisation"):
+        similarity_weights(E, 1.0, 0.5, "rank")

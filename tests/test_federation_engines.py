@@ -34,24 +34,33 @@ def data_dir(small_datasets, small_collect_cfg, tmp_path_factory) -> Path:
 
 
 def make_run(data_dir: Path, out: Path, *overrides: str, tasks=TASKS):
+    """A smoke-sized run of ``tasks`` with two RL seeds, so two pretraining seeds (``pretrain_per_seed``)."""
     torch.set_num_threads(1)
-    config = load_config("smoke", [f"run.tasks={','.join(tasks)}", *overrides])
+    config = load_config("smoke", [f"run.tasks={','.join(tasks)}", "rl.seeds=2", *overrides])
     layout = prepare_run_dir(config, out)
     for task in tasks:
         shutil.copytree(data_dir / task, layout.dataset(task))
     return config, layout
 
 
+def _files(layout: RunLayout, method: str, pattern: str) -> dict[str, bytes]:
+    root = layout.pretrain_method(method)
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.glob(pattern))}
+
+
 def round_files(layout: RunLayout, method: str) -> dict[str, bytes]:
-    return {p.name: p.read_bytes() for p in sorted(layout.rounds(method).glob("round_*.json"))}
+    """Every pretraining seed's round logs, by ``seed<k>/rounds/round_XXXX.json``."""
+    return _files(layout, method, "seed*/rounds/round_*.json")
 
 
 def encoder_files(layout: RunLayout, method: str) -> dict[str, bytes]:
-    return {p.name: p.read_bytes() for p in sorted((layout.pretrain(method) / "encoders").glob("*.safetensors"))}
+    """Every pretraining seed's encoder files and final-fit log, by path below ``pretrain/<method>``."""
+    return _files(layout, method, "seed*/encoders/*.safetensors") | _files(layout, method, "seed*/final_fit.json")
 
 
-def global_params(layout: RunLayout, method: str) -> dict[str, np.ndarray]:
-    return {k: v for k, v in load_arrays(layout.pretrain(method) / "state.npz").items() if k.startswith("global::")}
+def global_params(layout: RunLayout, method: str, seed: int = 0) -> dict[str, np.ndarray]:
+    return {k: v for k, v in load_arrays(layout.pretrain(method, seed) / "state.npz").items()
+            if k.startswith("global::")}
 
 
 @pytest.fixture(scope="module")
@@ -88,7 +97,7 @@ def test_embedded_fdrl_writes_round_logs_and_encoder_files(embedded_fdrl):
     assert not np.array_equal(files[0]["dynamics.net.0.weight"].numpy(), files[1]["dynamics.net.0.weight"].numpy())
     assert layout.stage_marker("pretrain-fdrl").is_file()
     assert pretrain(config, layout, "fdrl") is False
-    events = list((layout.tensorboard / "pretrain" / "fdrl").glob("events.out.tfevents.*"))
+    events = list((layout.tensorboard / "pretrain" / "fdrl" / "seed1").glob("events.out.tfevents.*"))
     assert events and events[0].stat().st_size > 0  # weights and losses per round for TensorBoard
 
 
@@ -110,13 +119,13 @@ def test_killed_run_resumes_from_the_last_round_with_the_same_result(embedded_fd
     config, layout = make_run(data_dir, tmp_path / "run")
     with pytest.raises(KeyboardInterrupt):
         pretrain(config, layout, "fdrl", StopAfter(1))
-    assert sorted(round_files(layout, "fdrl")) == ["round_0001.json"]
+    assert sorted(round_files(layout, "fdrl")) == ["seed0/rounds/round_0001.json", "seed1/rounds/round_0001.json"]
     assert not layout.encoder("fdrl", TASKS[0]).exists()
     first_round = layout.rounds("fdrl") / "round_0001.json"
     stamp = first_round.stat().st_mtime_ns
     progress = StopAfter(99)
     assert pretrain(config, layout, "fdrl", progress) is True
-    assert progress.first == 1  # resumed after round 1
+    assert progress.first == 2  # resumed after round 1 of both seeds
     assert first_round.stat().st_mtime_ns == stamp  # round 1 was not redone
     _, reference = embedded_fdrl
     assert round_files(layout, "fdrl") == round_files(reference, "fdrl")
@@ -129,6 +138,76 @@ def test_worker_processes_give_bit_identical_results(embedded_fdrl, data_dir, tm
     _, reference = embedded_fdrl
     assert round_files(layout, "fdrl") == round_files(reference, "fdrl")
     assert encoder_files(layout, "fdrl") == encoder_files(reference, "fdrl")
+
+
+def test_each_pretraining_seed_equals_a_lone_pretraining_with_that_seed(embedded_fdrl, data_dir, tmp_path):
+    from fdrl.federation.inprocess import run_embedded
+
+    config, reference = embedded_fdrl
+    seed0, seed1 = (reference.encoder("fdrl", TASKS[0], k).read_bytes() for k in (0, 1))
+    assert seed0 != seed1  # the seeds differ in initialisation, minibatch order and wrong actions
+    assert read_json(reference.rounds("fdrl", 1) / "round_0001.json")["seed"] == 1
+    config, alone = make_run(data_dir, tmp_path / "run")
+    run_embedded(config, alone, "fdrl", "cpu", seeds=[1])  # seed 1 on its own, a stack of 3 clients
+    got, want = round_files(alone, "fdrl"), round_files(reference, "fdrl")
+    assert sorted(got) == ["seed1/rounds/round_0001.json", "seed1/rounds/round_0002.json"]
+    assert all(got[name] == want[name] for name in got)
+    got, want = encoder_files(alone, "fdrl"), encoder_files(reference, "fdrl")
+    assert got and all(got[name] == want[name] for name in got)
+
+
+def test_seeds_saved_at_different_rounds_catch_up_to_the_uninterrupted_result(embedded_fdrl, data_dir, tmp_path):
+    from fdrl.federation.inprocess import run_embedded
+
+    config, layout = make_run(data_dir, tmp_path / "run")
+    with pytest.raises(KeyboardInterrupt):  # seed 0 completes round 1, seed 1 has not started (a kill in between)
+        run_embedded(config, layout, "fdrl", "cpu", StopAfter(1), seeds=[0])
+    assert sorted(round_files(layout, "fdrl")) == ["seed0/rounds/round_0001.json"]
+    assert pretrain(config, layout, "fdrl") is True
+    _, reference = embedded_fdrl
+    assert round_files(layout, "fdrl") == round_files(reference, "fdrl")
+    assert encoder_files(layout, "fdrl") == encoder_files(reference, "fdrl")
+
+
+def test_final_dynamics_fit_keeps_the_encoder_and_lowers_the_held_out_dynamics_loss(embedded_fdrl, data_dir,
+                                                                                   tmp_path):
+    from fdrl.data import load_client_data
+    from fdrl.io import load_tensors
+    from fdrl.representation.local_training import validation_diagnostics
+    from fdrl.representation.networks import load_representation
+
+    config, fitted = embedded_fdrl
+    assert config.representation.final_dynamics_epochs > 0
+    _, unfitted = make_run(data_dir, tmp_path / "run", "representation.final_dynamics_epochs=0")
+    assert pretrain(load_config(file=unfitted.config), unfitted, "fdrl")
+    log = read_json(fitted.final_fit("fdrl", 0))
+    assert log["epochs"] == config.representation.final_dynamics_epochs and sorted(log["clients"]) == sorted(TASKS)
+    for task in TASKS:
+        a, b = load_tensors(fitted.encoder("fdrl", task)), load_tensors(unfitted.encoder("fdrl", task))
+        for name in a:
+            if name.startswith("encoder."):
+                assert torch.equal(a[name], b[name]), name  # the exported encoder is bit-unchanged by the fit
+        assert not torch.equal(a["dynamics.net.0.weight"], b["dynamics.net.0.weight"])
+        before, after = log["clients"][task]["before"], log["clients"][task]["after"]
+        assert after["val_dynamics"] < before["val_dynamics"], task  # eq 6 on held-out episodes went down
+        # "before" is the diagnostic of the pair exported without the fit (the same wrong-action draw)
+        from fdrl.federation.protocol import final_fit_seed
+
+        rng = np.random.default_rng(final_fit_seed(config.run.seed, task))
+        validation = load_client_data(unfitted.dataset(task), task).validation
+        unfitted_diag = validation_diagnostics(*load_representation(unfitted.encoder("fdrl", task)), validation, rng)
+        assert unfitted_diag == pytest.approx(before, rel=1e-6)
+        assert read_json(unfitted.final_fit("fdrl", 0))["clients"][task]["after"] == \
+            read_json(unfitted.final_fit("fdrl", 0))["clients"][task]["before"]
+
+
+def test_round_logs_carry_held_out_diagnostics_of_every_client(embedded_fdrl):
+    _, layout = embedded_fdrl
+    log = read_json(layout.rounds("fdrl", 1) / "round_0002.json")
+    assert sorted(log["diagnostics"]) == sorted(TASKS)
+    for diag in log["diagnostics"].values():
+        assert diag["val_mse_ratio"] == pytest.approx(diag["val_dynamics"] / diag["val_trivial_dynamics"])
+        assert 0.0 <= diag["val_wrong_action_accuracy"] <= 1.0
 
 
 @pytest.mark.parametrize(("overrides", "cores", "device", "expected"), [
@@ -259,7 +338,7 @@ def test_flower_run_killed_after_a_round_resumes_with_the_same_result(embedded_f
     config, layout = make_run(data_dir, tmp_path / "run", "federation.engine=flower")
     with pytest.raises(RuntimeError, match="server crashed"):
         run_simulation(config, layout, "fdrl", CrashAfter(1))
-    assert sorted(round_files(layout, "fdrl")) == ["round_0001.json"]
+    assert sorted(round_files(layout, "fdrl")) == ["seed0/rounds/round_0001.json"]  # Flower serves seeds in turn
     stamp = (layout.rounds("fdrl") / "round_0001.json").stat().st_mtime_ns
     assert pretrain(config, layout, "fdrl") is True  # a new simulation: clients resume from their checkpoints
     assert (layout.rounds("fdrl") / "round_0001.json").stat().st_mtime_ns == stamp
