@@ -4,7 +4,17 @@ from __future__ import annotations
 
 import pytest
 
-from fdrl.config import METHODS, TASKS, Config, hyperparameters_markdown, load_config, to_toml, valid_keys
+from fdrl.config import (
+    METHODS,
+    TASKS,
+    Config,
+    deviations,
+    hyperparameters_markdown,
+    load_config,
+    settings,
+    to_toml,
+    valid_keys,
+)
 from fdrl.errors import ConfigError
 
 from .conftest import REPO
@@ -24,6 +34,7 @@ def test_paper_values_are_the_defaults():
     assert (c.rl.batch_size, c.rl.exploration_noise, c.rl.total_steps, c.rl.seeds) == (256, 0.2, 200_000, 3)
     assert c.rl.total_steps // c.rl.eval_every == 40  # Table 2: 28 checkpoints = 70% of 40
     assert c.report.stability_window == 0.7
+    assert c.rl.actor_preactivation_penalty == 0.1  # ours: the paper preset sets TD3 as written (0)
 
 
 @pytest.mark.parametrize("preset", ["smoke", "demo", "paper"])
@@ -32,8 +43,87 @@ def test_presets_load(preset):
     assert set(config.run.tasks) <= set(TASKS)
 
 
-def test_paper_preset_equals_defaults():
-    assert to_toml(load_config("paper")) == to_toml(Config())
+PAPER_VALUES = [  # (key, value, the paper's words): every value the paper states
+    ("run.tasks", list(TASKS), "4.1: button-press-topdown, door-open, drawer-open, drawer-close, reach, "
+     "window-open, and window-close; N = 7 clients"),
+    ("run.methods", list(METHODS), "4.2: Centralized, FedAvg, Local End-to-End, Raw States Only (and ours)"),
+    ("run.episode_steps", 500, "4.1: Each episode is capped at 500 environment steps"),
+    ("representation.latent_dim", 16, "4.1: a latent embedding of dimensionality D = 16"),
+    ("representation.encoder_hidden", [64, 64], "4.1: E_theta ... two hidden layers of 64 units and ReLU"),
+    ("representation.dynamics_hidden", [64, 64], "4.1: F_phi is also a multilayer perceptron with two hidden "
+     "layers of 64 units"),
+    ("representation.learning_rate", 1e-4, "4.1: the Adam optimizer with a learning rate of 10^-4"),
+    ("representation.batch_size", 128, "4.1: During local representation learning, a batch size of 128"),
+    ("representation.local_epochs", 20, "4.1: Clients perform 20 local representation learning epochs per round"),
+    ("representation.fingerprint_batches", 50, "4.1: averaging Gram-based fingerprints over 50 validation batches"),
+    ("representation.fingerprint_batch_size", 64, "4.1: ... validation batches of size 64"),
+    ("representation.final_dynamics_epochs", 0, "Algorithm 1: no step after the last round"),
+    ("federation.rounds", 100, "4.1: representation models are aggregated over 100 federated rounds"),
+    ("federation.similarity_normalisation", "none", "eq 12: exp(sim_i / T) on sim_i of eq 11"),
+    ("rl.total_steps", 200_000, "4.1: each task is trained for 200,000 environment interaction steps"),
+    ("rl.seeds", 3, "4.1: using three independent random seeds"),
+    ("rl.hidden", [256, 256], "4.1: The actor network ... two hidden layers of 256 units"),
+    ("rl.gamma", 0.99, "4.1: discount factor gamma = 0.99"),
+    ("rl.tau", 0.005, "4.1: target smoothing coefficient tau = 0.005"),
+    ("rl.policy_delay", 2, "4.1: policy delay of 2"),
+    ("rl.batch_size", 256, "4.1: batch size 256"),
+    ("rl.exploration_noise", 0.2, "4.1: Gaussian exploration noise with standard deviation 0.2"),
+    ("rl.actor_preactivation_penalty", 0.0, "3.5: components ... follow standard TD3 practice"),
+    ("report.stability_window", 0.7, "4.4: computed over the first 70% of evaluation checkpoints"),
+]
+
+
+def _value(config, key):
+    section, _, name = key.partition(".")
+    return getattr(getattr(config, section), name)
+
+
+@pytest.mark.parametrize(("key", "value", "quote"), PAPER_VALUES, ids=[k for k, _, _ in PAPER_VALUES])
+def test_paper_preset_has_every_value_the_paper_states(key, value, quote):
+    assert _value(load_config("paper"), key) == value, quote
+
+
+def test_paper_preset_is_the_paper_as_written():
+    c = load_config("paper")
+    assert deviations(c).differs == []
+    assert c.federation.similarity_temperature == 0.01  # the paper gives no T: our choice for raw cosines
+    assert c.rl.total_steps // c.rl.eval_every == 40  # inferred from Table 2
+    header = (REPO / "configs" / "paper.toml").read_text().splitlines()[0]
+    assert header.startswith("# The paper as written")
+
+
+def test_deviations_list_exactly_the_keys_that_differ():
+    base = {s.key for s in deviations(load_config("paper")).differs}
+    assert base == set()
+    c = load_config("paper", ["rl.actor_preactivation_penalty=0.1"])
+    d = deviations(c)
+    assert [(s.key, s.value, s.paper) for s in d.differs] == [("rl.actor_preactivation_penalty", 0.1, 0.0)]
+    assert [s.key for s in d.method_differs] == ["rl.actor_preactivation_penalty"]
+    window = deviations(load_config("paper", ["report.stability_window=0.5"]))
+    assert [s.key for s in window.differs] == ["report.stability_window"] and window.method_differs == []
+    defaults = {s.key for s in deviations(Config()).differs}
+    assert {"rl.actor_preactivation_penalty", "representation.final_dynamics_epochs",
+            "federation.similarity_normalisation"} <= defaults
+    assert "rl.tasks" not in defaults  # empty = every task, as the paper
+    assert "rl.tasks" in {s.key for s in deviations(load_config("paper", ["rl.tasks=reach-v3"])).differs}
+
+
+def test_open_keys_are_the_keys_without_a_paper_value():
+    d = deviations(load_config("paper"))
+    open_keys = {s.key: s for s in d.open}
+    assert open_keys["rl.eval_every"].source == "inferred"
+    assert open_keys["federation.similarity_temperature"].value == 0.01
+    assert "rl.gamma" not in open_keys and "rl.actor_preactivation_penalty" not in open_keys
+    assert all(s.source in ("ours", "literature", "inferred") for s in d.open)
+    assert not open_keys["federation.engine"].of_the_method
+
+
+def test_paper_sources_are_paper_values_and_inferred_is_documented():
+    for s in settings(Config()):
+        if s.source == "paper":
+            assert s.paper == s.value, s.key
+    doc = hyperparameters_markdown()
+    assert "**inferred**" in doc and "| `rl.eval_every` | `5000` | inferred |" in doc
 
 
 def test_override_sets_typed_values():

@@ -1,9 +1,13 @@
 """Typed configuration of every stage, in one place.
 
 Each field is one documented meaning with its default beside it. ``source`` says where the default
-comes from: ``paper`` (a value the F-DRL paper gives), ``literature`` (with a citation in ``help``)
-or ``ours`` (a value the paper leaves open, with the reason in ``help``). ``docs/hyperparameters.md``
-is generated from these fields (``python -m fdrl.config`` prints it) and a test keeps it in sync.
+comes from: ``paper`` (a value the F-DRL paper states), ``inferred`` (a value the paper implies without
+stating it, e.g. 40 evaluations from Table 2's numbers; the reasoning is in ``help``), ``literature``
+(from the work cited in ``help``) or ``ours`` (a value the paper leaves open, with the reason in ``help``).
+``paper`` on a field is the paper's value (or, for an algorithm it names, the algorithm as written) where it
+has one; ``deviations`` lists every key of a config whose value differs from it and every key the paper
+leaves open. ``docs/hyperparameters.md`` is generated from these fields (``python -m fdrl.config`` prints
+it) and a test keeps it in sync.
 
 Presets live in ``configs/<name>.toml`` and override the defaults; ``--set section.key=value``
 overrides a preset. Unknown keys, wrong types and out-of-range values are one-line ``ConfigError``s.
@@ -52,6 +56,8 @@ class _NotInPaper:
 NOT_IN_PAPER: Any = _NotInPaper()
 EFFECTS = ("result", "rounding", "execution", "report")
 """What changing a config key does to a run (``param``'s ``effect``)."""
+SOURCES = ("paper", "inferred", "literature", "ours")
+"""Where a config key's default comes from (``param``'s ``source``)."""
 
 
 def param(
@@ -67,14 +73,17 @@ def param(
 ) -> Any:
     """A config field: its default, a one-line meaning, where the default comes from, its range.
 
-    ``paper``: the value the paper states (or, for an algorithm it names, the value "as written") when our
-    default differs from it; a ``source="paper"`` field's default is the paper's value.
+    ``paper``: the value the paper states or fixes by naming an algorithm (TD3 "as written", eq 4 as written,
+    raw states), given wherever it differs from our default or is not the default's source; a
+    ``source="paper"`` field's default is the paper's value. Left out: the paper leaves the key open.
     ``effect``: what changing the key does to a run's results. ``result`` = changes them; ``rounding`` = equal
     to float rounding only (device, threads, compiled step); ``execution`` = bit-identical (how a run is spread
     over processes and machines, when it checkpoints); ``report`` = only what the report shows.
     """
     if effect not in EFFECTS:
         raise ValueError(f"effect {effect!r} is not one of {EFFECTS}")
+    if source not in SOURCES:
+        raise ValueError(f"source {source!r} is not one of {SOURCES}")
     if source == "paper" and paper is NOT_IN_PAPER:
         paper = default
     meta = {"help": help, "source": source, "min": min, "max": max, "choices": choices, "paper": paper,
@@ -88,13 +97,15 @@ def param(
 class RunSection:
     """What to run: tasks, methods, seeds, device."""
 
-    tasks: list[str] = param(list(TASKS), "MetaWorld v3 tasks, one federated client each", source="paper")
-    methods: list[str] = param(list(METHODS), "methods compared downstream (section 4.2)", source="paper")
+    tasks: list[str] = param(list(TASKS), "MetaWorld v3 tasks, one federated client each (section 4.1: N = 7)",
+                             source="paper")
+    methods: list[str] = param(list(METHODS), "methods compared downstream: ours and the four baselines of "
+                               "section 4.2", source="paper")
     seed: int = param(0, "master seed: datasets, pretraining and the first RL seed derive from it", min=0)
     device: str = param("auto", "torch device for training: auto (cuda if available), cpu or cuda",
                         choices=("auto", "cpu", "cuda"), effect="rounding")
-    episode_steps: int = param(500, "steps per episode in collection, RL and evaluation (MetaWorld truncates at 500)",
-                               source="paper", min=1, max=500)
+    episode_steps: int = param(500, "steps per episode in collection, RL and evaluation (section 4.1: \"capped at "
+                               "500 environment steps\"; MetaWorld truncates at 500)", source="paper", min=1, max=500)
     torch_threads: int = param(
         1, "torch intra-op threads (0 = all cores); 1 because our small batched matmuls gain little from more "
         "and OpenMP threads waiting for a busy core made steps 10-20x slower on a shared 2-core box (measured); "
@@ -121,11 +132,11 @@ class RepresentationSection:
 
     latent_dim: int = param(16, "dimension D of z(s) and z(s,a)", source="paper", min=1)
     encoder_hidden: list[int] = param([64, 64], "hidden layers of the state encoder E_theta (ReLU)", source="paper")
-    dynamics_hidden: list[int] = param([64, 64], "hidden layers of the action-conditioned module F_phi (ReLU)",
-                                       source="paper")
-    dynamics_form: str = param("paper", "F_phi output: paper = MLP([z, a]); residual = z + MLP([z, a]) (with "
-                               "weight_wrong_action 0.1 it beats the trivial z(s) on held-out episodes, the paper "
-                               "form does not: measured)", choices=("paper", "residual"))
+    dynamics_hidden: list[int] = param([64, 64], "hidden layers of the action-conditioned module F_phi (section "
+                                       "4.1 gives the sizes, not the activation: ReLU as E_theta's)", source="paper")
+    dynamics_form: str = param("paper", "F_phi output: paper = MLP([z, a]) (section 4.1); residual = z + MLP([z, a]) "
+                               "(with weight_wrong_action 0.1 it beats the trivial z(s) on held-out episodes, the "
+                               "paper form does not: measured)", source="paper", choices=("paper", "residual"))
     learning_rate: float = param(1e-4, "Adam learning rate of E_theta and F_phi", source="paper", min=0.0)
     batch_size: int = param(128, "minibatch size of local representation learning", source="paper", min=2)
     local_epochs: int = param(20, "passes over the client's training split per federated round", source="paper", min=1)
@@ -137,18 +148,18 @@ class RepresentationSection:
     weight_causality: float = param(2.0, "w_caus in eq 5 (Botteghi et al. 2021)", source="literature", min=0.0)
     weight_proportionality: float = param(1.0, "w_prop in eq 5 (Botteghi et al. 2021)", source="literature", min=0.0)
     weight_repeatability: float = param(1.0, "w_rep in eq 5 (Botteghi et al. 2021)", source="literature", min=0.0)
-    weight_variance: float = param(1.0, "w_var in eq 5 (VICReg, Bardes et al. 2022: equal weight)", source="literature",
-                                   min=0.0)
+    weight_variance: float = param(1.0, "w_var in eq 5; 1 = the weight of w_temp, w_prop and w_rep (VICReg's own "
+                                   "weights, 25 for variance and invariance, belong to another loss)", min=0.0)
     variance_gamma: float = param(1.0, "VICReg target std gamma of each latent dimension (Bardes et al. 2022)",
                                   source="literature", min=0.0)
     variance_eps: float = param(1e-4, "VICReg epsilon inside sqrt(var + eps) (Bardes et al. 2022)",
                                 source="literature", min=0.0)
     pair_sampling: str = param(
-        "independent", "how (t1, t2) pairs of eq 2-4 are drawn: independent = a second sampled batch "
-        "(Botteghi et al. 2021); permutation = a within-batch permutation", source="literature",
-        choices=("independent", "permutation"))
+        "independent", "how (t1, t2) pairs of eq 2-4 are drawn (the paper does not say): independent = a second "
+        "sampled batch (Botteghi et al. 2021, the continuous-action priors the paper cites as [22]); permutation = "
+        "a within-batch permutation", source="literature", choices=("independent", "permutation"))
     causality_variant: str = param(
-        "paper", "eq 4 as written (paper) or only over pairs with different rewards "
+        "paper", "eq 4 as written, over every pair (paper), or only over pairs with different rewards "
         "(reward_masked, Jonschkowski & Brock 2015)", source="paper", choices=("paper", "reward_masked"))
     final_dynamics_epochs: int = param(
         20, "after the last round, epochs of eq 6-8 fitting each client's F_phi to its frozen exported encoder "
@@ -161,8 +172,10 @@ class RepresentationSection:
     contrastive_eps: float = param(1e-6, "epsilon inside the log of eq 7 for numerical stability", min=0.0)
     observation_std_floor: float = param(
         0.0, "if > 0, standardise observations per client with std floored at this value; 0 = raw "
-        "observations as in the paper (a floor avoids amplifying near-constant dims)", min=0.0)
-    fingerprint_batches: int = param(50, "validation batches averaged into summary e_i", source="paper", min=1)
+        "observations as in the paper (section 4.1: E_theta maps \"the raw state\"; a floor avoids amplifying "
+        "near-constant dims)", source="paper", min=0.0)
+    fingerprint_batches: int = param(50, "validation batches averaged into summary e_i (section 4.1)", source="paper",
+                                     min=1)
     fingerprint_batch_size: int = param(64, "size of each fingerprint batch", source="paper", min=1)
     compile: str = param(
         "auto", "training step: off = eager (bit-identical across stacks and engines); on = the whole step under "
@@ -184,13 +197,14 @@ class FederationSection:
         1.0, "T of eq 12's softmax over the similarity scores; with similarity_normalisation = zscore it counts in "
         "units of the round's std of sim_i (1: a client one std above the mean gets e times the weight of an average "
         "one); with none it is eq 12's T on raw cosines, where 0.01 kept weights selective at demo size (raw cosines "
-        "are 0.98-0.999)", min=1e-8)
+        "are 0.98-0.999; configs/paper.toml uses 0.01); the paper gives no value", min=1e-8)
     uniform_mix: float = param(0.5, "alpha of eq 12: weight of the similarity softmax vs the uniform prior 1/N",
                                min=0.0, max=1.0)
     global_mix: float = param(1.0, "alpha of eq 14: 1 = overwrite local theta by the global one (FedAvg), "
                               "0 = keep local", min=0.0, max=1.0)
-    share_dynamics: bool = param(False, "also aggregate F_phi (the paper shares only the state encoder theta)",
-                                 source="paper")
+    share_dynamics: bool = param(False, "also aggregate F_phi; the paper aggregates theta of the state encoder "
+                                 "z(s; theta_i) (Algorithm 1, lines 4 and 10; FedAvg in section 4.2: \"client state "
+                                 "encoder parameters are aggregated\")", source="paper")
     similarity_normalisation: str = param(
         "zscore", "scores fed to eq 12's softmax: none = sim_i as written (eq 12 exactly); zscore = sim_i "
         "standardised over the round's clients, (sim_i - mean) / std, so T counts in units of that round's spread "
@@ -205,7 +219,8 @@ class FederationSection:
     client_timeout_s: float = param(600.0, "seconds the server waits for a client's reply in a round", min=1.0,
                                     effect="execution")
     update_norm_bound: float = param(0.0, "if > 0, reject a client update whose L2 distance from the last "
-                                     "global encoder exceeds this bound; 0 = no bound", min=0.0)
+                                     "global encoder exceeds this bound; 0 = no bound (the paper has none)", min=0.0,
+                                     paper=0.0)
     embedded_workers: int = param(
         0, "processes the embedded engine splits the clients over (one batched stack and one torch thread each; "
         "results are bit-identical for any value); 0 = auto: one per usable CPU core, at most one per client, for "
@@ -223,10 +238,14 @@ class RLSection:
     """Downstream TD3 with frozen embeddings (section 3.5, 4.1, Algorithm 2)."""
 
     tasks: list[str] = param([], "tasks that train TD3 downstream, each one of run.tasks (every client still "
-                             "pretrains); empty = all of run.tasks")
-    total_steps: int = param(200_000, "environment steps per (method, task, seed)", source="paper", min=1)
-    seeds: int = param(3, "independent RL seeds per (method, task)", source="paper", min=1)
-    hidden: list[int] = param([256, 256], "hidden layers of the actor and each critic", source="paper")
+                             "pretrains); empty = all of run.tasks (the paper trains every task, section 4.3)",
+                             paper=list(TASKS))
+    total_steps: int = param(200_000, "environment steps per (method, task, seed) (section 4.1)", source="paper", min=1)
+    seeds: int = param(3, "independent RL seeds per (method, task) (section 4.1: \"three independent random seeds\")",
+                       source="paper", min=1)
+    hidden: list[int] = param([256, 256], "hidden layers of the actor (section 4.1: two of 256) and of each critic "
+                              "(\"following the TD3 formulation\": 2x256 as in Fujimoto's reference implementation "
+                              "sfujim/TD3; the 2018 paper had 400-300)", source="paper")
     gamma: float = param(0.99, "discount factor", source="paper", min=0.0, max=1.0)
     tau: float = param(0.005, "Polyak coefficient of the target networks", source="paper", min=0.0, max=1.0)
     policy_delay: int = param(2, "critic updates per actor and target update", source="paper", min=1)
@@ -236,12 +255,14 @@ class RLSection:
                                 source="literature", min=0.0)
     target_noise_clip: float = param(0.5, "clip of the target smoothing noise (Fujimoto et al. 2018)",
                                      source="literature", min=0.0)
-    learning_rate: float = param(3e-4, "Adam learning rate of actor and critics (Fujimoto et al. 2018)",
-                                 source="literature", min=0.0)
+    learning_rate: float = param(3e-4, "Adam learning rate of actor and critics (Fujimoto's reference "
+                                 "implementation sfujim/TD3, with 2x256 networks and batch 256; the 2018 paper used "
+                                 "1e-3)", source="literature", min=0.0)
     actor_preactivation_penalty: float = param(
         0.1, "lambda of lambda * mean(u^2) added to the actor loss, u = the actor's pre-tanh output (0 = TD3 as "
         "written); keeps tanh from saturating: learning check to 100k, one seed, 0.1 vs 0: drawer-close 90-100% from "
-        "30k vs from 80k, window-open 40-80% from 70k vs 0-10%, reach and drawer-open alike (docs/rl.md)", min=0.0)
+        "30k vs from 80k, window-open 40-80% from 70k vs 0-10%, reach and drawer-open alike (docs/rl.md)", min=0.0,
+        paper=0.0)
     learning_starts: int = param(5_000, "uniform-random warm-up steps before the policy acts and updates", min=0)
     buffer_size: int = param(1_000_000, "replay buffer capacity (Fujimoto et al. 2018)", source="literature", min=1)
     parallel_methods: int = param(
@@ -250,10 +271,11 @@ class RLSection:
         "value (each method is its own trainer)", min=0, effect="execution")
     reward_scale: float = param(
         1.0, "multiplier on rewards stored in the replay buffer; 0.1 lowered tanh saturation of the actor (window-open "
-        "100% -> 47% of |a|>0.99 at 20k steps) but not success within 25k steps (1 seed; benchmarks/learning_check.py)",
-        min=0.0)
-    eval_every: int = param(5_000, "steps between evaluations (40 checkpoints in 200k, as Table 2 implies)",
-                            source="paper", min=1)
+        "100% -> 47% of |a|>0.99 at 20k steps) but not success within 25k steps (1 seed; benchmarks/learning_check.py); "
+        "1 = TD3 as written", min=0.0, paper=1.0)
+    eval_every: int = param(5_000, "steps between evaluations: the paper does not state it; Table 2's AUC Std = "
+                            "28.0 x Mean Seed Std in every row means 28 checkpoints = 70% of 40, i.e. one every "
+                            "5,000 of 200,000 steps", source="inferred", min=1)
     eval_episodes: int = param(10, "episodes of the deterministic policy per evaluation", min=1)
     checkpoint_every: int = param(20_000, "steps between checkpoints of agents, optimisers, buffers and RNGs", min=1,
                                   effect="execution")
@@ -263,23 +285,26 @@ class RLSection:
                            "bf16 acting) matched fp32 on 6 of 8 agents (1 seed), not yet shown equivalent",
                            choices=("fp32", "bf16"))
     terminate_on_success: bool = param(False, "end a training episode at its first success and treat it as "
-                                       "terminal in the TD target (MetaWorld's optional termination)")
+                                       "terminal in the TD target (MetaWorld's optional termination; the paper's "
+                                       "episodes are \"capped at 500 environment steps\", section 4.1)", paper=False)
 
 
 @dataclass
 class ReportSection:
     """Evaluation and report (section 4.3-4.5)."""
 
-    stability_window: float = param(0.7, "fraction of checkpoints in the stability window (section 4.4)",
+    stability_window: float = param(0.7, "fraction of checkpoints in the stability window (section 4.4: \"the first "
+                                    "70% of evaluation checkpoints\")",
                                     source="paper", min=0.0, max=1.0, effect="report")
     std_ddof: int = param(0, "delta degrees of freedom of the std across seeds", min=0, max=1, effect="report")
     ci_method: str = param("t", "95% CI of the mean curve: t (Student) or bootstrap", choices=("t", "bootstrap"),
                            effect="report")
     saturation_threshold: float = param(95.0, "a task is saturated when every method reaches this success (%) "
                                         "within the first quarter of checkpoints", min=0.0, max=100.0, effect="report")
-    bootstrap_samples: int = param(2000, "bootstrap resamples for report.ci_method=bootstrap and for rliable's "
-                                   "stratified-bootstrap IQM intervals (rliable defaults to 50000; fewer keeps "
-                                   "the report fast)", min=100, effect="report")
+    bootstrap_samples: int = param(2000, "bootstrap resamples for report.ci_method=bootstrap, for the intervals of "
+                                   "F-DRL's change against FedAvg (Table 2) and for rliable's stratified-bootstrap IQM "
+                                   "intervals (rliable defaults to 50000; fewer keeps the report fast)", min=100,
+                                   effect="report")
 
 
 @dataclass
@@ -297,6 +322,75 @@ class Config:
 def downstream_tasks(config: Config) -> list[str]:
     """The tasks that train TD3 (``rl.tasks``, in ``run.tasks`` order; empty = every client)."""
     return [t for t in config.run.tasks if t in config.rl.tasks] if config.rl.tasks else list(config.run.tasks)
+
+
+# ----------------------------------------------------------------------------- deviations from the paper
+
+
+@dataclass(frozen=True)
+class Setting:
+    """One config key in force, beside the paper's value for it (``NOT_IN_PAPER`` where it has none)."""
+
+    key: str
+    value: Any
+    paper: Any
+    source: str
+    effect: str
+    help: str
+
+    @property
+    def of_the_method(self) -> bool:
+        """Whether the key can change results (``effect`` result); execution, rounding and report keys cannot."""
+        return self.effect == "result"
+
+
+@dataclass(frozen=True)
+class Deviations:
+    """What a config does that the paper does not say (``deviations``)."""
+
+    differs: list[Setting]
+    """every key whose value differs from the paper's value."""
+    open: list[Setting]
+    """every key the paper leaves open (no ``paper`` value), with the value in force and its source."""
+
+    @property
+    def method_differs(self) -> list[Setting]:
+        """The deviations of the method: ``differs`` without the execution, rounding and report keys."""
+        return [s for s in self.differs if s.of_the_method]
+
+
+def _effective(config: Config, key: str, value: Any) -> Any:
+    """The value a key means for the run: ``rl.tasks`` = the tasks that train TD3 (empty = every client)."""
+    return downstream_tasks(config) if key == "rl.tasks" else value
+
+
+def settings(config: Config) -> list[Setting]:
+    """Every ``section.key`` of ``config`` with its value, the paper's value, source and effect."""
+    out = []
+    for section, cls in _sections().items():
+        body = getattr(config, section)
+        for f in dataclasses.fields(cls):
+            key, meta = f"{section}.{f.name}", f.metadata
+            out.append(Setting(key, _effective(config, key, getattr(body, f.name)), meta["paper"], meta["source"],
+                               meta["effect"], meta["help"]))
+    return out
+
+
+def deviations(config: Config) -> Deviations:
+    """Every key in force whose value differs from the paper's, and every key the paper leaves open.
+
+    Generated from the fields' ``paper``/``source`` metadata, never by hand: ``--preset paper`` has no
+    ``differs`` of the method. Keys with effect execution/rounding/report never change results
+    (``Setting.of_the_method`` is False): listed, they are not deviations of the method.
+    """
+    all_settings = settings(config)
+    differs = [s for s in all_settings if s.paper is not NOT_IN_PAPER and s.value != s.paper]
+    return Deviations(differs, [s for s in all_settings if s.paper is NOT_IN_PAPER])
+
+
+def format_value(value: Any) -> str:
+    """A value as it is written in TOML (``not in the paper`` for ``NOT_IN_PAPER``)."""
+    return repr(value) if value is NOT_IN_PAPER else _toml_value(value)
 
 
 # ----------------------------------------------------------------------------- validation
@@ -521,18 +615,29 @@ def hyperparameters_markdown() -> str:
         "# Hyperparameters",
         "",
         "Generated from `src/fdrl/config.py` by `python -m fdrl.config > docs/hyperparameters.md`;",
-        "a test keeps the two in sync. Source: **paper** = a value the F-DRL paper gives; **literature** =",
+        "a test keeps the two in sync. Source: **paper** = a value the F-DRL paper states; **inferred** = a",
+        "value the paper implies without stating it (the reasoning is in the meaning column); **literature** =",
         "from the cited work; **ours** = the paper leaves it open, the reason is in the meaning column.",
+        "Paper: the paper's value where it differs from our default or is not its source (`=` = the default;",
+        "empty = the paper leaves the key open). Effect: what changing the key does to a run: **result** =",
+        "changes results; **rounding** = float rounding only; **execution** = bit-identical; **report** = only",
+        "what the report shows (the last three are never deviations of the method).",
+        "`fdrl run` prints the deviations of its config from the paper and the report lists them;",
+        "`--preset paper` (`configs/paper.toml`) is the paper as written.",
         "Override any key with `--set section.key=value`; presets in `configs/` change some of them.",
         "",
     ]
     for section, cls in _sections().items():
         out += [f"## `{section}`", "", (cls.__doc__ or "").strip(), "",
-                "| key | default | source | meaning |", "|---|---|---|---|"]
+                "| key | default | source | paper | effect | meaning |", "|---|---|---|---|---|---|"]
         for f in dataclasses.fields(cls):
             default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-            meaning = f.metadata["help"].replace("|", "\\|")
-            out.append(f"| `{section}.{f.name}` | `{_toml_value(default)}` | {f.metadata['source']} | {meaning} |")
+            meta = f.metadata
+            paper = ("" if meta["paper"] is NOT_IN_PAPER else "=" if meta["paper"] == default and
+                     meta["source"] == "paper" else f"`{_toml_value(meta['paper'])}`")
+            meaning = meta["help"].replace("|", "\\|")
+            out.append(f"| `{section}.{f.name}` | `{_toml_value(default)}` | {meta['source']} | {paper} | "
+                       f"{meta['effect']} | {meaning} |")
         out.append("")
     return "\n".join(out)
 
