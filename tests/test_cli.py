@@ -51,3 +51,16 @@ def test_errors_are_one_line_without_traceback(args, expected, tmp_path):
     assert expected in result.stderr
     assert "Traceback" not in result.stderr + result.stdout
     assert len(result.stderr.strip().splitlines()) == 1
+
+
+def test_run_prints_the_deviations_from_the_paper(tmp_path, capsys, monkeypatch):
+    from fdrl import pipeline
+
+    monkeypatch.setattr(pipeline, "run_all", lambda config, layout, progress: pipeline.RunSummary())
+    assert main(["run", "--preset", "paper", "--out", str(tmp_path / "p")]) == 0
+    out = capsys.readouterr().out
+    assert "deviations from the paper: none" in out and "rl.eval_every=5000 (inferred)" in out
+    assert main(["run", "--preset", "paper", "--out", str(tmp_path / "q"), "--set",
+                 "rl.actor_preactivation_penalty=0.1", "--set", "report.ci_method=bootstrap"]) == 0
+    out = capsys.readouterr().out
+    assert "rl.actor_preactivation_penalty" in out and "deviations from the paper: none" not in out

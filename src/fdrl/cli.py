@@ -135,6 +135,7 @@ def _main(args: argparse.Namespace, console) -> int:
             for method, did, _ in pipeline.train_all(config, layout, methods, progress):
                 console.print(f"trained {method}" if did else f"nothing to do: {method} training is complete")
         elif args.command == "run":
+            _print_deviations(console, config)
             summary = pipeline.run_all(config, layout, progress)
             _print_summary(console, summary)
     console.print(f"done in {time.perf_counter() - start:.1f} s; run directory {layout.root}")
@@ -152,6 +153,31 @@ def _print_summary(console, summary) -> None:
         table.add_row(s.stage, "ran" if s.ran else "already complete", f"{s.seconds:.1f}")
     console.print(table)
     console.print(summary.message, soft_wrap=True)
+
+
+def _print_deviations(console, config) -> None:
+    """What this run does that the paper does not say (``fdrl.config.deviations``), before it starts."""
+    from rich.table import Table
+
+    from fdrl.config import deviations, format_value
+
+    d = deviations(config)
+    if d.differs:
+        table = Table(title="deviations from the paper", title_justify="left")
+        for column in ("key", "value", "paper", "effect"):
+            table.add_column(column)
+        for s in d.differs:
+            table.add_row(s.key, format_value(s.value), format_value(s.paper),
+                          s.effect if s.of_the_method else f"{s.effect} (not a deviation of the method)")
+        console.print(table)
+    else:
+        console.print("deviations from the paper: none (every value the paper states is in force)")
+    method_open = [s for s in d.open if s.of_the_method]
+    console.print(f"values the paper leaves open ({len(method_open)}; source ours/literature/inferred, "
+                  "docs/hyperparameters.md): " + ", ".join(f"{s.key}={format_value(s.value)} ({s.source})"
+                                                          for s in method_open), soft_wrap=True, highlight=False)
+    console.print(f"not listed: {len(d.open) - len(method_open)} open keys with effect execution/rounding/report, "
+                  "which never change results", highlight=False)
 
 
 def _set_threads(threads: int) -> None:

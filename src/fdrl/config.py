@@ -270,9 +270,9 @@ class RLSection:
         "one per usable CPU core, at most one per method, on the CPU (1 on a GPU); results are identical for any "
         "value (each method is its own trainer)", min=0, effect="execution")
     reward_scale: float = param(
-        1.0, "multiplier on rewards stored in the replay buffer; 0.1 lowered tanh saturation of the actor (window-open "
-        "100% -> 47% of |a|>0.99 at 20k steps) but not success within 25k steps (1 seed; benchmarks/learning_check.py); "
-        "1 = TD3 as written", min=0.0, paper=1.0)
+        1.0, "multiplier on rewards stored in the replay buffer (1 = TD3 as written); 0.1 lowered tanh saturation of "
+        "the actor (window-open 100% -> 47% of |a|>0.99 at 20k steps) but not success within 25k steps (1 seed; "
+        "benchmarks/learning_check.py)", min=0.0, paper=1.0)
     eval_every: int = param(5_000, "steps between evaluations: the paper does not state it; Table 2's AUC Std = "
                             "28.0 x Mean Seed Std in every row means 28 checkpoints = 70% of 40, i.e. one every "
                             "5,000 of 200,000 steps", source="inferred", min=1)
