@@ -148,3 +148,36 @@ def test_rliable_iqm_of_hand_made_scores():
     assert out["const"].iqm_low == pytest.approx(5.0) and out["const"].iqm_high == pytest.approx(5.0)
     again = aggregate_across_tasks({"m": scores}, reps=200)
     assert again["m"].iqm_low == out["m"].iqm_low  # seeded: reproducible
+
+
+@pytest.mark.parametrize("statistic", ["mean_seed_std", "std_of_auc"])
+def test_change_interval_of_identical_methods_contains_zero(statistic):
+    from fdrl.evaluation.metrics import change_interval
+
+    curves = np.random.default_rng(1).uniform(0, 100, size=(5, 40))
+    ci = change_interval(curves, curves.copy(), statistic, samples=2000, seed=0)
+    assert ci.change == pytest.approx(0.0)
+    assert ci.low < 0 < ci.high and not ci.beyond_noise
+    assert ci.samples == 2000
+
+
+@pytest.mark.parametrize("statistic", ["mean_seed_std", "std_of_auc"])
+def test_change_interval_of_a_noiseless_method_against_a_noisy_one_is_negative(statistic):
+    from fdrl.evaluation.metrics import change_interval
+
+    ramp = np.linspace(0, 100, 40)
+    steady = np.tile(ramp, (3, 1))  # 0 std at every checkpoint
+    noisy = np.clip(ramp + np.array([[-20.0], [0.0], [25.0]]), 0, 100)  # seeds differ everywhere
+    ci = change_interval(steady, noisy, statistic, samples=1000, seed=3)
+    assert ci.change == pytest.approx(-100.0)
+    assert ci.high < 0 and ci.beyond_noise
+    assert 0 < ci.undefined < ci.samples  # resamples drawing one noisy seed 3 times have std 0: left out
+    again = change_interval(steady, noisy, statistic, samples=1000, seed=3)
+    assert (again.low, again.high) == (ci.low, ci.high)  # seeded
+
+
+def test_change_interval_needs_two_seeds():
+    from fdrl.evaluation.metrics import change_interval
+
+    ci = change_interval(np.ones((1, 10)), np.ones((3, 10)), "mean_seed_std")
+    assert math.isnan(ci.low) and math.isnan(ci.high) and not ci.beyond_noise

@@ -27,21 +27,28 @@ def write_results(layout: RunLayout, method: str, task: str, seed: int, success:
             w.writerow([method, task, seed, (k + 1) * every, s, 10 * s])
 
 
+def diagnostics(ratio: float) -> dict:
+    return {"val_mse_ratio": ratio, "val_wrong_action_accuracy": 0.6, "val_dynamics": 0.5 * ratio,
+            "val_trivial_dynamics": 0.5, "val_z_std": 1.0}
+
+
 def write_rounds(layout: RunLayout, method: str, clients: list[str], rounds: int, rng: np.random.Generator,
-                 excluded_round: int | None = None):
+                 excluded_round: int | None = None, seed: int = 0):
     for r in range(1, rounds + 1):
         raw = rng.uniform(0.5, 1.5, size=len(clients)) if method == "fdrl" else np.ones(len(clients))
         weights = raw / raw.sum()
         similarity = list(rng.uniform(0.97, 1.0, size=len(clients)))
         losses = {c: [{"temporal": 1.0 / r, "causality": 2.0 / r, "variance": 0.5 ** r, "total": 3.5 / r}] * 2
                   for c in clients}
+        diag = {c: diagnostics(1.5 - r / rounds) for c in clients}
         if r == excluded_round:
             weights[0], similarity[0] = 0.0, None
             weights = weights / weights.sum()
             losses.pop(clients[0])
-        write_json(layout.rounds(method) / f"round_{r:04d}.json",
+            diag.pop(clients[0])
+        write_json(layout.rounds(method, seed) / f"round_{r:04d}.json",
                    {"round": r, "method": method, "clients": clients, "weights": list(weights),
-                    "similarity": similarity, "losses": losses})
+                    "similarity": similarity, "losses": losses, "diagnostics": diag})
 
 
 def read_csv(path):
@@ -62,6 +69,8 @@ def make_run(tmp_path, checkpoints: int = 10, seeds: int = 3):
                 write_results(layout, method, task, seed, list(curve))
     for method in ("fdrl", "fedavg"):
         write_rounds(layout, method, TASKS, 6, rng, excluded_round=3)
+        write_json(layout.final_fit(method), {"epochs": 20, "clients": {
+            c: {"before": diagnostics(1.2), "after": diagnostics(0.8)} for c in TASKS}})
     write_rounds(layout, "centralized", ["pooled"], 6, rng)
     write_json(tmp_path / "stages" / "timing.json", {"collect": 1.5, "pretrain/fdrl": 3.25})
     return config, layout
@@ -73,13 +82,15 @@ def test_report_writes_every_file_with_real_numbers(tmp_path):
     out = layout.report
     assert path == out / "index.html"
     for name in ["index.md", "index.html", "summary.json", "figures/learning_curves.png",
-                 "figures/aggregation_weights.png", "figures/pretraining_losses_fdrl.png",
-                 "figures/pretraining_losses_fedavg.png", "figures/pretraining_losses_centralized.png",
+                 "figures/aggregation_weights.png", "figures/pretraining_losses_fdrl_seed0.png",
+                 "figures/pretraining_losses_fedavg_seed0.png", "figures/pretraining_losses_centralized_seed0.png",
+                 "figures/representation_diagnostics_fdrl.png", "figures/representation_diagnostics_fedavg.png",
+                 "figures/representation_diagnostics_centralized.png",
                  "tables/stability.csv", "tables/stability.md", "tables/aggregate.csv", "tables/aggregate.md",
-                 "tables/aggregation.csv", "tables/aggregation.md"]:
+                 "tables/aggregation.csv", "tables/aggregation.md", "tables/diagnostics.csv", "tables/final_fit.csv"]:
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
     html = (out / "index.html").read_text()
-    assert html.count("data:image/png;base64,") == 5  # self-contained: every figure embedded
+    assert html.count("data:image/png;base64,") == 8  # self-contained: every figure embedded
     assert "src='figures" not in html
     md = (out / "index.md").read_text()
     assert "](figures/learning_curves.png)" in md
@@ -100,6 +111,17 @@ def test_report_writes_every_file_with_real_numbers(tmp_path):
     aggregate = read_csv(out / "tables" / "aggregate.csv")
     assert [r["method"] for r in aggregate] == METHODS
     assert all(float(r["iqm_low"]) <= float(r["iqm"]) <= float(r["iqm_high"]) for r in aggregate)
+    assert float(drawer_fdrl["d_mean_seed_std_vs_fedavg_low"]) <= float(drawer_fdrl["d_mean_seed_std_vs_fedavg"])
+    assert float(drawer_fdrl["d_std_of_auc_vs_fedavg_high"]) >= float(drawer_fdrl["d_std_of_auc_vs_fedavg_low"])
+    assert drawer_fdrl["bootstrap_samples"] == str(config.report.bootstrap_samples)
+    assert "Is F-DRL's change against FedAvg more than noise?" in md and "[95% CI]" in md
+    assert "## Deviations from the paper" in md and "rl.actor_preactivation_penalty" in md
+    diag = read_csv(out / "tables" / "diagnostics.csv")
+    assert {(r["method"], r["client"]) for r in diag} >= {("fdrl", t) for t in TASKS}
+    assert all(r["round"] == "6" and float(r["val_mse_ratio"]) == pytest.approx(0.5) for r in diag)
+    fits = read_csv(out / "tables" / "final_fit.csv")
+    assert len(fits) == 2 * len(TASKS) and all(float(r["after_val_mse_ratio"]) == 0.8 for r in fits)
+    assert "1.200 → 0.800" in md
     weights = {r["method"]: r for r in read_csv(out / "tables" / "aggregation.csv")}
     assert float(weights["fedavg"]["min_effective_clients"]) == pytest.approx(2.0)  # round 3 excluded one of 3
     assert float(weights["fedavg"]["max_weight"]) == pytest.approx(0.5)
@@ -112,6 +134,7 @@ def test_report_on_an_empty_run_says_so(tmp_path):
     md = (layout.report / "index.md").read_text()
     assert "no RL results yet" in md
     assert "No pretraining round logs yet" in md
+    assert "no final-fit records" in md and "No per-round diagnostics logged yet" in md
     assert (layout.report / "figures" / "learning_curves.png").is_file()
 
 
@@ -139,7 +162,38 @@ def test_round_logs_stack_into_arrays_with_nan_for_excluded_clients(tmp_path):
     assert r.losses["reach-v3"]["temporal"][0] == pytest.approx(1.0)
     assert math.isnan(r.losses["reach-v3"]["temporal"][1])
     assert r.losses["drawer-open-v3"]["causality"][3] == pytest.approx(0.5)
+    assert r.diagnostics["drawer-open-v3"]["val_mse_ratio"][3] == pytest.approx(0.5)
+    assert math.isnan(r.diagnostics["reach-v3"]["val_mse_ratio"][1])
     assert load_rounds(layout, "fedavg").weights is None
+
+
+def test_fig5_and_diagnostics_have_one_row_per_pretraining_seed(tmp_path):
+    from fdrl.evaluation.report import load_pretraining
+
+    config = load_config("smoke", [f"run.tasks={','.join(TASKS)}", "rl.seeds=2", "federation.pretrain_per_seed=true",
+                                   "run.methods=fdrl,fedavg"])
+    layout = RunLayout(tmp_path)
+    rng = np.random.default_rng(0)
+    for seed in (0, 1):
+        write_rounds(layout, "fdrl", TASKS, 3, rng, seed=seed)
+    pre = load_pretraining(config, layout)
+    assert [(r.method, r.seed) for r in pre.weight_rounds] == [("fdrl", 0), ("fdrl", 1)]
+    write_report(config, layout)
+    rows = read_csv(layout.report / "tables" / "aggregation.csv")
+    assert [(r["method"], r["seed"]) for r in rows] == [("fdrl", "0"), ("fdrl", "1")]
+    assert {r["seed"] for r in read_csv(layout.report / "tables" / "diagnostics.csv")} == {"0", "1"}
+
+
+def test_report_follows_rl_tasks(tmp_path):
+    config = load_config("smoke", [f"run.tasks={','.join(TASKS)}", "rl.seeds=2", "rl.tasks=drawer-open-v3"])
+    layout = RunLayout(tmp_path)
+    for method in ("fdrl", "fedavg"):
+        for task in TASKS:
+            for seed in range(2):
+                write_results(layout, method, task, seed, [0.0, 50.0 * seed, 100.0])
+    write_report(config, layout)
+    rows = read_csv(layout.report / "tables" / "stability.csv")
+    assert {r["task"] for r in rows} == {"drawer-open-v3"}
 
 
 def test_malformed_results_csv_is_a_one_line_data_error(tmp_path):
@@ -180,3 +234,17 @@ def test_tasks_without_any_success_are_flagged(tmp_path):
     flags = {(r["task"], r["method"]): (r["no_success"], r["saturated"]) for r in rows}
     assert flags[("reach-v3", "fdrl")] == (True, False)
     assert flags[("drawer-close-v3", "fedavg")] == (False, False)
+
+
+def test_write_round_logs_diagnostics_to_tensorboard(tmp_path, monkeypatch):
+    from fdrl.federation import records
+
+    seen = {}
+    monkeypatch.setattr(records, "log_scalars", lambda directory, step, scalars: seen.update(scalars))
+    log = {"round": 1, "clients": ["reach-v3"], "weights": [1.0], "similarity": [1.0], "excluded": {},
+           "effective_clients": 1.0, "similarity_spread": 0.0, "losses": {"reach-v3": [{"total": 2.0}]},
+           "diagnostics": {"reach-v3": diagnostics(0.7)}}
+    records.write_round(RunLayout(tmp_path), "fdrl", log)
+    assert seen["diagnostic_val_mse_ratio/reach-v3"] == pytest.approx(0.7)
+    assert seen["diagnostic_val_wrong_action_accuracy/reach-v3"] == pytest.approx(0.6)
+    assert seen["loss_total/reach-v3"] == 2.0

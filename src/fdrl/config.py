@@ -238,8 +238,8 @@ class RLSection:
     """Downstream TD3 with frozen embeddings (section 3.5, 4.1, Algorithm 2)."""
 
     tasks: list[str] = param([], "tasks that train TD3 downstream, each one of run.tasks (every client still "
-                             "pretrains); empty = all of run.tasks (the paper trains every task, section 4.3)",
-                             paper=list(TASKS))
+                             "pretrains); empty = all of run.tasks (the paper trains every client's task, section 4.3)",
+                             paper=[])
     total_steps: int = param(200_000, "environment steps per (method, task, seed) (section 4.1)", source="paper", min=1)
     seeds: int = param(3, "independent RL seeds per (method, task) (section 4.1: \"three independent random seeds\")",
                        source="paper", min=1)
@@ -360,8 +360,11 @@ class Deviations:
 
 
 def _effective(config: Config, key: str, value: Any) -> Any:
-    """The value a key means for the run: ``rl.tasks`` = the tasks that train TD3 (empty = every client)."""
-    return downstream_tasks(config) if key == "rl.tasks" else value
+    """The value a key means for the run: ``rl.tasks`` listing every client means the same as empty."""
+    if key == "rl.tasks":
+        tasks = downstream_tasks(config)
+        return [] if tasks == list(config.run.tasks) else tasks
+    return value
 
 
 def settings(config: Config) -> list[Setting]:

@@ -4,6 +4,8 @@
 - ``mean_ci``: mean learning curve over seeds with a 95% confidence interval (Fig. 4's bands).
 - ``aggregate_across_tasks``: interquartile mean (IQM) and mean across tasks with ``rliable``'s
   stratified-bootstrap intervals (Agarwal et al. 2021), an addition the paper does not have.
+- ``change_interval``: a bootstrap interval over seeds of F-DRL's relative change against FedAvg in a std
+  metric of Table 2: is the difference more than noise?
 - ``weight_matrix``, ``effective_clients``, ``similarity_spread``: the aggregation weight analysis of
   section 4.5 (Fig. 5).
 
@@ -12,6 +14,7 @@ Success rates are in percent. Curves are arrays ``[seeds, checkpoints]``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -193,6 +196,73 @@ def relative_change(value: float, reference: float) -> float:
     if not np.isfinite(reference) or reference == 0:
         return float("nan")
     return 100.0 * (value - reference) / abs(reference)
+
+
+STABILITY_STATISTICS = ("mean_seed_std", "std_of_auc")
+"""The std metrics of Table 2 that ``change_interval`` bootstraps (``auc_of_std`` = window x mean_seed_std)."""
+
+
+def _resampled_statistic(curves: np.ndarray, statistic: str, window: float, ddof: int,
+                         index: np.ndarray) -> np.ndarray:
+    """``statistic`` of ``curves`` [seeds, checkpoints] for each row of seed indices ``index`` [B, seeds]."""
+    head = curves[:, :window_length(curves.shape[1], window)][index]  # [B, seeds, window]
+    if statistic == "mean_seed_std":
+        values = head.std(axis=1, ddof=ddof).mean(axis=1)
+    elif statistic == "std_of_auc":
+        values = head.sum(axis=2).std(axis=1, ddof=ddof)
+    else:
+        raise DataError(f"unknown stability statistic {statistic!r}; choose one of {', '.join(STABILITY_STATISTICS)}")
+    scale = max(1.0, float(np.abs(head).max(initial=0.0))) * head.shape[2]
+    return np.where(values < 1e-9 * scale, 0.0, values)  # identical seeds: float residue of the mean is 0
+
+
+
+
+@dataclass(frozen=True)
+class ChangeInterval:
+    """A percentile-bootstrap interval of the relative change (%) of a std metric, ours against a reference."""
+
+    change: float
+    """the relative change of the observed curves (%), as ``relative_change``."""
+    low: float
+    high: float
+    samples: int
+    """resamples drawn."""
+    undefined: int
+    """resamples left out because the reference's resampled statistic was 0 (relative change undefined)."""
+
+    @property
+    def beyond_noise(self) -> bool:
+        """True when the interval excludes 0: the change is more than seed-to-seed noise at this level."""
+        return bool(np.isfinite(self.low) and np.isfinite(self.high) and (self.high < 0 or self.low > 0))
+
+
+def change_interval(ours: np.ndarray, reference: np.ndarray, statistic: str, window: float = 0.7, ddof: int = 0,
+                    samples: int = 2000, seed: int = 0, confidence: float = 0.95) -> ChangeInterval:
+    """Is ours' change in a Table 2 std metric against ``reference`` more than noise? (section 4.4)
+
+    ``statistic`` is ``mean_seed_std`` or ``std_of_auc`` of ``stability``. Bootstrap over seeds: each of
+    ``samples`` resamples draws, independently within each method, as many seeds as it has with replacement,
+    computes the statistic of both and the relative change 100 (ours - ref) / |ref|; the interval is the
+    percentile interval of those changes at ``confidence``. Resamples where the reference's statistic is 0 (all
+    its drawn seeds alike) are left out and counted in ``undefined``. Fewer than 2 seeds: NaN interval.
+    With 3 seeds a method has only 10 distinct resamples, so the interval is coarse.
+    """
+    a, b = _as_curves(ours), _as_curves(reference)
+    observed = relative_change(getattr(stability(a, window, ddof), statistic),
+                               getattr(stability(b, window, ddof), statistic))
+    if min(a.shape[0], b.shape[0]) < 2:
+        return ChangeInterval(observed, math.nan, math.nan, 0, 0)
+    rng = np.random.default_rng(seed)
+    stat_a = _resampled_statistic(a, statistic, window, ddof, rng.integers(0, a.shape[0], (samples, a.shape[0])))
+    stat_b = _resampled_statistic(b, statistic, window, ddof, rng.integers(0, b.shape[0], (samples, b.shape[0])))
+    defined = stat_b > 0
+    changes = 100.0 * (stat_a[defined] - stat_b[defined]) / stat_b[defined]
+    if changes.size == 0:
+        return ChangeInterval(observed, math.nan, math.nan, samples, samples)
+    tail = (1 - confidence) / 2 * 100
+    low, high = np.percentile(changes, [tail, 100 - tail])
+    return ChangeInterval(observed, float(low), float(high), samples, int(samples - defined.sum()))
 
 
 def saturated(curves: dict[str, np.ndarray], threshold: float = 95.0, early: float = 0.25) -> bool:

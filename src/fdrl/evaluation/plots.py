@@ -1,4 +1,5 @@
-"""Figures (matplotlib, Agg): Fig. 4 learning curves, Fig. 5 weight heat map, pretraining losses.
+"""Figures (matplotlib, Agg): Fig. 4 learning curves, Fig. 5 weight heat map, pretraining losses, held-out
+F_phi diagnostics.
 
 Each function returns a ``Figure``; ``save_png`` writes it atomically. Every method has one colour in
 every figure (``METHOD_COLORS``).
@@ -82,9 +83,14 @@ def learning_curves(curves: dict[tuple[str, str], Curves], methods: list[str], t
     return fig
 
 
+def rounds_title(rounds: Rounds) -> str:
+    """``F-DRL (ours), seed k``: one pretraining seed of one method."""
+    return f"{label(rounds.method)}, seed {rounds.seed}"
+
+
 def weight_heatmap(rounds: list[Rounds]) -> Figure:
     """Fig. 5 analogue: W (rows = clients sorted by mean weight, columns = rounds, each round sums to 1) per
-    method, beside the effective number of clients 1/sum(w^2) and the spread of sim_i per round."""
+    method and pretraining seed, beside the effective number of clients 1/sum(w^2) and the spread of sim_i per round."""
     rounds = [r for r in rounds if r.weights is not None]
     fig, axes = plt.subplots(max(len(rounds), 1), 2, figsize=(11, 0.45 * 7 + 1.6) if len(rounds) < 2
                              else (11, 2.9 * len(rounds)), squeeze=False, gridspec_kw={"width_ratios": [3, 2]})
@@ -107,7 +113,7 @@ def weight_heatmap(rounds: list[Rounds]) -> Figure:
                               color="white" if W[i, j] < 0.6 * vmax else "black")
         ax_w.set_xlabel("federated round", fontsize=8)
         ax_w.xaxis.set_major_locator(MaxNLocator(integer=True))
-        ax_w.set_title(f"{label(r.method)}: aggregation weights W (uniform = {1 / n:.3f})", fontsize=9)
+        ax_w.set_title(f"{rounds_title(r)}: aggregation weights W (uniform = {1 / n:.3f})", fontsize=9)
         ax_w.tick_params(labelsize=7)
         fig.colorbar(image, ax=ax_w, fraction=0.04, pad=0.02).ax.tick_params(labelsize=7)
         ax_n.plot(r.rounds, effective_clients(r.weights), color=color(r.method), lw=1.6, marker="o", ms=2.5,
@@ -166,6 +172,40 @@ def pretraining_losses(rounds: Rounds) -> Figure:
     if handles:
         fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 4), fontsize=7, frameon=False,
                    bbox_to_anchor=(0.5, -0.04))
-    fig.suptitle(f"{label(rounds.method)}: pretraining losses per client", fontsize=10)
+    fig.suptitle(f"{rounds_title(rounds)}: pretraining losses per client", fontsize=10)
     fig.tight_layout(rect=(0, 0.05, 1, 0.96))
+    return fig
+
+
+DIAGNOSTIC_PANELS = (("val_mse_ratio", "held-out MSE of F_phi / trivial z(s') ~ z(s)", 1.0),
+                     ("val_wrong_action_accuracy", "held-out wrong-action accuracy (eq 7)", 0.5))
+"""The diagnostics drawn per round: key, title and the reference line (trivial predictor; chance)."""
+
+
+def representation_diagnostics(rounds: list[Rounds]) -> Figure:
+    """F_phi's held-out diagnostics per client over rounds: one row per pretraining seed of one method, one column
+    per diagnostic, the dotted line at the trivial predictor (ratio 1) and at chance (accuracy 0.5)."""
+    rounds = [r for r in rounds if r.diagnostics] or rounds[:1]
+    fig, axes = plt.subplots(max(len(rounds), 1), len(DIAGNOSTIC_PANELS), figsize=(10, 2.8 * max(len(rounds), 1)),
+                             squeeze=False)
+    palette = plt.get_cmap("tab10")
+    for row, r in zip(axes, rounds, strict=False):
+        for ax, (key, title, reference) in zip(row, DIAGNOSTIC_PANELS, strict=True):
+            for i, (client, values) in enumerate(r.diagnostics.items()):
+                if key in values:
+                    ax.plot(r.rounds, values[key], color=palette(i % 10), lw=1.3, marker="o" if len(r.rounds) < 12
+                            else None, ms=2.5, label=client)
+            ax.axhline(reference, color="k", lw=0.8, ls=":")
+            ax.set_title(f"{rounds_title(r)}: {title}", fontsize=8)
+            ax.set_xlabel("federated round", fontsize=8)
+            ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+            ax.tick_params(labelsize=7)
+            ax.grid(alpha=0.3)
+    if not any(r.diagnostics for r in rounds):
+        axes[0, 0].text(0.5, 0.5, "no diagnostics logged yet", ha="center", va="center", transform=axes[0, 0].transAxes)
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    if handles:
+        fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 4), fontsize=7, frameon=False,
+                   bbox_to_anchor=(0.5, -0.04))
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
     return fig

@@ -16,9 +16,10 @@ from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
 
-from fdrl.config import PRETRAIN_METHODS, Config, to_toml
+from fdrl.config import PRETRAIN_METHODS, Config, deviations, downstream_tasks, to_toml
 from fdrl.evaluation import plots, tables
-from fdrl.evaluation.results import load_curves, load_rounds
+from fdrl.evaluation.results import FinalFit, Rounds, load_curves, load_final_fit, load_rounds
+from fdrl.federation.seeds import pretrain_seeds
 from fdrl.io import read_json, write_json, write_text
 from fdrl.layout import RunLayout
 from fdrl.progress import NULL_PROGRESS, Progress
@@ -76,7 +77,8 @@ def stage_status(layout: RunLayout) -> tuple[list[str], dict[str, float]]:
 def inputs_fingerprint(layout: RunLayout) -> str:
     """A hash of every file the report reads (name, size, mtime): it changes whenever a stage writes."""
     root = layout.root
-    paths = [layout.config, *root.glob("rl/*/*/seed*/results.csv"), *root.glob("pretrain/*/rounds/round_*.json"),
+    paths = [layout.config, *root.glob("rl/*/*/seed*/results.csv"), *root.glob("pretrain/*/seed*/rounds/round_*.json"),
+             *root.glob("pretrain/*/seed*/final_fit.json"),
              *(p for p in root.glob("stages/*.done") if p != layout.stage_marker("report"))]
     digest = hashlib.sha256()
     for path in sorted(p for p in paths if p.is_file()):
@@ -92,85 +94,161 @@ def report_is_current(layout: RunLayout) -> bool:
             and marker.read_text().strip() == inputs_fingerprint(layout))
 
 
+@dataclass
+class Pretraining:
+    """What the pretraining stages left: round logs and final-fit records per (method, seed) that exist."""
+
+    rounds: list[Rounds]
+    fits: list[FinalFit]
+
+    @property
+    def weight_rounds(self) -> list[Rounds]:
+        """Fig. 5's rows: every pretraining seed of ours and FedAvg that logged weights."""
+        return [r for m in WEIGHT_METHODS for r in self.rounds if r.method == m and r.weights is not None]
+
+
+def load_pretraining(config: Config, layout: RunLayout) -> Pretraining:
+    """Every pretraining seed (``pretrain_seeds``) of every pretrained method in ``run.methods``."""
+    keys = [(m, k) for m in PRETRAIN_METHODS if m in config.run.methods for k in pretrain_seeds(config)]
+    rounds = [r for r in (load_rounds(layout, m, k) for m, k in keys) if r.rounds]
+    fits = [f for f in (load_final_fit(layout, m, k) for m, k in keys) if f is not None]
+    return Pretraining(rounds, fits)
+
+
+def _write_table(directory: Path, name: str, rows: list[dict], cells: tables.Cells,
+                 columns: tuple[str, ...] | None = None) -> None:
+    write_text(directory / f"{name}.csv", tables.to_csv(rows, columns))
+    write_text(directory / f"{name}.md", tables.markdown_table(cells))
+
+
 def write_report(config: Config, layout: RunLayout, progress: Progress = NULL_PROGRESS) -> Path:
     """Build every table and figure from the run directory's files and write ``report/index.{md,html}``.
 
-    Returns the path of ``index.html``. Sections without data say so instead of failing.
+    Curves and tables cover the tasks that train TD3 (``downstream_tasks``); the representation sections cover
+    every pretraining seed. Returns the path of ``index.html``. Sections without data say so instead of failing.
     """
     start = time.perf_counter()
     fingerprint = inputs_fingerprint(layout)  # before reading: a file written meanwhile makes the report stale
     out = layout.report
     figures, table_dir = out / "figures", out / "tables"
-    methods, tasks, rcfg = config.run.methods, config.run.tasks, config.report
+    methods, tasks, rcfg = config.run.methods, downstream_tasks(config), config.report
     progress.start("report", 5)
 
     curves = load_curves(layout, methods, tasks)
-    stability_rows = tables.stability_table(curves, methods, tasks, rcfg)
+    stability_rows = tables.stability_table(curves, methods, tasks, rcfg, seed=config.run.seed)
     aggregate_rows = tables.aggregate_table(curves, methods, tasks, rcfg.bootstrap_samples, config.run.seed)
-    write_text(table_dir / "stability.csv", tables.to_csv(stability_rows, tables.TABLE2_COLUMNS))
-    write_text(table_dir / "stability.md", tables.markdown_table(tables.stability_cells(stability_rows)))
-    write_text(table_dir / "aggregate.csv", tables.to_csv(aggregate_rows))
-    write_text(table_dir / "aggregate.md", tables.markdown_table(tables.aggregate_cells(aggregate_rows)))
+    _write_table(table_dir, "stability", stability_rows, tables.stability_cells(stability_rows), tables.TABLE2_COLUMNS)
+    _write_table(table_dir, "aggregate", aggregate_rows, tables.aggregate_cells(aggregate_rows))
     progress.advance("report")
 
     plots.save_png(plots.learning_curves(curves, methods, tasks, rcfg.ci_method, rcfg.bootstrap_samples),
                    figures / "learning_curves.png")
     progress.advance("report")
 
-    rounds = {m: load_rounds(layout, m) for m in PRETRAIN_METHODS if m in methods}
-    weight_rounds = [rounds[m] for m in WEIGHT_METHODS if m in rounds and rounds[m].weights is not None]
-    weight_rows = tables.weights_table([r for r in rounds.values() if r.weights is not None])
-    write_text(table_dir / "aggregation.csv", tables.to_csv(weight_rows))
-    write_text(table_dir / "aggregation.md", tables.markdown_table(tables.weights_cells(weight_rows)))
-    plots.save_png(plots.weight_heatmap(weight_rounds), figures / "aggregation_weights.png")
+    pre = load_pretraining(config, layout)
+    weight_rows = tables.weights_table([r for r in pre.rounds if r.weights is not None])
+    _write_table(table_dir, "aggregation", weight_rows, tables.weights_cells(weight_rows))
+    plots.save_png(plots.weight_heatmap(pre.weight_rounds), figures / "aggregation_weights.png")
     progress.advance("report")
+
     loss_figures = []
-    for method, r in rounds.items():
-        if r.losses:
-            path = figures / f"pretraining_losses_{method}.png"
-            plots.save_png(plots.pretraining_losses(r), path)
-            loss_figures.append((method, path))
+    for r in (r for r in pre.rounds if r.losses):
+        path = figures / f"pretraining_losses_{r.method}_seed{r.seed}.png"
+        plots.save_png(plots.pretraining_losses(r), path)
+        loss_figures.append((r, path))
+    diagnostic_figures = []
+    for method in dict.fromkeys(r.method for r in pre.rounds if r.diagnostics):
+        path = figures / f"representation_diagnostics_{method}.png"
+        plots.save_png(plots.representation_diagnostics([r for r in pre.rounds if r.method == method]), path)
+        diagnostic_figures.append((method, path))
+    diagnostic_rows = tables.diagnostics_table(pre.rounds)
+    fit_rows = tables.final_fit_table(pre.fits)
+    _write_table(table_dir, "diagnostics", diagnostic_rows, tables.diagnostics_cells(diagnostic_rows))
+    _write_table(table_dir, "final_fit", fit_rows, tables.final_fit_cells(fit_rows))
     progress.advance("report")
 
     done, timing = stage_status(layout)
-    sections = _sections(config, layout, curves, stability_rows, aggregate_rows, weight_rows, weight_rounds,
-                         loss_figures, done, timing)
+    data = ReportData(curves, stability_rows, aggregate_rows, weight_rows, pre, loss_figures, diagnostic_figures,
+                      diagnostic_rows, fit_rows, done, timing)
+    sections = _sections(config, layout, data)
     write_text(out / "index.md", render_markdown(sections, out))
     write_text(out / "index.html", render_html(sections))
+    d = deviations(config)
     write_json(out / "summary.json", {"stability": stability_rows, "aggregate": aggregate_rows,
-                                      "aggregation": weight_rows, "stages_done": done, "timing_s": timing,
+                                      "aggregation": weight_rows, "diagnostics": diagnostic_rows,
+                                      "final_fit": fit_rows, "deviations": [s.key for s in d.differs],
+                                      "stages_done": done, "timing_s": timing,
                                       "report_s": time.perf_counter() - start})
     write_text(layout.stage_marker("report"), fingerprint + "\n")
     progress.advance("report")
-    progress.info(f"report: {len(curves)} (method, task) curves, {len(weight_rounds)} weight logs -> {out}")
+    progress.info(f"report: {len(curves)} (method, task) curves, {len(pre.weight_rounds)} weight logs -> {out}")
     return out / "index.html"
 
 
-def _sections(config, layout, curves, stability_rows, aggregate_rows, weight_rows, weight_rounds, loss_figures,
-              done, timing) -> list[Section]:
-    rcfg = config.report
-    figures = layout.report / "figures"
-    expected = len(config.run.methods) * len(config.run.tasks)
+@dataclass
+class ReportData:
+    """Everything the sections show, read and computed once by ``write_report``."""
+
+    curves: dict
+    stability_rows: list[dict]
+    aggregate_rows: list[dict]
+    weight_rows: list[dict]
+    pretraining: Pretraining
+    loss_figures: list[tuple[Rounds, Path]]
+    diagnostic_figures: list[tuple[str, Path]]
+    diagnostic_rows: list[dict]
+    fit_rows: list[dict]
+    done: list[str]
+    timing: dict[str, float]
+
+
+def _sections(config: Config, layout: RunLayout, data: ReportData) -> list[Section]:
+    tasks = downstream_tasks(config)
     overview = Section("Run").text(
-        f"Run directory `{layout.root}`: {len(config.run.tasks)} tasks, methods {', '.join(config.run.methods)}, "
-        f"{config.rl.seeds} seed(s) x {config.rl.total_steps} TD3 steps, {config.federation.rounds} federated "
-        f"rounds x {config.representation.local_epochs} local epochs. RL results for {len(curves)} of "
-        f"{expected} (method, task) pairs.")
-    overview.text("Completed stages: " + (", ".join(f"`{d}`" for d in done) if done else "none yet") + ".")
-    if timing:
+        f"Run directory `{layout.root}`: {len(config.run.tasks)} clients pretrain, {len(tasks)} task(s) train TD3 "
+        f"(`rl.tasks`), methods {', '.join(config.run.methods)}, {config.rl.seeds} seed(s) x {config.rl.total_steps} "
+        f"TD3 steps, {config.federation.rounds} federated rounds x {config.representation.local_epochs} local "
+        f"epochs, {len(pretrain_seeds(config))} pretraining seed(s) per method. RL results for {len(data.curves)} of "
+        f"{len(config.run.methods) * len(tasks)} (method, task) pairs.")
+    overview.text("Completed stages: " + (", ".join(f"`{d}`" for d in data.done) if data.done else "none yet") + ".")
+    if data.timing:
+        timing = data.timing
         order = sorted(timing, key=lambda k: (_STAGE_ORDER.index(k.split("/")[0]) if k.split("/")[0] in _STAGE_ORDER
                                               else len(_STAGE_ORDER), k))
         overview.table((["Stage", "Wall time (s)"],
                         [[k, f"{timing[k]:.1f}"] for k in order] + [["total", f"{sum(timing.values()):.1f}"]]))
         overview.text("Wall time accumulates over every invocation that did work (a resumed stage adds its parts); "
                       "`report` is the last report's own time.")
+    return [overview, _deviations_section(config), _table2_section(config, data), _aggregate_section(config, data),
+            _fig4_section(config, layout), _fig5_section(layout, data), _representation_section(config, data),
+            _losses_section(data), *_closing_sections(config, layout)]
 
-    n_sat = len({r["task"] for r in stability_rows if r["saturated"]})
-    n_none = len({r["task"] for r in stability_rows if r["no_success"]})
-    windows = sorted({(r["window"], r["checkpoints"]) for r in stability_rows})
+
+def _deviations_section(config: Config) -> Section:
+    """What this run does that the paper does not say, generated from the config (``fdrl.config.deviations``)."""
+    d = deviations(config)
+    section = Section("Deviations from the paper").text(
+        "Generated from the config's sources (`fdrl.config.deviations`), not by hand. Keys with effect "
+        "execution, rounding or report never change results: listed, they are not deviations of the method.")
+    if d.differs:
+        section.text(f"Values that differ from the paper's ({len(d.method_differs)} of the method):")
+        section.table(tables.deviation_cells(d.differs, with_paper=True))
+    else:
+        section.text("Values that differ from the paper's: none; every value the paper states is in force.")
+    section.text("Values the paper leaves open (source: ours = our choice, reason in docs/hyperparameters.md; "
+                 "literature = the cited work; inferred = implied by the paper's numbers):")
+    section.table(tables.deviation_cells(d.open, with_paper=False))
+    return section
+
+
+def _table2_section(config: Config, data: ReportData) -> Section:
+    rcfg, rows = config.report, data.stability_rows
+    n_sat = len({r["task"] for r in rows if r["saturated"]})
+    n_none = len({r["task"] for r in rows if r["no_success"]})
+    windows = sorted({(r["window"], r["checkpoints"]) for r in rows})
     window_text = ", ".join(f"{w} of {n}" for w, n in windows) or "none yet"
     table2 = Section("Table 2 analogue: stability over the first "
-                     f"{rcfg.stability_window:.0%} of checkpoints (every task)")
+                     f"{rcfg.stability_window:.0%} of checkpoints (every downstream task)")
     table2.text(
         f"Window: the first {window_text} checkpoints. Final success: seed mean at the last checkpoint. "
         f"Mean seed std: std across seeds (ddof={rcfg.std_ddof}) at each checkpoint, averaged over the window. "
@@ -181,39 +259,84 @@ def _sections(config, layout, curves, stability_rows, aggregate_rows, weight_row
         f"stable). Tasks where every method reached {rcfg.saturation_threshold:.0f}% within the first quarter of "
         f"checkpoints are marked saturated ({n_sat} here): the paper omits those, variance is not informative; "
         f"so is it where no method succeeded at any checkpoint (marked no success, {n_none} here).")
-    table2.table(tables.stability_cells(stability_rows) if stability_rows else (["Status"], [["no RL results yet"]]))
-    table2.text("CSV: `tables/stability.csv`.")
+    table2.table(tables.stability_cells(rows) if rows else (["Status"], [["no RL results yet"]]))
+    noise = tables.noise_cells(rows)
+    table2.text(
+        "Is F-DRL's change against FedAvg more than noise? 95% percentile-bootstrap interval over seeds of the "
+        f"relative change: {rcfg.bootstrap_samples} resamples (`report.bootstrap_samples`, seeded from `run.seed` "
+        f"= {config.run.seed}), each drawing seeds with replacement independently within each method and computing "
+        "the metric of both; resamples where FedAvg's metric is 0 are left out (the change is undefined). "
+        "'beyond noise' = the interval excludes 0. With 3 seeds a method has only 10 distinct resamples: the "
+        "interval is coarse and a 'within noise' verdict is the expected one unless the difference is large.")
+    table2.table(noise if noise[1] else (["Status"], [["no task has both F-DRL and FedAvg results yet"]]))
+    table2.text("CSV: `tables/stability.csv` (intervals in the `*_low`/`*_high` columns of the F-DRL rows).")
+    return table2
 
-    aggregate = Section("Across tasks: interquartile mean with stratified-bootstrap 95% CIs (rliable)").text(
+
+def _aggregate_section(config: Config, data: ReportData) -> Section:
+    section = Section("Across tasks: interquartile mean with stratified-bootstrap 95% CIs (rliable)").text(
         "IQM (25% trimmed mean) and mean of the final success over all (seed, task) runs, with percentile "
-        f"intervals from {rcfg.bootstrap_samples} stratified bootstrap resamples of the seeds within each task "
-        "(Agarwal et al. 2021). The paper does not report this; with few seeds the intervals are wide.")
-    aggregate.table(tables.aggregate_cells(aggregate_rows) if aggregate_rows
-                    else (["Status"], [["not enough RL results yet"]]))
+        f"intervals from {config.report.bootstrap_samples} stratified bootstrap resamples of the seeds within each "
+        "task (Agarwal et al. 2021). The paper does not report this; with few seeds the intervals are wide.")
+    return section.table(tables.aggregate_cells(data.aggregate_rows) if data.aggregate_rows
+                         else (["Status"], [["not enough RL results yet"]]))
 
-    fig4 = Section("Fig. 4 analogue: learning curves").image(
-        figures / "learning_curves.png",
-        f"Success rate vs environment steps per task: seed mean, shaded 95% CI ({rcfg.ci_method}).")
 
+def _fig4_section(config: Config, layout: RunLayout) -> Section:
+    return Section("Fig. 4 analogue: learning curves").image(
+        layout.report / "figures" / "learning_curves.png",
+        f"Success rate vs environment steps per downstream task: seed mean, shaded 95% CI "
+        f"({config.report.ci_method}).")
+
+
+def _fig5_section(layout: RunLayout, data: ReportData) -> Section:
     fig5 = Section("Fig. 5 analogue: aggregation weights")
-    fig5.text("Rows: clients sorted by mean weight; columns: rounds, each normalised to sum 1 (section 4.5). "
-              "Right: effective number of clients 1/Σw² (N = uniform averaging, 1 = one client takes all) and "
-              "the spread max−min of the similarity scores sim_i (eq 11).")
-    if weight_rows:
-        fig5.table(tables.weights_cells(weight_rows))
-    fig5.image(figures / "aggregation_weights.png", "Aggregation weights W per round for F-DRL and FedAvg.")
+    fig5.text("One row per pretraining seed. Rows: clients sorted by mean weight; columns: rounds, each normalised "
+              "to sum 1 (section 4.5). Right: effective number of clients 1/Σw² (N = uniform averaging, 1 = one "
+              "client takes all) and the spread max−min of the similarity scores sim_i (eq 11).")
+    if data.weight_rows:
+        fig5.table(tables.weights_cells(data.weight_rows))
+    return fig5.image(layout.report / "figures" / "aggregation_weights.png",
+                      "Aggregation weights W per round for F-DRL and FedAvg, per pretraining seed.")
 
+
+def _representation_section(config: Config, data: ReportData) -> Section:
+    section = Section("Representation: held-out F_phi diagnostics")
+    section.text("Per round and client, on the client's held-out episodes: the MSE of F_phi's prediction of "
+                 "z(s') (eq 6) over that of the trivial predictor z(s') ~ z(s) (below 1 = F_phi predicts better "
+                 "than not moving), and the wrong-action accuracy: how often the true action's prediction is closer "
+                 "(cosine) to z(s') than that of a permuted action (eq 7; 0.5 = chance). The paper reports neither.")
+    for method, path in data.diagnostic_figures:
+        section.image(path, f"{tables.label(method)}: held-out F_phi diagnostics per client over rounds, one row per "
+                      "pretraining seed (dotted: trivial predictor, chance).")
+    if data.diagnostic_rows:
+        section.text("Last logged round (CSV: `tables/diagnostics.csv`):")
+        section.table(tables.diagnostics_cells(data.diagnostic_rows))
+    else:
+        section.text("No per-round diagnostics logged yet.")
+    epochs = config.representation.final_dynamics_epochs
+    section.text(f"Final F_phi fit (`representation.final_dynamics_epochs` = {epochs}; the paper has none): after "
+                 "the last round each client's F_phi is fitted to its frozen exported encoder, which it never met "
+                 "in training. Held-out diagnostics before and after (CSV: `tables/final_fit.csv`):")
+    section.table(tables.final_fit_cells(data.fit_rows) if data.fit_rows
+                  else (["Status"], [["no final-fit records (final_fit.json) yet"]]))
+    return section
+
+
+def _losses_section(data: ReportData) -> Section:
     losses = Section("Pretraining losses per client")
-    for method, path in loss_figures:
-        losses.image(path, f"{tables.label(method)}: each loss term per client over rounds.")
-    if not loss_figures:
+    for r, path in data.loss_figures:
+        losses.image(path, f"{plots.rounds_title(r)}: each loss term per client over rounds.")
+    if not data.loss_figures:
         losses.text("No pretraining round logs yet.")
+    return losses
 
+
+def _closing_sections(config: Config, layout: RunLayout) -> list[Section]:
     live = Section("Live view").text(f"`tensorboard --logdir {layout.root}` shows the TensorBoard event files in "
                                      f"`{layout.tensorboard}` while a run goes.")
     versions = Section("Versions").table((["Package", "Version"], [[k, v] for k, v in package_versions().items()]))
-    cfg = Section("Config").code(to_toml(config))
-    return [overview, table2, aggregate, fig4, fig5, losses, live, versions, cfg]
+    return [live, versions, Section("Config").code(to_toml(config))]
 
 
 def render_markdown(sections: list[Section], base: Path) -> str:

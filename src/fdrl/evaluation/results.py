@@ -67,11 +67,18 @@ def load_curves(layout: RunLayout, methods: list[str], tasks: list[str]) -> dict
     return out
 
 
+DIAGNOSTICS = ("val_mse_ratio", "val_wrong_action_accuracy", "val_dynamics", "val_trivial_dynamics", "val_z_std")
+"""Held-out F_phi diagnostics per client in the round logs and ``final_fit.json``: eq 6 of F_phi over that of
+the trivial predictor z(s') ~ z(s) (< 1: F_phi predicts better), the fraction of pairs where the true action's
+prediction is closer (cosine) to z(s') than a permuted one's (eq 7; 0.5 = chance), both MSEs, and z's std."""
+
+
 @dataclass
 class Rounds:
-    """The server's per-round log of one pretraining method (section 4.5): one file per round."""
+    """The server's per-round log of one pretraining seed of one method (section 4.5): one file per round."""
 
     method: str
+    seed: int = 0
     rounds: list[int] = field(default_factory=list)
     clients: list[str] = field(default_factory=list)
     weights: np.ndarray | None = None
@@ -81,6 +88,8 @@ class Rounds:
     losses: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
     """client -> loss term -> [rounds] (the mean over the round's local epochs; NaN where the client's reply
     was excluded from a round)."""
+    diagnostics: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
+    """client -> diagnostic (``DIAGNOSTICS``) -> [rounds]; NaN where a round did not log it."""
 
 
 def _round_losses(entry: object) -> dict[str, float]:
@@ -97,7 +106,7 @@ def _round_losses(entry: object) -> dict[str, float]:
 
 def _redo_pretraining(layout: RunLayout, method: str) -> str:
     """The fix for a damaged round log: round logs cannot be rebuilt from the final state, only rerun."""
-    return (f"round logs cannot be rebuilt, so delete {layout.pretrain(method)} and "
+    return (f"round logs cannot be rebuilt, so delete {layout.pretrain_method(method)} and "
             f"{layout.stage_marker(f'pretrain-{method}')}, then rerun `fdrl pretrain --method {method}`")
 
 
@@ -111,10 +120,18 @@ def _read_round(layout: RunLayout, method: str, path: Path) -> dict:
     return log
 
 
-def load_rounds(layout: RunLayout, method: str) -> Rounds:
-    """Stack ``rounds/round_XXXX.json`` of ``method`` into arrays; an empty ``Rounds`` if none exist yet."""
-    paths = sorted(layout.rounds(method).glob("round_*.json"))
-    result = Rounds(method)
+def _numbers(entry: object) -> dict[str, float]:
+    """The numeric values of a dict (anything else: none)."""
+    if not isinstance(entry, dict):
+        return {}
+    return {k: float(v) for k, v in entry.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
+
+
+def load_rounds(layout: RunLayout, method: str, seed: int = 0) -> Rounds:
+    """Stack ``rounds/round_XXXX.json`` of pretraining seed ``seed`` of ``method`` into arrays; an empty
+    ``Rounds`` if none exist yet."""
+    paths = sorted(layout.rounds(method, seed).glob("round_*.json"))
+    result = Rounds(method, seed)
     logs = [_read_round(layout, method, p) for p in paths]
     if not logs:
         return result
@@ -132,12 +149,48 @@ def load_rounds(layout: RunLayout, method: str) -> Rounds:
         for client, entry in (log.get("losses") or {}).items():
             for term, value in _round_losses(entry).items():
                 result.losses.setdefault(client, {}).setdefault(term, {})[k] = value
+        for client, entry in (log.get("diagnostics") or {}).items():
+            for key, value in _numbers(entry).items():
+                result.diagnostics.setdefault(client, {}).setdefault(key, {})[k] = value
     result.clients = clients
     n = len(result.rounds)
     if len(weights) == n and clients and all(w.shape == (len(clients),) for w in weights):
         result.weights = np.stack(weights)
     if len(similarity) == n and clients and all(s.shape == (len(clients),) for s in similarity):
         result.similarity = np.stack(similarity)
-    result.losses = {c: {t: np.array([v.get(k, np.nan) for k in range(n)]) for t, v in terms.items()}
-                     for c, terms in result.losses.items()}
+    result.losses = _by_round(result.losses, n)
+    result.diagnostics = _by_round(result.diagnostics, n)
     return result
+
+
+def _by_round(values: dict[str, dict[str, dict[int, float]]], n: int) -> dict[str, dict[str, np.ndarray]]:
+    """client -> key -> {round index: value} as client -> key -> [n] (NaN where missing)."""
+    return {c: {t: np.array([v.get(k, np.nan) for k in range(n)]) for t, v in terms.items()}
+            for c, terms in values.items()}
+
+
+@dataclass(frozen=True)
+class FinalFit:
+    """``final_fit.json`` of one pretraining seed: held-out diagnostics per client before/after the F_phi fit."""
+
+    method: str
+    seed: int
+    epochs: int
+    before: dict[str, dict[str, float]]
+    """client -> diagnostic -> value before the fit."""
+    after: dict[str, dict[str, float]]
+
+
+def load_final_fit(layout: RunLayout, method: str, seed: int = 0) -> FinalFit | None:
+    """The final F_phi fit's record of ``method``'s pretraining seed ``seed``; None when it does not exist."""
+    path = layout.final_fit(method, seed)
+    if not path.is_file():
+        return None
+    data = read_json(path)
+    if not isinstance(data, dict) or not isinstance(data.get("clients"), dict):
+        raise DataError(f"{path} is not a final-fit record ({{\"epochs\", \"clients\"}}); "
+                        f"{_redo_pretraining(layout, method)}")
+    clients = data["clients"]
+    return FinalFit(method, seed, int(data.get("epochs", 0)),
+                    {c: _numbers(v.get("before")) for c, v in clients.items() if isinstance(v, dict)},
+                    {c: _numbers(v.get("after")) for c, v in clients.items() if isinstance(v, dict)})

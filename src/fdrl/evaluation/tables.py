@@ -9,7 +9,14 @@ import math
 import numpy as np
 
 from fdrl.config import ReportSection
-from fdrl.evaluation.metrics import aggregate_across_tasks, relative_change, saturated, stability
+from fdrl.evaluation.metrics import (
+    STABILITY_STATISTICS,
+    aggregate_across_tasks,
+    change_interval,
+    relative_change,
+    saturated,
+    stability,
+)
 from fdrl.evaluation.results import Curves
 
 METHOD_LABELS = {"fdrl": "F-DRL (ours)", "fedavg": "FedAvg", "centralized": "Centralized", "local": "Local",
@@ -17,7 +24,10 @@ METHOD_LABELS = {"fdrl": "F-DRL (ours)", "fedavg": "FedAvg", "centralized": "Cen
 
 TABLE2_COLUMNS = ("task", "method", "seeds", "checkpoints", "window", "final_success", "mean_seed_std",
                   "auc_of_std", "std_of_auc", "d_mean_seed_std_vs_fedavg", "d_auc_of_std_vs_fedavg",
-                  "d_std_of_auc_vs_fedavg", "saturated", "no_success")
+                  "d_std_of_auc_vs_fedavg", "d_mean_seed_std_vs_fedavg_low", "d_mean_seed_std_vs_fedavg_high",
+                  "d_std_of_auc_vs_fedavg_low", "d_std_of_auc_vs_fedavg_high", "bootstrap_samples", "saturated",
+                  "no_success")
+"""Columns of ``tables/stability.csv``; ``*_low``/``*_high``: 95% bootstrap interval of the change (fdrl rows)."""
 
 
 def label(method: str) -> str:
@@ -25,9 +35,11 @@ def label(method: str) -> str:
 
 
 def stability_table(curves: dict[tuple[str, str], Curves], methods: list[str], tasks: list[str],
-                    cfg: ReportSection) -> list[dict]:
+                    cfg: ReportSection, seed: int = 0) -> list[dict]:
     """One row per (task, method) with Table 2's metrics; ``fdrl`` rows carry the relative change (%) of each
-    std metric against ``fedavg`` on the same task (negative = more stable); ``saturated`` flags tasks where
+    std metric against ``fedavg`` on the same task (negative = more stable) and, for mean seed std and std of AUC,
+    its 95% bootstrap interval over seeds (``change_interval``, ``cfg.bootstrap_samples`` resamples seeded from
+    ``seed``); ``saturated`` flags tasks where
     every method reached ``cfg.saturation_threshold`` early (section 4.4 omits those from Table 2), ``no_success``
     tasks where no method succeeded at any checkpoint (their stds are 0 and say nothing either)."""
     rows = []
@@ -45,8 +57,46 @@ def stability_table(curves: dict[tuple[str, str], Curves], methods: list[str], t
             ref = metrics.get("fedavg") if m == "fdrl" else None
             for key in ("mean_seed_std", "auc_of_std", "std_of_auc"):
                 row[f"d_{key}_vs_fedavg"] = relative_change(getattr(s, key), getattr(ref, key)) if ref else math.nan
+            row |= _change_intervals(c, curves[("fedavg", task)], cfg, seed) if ref else _no_intervals()
             rows.append(row)
     return rows
+
+
+def _no_intervals() -> dict:
+    return {f"d_{k}_vs_fedavg_{end}": math.nan for k in STABILITY_STATISTICS for end in ("low", "high")} | {
+        "bootstrap_samples": 0}
+
+
+def _change_intervals(ours: Curves, fedavg: Curves, cfg: ReportSection, seed: int) -> dict:
+    """The 95% bootstrap interval of ours' relative change against FedAvg in each bootstrapped std metric."""
+    out: dict = {"bootstrap_samples": cfg.bootstrap_samples}
+    for k in STABILITY_STATISTICS:
+        ci = change_interval(ours.success, fedavg.success, k, cfg.stability_window, cfg.std_ddof,
+                             cfg.bootstrap_samples, seed)
+        out[f"d_{k}_vs_fedavg_low"], out[f"d_{k}_vs_fedavg_high"] = ci.low, ci.high
+    return out
+
+
+def noise_cells(rows: list[dict]) -> Cells:
+    """Per task, F-DRL's change against FedAvg in mean seed std and std of AUC with its 95% bootstrap interval,
+    and whether the interval excludes 0 (more than noise)."""
+    header = ["Task", "Seeds (F-DRL / FedAvg)", "Δ mean seed std [95% CI]", "Δ std of AUC [95% CI]"]
+    seeds = {(r["task"], r["method"]): r["seeds"] for r in rows}
+    body = []
+    for r in rows:
+        if r["method"] != "fdrl" or ("fedavg" not in {m for t, m in seeds if t == r["task"]}):
+            continue
+        body.append([r["task"], f"{r['seeds']} / {seeds[(r['task'], 'fedavg')]}",
+                     *(_interval(r, k) for k in STABILITY_STATISTICS)])
+    return header, body
+
+
+def _interval(row: dict, key: str) -> str:
+    change, low, high = (row.get(f"d_{key}_vs_fedavg{end}", math.nan) for end in ("", "_low", "_high"))
+    if math.isnan(low) or math.isnan(high):
+        return f"{_num(change, 0, signed=True)}% [–]"
+    verdict = "lower, beyond noise" if high < 0 else "higher, beyond noise" if low > 0 else "within noise"
+    return f"{_num(change, 0, signed=True)}% [{_num(low, 0, signed=True)}, {_num(high, 0, signed=True)}] {verdict}"
 
 
 def aggregate_table(curves: dict[tuple[str, str], Curves], methods: list[str], tasks: list[str],
@@ -127,7 +177,7 @@ def markdown_table(cells: Cells) -> str:
 
 
 def weights_table(rounds: list) -> list[dict]:
-    """Per pretraining method: how selective the aggregation was (section 4.5), from its round logs."""
+    """Per pretraining method and seed: how selective the aggregation was (section 4.5), from its round logs."""
     from fdrl.evaluation.metrics import effective_clients, similarity_spread
 
     rows = []
@@ -137,7 +187,7 @@ def weights_table(rounds: list) -> list[dict]:
         n_eff = effective_clients(r.weights)
         normalised = r.weights / r.weights.sum(axis=1, keepdims=True)
         spread = similarity_spread(r.similarity) if r.similarity is not None else None
-        rows.append({"method": r.method, "rounds": len(r.rounds), "clients": len(r.clients),
+        rows.append({"method": r.method, "seed": r.seed, "rounds": len(r.rounds), "clients": len(r.clients),
                      "mean_effective_clients": float(n_eff.mean()), "min_effective_clients": float(n_eff.min()),
                      "max_weight": float(normalised.max()), "min_weight": float(normalised.min()),
                      "mean_similarity_spread": float(spread.mean()) if spread is not None else math.nan})
@@ -145,9 +195,68 @@ def weights_table(rounds: list) -> list[dict]:
 
 
 def weights_cells(rows: list[dict]) -> Cells:
-    header = ["Method", "Rounds", "Clients", "Effective clients (mean / min)", "Weight range", "Mean sim spread"]
-    body = [[label(r["method"]), str(r["rounds"]), str(r["clients"]),
+    header = ["Method", "Seed", "Rounds", "Clients", "Effective clients (mean / min)", "Weight range",
+              "Mean sim spread"]
+    body = [[label(r["method"]), str(r["seed"]), str(r["rounds"]), str(r["clients"]),
              f"{_num(r['mean_effective_clients'])} / {_num(r['min_effective_clients'])}",
              f"{_num(r['min_weight'], 3)} – {_num(r['max_weight'], 3)}", _num(r["mean_similarity_spread"], 4)]
             for r in rows]
+    return header, body
+
+
+def diagnostics_table(rounds: list) -> list[dict]:
+    """The last logged round's held-out F_phi diagnostics per (method, seed, client) (``results.DIAGNOSTICS``)."""
+    from fdrl.evaluation.results import DIAGNOSTICS
+
+    rows = []
+    for r in rounds:
+        for client, values in r.diagnostics.items():
+            logged = [k for k in range(len(r.rounds)) if any(np.isfinite(v[k]) for v in values.values())]
+            if not logged:
+                continue
+            last = logged[-1]
+            rows.append({"method": r.method, "seed": r.seed, "client": client, "round": r.rounds[last],
+                         **{k: float(values[k][last]) if k in values else math.nan for k in DIAGNOSTICS}})
+    return rows
+
+
+def diagnostics_cells(rows: list[dict]) -> Cells:
+    header = ["Method", "Seed", "Client", "Round", "MSE ratio to trivial ↓", "Wrong-action accuracy ↑",
+              "F_phi MSE", "Trivial MSE", "z std"]
+    body = [[label(r["method"]), str(r["seed"]), r["client"], str(r["round"]), _num(r["val_mse_ratio"], 3),
+             _num(r["val_wrong_action_accuracy"], 3), _num(r["val_dynamics"], 4), _num(r["val_trivial_dynamics"], 4),
+             _num(r["val_z_std"], 3)] for r in rows]
+    return header, body
+
+
+def final_fit_table(fits: list) -> list[dict]:
+    """Per (method, seed, client): the held-out diagnostics before and after the final F_phi fit."""
+    from fdrl.evaluation.results import DIAGNOSTICS
+
+    rows = []
+    for fit in fits:
+        for client in fit.before.keys() | fit.after.keys():
+            row = {"method": fit.method, "seed": fit.seed, "client": client, "epochs": fit.epochs}
+            for when, values in (("before", fit.before.get(client, {})), ("after", fit.after.get(client, {}))):
+                row |= {f"{when}_{k}": values.get(k, math.nan) for k in DIAGNOSTICS}
+            rows.append(row)
+    return sorted(rows, key=lambda r: (r["method"], r["seed"], r["client"]))
+
+
+def final_fit_cells(rows: list[dict]) -> Cells:
+    header = ["Method", "Seed", "Client", "Epochs", "MSE ratio before → after ↓", "Wrong-action acc. before → after ↑"]
+    body = [[label(r["method"]), str(r["seed"]), r["client"], str(r["epochs"]),
+             f"{_num(r['before_val_mse_ratio'], 3)} → {_num(r['after_val_mse_ratio'], 3)}",
+             f"{_num(r['before_val_wrong_action_accuracy'], 3)} → {_num(r['after_val_wrong_action_accuracy'], 3)}"]
+            for r in rows]
+    return header, body
+
+
+def deviation_cells(settings: list, with_paper: bool) -> Cells:
+    """``fdrl.config.Setting``s as a table: key, value in force (and the paper's), source, effect."""
+    from fdrl.config import format_value
+
+    header = ["Key", "Value", *(["Paper"] if with_paper else []), "Source", "Effect"]
+    body = [[s.key, format_value(s.value), *([format_value(s.paper)] if with_paper else []), s.source,
+             s.effect if s.of_the_method else f"{s.effect} (not a deviation of the method)"] for s in settings]
     return header, body

@@ -31,7 +31,7 @@ def state_path(layout: RunLayout, method: str) -> Path:
 
 
 def write_round(layout: RunLayout, method: str, log: dict[str, Any]) -> None:
-    """Write one round's log file and its TensorBoard scalars (weights, similarity, losses)."""
+    """Write one round's log file and its TensorBoard scalars (weights, similarity, losses, diagnostics)."""
     write_json(round_path(layout, method, log["round"]), log)
     scalars = {"effective_clients": log["effective_clients"], "similarity_spread": log["similarity_spread"],
                "excluded_clients": len(log["excluded"])}
@@ -43,6 +43,10 @@ def write_round(layout: RunLayout, method: str, log: dict[str, Any]) -> None:
         if epochs:
             for term in epochs[-1]:
                 scalars[f"loss_{term}/{client}"] = float(np.mean([e[term] for e in epochs]))
+    for client, values in (log.get("diagnostics") or {}).items():  # held-out F_phi vs the trivial predictor
+        for key, value in values.items():
+            if value is not None:
+                scalars[f"diagnostic_{key}/{client}"] = float(value)
     log_scalars(layout.tensorboard / "pretrain" / method, log["round"], scalars)
 
 
