@@ -33,7 +33,12 @@ def test_smoke_run_writes_every_report_file(smoke_run):
     expected = ["index.md", "index.html", "summary.json", "figures/learning_curves.png",
                 "figures/aggregation_weights.png", "tables/stability.csv", "tables/stability.md",
                 "tables/aggregate.csv", "tables/aggregate.md", "tables/aggregation.csv", "tables/aggregation.md"]
-    expected += [f"figures/pretraining_losses_{m}.png" for m in ("fdrl", "fedavg", "centralized")]
+    pretrained = ("fdrl", "fedavg", "centralized")
+    expected += [f"figures/pretraining_losses_{m}_seed0.png" for m in pretrained]
+    expected += ["tables/diagnostics.csv", "tables/final_fit.csv"]
+    expected += [f"figures/representation_diagnostics_{m}.png" for m in pretrained  # where round logs have them
+                 if "diagnostics" in json.loads((smoke_run / "pretrain" / m / "seed0" / "rounds" /
+                                                 "round_0001.json").read_text())]
     for name in expected:
         assert (report / name).is_file() and (report / name).stat().st_size > 0, name
     with open(report / "tables" / "stability.csv", newline="") as fh:
@@ -47,7 +52,8 @@ def test_smoke_run_writes_every_report_file(smoke_run):
     timing = json.loads((smoke_run / "stages" / "timing.json").read_text())
     assert {"collect", "pretrain/fdrl", "train/raw", "report"} <= set(timing)
     html = (report / "index.html").read_text()
-    assert html.count("data:image/png;base64,") == 5
+    assert html.count("data:image/png;base64,") == len(list((report / "figures").glob("*.png")))
+    assert "## Deviations from the paper" in (report / "index.md").read_text()
     assert any((smoke_run / "tensorboard").rglob("events.out.tfevents.*"))
 
 

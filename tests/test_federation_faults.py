@@ -190,7 +190,8 @@ def test_a_corrupt_round_log_names_the_real_fix(tmp_path, content):
         load_rounds(layout, "fedavg")
     message = str(info.value)
     assert "round_0001.json is corrupt" in message and "\n" not in message
-    for needle in (str(layout.pretrain("fedavg")), "stages/pretrain-fedavg.done", "fdrl pretrain --method fedavg"):
+    for needle in (str(layout.pretrain_method("fedavg")), "stages/pretrain-fedavg.done",
+                   "fdrl pretrain --method fedavg"):
         assert needle in message, (needle, message)
     assert "rerun the stage that writes it" not in message
 
