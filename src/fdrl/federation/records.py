@@ -45,9 +45,10 @@ def write_round(layout: RunLayout, method: str, log: dict[str, Any], seed: int =
         if epochs:
             for term in epochs[-1]:
                 scalars[f"loss_{term}/{client}"] = float(np.mean([e[term] for e in epochs]))
-    for client, diagnostics in log.get("diagnostics", {}).items():
-        for key, value in diagnostics.items():
-            scalars[f"diagnostic_{key}/{client}"] = value
+    for client, values in (log.get("diagnostics") or {}).items():  # held-out F_phi vs the trivial predictor
+        for key, value in values.items():
+            if value is not None:
+                scalars[f"diagnostic_{key}/{client}"] = float(value)
     log_scalars(layout.tensorboard / "pretrain" / method / f"seed{seed}", log["round"], scalars)
 
 
