@@ -203,8 +203,8 @@ def test_bf16_copies_give_autocasts_gradients_and_follow_every_update():
     for name in ("actor", "critic", "actor_target", "critic_target"):
         params = list(getattr(td3, name).parameters())
         assert all(torch.equal(c, p.detach().bfloat16()) for c, p in zip(td3.weights(name), params, strict=True))
-    _, total, _ = td3.critic_losses(batch, noise)
-    ours = td3.critic_gradients(total)
+    critic_loss, _ = td3.critic_loss(batch, noise)
+    ours = td3.gradients(critic_loss, "critic")
     with torch.autocast("cpu", dtype=torch.bfloat16):  # the reference: autocast casting the fp32 parameters
         s, a, r, s_next, done = batch
         with torch.no_grad():

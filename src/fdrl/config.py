@@ -264,6 +264,11 @@ class RLSection:
                            choices=("fp32", "bf16"))
     terminate_on_success: bool = param(False, "end a training episode at its first success and treat it as "
                                        "terminal in the TD target (MetaWorld's optional termination)")
+    local_replay_fraction: float = param(
+        0.0, "local baseline only: fraction of its representation minibatch (representation.batch_size rows for eq "
+        "1-8) drawn from the agent's replay buffer instead of its task's offline dataset; 0 = every row offline, as "
+        "section 4.2's 'all baselines use the same offline datasets' (the pretrained encoders saw only those rows); "
+        "> 0 also fits the encoder to the states the agent's own policy visits", min=0.0, max=1.0)
 
 
 @dataclass

@@ -12,12 +12,14 @@ from pathlib import Path
 
 import torch
 
-from fdrl.config import METHODS, PRETRAIN_METHODS, Config
+from fdrl.config import METHODS, PRETRAIN_METHODS, Config, downstream_tasks
 from fdrl.errors import ConfigError, DataError
+from fdrl.federation.seeds import encoder_seed
 from fdrl.io import write_text
 from fdrl.layout import RunLayout
 from fdrl.progress import NULL_PROGRESS, Progress
 from fdrl.rl.embeddings import StackedRepresentation, load_frozen
+from fdrl.rl.local import OfflineData, load_offline_data
 from fdrl.rl.networks import agent_generators
 from fdrl.rl.td3 import BatchedTD3
 from fdrl.rl.train import AgentSpec, BatchedTrainer, agent_seed
@@ -33,25 +35,38 @@ def resolve_device(name: str) -> torch.device:
 
 
 def make_agents(config: Config, layout: RunLayout, method: str) -> list[AgentSpec]:
-    """The agents of ``method``: every task of the run times ``rl.seeds`` seeds."""
+    """The agents of ``method``: every downstream task (``rl.tasks``, default all of ``run.tasks``) times
+    ``rl.seeds`` seeds."""
     return [AgentSpec(method, task, k, agent_seed(config.run.seed, task, k), layout.rl(method, task, k),
                       layout.tensorboard / "rl" / f"{method}/{task}/seed{k}")
-            for task in config.run.tasks for k in range(config.rl.seeds)]
+            for task in downstream_tasks(config) for k in range(config.rl.seeds)]
+
+
+def offline_data(config: Config, layout: RunLayout, agents: list[AgentSpec], device: torch.device) -> OfflineData:
+    """``local``'s offline datasets: the train split of each agent's task (``layout.dataset(task)``)."""
+    return load_offline_data(layout, [a.task for a in agents], config.representation, config.rl.local_replay_fraction,
+                             device)
 
 
 def build_td3(config: Config, layout: RunLayout | None, method: str, agents: list[AgentSpec],
-              device: torch.device) -> BatchedTD3:
-    """The batched TD3 of ``method``: frozen pretrained encoders, a trainable local one, or raw states."""
+              device: torch.device, offline: OfflineData | None = None) -> BatchedTD3:
+    """The batched TD3 of ``method``: frozen pretrained encoders, a trainable local one, or raw states.
+
+    RL seed k of a pretrained method loads ``layout.encoder(method, task, encoder_seed(config, k))``. ``local``
+    standardises observations with its offline data's statistics (``representation.observation_std_floor``,
+    as pretraining; identity at the default 0), loading ``offline`` if not given.
+    """
     seeds = [a.seed for a in agents]
     if method == "raw":
         return BatchedTD3(seeds, config.rl, None, device)
     if method == "local":
-        from fdrl.rl.local import representation_loss
-
-        rep = StackedRepresentation(agent_generators(seeds, 4), config.representation).to(device)
-        return BatchedTD3(seeds, config.rl, rep, device, representation_loss(rep, config.representation))
+        offline = offline_data(config, layout, agents, device) if offline is None else offline
+        rep = StackedRepresentation(agent_generators(seeds, 4), config.representation)
+        rep.obs_mean.copy_(offline.obs_mean)
+        rep.obs_std.copy_(offline.obs_std)
+        return BatchedTD3(seeds, config.rl, rep.to(device), device, config.representation)
     if method in PRETRAIN_METHODS:
-        paths = [layout.encoder(method, a.task) for a in agents]
+        paths = [layout.encoder(method, a.task, encoder_seed(config, a.seed_index)) for a in agents]
         missing = [p for p in paths if not Path(p).is_file()]
         if missing:
             raise DataError(f"encoder file {missing[0]} does not exist; run `fdrl pretrain --method {method}` first")
@@ -70,10 +85,11 @@ def train(config: Config, layout: RunLayout, method: str, progress: Progress = N
     if marker.is_file() and all((a.directory / "results.csv").is_file() for a in agents):
         return False  # (a deleted results.csv is rewritten from the final checkpoint, nothing retrained)
     device = resolve_device(config.run.device)
-    td3 = build_td3(config, layout, method, agents, device)
+    offline = offline_data(config, layout, agents, device) if method == "local" else None
+    td3 = build_td3(config, layout, method, agents, device, offline)
     checkpoint = checkpoint_path(layout, method)
     trainer = BatchedTrainer(agents, config.rl, td3, config.run.episode_steps, checkpoint,
-                             config.rl.terminate_on_success)
+                             config.rl.terminate_on_success, offline)
     if checkpoint.is_file():
         trainer.load_checkpoint(checkpoint)
         progress.info(f"train {method}: resuming {len(agents)} agents at step {trainer.step}")

@@ -10,25 +10,28 @@ action a~ (Algorithm 2 line 17); the actor loss uses z(s, pi(s)) (line 20), so t
 through the frozen F_phi into the action while F_phi's own parameters stay constant. The actor loss adds
 lambda mean(u^2) on its pre-tanh output u (``rl.actor_preactivation_penalty``, ours 0.1, 0 = TD3 as
 written), which keeps tanh from saturating (docs/rl.md, learning check).
+
+The ``local`` baseline trains its representation end to end (``fdrl.rl.local``): its own Adam at
+``representation.learning_rate`` steps E_theta and F_phi with the gradient of the TD loss plus eq 1-8 on
+offline rows; the critic Adam steps the critics only.
 """
 
 from __future__ import annotations
 
 import contextlib
 import copy
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import torch
 
-from fdrl.config import RLSection
+from fdrl.config import RepresentationSection, RLSection
 from fdrl.envs import ACTION_DIM, OBS_DIM
+from fdrl.errors import DataError
 from fdrl.rl.buffer import Batch
 from fdrl.rl.embeddings import StackedRepresentation
+from fdrl.rl.local import RepresentationBatch, representation_loss
 from fdrl.rl.networks import CastCache, StackedMLP, TwinCritic, agent_generators
 from fdrl.rl.optim import Adam
-
-AuxiliaryLoss = Callable[[Batch, torch.Tensor, torch.Tensor], torch.Tensor]
-"""``(batch, z(s), z(s')) -> per-agent loss [K]`` added to the critic loss (the ``local`` representation loss)."""
 
 
 def smoothed_target_action(next_action: torch.Tensor, noise: torch.Tensor, noise_clip: float) -> torch.Tensor:
@@ -60,14 +63,15 @@ class BatchedTD3:
     """K TD3 agents; agent k is initialised from ``seeds[k]`` exactly as it would be alone.
 
     ``representation`` is None for raw states (the ``raw`` method). It is frozen for pretrained
-    encoders; with ``auxiliary_loss`` it is trained by that loss plus the critic's TD loss (``local``).
+    encoders; with ``train_representation`` (the representation section: losses, learning rate) it is trained
+    end to end by the TD loss plus eq 1-8 (``local``).
     """
 
     def __init__(self, seeds: Sequence[int], cfg: RLSection, representation: StackedRepresentation | None,
-                 device: torch.device | str, auxiliary_loss: AuxiliaryLoss | None = None) -> None:
+                 device: torch.device | str, train_representation: RepresentationSection | None = None) -> None:
         self.cfg, self.device, self.agents = cfg, torch.device(device), len(seeds)
         self.representation = representation
-        self.auxiliary_loss = auxiliary_loss
+        self.representation_cfg = None if representation is None else train_representation
         D = representation.latent_dim if representation is not None else 0
         self.actor = StackedMLP(agent_generators(seeds, 1), [OBS_DIM + D, *cfg.hidden, ACTION_DIM], "tanh")
         self.critic = TwinCritic(agent_generators(seeds, 2), agent_generators(seeds, 3),
@@ -77,11 +81,15 @@ class BatchedTD3:
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.actor_params = list(self.actor.parameters())
-        self.trained_representation = [] if representation is None or auxiliary_loss is None else \
-            [p for p in representation.parameters() if p.requires_grad]
-        self.critic_params = list(self.critic.parameters()) + self.trained_representation
+        self.critic_params = list(self.critic.parameters())
         self.actor_optimizer = Adam(self.actor_params, lr=cfg.learning_rate)
         self.critic_optimizer = Adam(self.critic_params, lr=cfg.learning_rate)
+        self.trained_representation: list[torch.Tensor] = []
+        self.representation_optimizer: Adam | None = None
+        if self.representation_cfg is not None:  # local: E_theta and F_phi with pretraining's optimiser settings
+            self.trained_representation = [p for p in representation.parameters() if p.requires_grad]
+            self.representation_optimizer = Adam(self.trained_representation,
+                                                 lr=self.representation_cfg.learning_rate)
         self.updates = 0
         self._casts: dict[str, CastCache] = {}
 
@@ -133,15 +141,33 @@ class BatchedTD3:
 
     # ------------------------------------------------------------------ one TD3 update of every agent
 
-    def update(self, batch: Batch, target_noise: torch.Tensor) -> dict[str, torch.Tensor]:
+    @property
+    def trains_representation(self) -> bool:
+        """Whether E_theta and F_phi learn during RL (``local``); then ``update`` needs offline rows."""
+        return self.representation_optimizer is not None
+
+    def update(self, batch: Batch, target_noise: torch.Tensor,
+               representation_batch: RepresentationBatch | None = None) -> dict[str, torch.Tensor]:
         """One critic update, and every ``policy_delay``-th call an actor and target update (lines 12-22).
 
-        ``target_noise [K, B, 4]`` is each agent's unclipped N(0, target_noise^2) draw. Returns the
-        per-agent losses ``[K]`` (``actor_loss`` only on delayed updates).
+        ``target_noise [K, B, 4]`` is each agent's unclipped N(0, target_noise^2) draw. ``local`` also takes
+        ``representation_batch`` (offline rows for eq 1-8) and steps E_theta and F_phi with the gradient of
+        TD loss + representation loss. Returns the per-agent losses ``[K]`` (``actor_loss`` only on delayed
+        updates; ``representation_*`` terms for ``local``).
         """
-        critic_loss, total, z = self.critic_losses(batch, target_noise)
-        self.critic_optimizer.step(self.critic_gradients(total))
+        critic_loss, z = self.critic_loss(batch, target_noise)
         losses = {"critic_loss": critic_loss.detach()}
+        if not self.trains_representation:
+            self.critic_optimizer.step(self.gradients(critic_loss, "critic"))
+        else:
+            if representation_batch is None:
+                raise ValueError("a BatchedTD3 that trains its representation needs a representation_batch")
+            rep_loss, rep_terms = representation_loss(self.representation, self.representation_cfg,
+                                                      representation_batch)
+            critic_grads, rep_grads = self.end_to_end_gradients(critic_loss + rep_loss)
+            self.critic_optimizer.step(critic_grads)  # the critics: TD loss only (eq 1-8 do not reach them)
+            self.representation_optimizer.step(rep_grads)  # E_theta, F_phi: TD loss + eq 1-8
+            losses |= rep_terms
 
         self.updates += 1
         if self.updates % self.cfg.policy_delay == 0:
@@ -153,19 +179,19 @@ class BatchedTD3:
             losses |= actor_terms
         return losses
 
-    def critic_losses(self, batch: Batch, target_noise: torch.Tensor
-                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        """(critic loss [K], loss to minimise [K] (plus the auxiliary loss), z(s)), lines 13-18.
+    def critic_loss(self, batch: Batch, target_noise: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(critic loss [K], z(s)), lines 13-18.
 
         z(s) and z(s') are computed once per update; with a frozen representation no graph is built for them.
+        For ``local`` z(s) keeps its graph (the TD loss reaches E_theta and F_phi); the target's z(s') does not.
         """
         cfg = self.cfg
         s, a, r, s_next, done = batch
         with self._autocast():
-            trains_rep = self.auxiliary_loss is not None
-            with torch.set_grad_enabled(trains_rep):
-                z, z_next_graph = self.embed(s), self.embed(s_next)
-            z_next = None if z_next_graph is None else z_next_graph.detach()
+            with torch.set_grad_enabled(self.trains_representation):
+                z = self.embed(s)
+            with torch.no_grad():
+                z_next = self.embed(s_next)
             with torch.no_grad():
                 a_next = smoothed_target_action(self.actor_target(self.actor_input(s_next, z_next),
                                                                   self.weights("actor_target")),
@@ -176,15 +202,13 @@ class BatchedTD3:
 
             q1, q2 = self.critic(self.critic_input(s, a, z), self.weights("critic"))
             critic_loss = per_agent_mse(q1.float(), y) + per_agent_mse(q2.float(), y)
-            total = critic_loss
-            if trains_rep:
-                total = total + self.auxiliary_loss(batch, z, z_next_graph)
-        return critic_loss, total, z
+        return critic_loss, z
 
-    def critic_gradients(self, total: torch.Tensor) -> list[torch.Tensor]:
-        """Gradients of the critic loss for the critic optimiser's parameters (the critics, plus ``local``'s
-        representation)."""
-        return self.gradients(total, "critic", self.trained_representation)
+    def end_to_end_gradients(self, loss: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """``local``: the gradients of ``loss`` (TD loss + eq 1-8) for the critics and for E_theta and F_phi."""
+        grads = self.gradients(loss, "critic", self.trained_representation)
+        n = len(self.critic_params)
+        return grads[:n], grads[n:]
 
     def actor_loss(self, s: torch.Tensor, z: torch.Tensor | None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Per-agent actor loss [K] and its terms: -Q1(s, pi(s)) (line 20) + lambda mean(u^2).
@@ -217,7 +241,7 @@ class BatchedTD3:
         state = {}
         for name, module in self._modules().items():
             state.update({f"{name}.{k}": v for k, v in module.state_dict().items()})
-        for name, opt in (("actor_optimizer", self.actor_optimizer), ("critic_optimizer", self.critic_optimizer)):
+        for name, opt in self._optimizers().items():
             state.update({f"{name}.{k}": v for k, v in opt.state_dict().items()})
         state["updates"] = torch.tensor([self.updates], dtype=torch.int64)
         return state
@@ -226,10 +250,19 @@ class BatchedTD3:
         for name, module in self._modules().items():
             prefix = f"{name}."
             module.load_state_dict({k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)})
-        for name, opt in (("actor_optimizer", self.actor_optimizer), ("critic_optimizer", self.critic_optimizer)):
+        if self.trains_representation and "representation_optimizer.0.exp_avg" not in state:
+            raise DataError("the checkpoint holds no representation_optimizer (it predates local's own representation "
+                            "optimiser); delete rl/local/checkpoint.safetensors to start over")
+        for name, opt in self._optimizers().items():
             prefix = f"{name}."
             opt.load_state_dict({k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)})
         self.updates = int(state["updates"][0])
+
+    def _optimizers(self) -> dict[str, Adam]:
+        optimizers = {"actor_optimizer": self.actor_optimizer, "critic_optimizer": self.critic_optimizer}
+        if self.representation_optimizer is not None:
+            optimizers["representation_optimizer"] = self.representation_optimizer
+        return optimizers
 
     def _modules(self) -> dict[str, torch.nn.Module]:
         modules = {"actor": self.actor, "critic": self.critic, "actor_target": self.actor_target,

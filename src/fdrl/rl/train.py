@@ -2,7 +2,8 @@
 
 Every agent owns its environments (training and evaluation), its replay rows and a numpy generator
 from which all of its randomness is drawn (warm-up actions, exploration noise, minibatch indices,
-target smoothing noise), so agent k behaves exactly as it would alone with the same seed.
+target smoothing noise, and for ``local`` the offline rows, pairs and wrong actions of eq 1-8), so
+agent k behaves exactly as it would alone with the same seed.
 
 Checkpoints (one safetensors file for the batch) hold the networks, Adam states, replay buffers,
 generator states and results; environments are restored by replaying their resets and the actions
@@ -26,6 +27,7 @@ from fdrl.io import atomic_path, write_text
 from fdrl.live import log_scalars
 from fdrl.progress import NULL_PROGRESS, Progress
 from fdrl.rl.buffer import Batch, StackedReplayBuffer
+from fdrl.rl.local import OfflineData, RepresentationBatch
 from fdrl.rl.td3 import BatchedTD3
 
 RESULT_COLUMNS = ("method", "task", "seed", "step", "success", "return")
@@ -70,11 +72,19 @@ def _obs(x) -> np.ndarray:
 
 
 class BatchedTrainer:
-    """Trains ``agents`` with one ``BatchedTD3``; ``run`` steps to ``cfg.total_steps``."""
+    """Trains ``agents`` with one ``BatchedTD3``; ``run`` steps to ``cfg.total_steps``.
+
+    ``offline``: the agents' offline datasets, needed (and only used) when ``td3`` trains its representation
+    (``local``, ``fdrl.rl.local``).
+    """
 
     def __init__(self, agents: list[AgentSpec], cfg: RLSection, td3: BatchedTD3, episode_steps: int,
-                 checkpoint: Path | None, terminate_on_success: bool = False) -> None:
+                 checkpoint: Path | None, terminate_on_success: bool = False,
+                 offline: OfflineData | None = None) -> None:
+        if td3.trains_representation and offline is None:
+            raise ValueError("a trainer of a BatchedTD3 that trains its representation needs its offline data")
         self.agents, self.cfg, self.td3 = agents, cfg, td3
+        self.offline = offline if td3.trains_representation else None
         self.episode_steps, self.checkpoint_path = episode_steps, checkpoint
         self.terminate_on_success = terminate_on_success
         K = len(agents)
@@ -134,9 +144,17 @@ class BatchedTrainer:
         noise = torch.as_tensor(noise * np.float32(self.cfg.target_noise), device=self.td3.device)
         return self.buffer.sample(indices), noise
 
+    def sample_representation_batch(self) -> RepresentationBatch:
+        """``local``: each agent's offline (and ``rl.local_replay_fraction`` replay) rows for eq 1-8, drawn from
+        its own generator after its minibatch and noise."""
+        draws = [self.offline.draw(k, rng, self.buffer.size) for k, rng in enumerate(self.rngs)]
+        return self.offline.gather(draws, self.buffer)
+
     def train_step(self) -> None:
-        """One batched TD3 update of every agent on its own minibatch."""
-        self.last_losses = self.td3.update(*self.sample_minibatch())
+        """One batched TD3 update of every agent on its own minibatch (and, for ``local``, its offline rows)."""
+        batch, noise = self.sample_minibatch()
+        representation_batch = None if self.offline is None else self.sample_representation_batch()
+        self.last_losses = self.td3.update(batch, noise, representation_batch)
 
     # ------------------------------------------------------------------ evaluation
 
