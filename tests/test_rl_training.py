@@ -1,19 +1,25 @@
-"""The training loop on real MetaWorld: batched == single, resume after a kill, the train stage of all five methods."""
+"""The training loop on real MetaWorld: batched == single, resume after a kill, the train stage of all five methods,
+the local baseline's offline representation data, rl.tasks and per-seed encoders."""
 
 from __future__ import annotations
 
 import csv
+import json
+import shutil
 
 import numpy as np
 import pytest
 import torch
 
 from fdrl.config import METHODS, PRETRAIN_METHODS, load_config
+from fdrl.data import load_client_data
 from fdrl.errors import DataError
+from fdrl.federation.seeds import encoder_seed
 from fdrl.io import load_tensors
 from fdrl.layout import RunLayout
 from fdrl.rl import stage
 from fdrl.rl.embeddings import StackedRepresentation
+from fdrl.rl.local import OfflineData
 from fdrl.rl.networks import agent_generators
 from fdrl.rl.td3 import BatchedTD3
 from fdrl.rl.train import AgentSpec, BatchedTrainer
@@ -30,9 +36,32 @@ def _config(steps: int, *extra: str):
                               f"rl.checkpoint_every={steps}", *TINY, *extra])
 
 
-def _trainer(cfg, agents, checkpoint=None) -> BatchedTrainer:
-    td3 = BatchedTD3([a.seed for a in agents], cfg.rl, None, "cpu")
-    return BatchedTrainer(agents, cfg.rl, td3, cfg.run.episode_steps, checkpoint)
+def _trainer(cfg, agents, checkpoint=None, offline: OfflineData | None = None) -> BatchedTrainer:
+    """A raw trainer, or with ``offline`` (the agents' offline tables) a local one."""
+    if offline is None:
+        td3 = BatchedTD3([a.seed for a in agents], cfg.rl, None, "cpu")
+    else:
+        td3 = stage.build_td3(cfg, None, "local", agents, torch.device("cpu"), offline)
+    return BatchedTrainer(agents, cfg.rl, td3, cfg.run.episode_steps, checkpoint, offline=offline)
+
+
+@pytest.fixture(scope="module")
+def offline_tables(small_datasets):
+    """The train splits of reach-v3 and of drawer-close-v3 (cut to 170 rows: the agents' tables differ in length)."""
+    layout, _ = small_datasets
+    reach = load_client_data(layout.dataset(TASKS[0]), TASKS[0]).train
+    drawer = load_client_data(layout.dataset(TASKS[1]), TASKS[1]).train
+    assert len(reach) > 170
+    return {TASKS[0]: reach, TASKS[1]: drawer.take(np.arange(170))}
+
+
+def _offline(cfg, tables, agents) -> OfflineData:
+    return OfflineData([tables[a.task] for a in agents], cfg.representation.batch_size,
+                       cfg.rl.local_replay_fraction)
+
+
+def _state(trainer: BatchedTrainer) -> dict[str, torch.Tensor]:
+    return trainer.td3.state_dict()
 
 
 def _rows(path) -> list[dict[str, str]]:
@@ -44,47 +73,73 @@ def _agents(tmp_path, tasks=TASKS) -> list[AgentSpec]:
     return [AgentSpec("raw", t, 0, 11 + i, tmp_path / t) for i, t in enumerate(tasks)]
 
 
-def test_two_batched_agents_equal_two_single_runs(tmp_path):
+@pytest.mark.parametrize("method", ["raw", "local"])
+def test_two_batched_agents_equal_two_single_runs(tmp_path, offline_tables, method):
+    """Local's agents have offline tables of different lengths (300 and 170 rows): padding changes nothing."""
     cfg = _config(200)
     agents = _agents(tmp_path)
-    batched = _trainer(cfg, agents)
+    local = method == "local"
+    batched = _trainer(cfg, agents, offline=_offline(cfg, offline_tables, agents) if local else None)
     batched.run()
     for k, agent in enumerate(agents):
-        single = _trainer(cfg, [agent])
+        single = _trainer(cfg, [agent], offline=_offline(cfg, offline_tables, [agent]) if local else None)
         single.run()
         for pb, ps in zip(batched.td3.actor.parameters(), single.td3.actor.parameters(), strict=True):
             assert torch.allclose(pb[k], ps[0], rtol=1e-4, atol=1e-5)
         for pb, ps in zip(batched.td3.critic.parameters(), single.td3.critic.parameters(), strict=True):
             assert torch.allclose(pb[[k, 2 + k]], ps[[0, 1]], rtol=1e-4, atol=1e-5)
+        if local:
+            for pb, ps in zip(batched.td3.representation.parameters(), single.td3.representation.parameters(),
+                              strict=True):
+                assert torch.allclose(pb[k], ps[0], rtol=1e-4, atol=1e-5)
+            assert torch.allclose(batched.last_losses["representation_loss"][k],
+                                  single.last_losses["representation_loss"][0], rtol=1e-4)
         assert np.allclose(batched.buffer.data["actions"][k].numpy(), single.buffer.data["actions"][0].numpy(),
                            atol=1e-4)
         assert [r[0] for r in batched.results[k]] == [100, 200]
         assert np.allclose(np.array(batched.results[k]), np.array(single.results[0]), atol=1e-3)
 
 
-def test_resume_after_interruption_gives_the_same_results(tmp_path):
+@pytest.mark.parametrize("method", ["raw", "local"])
+def test_resume_after_interruption_gives_the_same_results(tmp_path, offline_tables, method):
     cfg = _config(200, "rl.checkpoint_every=80")
-    uninterrupted = _trainer(cfg, _agents(tmp_path / "a", TASKS[1:]))
+
+    def trainer(directory, checkpoint=None):
+        agents = _agents(directory, TASKS[1:])
+        return _trainer(cfg, agents, checkpoint, _offline(cfg, offline_tables, agents) if method == "local" else None)
+
+    uninterrupted = trainer(tmp_path / "a")
     uninterrupted.run()
 
     checkpoint = tmp_path / "b" / "checkpoint.safetensors"
-    killed = _trainer(cfg, _agents(tmp_path / "b", TASKS[1:]), checkpoint)
+    killed = trainer(tmp_path / "b", checkpoint)
     killed.run(stop_at=130)  # last checkpoint at step 80, in the middle of an episode (50 steps each)
     assert killed.step == 130
-    resumed = _trainer(cfg, _agents(tmp_path / "b", TASKS[1:]), checkpoint)
+    resumed = trainer(tmp_path / "b", checkpoint)
     resumed.load_checkpoint(checkpoint)
     assert resumed.step == 80 and resumed.td3.updates == 80 - 60
+    if method == "local":  # local's representation optimiser (its Adam moments and steps) is in the checkpoint
+        saved = load_tensors(checkpoint)
+        assert float(saved["representation_optimizer.0.step"]) == 80 - 60
+        moments = resumed.td3.representation_optimizer.exp_avgs[0]
+        assert moments.abs().sum() > 0 and torch.equal(moments, saved["representation_optimizer.0.exp_avg"])
     resumed.run()
     assert resumed.results == uninterrupted.results
-    for pa, pb in zip(uninterrupted.td3.actor.parameters(), resumed.td3.actor.parameters(), strict=True):
-        assert torch.allclose(pa, pb, atol=1e-6)
+    want, got = _state(uninterrupted), _state(resumed)  # bit-identical: every network and Adam state
+    assert want.keys() == got.keys() and [k for k in want if not torch.equal(want[k], got[k])] == []
     rows = _rows(tmp_path / "b" / TASKS[1] / "results.csv")
     assert [int(r["step"]) for r in rows] == [100, 200]
 
 
+def _copy_datasets(source: RunLayout, layout: RunLayout, tasks) -> None:
+    for task in tasks:
+        shutil.copytree(source.dataset(task), layout.dataset(task))
+
+
 @pytest.fixture(scope="module")
-def encoder_run(tmp_path_factory):
-    """A run directory holding random-initialised encoder files for every pretrained method (real files)."""
+def encoder_run(tmp_path_factory, small_datasets):
+    """A run directory holding random-initialised encoder files for every pretrained method (real files) and the
+    offline dataset (local trains its representation on it)."""
     from fdrl.representation.networks import build_networks, save_representation
 
     cfg = _config(100, "run.tasks=reach-v3", "representation.encoder_hidden=16,16",
@@ -93,7 +148,9 @@ def encoder_run(tmp_path_factory):
     for i, method in enumerate(PRETRAIN_METHODS):
         for task in cfg.run.tasks:
             torch.manual_seed(i)
-            save_representation(layout.encoder(method, task), *build_networks(cfg.representation))
+            save_representation(layout.encoder(method, task, encoder_seed(cfg, 0)),
+                                *build_networks(cfg.representation))
+    _copy_datasets(small_datasets[0], layout, cfg.run.tasks)
     return cfg, layout
 
 
@@ -112,7 +169,7 @@ def test_train_stage_of_each_method_writes_its_results(encoder_run, method):
     # the checkpoint's encoder: frozen methods keep the file's weights, local trains its own from scratch
     saved = load_tensors(stage.checkpoint_path(layout, method))
     if method in PRETRAIN_METHODS:
-        original = load_tensors(layout.encoder(method, TASKS[0]))
+        original = load_tensors(layout.encoder(method, TASKS[0], encoder_seed(cfg, 0)))
         assert torch.equal(saved["representation.encoder.layers.0.weight"][0], original["encoder.net.0.weight"].t())
     elif method == "local":
         agents = stage.make_agents(cfg, layout, method)
@@ -125,6 +182,128 @@ def test_missing_encoder_file_names_the_pretrain_command(tmp_path):
     cfg = _config(100)
     with pytest.raises(DataError, match="fdrl pretrain --method fdrl"):
         stage.train(cfg, RunLayout(tmp_path), "fdrl")
+
+
+def test_missing_dataset_of_a_local_agent_names_the_collect_command(tmp_path):
+    cfg = _config(100)
+    with pytest.raises(DataError, match=r"reach-v3.*fdrl collect") as info:
+        stage.train(cfg, RunLayout(tmp_path), "local")
+    assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("per_seed", [True, False])
+def test_rl_seed_k_loads_the_encoders_of_its_pretraining_seed(tmp_path, per_seed):
+    """federation.pretrain_per_seed: RL seed k uses pretrain/<method>/seed<k>/encoders/<task>; else seed0's."""
+    from fdrl.representation.networks import build_networks, save_representation
+
+    cfg = _config(100, "rl.seeds=2", f"federation.pretrain_per_seed={str(per_seed).lower()}",
+                  "representation.encoder_hidden=8,8", "representation.dynamics_hidden=8,8")
+    layout = RunLayout(tmp_path)
+    for seed in (0, 1) if per_seed else (0,):
+        for i, task in enumerate(TASKS):
+            torch.manual_seed(10 * seed + i)
+            save_representation(layout.encoder("fedavg", task, seed), *build_networks(cfg.representation))
+    agents = stage.make_agents(cfg, layout, "fedavg")
+    assert [(a.task, a.seed_index) for a in agents] == [(t, k) for t in TASKS for k in (0, 1)]
+    td3 = stage.build_td3(cfg, layout, "fedavg", agents, torch.device("cpu"))
+    weights = td3.representation.encoder.layers[0].weight
+    for k, agent in enumerate(agents):
+        expected_seed = agent.seed_index if per_seed else 0
+        file = load_tensors(layout.encoder("fedavg", agent.task, expected_seed))
+        assert torch.equal(weights[k], file["encoder.net.0.weight"].t()), (agent.task, agent.seed_index)
+    assert not torch.equal(weights[0], weights[1]) if per_seed else torch.equal(weights[0], weights[1])
+
+
+def test_rl_tasks_trains_only_the_listed_tasks_agents(tmp_path):
+    """rl.tasks = one client: only that task's agents train (run.tasks still lists both clients)."""
+    cfg = _config(100, f"rl.tasks={TASKS[1]}")
+    layout = RunLayout(tmp_path)
+    assert [a.task for a in stage.make_agents(cfg, layout, "raw")] == [TASKS[1]]
+    assert stage.train(cfg, layout, "raw") is True
+    assert [r["task"] for r in _rows(layout.rl("raw", TASKS[1], 0) / "results.csv")] == [TASKS[1]]
+    assert not (layout.root / "rl" / "raw" / TASKS[0]).exists()
+    from safetensors import safe_open
+
+    with safe_open(str(stage.checkpoint_path(layout, "raw")), framework="pt") as fh:
+        assert [a[1] for a in json.loads(fh.metadata()["state"])["agents"]] == [TASKS[1]]
+
+
+# ----------------------------------------------------------------------------- local: its representation's data
+
+
+def _rows_of(table, x: torch.Tensor, field: str) -> np.ndarray:
+    """For each row of ``x`` [B, ...] the index of the equal row of ``table.<field>`` (-1 if none)."""
+    values = np.asarray(getattr(table, field), np.float32).reshape(len(table), -1)
+    rows = x.reshape(len(x), -1).numpy()
+    equal = (values[None] == rows[:, None]).all(-1)
+    return np.where(equal.any(1), equal.argmax(1), -1)
+
+
+def _local_trainer(cfg, tmp_path, small_datasets) -> BatchedTrainer:
+    """A local trainer of both tasks built as the train stage builds it, from the run directory's datasets."""
+    layout = RunLayout(tmp_path / "run")
+    _copy_datasets(small_datasets[0], layout, TASKS)
+    agents = stage.make_agents(cfg, layout, "local")
+    offline = stage.offline_data(cfg, layout, agents, torch.device("cpu"))
+    td3 = stage.build_td3(cfg, layout, "local", agents, torch.device("cpu"), offline)
+    return BatchedTrainer(agents, cfg.rl, td3, cfg.run.episode_steps, None, offline=offline)
+
+
+def test_local_draws_its_representation_rows_from_the_offline_dataset(tmp_path, small_datasets):
+    cfg = _config(70)  # 10 updates
+    trainer = _local_trainer(cfg, tmp_path, small_datasets)
+    assert trainer.td3.representation_optimizer.lr == cfg.representation.learning_rate == 1e-4
+    assert trainer.td3.critic_optimizer.lr == cfg.rl.learning_rate == 3e-4
+    tables = [load_client_data(small_datasets[0].dataset(a.task), a.task).train for a in trainer.agents]
+    seen = []
+    update = trainer.td3.update
+
+    def recording(batch, noise, representation_batch=None):
+        seen.append(representation_batch)
+        return update(batch, noise, representation_batch)
+
+    trainer.td3.update = recording
+    trainer.run()
+    assert len(seen) == 70 - 60 and all(b is not None for b in seen)
+    for rb in seen:
+        assert rb.first.observations.shape == (2, 128, 39) == rb.second.observations.shape  # representation.batch_size
+        for k, table in enumerate(tables):  # every row is a row of the agent's own task's train split
+            for part in (rb.first, rb.second):
+                idx = _rows_of(table, part.observations[k], "observations")
+                assert (idx >= 0).all()
+                assert torch.equal(part.next_observations[k], torch.as_tensor(table.next_observations[idx]))
+                assert torch.equal(part.actions[k], torch.as_tensor(table.actions[idx]))
+                assert torch.equal(part.rewards[k], torch.as_tensor(table.rewards[idx]))
+            wrong = rb.wrong[k].numpy()  # eq 7's wrong actions: a derangement within the batch
+            assert sorted(wrong) == list(range(128)) and (wrong != np.arange(128)).all()
+        assert not torch.equal(rb.first.observations, rb.second.observations)  # (t1, t2): independent batches
+
+    # the indices drawn are within each agent's own dataset and gather exactly its rows
+    draws = [trainer.offline.draw(k, rng, trainer.buffer.size) for k, rng in enumerate(trainer.rngs)]
+    rb = trainer.offline.gather(draws, trainer.buffer)
+    for k, (draw, table) in enumerate(zip(draws, tables, strict=True)):
+        for idx, part in ((draw.first_offline, rb.first), (draw.second_offline, rb.second)):
+            assert len(idx) == 128 and idx.min() >= 0 and idx.max() < len(table)
+            assert torch.equal(part.observations[k], torch.as_tensor(table.observations[idx]))
+
+
+def test_local_replay_fraction_mixes_the_stated_number_of_replay_rows(tmp_path, small_datasets):
+    cfg = _config(70, "rl.local_replay_fraction=0.25")
+    trainer = _local_trainer(cfg, tmp_path, small_datasets)
+    trainer.run()  # fills the replay buffer (and checks the mixed batches train)
+    assert np.isfinite(trainer.last_losses["representation_loss"].numpy()).all()
+    tables = [load_client_data(small_datasets[0].dataset(a.task), a.task).train for a in trainer.agents]
+    draws = [trainer.offline.draw(k, rng, trainer.buffer.size) for k, rng in enumerate(trainer.rngs)]
+    rb = trainer.offline.gather(draws, trainer.buffer)
+    replay = trainer.buffer.data
+    for k, (draw, table) in enumerate(zip(draws, tables, strict=True)):
+        for part, offline_idx, replay_idx in ((rb.first, draw.first_offline, draw.first_replay),
+                                              (rb.second, draw.second_offline, draw.second_replay)):
+            assert (len(offline_idx), len(replay_idx)) == (96, 32)  # round(0.25 * 128) rows from the replay buffer
+            assert torch.equal(part.observations[k, :96], torch.as_tensor(table.observations[offline_idx]))
+            assert torch.equal(part.observations[k, 96:], replay["observations"][k, replay_idx])
+            assert torch.equal(part.actions[k, 96:], replay["actions"][k, replay_idx])
+            assert (_rows_of(table, part.observations[k, 96:], "observations") == -1).all()  # not offline rows
 
 
 class _Recorder:
@@ -143,13 +322,14 @@ class _Recorder:
         self.calls.append(("info", message))
 
 
-def test_methods_trained_side_by_side_equal_one_after_another(tmp_path):
+def test_methods_trained_side_by_side_equal_one_after_another(tmp_path, small_datasets):
     from fdrl import pipeline
 
     outputs = {}
     for workers in (1, 2):
         cfg = _config(100, "run.tasks=reach-v3", f"rl.parallel_methods={workers}")
         layout, progress = RunLayout(tmp_path / f"workers{workers}"), _Recorder()
+        _copy_datasets(small_datasets[0], layout, cfg.run.tasks)
         results = pipeline.train_all(cfg, layout, ["raw", "local"], progress)
         assert [(m, did) for m, did, _ in results] == [("raw", True), ("local", True)]
         outputs[workers] = {m: ((layout.rl(m, "reach-v3", 0) / "results.csv").read_bytes(),

@@ -241,3 +241,66 @@ def test_actor_preactivation_penalty_adds_lambda_mean_u_squared_and_pulls_u_back
         loss, _ = penalised.actor_loss(s, None)
         penalised.actor_optimizer.step(penalised.gradients(loss, "actor"))
     assert penalised.actor.pre_activation(s).abs().mean() < 0.5 * before
+
+
+# ----------------------------------------------------------------------------- local: end-to-end representation
+
+
+def _local(K: int = 2):
+    """A local BatchedTD3 (default representation section: Adam 1e-4, batch 128) and an offline batch for it."""
+    import numpy as np
+
+    from fdrl.data import Transitions
+    from fdrl.rl.buffer import StackedReplayBuffer
+    from fdrl.rl.embeddings import StackedRepresentation
+    from fdrl.rl.local import OfflineData
+
+    rep_cfg = RepresentationSection()
+    rep = StackedRepresentation(agent_generators(list(range(K)), 4), rep_cfg)
+    td3 = BatchedTD3(list(range(K)), SMALL, rep, "cpu", rep_cfg)
+    rng = np.random.default_rng(0)
+    f32 = np.float32
+    tables = [Transitions(rng.standard_normal((n, 39)).astype(f32), rng.uniform(-1, 1, (n, 4)).astype(f32),
+                          rng.standard_normal(n).astype(f32), rng.standard_normal((n, 39)).astype(f32),
+                          np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, np.int64), np.zeros(n, bool))
+              for n in (200, 150)[:K]]
+    offline = OfflineData(tables, rep_cfg.batch_size, 0.0)
+    replay = StackedReplayBuffer(K, 4, 39, 4, "cpu")
+    rngs = [np.random.default_rng(k) for k in range(K)]
+    return td3, offline.gather([offline.draw(k, g, 1) for k, g in enumerate(rngs)], replay)
+
+
+def test_local_td_loss_gradient_reaches_encoder_and_dynamics():
+    td3, _ = _local()
+    critic_loss, _ = td3.critic_loss(_batch(2), torch.zeros(2, 8, 4))
+    critic_grads, rep_grads = td3.end_to_end_gradients(critic_loss)  # the TD loss alone
+    names = [n for n, p in td3.representation.named_parameters() if p.requires_grad]
+    assert len(rep_grads) == len(names) and any(n.startswith("encoder.") for n in names)
+    assert any(n.startswith("dynamics.") for n in names)
+    for name, grad in zip(names, rep_grads, strict=True):
+        assert grad.abs().sum() > 0, name  # E_theta (through z(s)) and F_phi (through z(s, a)) both get TD gradient
+    assert len(critic_grads) == len(list(td3.critic.parameters()))
+
+
+def test_local_representation_has_its_own_adam_at_the_representation_learning_rate():
+    """The critic Adam steps the critics only (rl.learning_rate); E_theta and F_phi take Adam steps of
+    representation.learning_rate = 1e-4 on TD loss + eq 1-8 (Adam's first step moves each weight by ~lr)."""
+    td3, offline_batch = _local()
+    assert offline_batch.first.observations.shape == (2, 128, 39)  # representation.batch_size rows
+    assert td3.representation_optimizer.lr == RepresentationSection().learning_rate == 1e-4
+    assert td3.critic_optimizer.lr == SMALL.learning_rate
+    rep_ids = {id(p) for p in td3.representation.parameters()}
+    assert not rep_ids & {id(p) for p in td3.critic_optimizer.params}
+    assert rep_ids == {id(p) for p in td3.representation_optimizer.params}
+
+    rep_before, critic_before = _params(td3.representation), _params(td3.critic)
+    losses = td3.update(_batch(2), torch.zeros(2, 8, 4), offline_batch)
+    rep_step = max(float((p - b).abs().max()) for b, p in zip(rep_before, td3.representation.parameters(),
+                                                             strict=True))
+    critic_step = max(float((p - b).abs().max()) for b, p in zip(critic_before, td3.critic.parameters(), strict=True))
+    assert rep_step == pytest.approx(1e-4, rel=1e-3) and critic_step == pytest.approx(SMALL.learning_rate, rel=1e-3)
+    assert set(losses) >= {"critic_loss", "representation_loss", "representation_state_total",
+                           "representation_state_action_total"}
+    assert float(td3.representation_optimizer.steps[0]) == 1.0
+    with pytest.raises(ValueError, match="representation_batch"):
+        td3.update(_batch(2), torch.zeros(2, 8, 4))
