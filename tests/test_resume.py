@@ -23,6 +23,7 @@ import pytest
 
 from fdrl.cli import main
 from fdrl.io import load_arrays, load_tensors, read_json
+from fdrl.layout import RunLayout
 
 from .flower_processes import alive, process_tree
 
@@ -35,6 +36,7 @@ TRAIN = ["train", "--method", "raw", "--preset", "smoke", "--set", "run.tasks=re
          "--set", "run.episode_steps=50", "--set", "rl.total_steps=300", "--set", "rl.learning_starts=100",
          "--set", "rl.checkpoint_every=100", "--set", "rl.eval_every=100", "--set", "rl.batch_size=32"]
 
+ENCODERS = str(RunLayout(Path()).encoder("fdrl", "*", 0))  # pretrain/fdrl/seed0/encoders/*.safetensors
 pytestmark = pytest.mark.slow
 
 
@@ -119,7 +121,7 @@ def test_pretrain_killed_mid_run_resumes_to_identical_outputs(two_runs):
     finish(start(PRETRAIN, killed))  # the same command again
     finish(reference)
 
-    for pattern in ("pretrain/fdrl/rounds/*.json", "pretrain/fdrl/encoders/*.safetensors"):
+    for pattern in ("pretrain/fdrl/rounds/*.json", ENCODERS):
         got, want = files(killed, pattern), files(ref, pattern)
         assert got.keys() == want.keys() and got == want, pattern
     assert len(files(ref, "pretrain/fdrl/rounds/*.json")) == 8
@@ -236,7 +238,7 @@ def test_flower_engine_pretrain_killed_resumes_to_the_embedded_result(two_runs):
 
     finish(start([*PRETRAIN, "--engine", "flower"], killed))
     finish(embedded)
-    for pattern in ("pretrain/fdrl/rounds/*.json", "pretrain/fdrl/encoders/*.safetensors"):
+    for pattern in ("pretrain/fdrl/rounds/*.json", ENCODERS):
         got, want = files(killed, pattern), files(ref, pattern)
         assert got.keys() == want.keys() and got == want, pattern
 

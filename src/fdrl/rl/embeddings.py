@@ -1,6 +1,6 @@
 """The representation inputs of the agents, stacked over K agents: z(s) = E_theta(s), z(s, a) = F_phi(z(s), a).
 
-Built either from the frozen encoder files that pretraining writes (``layout.encoder(method, task)``,
+Built either from the frozen encoder files that pretraining writes (``layout.encoder(method, task, seed)``,
 the encoder file contract: safetensors with ``encoder.net.<i>.weight|bias``, ``encoder.obs_mean``,
 ``encoder.obs_std``, ``dynamics.net.<i>.weight|bias`` and metadata ``dynamics_form``), or freshly
 initialised and trainable (the ``local`` end-to-end baseline). Different agents may hold different
