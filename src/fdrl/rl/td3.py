@@ -192,7 +192,6 @@ class BatchedTD3:
                 z = self.embed(s)
             with torch.no_grad():
                 z_next = self.embed(s_next)
-            with torch.no_grad():
                 a_next = smoothed_target_action(self.actor_target(self.actor_input(s_next, z_next),
                                                                   self.weights("actor_target")),
                                                 target_noise, cfg.target_noise_clip)
