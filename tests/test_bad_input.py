@@ -21,6 +21,7 @@ import pytest
 
 from fdrl.cli import main
 from fdrl.errors import DataError
+from fdrl.layout import RunLayout
 
 REPO = Path(__file__).resolve().parents[1]
 FDRL = Path(sys.executable).with_name("fdrl")
@@ -336,7 +337,7 @@ ENCODER_DAMAGE = {
 def test_train_with_damaged_encoder_stops_with_one_line(capsys, pretrained_run, tmp_path, damage):
     root = tmp_path / "run"
     shutil.copytree(pretrained_run, root)
-    encoder = root / "pretrain" / "fdrl" / "encoders" / f"{TASK}.safetensors"
+    encoder = RunLayout(root).encoder("fdrl", TASK, 0)
     change, needle = ENCODER_DAMAGE[damage]
     change(encoder)
     before = snapshot(root)
@@ -348,9 +349,9 @@ def test_train_with_damaged_encoder_stops_with_one_line(capsys, pretrained_run, 
 def test_deleted_encoder_is_rewritten_identically_without_redoing_rounds(capsys, pretrained_run, tmp_path):
     root = tmp_path / "run"
     shutil.copytree(pretrained_run, root)
-    encoder = root / "pretrain" / "fdrl" / "encoders" / f"{TASK}.safetensors"
+    encoder = RunLayout(root).encoder("fdrl", TASK, 0)
     original = encoder.read_bytes()
-    rounds = {p: p.stat().st_mtime_ns for p in (root / "pretrain" / "fdrl" / "rounds").glob("*.json")}
+    rounds = {p: p.stat().st_mtime_ns for p in RunLayout(root).rounds("fdrl", 0).glob("*.json")}
     encoder.unlink()
     rc, _, err = fdrl(capsys, "train", "--method", "fdrl", "--set", "rl.total_steps=1", "--out", root)
     assert_one_line_error(rc, err, "different config")  # (options on an existing run dir are refused)

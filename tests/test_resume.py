@@ -37,6 +37,8 @@ TRAIN = ["train", "--method", "raw", "--preset", "smoke", "--set", "run.tasks=re
          "--set", "rl.checkpoint_every=100", "--set", "rl.eval_every=100", "--set", "rl.batch_size=32"]
 
 ENCODERS = str(RunLayout(Path()).encoder("fdrl", "*", 0))  # pretrain/fdrl/seed0/encoders/*.safetensors
+ROUNDS = str(RunLayout(Path()).rounds("fdrl", 0) / "*.json")  # pretrain/fdrl/seed0/rounds/*.json
+STATE = str(RunLayout(Path()).pretrain("fdrl", 0) / "state.npz")
 pytestmark = pytest.mark.slow
 
 
@@ -109,11 +111,11 @@ def test_pretrain_killed_mid_run_resumes_to_identical_outputs(two_runs):
     ref, killed = two_runs
     reference = start(PRETRAIN, ref)
     victim = start(PRETRAIN, killed)
-    rounds = killed / "pretrain" / "fdrl" / "rounds"
+    rounds = RunLayout(killed).rounds("fdrl", 0)
     kill_when(victim, rounds / "round_0002.json", killed / "stages" / "pretrain-fdrl.done")
     # complete = saved in state.npz; a round whose log was written just before the kill but whose state
     # was not is redone (to the same bytes)
-    saved = int(load_arrays(killed / "pretrain" / "fdrl" / "state.npz")["round"])
+    saved = int(load_arrays(killed / STATE)["round"])
     complete = {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in sorted(rounds.glob("round_*.json"))
                 if int(p.stem.split("_")[1]) <= saved}
     assert 1 <= len(complete) < 8
@@ -121,11 +123,11 @@ def test_pretrain_killed_mid_run_resumes_to_identical_outputs(two_runs):
     finish(start(PRETRAIN, killed))  # the same command again
     finish(reference)
 
-    for pattern in ("pretrain/fdrl/rounds/*.json", ENCODERS):
+    for pattern in (ROUNDS, ENCODERS):
         got, want = files(killed, pattern), files(ref, pattern)
         assert got.keys() == want.keys() and got == want, pattern
-    assert len(files(ref, "pretrain/fdrl/rounds/*.json")) == 8
-    got, want = load_arrays(killed / "pretrain/fdrl/state.npz"), load_arrays(ref / "pretrain/fdrl/state.npz")
+    assert len(files(ref, ROUNDS)) == 8
+    got, want = load_arrays(killed / STATE), load_arrays(ref / STATE)
     assert got.keys() == want.keys() and all(np.array_equal(got[k], want[k]) for k in want)
     for name, (content, mtime) in complete.items():  # rounds complete before the kill were not redone
         assert (rounds / name).read_bytes() == content and (rounds / name).stat().st_mtime_ns == mtime
@@ -171,8 +173,8 @@ def test_nan_loss_in_pretraining_names_round_and_client_and_writes_no_round(caps
     for needle in ("in stage 'pretrain' (method fdrl, client reach-v3, round 1, epoch 0", "representation loss",
                    "nothing was saved", "representation.learning_rate"):
         assert needle in err, (needle, err)
-    assert not (out / "pretrain" / "fdrl" / "state.npz").exists()
-    assert not list((out / "pretrain" / "fdrl").glob("rounds/*.json"))
+    assert not (out / STATE).exists()
+    assert not list(out.glob(ROUNDS))
     assert read_json(out / "data" / TASKS[0] / "manifest.json")["task"] == TASKS[0]  # data untouched
 
 
@@ -228,7 +230,7 @@ def test_flower_engine_pretrain_killed_resumes_to_the_embedded_result(two_runs):
     ref, killed = two_runs
     embedded = start(PRETRAIN, ref)
     victim = start([*PRETRAIN, "--engine", "flower"], killed)
-    rounds = killed / "pretrain" / "fdrl" / "rounds"
+    rounds = RunLayout(killed).rounds("fdrl", 0)
     tree = kill_when(victim, rounds / "round_0001.json", killed / "stages" / "pretrain-fdrl.done")
     assert len(tree) > 3, tree  # the driver and Ray's processes
     deadline = time.monotonic() + 30
@@ -238,7 +240,7 @@ def test_flower_engine_pretrain_killed_resumes_to_the_embedded_result(two_runs):
 
     finish(start([*PRETRAIN, "--engine", "flower"], killed))
     finish(embedded)
-    for pattern in ("pretrain/fdrl/rounds/*.json", ENCODERS):
+    for pattern in (ROUNDS, ENCODERS):
         got, want = files(killed, pattern), files(ref, pattern)
         assert got.keys() == want.keys() and got == want, pattern
 
