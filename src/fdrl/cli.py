@@ -69,6 +69,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", default="fdrl", help="fdrl, fedavg or centralized")
     p.add_argument("--engine", choices=("embedded", "flower"), default=None,
                    help="embedded (in-process, default) or flower (Flower simulation engine)")
+    p.add_argument("--device", default=None, help="cpu, cuda or auto")
 
     p = sub.add_parser("train", help="downstream TD3 with frozen embeddings (Algorithm 2)")
     _add_config_options(p)
@@ -85,9 +86,14 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _resolve(args: argparse.Namespace):
+def _resolve(args: argparse.Namespace, warn) -> tuple:
+    """The command's config and run directory. On an existing run directory the options apply on top of its
+    ``config.toml`` unless ``--preset``/``--config`` is given. A command that trains checks ``run.device`` before
+    anything is written (``cuda`` without a GPU stops here, before any collection); ``collect`` uses no device."""
     from fdrl.config import load_config
+    from fdrl.devices import resolve_device
     from fdrl.pipeline import open_run_dir, prepare_run_dir
+    from fdrl.progress import RecordingProgress
 
     out = args.out or DEFAULT_OUT
     extra = list(args.overrides)
@@ -95,16 +101,27 @@ def _resolve(args: argparse.Namespace):
         extra.append(f"federation.engine={args.engine}")
     if getattr(args, "device", None):
         extra.append(f"run.device={args.device}")
-    if args.preset is None and args.config is None and not extra and (out / "config.toml").is_file():
-        return open_run_dir(out)
-    if args.command == "train" and args.preset is None and args.config is None and not (out / "config.toml").is_file():
+    existing = (out / "config.toml").is_file()
+    if args.preset is None and args.config is None and not extra and existing:
+        config, layout = open_run_dir(out)
+        if args.command != "collect":
+            resolve_device(config.run.device)
+        return config, layout
+    if args.command == "train" and args.preset is None and args.config is None and not existing:
         raise DataError(f"{out} is not a run directory (no config.toml); check --out, or create it with "
                         f"`fdrl pretrain` / `fdrl run` (or pass --preset to train raw/local from scratch)")
-    config = load_config(args.preset, extra, file=args.config)
-    return config, prepare_run_dir(config, out)
+    on_stored = args.preset is None and args.config is None and existing
+    config = load_config(args.preset, extra, file=out / "config.toml" if on_stored else args.config)
+    if args.command != "collect":
+        resolve_device(config.run.device)
+    recorder = RecordingProgress()
+    layout = prepare_run_dir(config, out, recorder)
+    for message in recorder.messages:
+        warn(message)
+    return config, layout
 
 
-def _main(args: argparse.Namespace, console) -> int:
+def _main(args: argparse.Namespace, console, error_console=None) -> int:
     from fdrl import pipeline
     from fdrl.config import METHODS, PRETRAIN_METHODS
 
@@ -116,7 +133,9 @@ def _main(args: argparse.Namespace, console) -> int:
         console.print(f"report written: {path}")
         return 0
 
-    config, layout = _resolve(args)
+    error_console = error_console or console
+    config, layout = _resolve(args, lambda message: error_console.print(message, highlight=False, soft_wrap=True,
+                                                                        markup=False))
     _set_threads(config.run.torch_threads)
     start = time.perf_counter()
     with RichProgress(console) as progress:
@@ -168,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
     console = Console(stderr=False)
     error_console = Console(stderr=True)
     try:
-        return _main(args, console)
+        return _main(args, console, error_console)
     except FdrlError as exc:
         if args.debug:
             raise

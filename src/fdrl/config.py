@@ -16,6 +16,7 @@ import difflib
 import tomllib
 import types
 import typing
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -71,7 +72,9 @@ def param(
     default differs from it; a ``source="paper"`` field's default is the paper's value.
     ``effect``: what changing the key does to a run's results. ``result`` = changes them; ``rounding`` = equal
     to float rounding only (device, threads, compiled step); ``execution`` = bit-identical (how a run is spread
-    over processes and machines, when it checkpoints); ``report`` = only what the report shows.
+    over processes and machines, timeouts, when it checkpoints; ``EXECUTION_IF`` lists the few that are only under a
+    condition); ``report`` = only what the report shows. ``fdrl.pipeline.prepare_run_dir`` lets every key but a
+    ``result`` one change between invocations of one run directory.
     """
     if effect not in EFFECTS:
         raise ValueError(f"effect {effect!r} is not one of {EFFECTS}")
@@ -202,8 +205,10 @@ class FederationSection:
         "RL seeds (the cheaper reading of the paper)")
     engine: str = param("embedded", "embedded (in-process, fast) or flower (Flower simulation engine)",
                         choices=("embedded", "flower"), effect="execution")
-    client_timeout_s: float = param(600.0, "seconds the server waits for a client's reply in a round", min=1.0,
-                                    effect="execution")
+    client_timeout_s: float = param(600.0, "seconds the server waits for a client's reply in a round (a fault "
+                                    "limit, not a setting of the experiment: rounds whose clients reply in time are "
+                                    "bit-identical for any value; a client past it is left out of that round and its "
+                                    "round log says so)", min=1.0, effect="execution")
     update_norm_bound: float = param(0.0, "if > 0, reject a client update whose L2 distance from the last "
                                      "global encoder exceeds this bound; 0 = no bound", min=0.0)
     embedded_workers: int = param(
@@ -515,6 +520,64 @@ def to_toml(config: Config) -> str:
     return "\n".join(lines)
 
 
+def _eager(config: Config) -> bool:
+    return config.representation.compile == "off"
+
+
+def _fixed_threads(config: Config) -> bool:
+    return config.run.torch_threads > 0
+
+
+EXECUTION_IF: dict[str, tuple[Callable[[Config], bool], str]] = {
+    "federation.engine": (_eager, "representation.compile = off"),
+    "federation.embedded_workers": (_eager, "representation.compile = off"),
+    "federation.auto_workers_min_steps": (_eager, "representation.compile = off"),
+    "rl.parallel_methods": (_fixed_threads, "run.torch_threads > 0"),
+}
+"""``execution`` keys that are bit-identical only under a condition, else ``rounding``. The federation keys
+decide how clients are grouped into stacks and processes, and ``representation.compile = auto`` decides per stack
+(a Flower client compiles only with ``on``), so a change can swap a compiled step for an eager one. With
+``run.torch_threads = 0`` (all cores) the train stage runs all cores in this process but one thread per method
+worker, and RL is not bitwise independent of the thread count (docs/reliability.md)."""
+
+
+@dataclass(frozen=True)
+class Change:
+    """One config key whose value differs between two configs, and what the difference does to a run."""
+
+    key: str
+    old: Any
+    new: Any
+    effect: str
+
+    def __str__(self) -> str:
+        return f"{self.key} = {_toml_value(self.old)} -> {_toml_value(self.new)}"
+
+
+def key_effect(key: str, old: Config, new: Config) -> str:
+    """What changing ``section.key`` from ``old`` to ``new`` does: ``param``'s ``effect``, except that an
+    ``EXECUTION_IF`` key is ``rounding`` unless both configs meet its condition."""
+    section_name, _, name = key.partition(".")
+    fields = {f.name: f for f in dataclasses.fields(_sections()[section_name])}
+    effect = fields[name].metadata["effect"]
+    if key in EXECUTION_IF and not (EXECUTION_IF[key][0](old) and EXECUTION_IF[key][0](new)):
+        return "rounding"
+    return effect
+
+
+def config_changes(old: Config, new: Config) -> list[Change]:
+    """Every key whose (parsed) value differs from ``old`` to ``new``, in config order, with its effect."""
+    changes = []
+    old_values, new_values = to_dict(old), to_dict(new)
+    for section, body in new_values.items():
+        for name, value in body.items():
+            before = old_values[section][name]
+            if before != value:
+                key = f"{section}.{name}"
+                changes.append(Change(key, before, value, key_effect(key, old, new)))
+    return changes
+
+
 def hyperparameters_markdown() -> str:
     """The table of every config key, default, source and meaning (``docs/hyperparameters.md``)."""
     out = [
@@ -525,14 +588,30 @@ def hyperparameters_markdown() -> str:
         "from the cited work; **ours** = the paper leaves it open, the reason is in the meaning column.",
         "Override any key with `--set section.key=value`; presets in `configs/` change some of them.",
         "",
+        "Effect: what changing the key does to a run, and so whether it may change between invocations of one",
+        "run directory (`fdrl run --out R --set KEY=VALUE` on an existing `R`). **result** = changes the results:",
+        "refused (`ConfigError` naming the key, old -> new; rerun with the same options or choose a new `--out`).",
+        "**rounding** = results equal only to float rounding (device, threads, compiled step): accepted with a",
+        "one-line warning. **execution** = bit-identical results (how the run is spread over processes and",
+        "machines, timeouts, checkpoint cadence) and **report** = only what the report shows: accepted silently.",
+        "A few execution keys are bit-identical only under a condition (said in the column), else rounding:",
+        "the federation ones group clients into stacks and `representation.compile = auto` decides per stack",
+        "whether to compile; with `run.torch_threads = 0` method workers run one thread, the main process all.",
+        "An accepted change updates the run's `config.toml` (the report shows what ran last) and is recorded",
+        "in `stages/invocations.json`.",
+        "",
     ]
     for section, cls in _sections().items():
         out += [f"## `{section}`", "", (cls.__doc__ or "").strip(), "",
-                "| key | default | source | meaning |", "|---|---|---|---|"]
+                "| key | default | source | effect | meaning |", "|---|---|---|---|---|"]
         for f in dataclasses.fields(cls):
             default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
             meaning = f.metadata["help"].replace("|", "\\|")
-            out.append(f"| `{section}.{f.name}` | `{_toml_value(default)}` | {f.metadata['source']} | {meaning} |")
+            key = f"{section}.{f.name}"
+            effect = f.metadata["effect"]
+            if key in EXECUTION_IF:
+                effect += f" if {EXECUTION_IF[key][1]}, else rounding"
+            out.append(f"| `{key}` | `{_toml_value(default)}` | {f.metadata['source']} | {effect} | {meaning} |")
         out.append("")
     return "\n".join(out)
 

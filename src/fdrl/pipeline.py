@@ -10,27 +10,51 @@ import difflib
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from datetime import UTC, datetime
 from functools import partial
 from pathlib import Path
 
-from fdrl.config import METHODS, PRETRAIN_METHODS, Config, load_config, read_toml, to_toml
+from fdrl.config import METHODS, PRETRAIN_METHODS, Config, config_changes, load_config, read_toml, to_toml
 from fdrl.data import collect_client, dataset_complete
+from fdrl.devices import resolve_device
 from fdrl.errors import ConfigError, DataError
 from fdrl.io import exclusive_lock, read_json, write_json, write_text
 from fdrl.layout import RunLayout
 from fdrl.progress import NULL_PROGRESS, Progress
 
 
-def prepare_run_dir(config: Config, out: Path) -> RunLayout:
-    """Create ``out`` (if needed) and save the resolved config; refuse a run dir made with another config."""
+def prepare_run_dir(config: Config, out: Path, progress: Progress = NULL_PROGRESS) -> RunLayout:
+    """Create ``out`` (if needed) and save the resolved config; on an existing run directory, compare it with the
+    stored one key by key (``fdrl.config.config_changes``).
+
+    A ``result`` key that differs is a one-line ``ConfigError`` (nothing is written). ``execution`` and ``report``
+    keys may differ silently, ``rounding`` keys with one warning through ``progress.info``; then ``config.toml``
+    takes this invocation's values and ``stages/invocations.json`` records what changed.
+    """
     layout = RunLayout(Path(out))
-    text = to_toml(config)
-    if layout.config.is_file():
-        if layout.config.read_text() != text:
-            raise ConfigError(f"run directory {out} was created with a different config; rerun with the same "
-                              f"options to resume, or choose a new --out")
-    else:
-        write_text(layout.config, text)
+    if not layout.config.is_file():
+        write_text(layout.config, to_toml(config))
+        return layout
+    stored = load_config(file=layout.config)
+    changes = config_changes(stored, config)
+    refused = [c for c in changes if c.effect == "result"]
+    if refused:
+        shown = "; ".join(map(str, refused[:3])) + (f"; and {len(refused) - 3} more" if len(refused) > 3 else "")
+        raise ConfigError(f"run directory {out} was created with a different config ({shown}); rerun with the same "
+                          f"options to resume, or choose a new --out")
+    if not changes:
+        return layout
+    rounding = [c for c in changes if c.effect == "rounding"]
+    if rounding:
+        progress.info(f"warning: {'; '.join(map(str, rounding))} in {out}: the stages that run now give results "
+                      f"equal to an uninterrupted run's only to float rounding")
+    with exclusive_lock(layout.root / "stages" / ".invocations.lock"):
+        path = layout.root / "stages" / "invocations.json"
+        invocations = read_json(path) if path.is_file() else []
+        invocations.append({"time": datetime.now(UTC).isoformat(timespec="seconds"),
+                            "changed": {c.key: {"old": c.old, "new": c.new, "effect": c.effect} for c in changes}})
+        write_json(path, invocations)
+        write_text(layout.config, to_toml(config))
     return layout
 
 
@@ -108,7 +132,6 @@ def train_all(config: Config, layout: RunLayout, methods: Sequence[str],
     for method in methods:
         check_method(method, METHODS, "training")
     from fdrl.rl.parallel import train_methods
-    from fdrl.rl.stage import resolve_device
 
     return train_methods(train, config, layout, methods, str(resolve_device(config.run.device)), progress)
 
@@ -159,6 +182,7 @@ def run_all(config: Config, layout: RunLayout, progress: Progress = NULL_PROGRES
     from its own files), and rewrites the report only if an input changed since it was written."""
     from fdrl.evaluation.report import report_is_current
 
+    resolve_device(config.run.device)  # cuda without a GPU: one ConfigError before anything is collected
     steps: list[tuple[str, Callable[[], bool]]] = [("collect", lambda: bool(collect(config, layout, progress)))]
     steps += [(f"pretrain/{m}", partial(pretrain, config, layout, m, progress))
               for m in config.run.methods if m in PRETRAIN_METHODS]

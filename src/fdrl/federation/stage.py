@@ -9,19 +9,11 @@ from __future__ import annotations
 import time
 
 from fdrl.config import Config
+from fdrl.devices import resolve_device
 from fdrl.federation.methods import check_method
 from fdrl.io import write_json
 from fdrl.layout import RunLayout
 from fdrl.progress import NULL_PROGRESS, Progress
-
-
-def resolve_device(device: str) -> str:
-    """``auto`` -> cuda when available, else cpu."""
-    if device != "auto":
-        return device
-    import torch
-
-    return "cuda" if torch.cuda.is_available() else "cpu"
 
 
 def marker(layout: RunLayout, method: str):
@@ -35,6 +27,7 @@ def pretrain(config: Config, layout: RunLayout, method: str, progress: Progress 
     if done.is_file() and all(layout.encoder(method, task).is_file() for task in config.run.tasks):
         return False  # (a deleted encoder file is written again from the saved state, rounds not redone)
     start = time.perf_counter()
+    device = str(resolve_device(config.run.device))  # (cuda without a GPU: one ConfigError before any round)
     engine = config.federation.engine
     if engine == "flower":
         from fdrl.federation.flower_app import run_simulation
@@ -43,7 +36,7 @@ def pretrain(config: Config, layout: RunLayout, method: str, progress: Progress 
     else:
         from fdrl.federation.inprocess import run_embedded
 
-        run_embedded(config, layout, method, resolve_device(config.run.device), progress)
+        run_embedded(config, layout, method, device, progress)
     seconds = time.perf_counter() - start
     write_json(done, {"method": method, "engine": engine, "rounds": config.federation.rounds,
                       "clients": len(config.run.tasks), "seconds": seconds})

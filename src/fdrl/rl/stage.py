@@ -13,6 +13,7 @@ from pathlib import Path
 import torch
 
 from fdrl.config import METHODS, PRETRAIN_METHODS, Config
+from fdrl.devices import resolve_device
 from fdrl.errors import ConfigError, DataError
 from fdrl.io import write_text
 from fdrl.layout import RunLayout
@@ -21,15 +22,6 @@ from fdrl.rl.embeddings import StackedRepresentation, load_frozen
 from fdrl.rl.networks import agent_generators
 from fdrl.rl.td3 import BatchedTD3
 from fdrl.rl.train import AgentSpec, BatchedTrainer, agent_seed
-
-
-def resolve_device(name: str) -> torch.device:
-    """``auto`` = cuda when available, else cpu; ``cuda`` without a GPU is a one-line ``ConfigError``."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise ConfigError("run.device = cuda but torch sees no CUDA GPU; use --device cpu or auto")
-    return torch.device(name)
 
 
 def make_agents(config: Config, layout: RunLayout, method: str) -> list[AgentSpec]:
