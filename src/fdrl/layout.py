@@ -2,7 +2,7 @@
 
 ```
 RUN_DIR/
-  config.toml                         the resolved config of the run (a rerun must match it)
+  config.toml                         the resolved config of the latest invocation (its result keys fixed)
   data/<task>/                        one client: train/ and validation/ Minari datasets + manifest.json
   pretrain/<method>/seed<k>/          pretraining seed k (federation.pretrain_per_seed: one per RL seed, else seed0)
     rounds/round_0001.json ...        clients, similarity, weights, losses, diagnostics (section 4.5)
@@ -16,6 +16,7 @@ RUN_DIR/
   tensorboard/                        event files for `tensorboard --logdir RUN_DIR`
   stages/<stage>.done                 completion markers (pretrain-<method>, train-<method>, report)
   stages/timing.json                  wall time per stage
+  stages/invocations.json             config keys an invocation changed (execution, report, rounding)
 ```
 """
 
