@@ -78,6 +78,22 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("report", help="Table 2, Fig. 4 and Fig. 5 from a run directory")
     p.add_argument("run_dir", type=Path, nargs="?", default=None)
     p.add_argument("--out", type=Path, default=None, help="same as RUN_DIR")
+    p.add_argument("--study", action="store_true", help="RUN_DIR is a study's results tree (`fdrl study --results`): "
+                   "regenerate its README.md and figures from the committed files")
+    p.add_argument("--paper", type=Path, default=None,
+                   help="the paper's Table 2 as CSV (default results/paper/table2.csv)")
+
+    p = sub.add_parser("study", help="a study in chunks (e.g. --preset table2): run the chunks the committed results "
+                       "tree lacks, exporting each as it finishes")
+    _add_config_options(p, with_out=False)
+    p.add_argument("--out", type=Path, default=None, help="work directory of the chunks' run directories "
+                   "(default runs/<preset>)")
+    p.add_argument("--results", type=Path, default=None, help="the committed results tree (default results/<preset>)")
+    p.add_argument("--only", nargs="+", default=None, metavar="CHUNK",
+                   help="run only these chunks: ids or patterns, e.g. pretrain/fdrl 'train/*/drawer-open-v3'")
+    p.add_argument("--list", action="store_true", help="list the chunks and their status, run nothing")
+    p.add_argument("--commit", action="store_true", help="after each chunk: git add RESULTS && git commit -m "
+                   "'study: chunk <id>' (only RESULTS is committed)")
 
     p = sub.add_parser("run", help="every stage for every method, skipping what is complete")
     _add_config_options(p)
@@ -108,6 +124,14 @@ def _main(args: argparse.Namespace, console) -> int:
     from fdrl import pipeline
     from fdrl.config import METHODS, PRETRAIN_METHODS
 
+    if args.command == "study":
+        return _study(args, console)
+    if args.command == "report" and args.study:
+        from fdrl.evaluation.study_report import PAPER_TABLE, write_study_readme
+
+        path = write_study_readme(args.run_dir or args.out or DEFAULT_OUT, args.paper or PAPER_TABLE)
+        console.print(f"study README written: {path}")
+        return 0
     if args.command == "report":
         run_dir = args.run_dir or args.out or DEFAULT_OUT
         config, layout = pipeline.open_run_dir(run_dir)
@@ -138,6 +162,52 @@ def _main(args: argparse.Namespace, console) -> int:
             summary = pipeline.run_all(config, layout, progress)
             _print_summary(console, summary)
     console.print(f"done in {time.perf_counter() - start:.1f} s; run directory {layout.root}")
+    return 0
+
+
+def _study(args: argparse.Namespace, console) -> int:
+    """`fdrl study`: list the chunks, or run those the results tree lacks (optionally committing each)."""
+    from rich.table import Table
+
+    from fdrl import study
+    from fdrl.config import load_config
+    from fdrl.errors import ConfigError
+
+    if args.preset is None and (args.out is None or args.results is None):
+        raise ConfigError("fdrl study needs --preset (e.g. table2), or --out and --results with --config")
+    name = args.preset or "study"
+    out = args.out or Path("runs") / name
+    results = args.results or Path("results") / name
+    config = load_config(args.preset, list(args.overrides), file=args.config)
+    chunks = study.select(study.plan(config), args.only)
+    if args.list:
+        table = Table(title=f"study {name}: {results}", title_justify="left")
+        for column in ("chunk", "status", "needs"):
+            table.add_column(column)
+        for chunk in chunks:
+            table.add_row(chunk.id, study.chunk_status(out, results, chunk), ", ".join(chunk.depends) or "-")
+        console.print(table)
+        return 0
+    _set_threads(config.run.torch_threads)
+
+    def committed(chunk) -> None:
+        if args.commit:
+            commit = study.commit_results(results, f"study: chunk {chunk.id}")
+            console.print(f"committed {chunk.id}: {commit or 'nothing changed'}")
+
+    def report(outcome) -> None:
+        if outcome.ran:
+            console.print(f"chunk {outcome.chunk.id}: done in {outcome.seconds / 60:.1f} min, exported to {results}")
+        else:
+            console.print(f"chunk {outcome.chunk.id}: skipped, {outcome.reason}")
+
+    with RichProgress(console) as progress:
+        outcomes = study.run_study(config, out, results, args.only, progress, on_chunk=report, after_export=committed)
+    ran = [o.chunk.id for o in outcomes if o.ran]
+    waiting = [o.chunk.id for o in outcomes if not o.ran and o.reason != "committed"]
+    skipped = f" ({', '.join(waiting)})" if waiting else ""
+    console.print(f"ran {len(ran)} chunk(s); {len(waiting)} not run now{skipped}; README: {results / 'README.md'}",
+                  soft_wrap=True)
     return 0
 
 

@@ -1,0 +1,427 @@
+"""A study in chunks: each chunk short enough to finish between failures of the machine, each in its own run
+directory, each exported into a committed results tree as soon as it finishes (issue 13, Table 2).
+
+Chunks (``plan``), in the order a study runs them:
+
+- ``pretrain/<method>``: every pretraining seed of fdrl, fedavg or centralized (one batched job);
+- ``train/<method>/<task>``: the ``rl.seeds`` agents of one method on one downstream task (``rl.tasks``),
+  raw and local first per task (they need nothing), then the pretrained methods, which need their
+  ``pretrain/<method>`` chunk committed first.
+
+```
+OUT/chunks/<chunk-id>/       the chunk's run directory: the study config with run.methods = [method] (and
+                             rl.tasks = [task]); everything a resume needs lives here (datasets, state.npz,
+                             checkpoints with buffers, Flower client files) and is never exported
+RESULTS/                     committed, laid out as a run directory (fdrl.evaluation reads it):
+  config.toml                the study config
+  pretrain/<m>/seed<k>/      rounds/round_XXXX.json, encoders/<task>.safetensors, final_fit.json
+  rl/<m>/<task>/seed<k>/     results.csv
+  chunks/<chunk-id>.json     the chunk's manifest, written last: a chunk is committed when it exists
+  README.md, figures/        regenerated from the files above (``fdrl.evaluation.study_report``)
+  explanations.md            written by people; the README includes it, nothing here writes it
+```
+
+Data: a pretrain chunk collects the offline datasets into its own run directory (deterministic from
+``run.seed``: ~25 s for seven clients at paper size). A train chunk needs none (TD3 learns from the
+environment); its encoders are copied from RESULTS, not from another chunk's directory, so a train chunk
+runs on any machine that has the committed tree. Agent results do not depend on which other agents train
+beside them, so a study's numbers equal one run directory's.
+
+Two ``fdrl study`` processes may share OUT and RESULTS (one per core, e.g. ``--only 'train/*/window-open-v3'``):
+a chunk runs in one process at a time (a lock per chunk) and exports, README and commits are serialised
+(``OUT/.results.lock``). Beyond running its chunks in order a process schedules nothing: a chunk whose
+pretraining is not committed yet is skipped, to be run by a later invocation.
+"""
+
+from __future__ import annotations
+
+import copy
+import datetime
+import difflib
+import fnmatch
+import hashlib
+import os
+import platform
+import resource
+import shutil
+import subprocess
+import time
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+from fdrl import pipeline
+from fdrl.config import PRETRAIN_METHODS, Config, downstream_tasks, set_value, to_toml
+from fdrl.errors import ConfigError, DataError
+from fdrl.federation.seeds import pretrain_seeds
+from fdrl.io import atomic_path, read_json, write_json
+from fdrl.layout import RunLayout
+from fdrl.progress import NULL_PROGRESS, Progress
+
+REPO = Path(__file__).resolve().parents[2]
+"""The source checkout this package runs from (its git commit goes into every manifest)."""
+
+PRETRAIN_EXPORTS = ("seed*/rounds/round_*.json", "seed*/encoders/*.safetensors", "seed*/final_fit.json")
+"""What a pretrain chunk exports, under ``pretrain/<method>/``: never state.npz, clients/ or datasets."""
+
+
+@dataclass(frozen=True)
+class Chunk:
+    """One unit of a study: a method's pretraining, or one method's agents on one task."""
+
+    method: str
+    task: str | None = None
+
+    @property
+    def kind(self) -> str:
+        return "pretrain" if self.task is None else "train"
+
+    @property
+    def id(self) -> str:
+        return f"pretrain/{self.method}" if self.task is None else f"train/{self.method}/{self.task}"
+
+    @property
+    def depends(self) -> tuple[str, ...]:
+        """Chunks that must be committed first: a pretrained method's train chunk needs its pretraining."""
+        return (f"pretrain/{self.method}",) if self.task is not None and self.method in PRETRAIN_METHODS else ()
+
+    def overrides(self) -> dict[str, list[str]]:
+        """The config keys this chunk changes in the study config."""
+        keys = {"run.methods": [self.method]}
+        if self.task is not None:
+            keys["rl.tasks"] = [self.task]
+        return keys
+
+
+def plan(config: Config) -> list[Chunk]:
+    """Every chunk of the study ``config``, in the order they run."""
+    chunks = [Chunk(m) for m in config.run.methods if m in PRETRAIN_METHODS]
+    free = [m for m in config.run.methods if m not in PRETRAIN_METHODS]  # raw, local: nothing to wait for
+    pretrained = [m for m in config.run.methods if m in PRETRAIN_METHODS]
+    for task in downstream_tasks(config):
+        chunks += [Chunk(m, task) for m in free + pretrained]
+    return chunks
+
+
+def chunk_config(config: Config, chunk: Chunk) -> Config:
+    """The study config with the chunk's overrides (``run.methods = [method]``, ``rl.tasks = [task]``)."""
+    out = copy.deepcopy(config)
+    for key, value in chunk.overrides().items():
+        set_value(out, key, value)
+    return out
+
+
+def config_sha256(config: Config) -> str:
+    """The hash of a resolved config (of its ``config.toml`` text)."""
+    return hashlib.sha256(to_toml(config).encode()).hexdigest()
+
+
+def select(chunks: Sequence[Chunk], patterns: Sequence[str] | None) -> list[Chunk]:
+    """The chunks whose id matches one of ``patterns`` (fnmatch, e.g. ``train/*/drawer-open-v3``), in plan
+    order; all of them without patterns. A pattern that matches nothing is a one-line ``ConfigError``."""
+    if not patterns:
+        return list(chunks)
+    ids = [c.id for c in chunks]
+    for pattern in patterns:
+        if not fnmatch.filter(ids, pattern):
+            nearest = difflib.get_close_matches(pattern, ids, n=1)
+            hint = f" (did you mean {nearest[0]}?)" if nearest else ""
+            raise ConfigError(f"--only {pattern!r} matches no chunk of this study{hint}; `fdrl study --list` "
+                              f"lists them")
+    return [c for c in chunks if any(fnmatch.fnmatchcase(c.id, p) for p in patterns)]
+
+
+def manifest_path(results: Path, chunk: Chunk) -> Path:
+    return Path(results) / "chunks" / f"{chunk.id}.json"
+
+
+def chunk_dir(out: Path, chunk: Chunk) -> Path:
+    return Path(out) / "chunks" / chunk.id
+
+
+def chunk_status(out: Path, results: Path, chunk: Chunk) -> str:
+    """``committed`` (its manifest is in RESULTS), ``started`` (its run directory exists) or ``to run``."""
+    if manifest_path(results, chunk).is_file():
+        return "committed"
+    if (chunk_dir(out, chunk) / "config.toml").is_file():
+        return "started"
+    return "to run"
+
+
+# ----------------------------------------------------------------------------- provenance
+
+
+def git_state(repo: Path = REPO) -> dict:
+    """The commit the code runs on and whether its tracked code (src/, configs/, pyproject.toml) differs
+    from it; ``None`` values outside a git checkout."""
+    def git(*args: str) -> str | None:
+        try:
+            result = subprocess.run(["git", "-C", str(repo), *args], capture_output=True, text=True, timeout=60)
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return result.stdout if result.returncode == 0 else None
+
+    commit = git("rev-parse", "HEAD")
+    if commit is None:
+        return {"commit": None, "dirty": None}
+    status = git("status", "--porcelain", "--", "src", "configs", "pyproject.toml")
+    return {"commit": commit.strip(), "dirty": bool(status and status.strip())}
+
+
+def machine() -> dict:
+    """Where a chunk ran: cores, CPU model, platform."""
+    model = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    from fdrl.workers import usable_cores
+
+    return {"cpu_count": os.cpu_count(), "usable_cores": usable_cores(), "cpu": model,
+            "platform": platform.platform(), "python": platform.python_version()}
+
+
+def _cpu_seconds() -> float:
+    """CPU time of this process (all threads) plus its finished children (worker processes)."""
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.process_time() + children.ru_utime + children.ru_stime
+
+
+def _utc_now() -> str:
+    return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+# ----------------------------------------------------------------------------- one chunk
+
+
+@dataclass(frozen=True)
+class ChunkRun:
+    """What ``run_study`` did with one chunk: ``ran`` (and exported) now, or skipped with the reason."""
+
+    chunk: Chunk
+    ran: bool
+    reason: str = ""
+    seconds: float = 0.0
+    manifest: Path | None = None
+
+
+def copy_pretraining(results: RunLayout, layout: RunLayout, method: str) -> int:
+    """Copy ``method``'s committed pretraining outputs (encoders, round logs, final fit) into a train chunk's
+    run directory; files already there are kept. Returns how many files were copied."""
+    source = results.pretrain_method(method)
+    copied = 0
+    for pattern in PRETRAIN_EXPORTS:
+        for path in sorted(source.glob(pattern)):
+            target = layout.pretrain_method(method) / path.relative_to(source)
+            if not target.is_file():
+                _copy(path, target)
+                copied += 1
+    return copied
+
+
+def _copy(source: Path, target: Path) -> None:
+    with atomic_path(target) as tmp:
+        shutil.copyfile(source, tmp)
+
+
+def _exports(config: Config, layout: RunLayout, chunk: Chunk) -> list[Path]:
+    """The files of a finished chunk that go into RESULTS (relative to the run directory); a missing one is a
+    ``DataError``: the chunk is not complete."""
+    root = layout.root
+    if chunk.kind == "pretrain":
+        base = layout.pretrain_method(chunk.method)
+        files = sorted({p for pattern in PRETRAIN_EXPORTS for p in base.glob(pattern)})
+        for seed in pretrain_seeds(config):
+            expected = [layout.encoder(chunk.method, t, seed) for t in config.run.tasks]
+            expected += [layout.rounds(chunk.method, seed) / f"round_{config.federation.rounds:04d}.json"]
+            missing = [p for p in expected if not p.is_file()]
+            if missing:
+                raise DataError(f"chunk {chunk.id} finished without {missing[0].relative_to(root)}; the pretrain "
+                                f"stage does not write pretraining seed {seed} (is per-seed pretraining in this "
+                                f"version?)")
+    else:
+        files = [layout.rl(chunk.method, chunk.task, k) / "results.csv" for k in range(config.rl.seeds)]
+        missing = [p for p in [*files, layout.stage_marker(f"train-{chunk.method}")] if not p.is_file()]
+        if missing:
+            raise DataError(f"chunk {chunk.id} finished without {missing[0].relative_to(root)}")
+    return [p.relative_to(root) for p in files]
+
+
+def run_chunk(config: Config, layout: RunLayout, chunk: Chunk, results: RunLayout,
+              progress: Progress = NULL_PROGRESS) -> None:
+    """Run (or resume) one chunk in its run directory with the pipeline's stage functions."""
+    if chunk.kind == "pretrain":
+        pipeline.collect(config, layout, progress)
+        pipeline.pretrain(config, layout, chunk.method, progress)
+        return
+    if chunk.method in PRETRAIN_METHODS:
+        copy_pretraining(results, layout, chunk.method)
+    pipeline.train(config, layout, chunk.method, progress)
+
+
+def export_chunk(config: Config, layout: RunLayout, chunk: Chunk, results: RunLayout, study_sha256: str,
+                 provenance: dict) -> Path:
+    """Copy a finished chunk's small outputs into RESULTS, then write its manifest (last: the manifest says the
+    chunk is committed). Returns the manifest's path."""
+    files = _exports(config, layout, chunk)
+    for rel in files:
+        _copy(layout.root / rel, results.root / rel)
+    timing_path = layout.root / "stages" / "timing.json"
+    manifest = {
+        "chunk": chunk.id, "kind": chunk.kind, "method": chunk.method, "task": chunk.task,
+        "depends": list(chunk.depends), "overrides": chunk.overrides(),
+        "config_sha256": config_sha256(config), "study_config_sha256": study_sha256,
+        "rl_seeds": config.rl.seeds, "pretrain_seeds": pretrain_seeds(config) if chunk.kind == "pretrain" else [],
+        "files": {rel.as_posix(): {"bytes": (layout.root / rel).stat().st_size, "sha256": _sha256(layout.root / rel)}
+                  for rel in files},
+        "stage_timing_s": read_json(timing_path) if timing_path.is_file() else {},
+        **provenance,
+    }
+    path = manifest_path(results.root, chunk)
+    write_json(path, manifest)
+    return path
+
+
+@contextmanager
+def _try_lock(path: Path) -> Iterator[bool]:
+    """A non-blocking exclusive lock on ``path``: yields False when another process holds it."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - no locks on Windows: run one process per study there
+        yield True
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            yield False
+            return
+        try:
+            yield True
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def _attempts(layout: RunLayout) -> list[str]:
+    path = layout.root / "study_attempts.json"
+    return list(read_json(path)) if path.is_file() else []
+
+
+# ----------------------------------------------------------------------------- the study
+
+
+def run_study(config: Config, out: Path, results: Path, only: Sequence[str] | None = None,
+              progress: Progress = NULL_PROGRESS, on_chunk: Callable[[ChunkRun], None] | None = None,
+              after_export: Callable[[Chunk], None] | None = None) -> list[ChunkRun]:
+    """Run the study's chunks that RESULTS does not hold yet (of those ``only`` selects), in plan order, exporting
+    each as soon as it finishes. ``after_export(chunk)`` runs while the results lock is held (the README and a
+    commit go there); ``on_chunk`` gets every chunk's outcome. A killed chunk resumes in its run directory."""
+    from fdrl.evaluation.study_report import write_study_readme
+
+    out, results = Path(out), Path(results)
+    results_layout = pipeline.prepare_run_dir(config, results)  # the study config; refuses another study's tree
+    study_sha = config_sha256(config)
+    chunks = select(plan(config), only)
+    outcomes = []
+    for chunk in chunks:
+        outcome = _run_one(config, out, results_layout, chunk, study_sha, progress, write_study_readme, after_export)
+        outcomes.append(outcome)
+        if on_chunk is not None:
+            on_chunk(outcome)
+    return outcomes
+
+
+def _run_one(config, out, results_layout, chunk, study_sha, progress, write_readme, after_export) -> ChunkRun:
+    results = results_layout.root
+    if manifest_path(results, chunk).is_file():
+        return ChunkRun(chunk, False, "committed")
+    waiting = [d for d in chunk.depends if not (results / "chunks" / f"{d}.json").is_file()]
+    if waiting:
+        return ChunkRun(chunk, False, f"waits for {', '.join(waiting)} (not committed yet)")
+    directory = chunk_dir(out, chunk)
+    with _try_lock(directory.parent / f".{directory.name}.lock") as mine:
+        if not mine:
+            return ChunkRun(chunk, False, "running in another process")
+        if manifest_path(results, chunk).is_file():  # another process finished it meanwhile
+            return ChunkRun(chunk, False, "committed")
+        cfg = chunk_config(config, chunk)
+        layout = pipeline.prepare_run_dir(cfg, directory)
+        started = _utc_now()
+        attempts = [*_attempts(layout), started]
+        write_json(layout.root / "study_attempts.json", attempts)
+        progress.info(f"chunk {chunk.id}: " + ("starting" if len(attempts) == 1
+                                                 else f"resuming (attempt {len(attempts)})") + f" in {directory}")
+        wall0, cpu0 = time.perf_counter(), _cpu_seconds()
+        run_chunk(cfg, layout, chunk, results_layout, progress)
+        wall, cpu = time.perf_counter() - wall0, _cpu_seconds() - cpu0
+        provenance = {
+            "git": git_state(), "versions": _package_versions(), "machine": machine(),
+            "device": _device(cfg), "started_utc": started, "finished_utc": _utc_now(),
+            "first_started_utc": attempts[0], "attempts": len(attempts),
+            "wall_s": wall, "cpu_s": cpu,
+            "time_note": "wall_s and cpu_s: the attempt that finished the chunk (process + finished children); "
+                         "earlier, killed attempts are not counted",
+        }
+        with _results_lock(out):
+            path = export_chunk(cfg, layout, chunk, results_layout, study_sha, provenance)
+            write_readme(results)
+            if after_export is not None:
+                after_export(chunk)
+    return ChunkRun(chunk, True, "ran", wall, path)
+
+
+@contextmanager
+def _results_lock(out: Path) -> Iterator[None]:
+    from fdrl.io import exclusive_lock
+
+    with exclusive_lock(Path(out) / ".results.lock"):
+        yield
+
+
+def _package_versions() -> dict[str, str]:
+    from fdrl.evaluation.report import package_versions
+
+    return package_versions()
+
+
+def _device(config: Config) -> str:
+    from fdrl.rl.stage import resolve_device
+
+    device = resolve_device(config.run.device)
+    if device.type == "cuda":
+        import torch
+
+        return f"cuda ({torch.cuda.get_device_name(device)})"
+    return str(device)
+
+
+def commit_results(results: Path, message: str) -> str | None:
+    """``git add RESULTS && git commit -m MESSAGE -- RESULTS`` in the repository that holds RESULTS (only RESULTS
+    is committed, whatever else is staged); the new commit, or None when nothing changed."""
+    results = Path(results).resolve()
+
+    def git(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run(["git", "-C", str(results), *args], capture_output=True, text=True, timeout=300)
+
+    added = git("add", "--", ".")
+    if added.returncode != 0:
+        raise DataError(f"git add {results} failed: {added.stderr.strip().splitlines()[-1:]}")
+    if git("diff", "--cached", "--quiet", "--", ".").returncode == 0:
+        return None
+    done = git("commit", "-q", "-m", message, "--", ".")
+    if done.returncode != 0:
+        raise DataError(f"git commit in {results} failed: {(done.stderr or done.stdout).strip()}")
+    return git("rev-parse", "HEAD").stdout.strip()
