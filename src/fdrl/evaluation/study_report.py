@@ -11,6 +11,7 @@ files give the same bytes (a test regenerates it exactly).
 from __future__ import annotations
 
 import csv
+import hashlib
 import math
 import re
 from pathlib import Path
@@ -67,9 +68,7 @@ def differs(metric: str, ours: float, paper: float) -> bool:
     return abs(ours - paper) > max(absolute, relative * abs(paper))
 
 
-def _chunk_rows(config, chunks, manifests) -> tuple[list[list[str]], float, float]:
-    from fdrl.study import chunk_config, config_sha256
-
+def _chunk_rows(chunks, manifests, study_sha256: str) -> tuple[list[list[str]], float, float]:
     body, wall, cpu = [], 0.0, 0.0
     for chunk in chunks:
         m = manifests.get(chunk.id)
@@ -77,8 +76,8 @@ def _chunk_rows(config, chunks, manifests) -> tuple[list[list[str]], float, floa
             body.append([f"`{chunk.id}`", "to run", ", ".join(chunk.depends) or "–", "", "", "", "", ""])
             continue
         status = "committed"
-        if m.get("config_sha256") != config_sha256(chunk_config(config, chunk)):
-            status = "committed, **other config** (rerun it)"
+        if m.get("study_config_sha256") != study_sha256:
+            status = "committed, **other study config** (rerun it)"
         wall += float(m.get("wall_s", 0.0))
         cpu += float(m.get("cpu_s", 0.0))
         mach = m.get("machine") or {}
@@ -156,7 +155,7 @@ def _orderings(task, ours, paper) -> list[tuple[str, str]]:
 def study_readme(results: Path, paper_table: Path = PAPER_TABLE) -> str:
     """The README text of the study in ``results`` (writes its figures under ``results/figures/``)."""
     from fdrl.pipeline import open_run_dir
-    from fdrl.study import config_sha256, plan
+    from fdrl.study import plan
 
     config, layout = open_run_dir(Path(results))
     root = layout.root
@@ -167,7 +166,8 @@ def study_readme(results: Path, paper_table: Path = PAPER_TABLE) -> str:
     rows = tables.stability_table(curves, methods, tasks, rcfg)
     paper = read_paper_table(paper_table)
     comparison, differences = _comparison(config, rows, paper)
-    chunk_body, wall, cpu = _chunk_rows(config, chunks, manifests)
+    study_sha256 = hashlib.sha256(layout.config.read_bytes()).hexdigest()  # the committed bytes, not re-rendered
+    chunk_body, wall, cpu = _chunk_rows(chunks, manifests, study_sha256)
     explanations_path = root / "explanations.md"
     explanations = explanations_path.read_text() if explanations_path.is_file() else ""
     explained = explained_ids(explanations)
@@ -178,7 +178,7 @@ def study_readme(results: Path, paper_table: Path = PAPER_TABLE) -> str:
         "(and the paper's numbers in `results/paper/table2.csv`); do not edit it by hand: explanations go into "
         "`explanations.md`.", "",
         "## Protocol", "",
-        f"Fixed before the run (`config.toml`, sha256 `{config_sha256(config)[:16]}`): "
+        f"Fixed before the run (`config.toml`, sha256 `{study_sha256[:16]}`): "
         f"{len(config.run.tasks)} clients ({', '.join(config.run.tasks)}) pretrain "
         f"{', '.join(m for m in methods if m in PRETRAIN_METHODS) or 'nothing'} for {config.federation.rounds} rounds "
         f"x {config.representation.local_epochs} local epochs ("

@@ -1,0 +1,157 @@
+"""A study in chunks (``fdrl.study``): real tiny chunks, exported into a results tree, continued from it.
+
+``tests/data/mini_study/`` is the exported tree of ``tests/data/mini_study.toml`` (its header says how it was
+made); after a change to ``fdrl.evaluation.study_report`` regenerate its README with
+``fdrl report tests/data/mini_study --study`` (and delete the figures it writes, they are not committed).
+"""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+
+import pytest
+
+from fdrl.cli import main
+from fdrl.config import load_config
+from fdrl.errors import ConfigError, DataError
+from fdrl.evaluation.study_report import explained_ids, study_readme, write_study_readme
+from fdrl.io import read_json
+from fdrl.study import Chunk, chunk_status, manifest_path, plan, run_study, select
+
+from .conftest import REPO
+
+MINI = REPO / "tests" / "data" / "mini_study"
+TINY = ["run.tasks=reach-v3,drawer-close-v3", "run.episode_steps=50", "collect.random_episodes=2",
+        "collect.expert_episodes=2", "representation.latent_dim=2", "representation.encoder_hidden=[4]",
+        "representation.dynamics_hidden=[4]", "representation.local_epochs=1", "representation.fingerprint_batches=2",
+        "representation.compile=off", "federation.rounds=2", "federation.embedded_workers=1",
+        "rl.tasks=reach-v3,drawer-close-v3", "rl.total_steps=200", "rl.learning_starts=50", "rl.eval_every=100",
+        "rl.eval_episodes=1", "rl.seeds=1", "rl.checkpoint_every=200", "rl.batch_size=32", "rl.hidden=16,16"]
+
+
+def tiny(methods: str, *more: str):
+    return load_config("smoke", [*TINY, f"run.methods={methods}", *more])
+
+
+def test_table2_preset_is_the_study_protocol():
+    config = load_config("table2")
+    assert config.rl.tasks == ["drawer-open-v3", "window-open-v3"] and len(config.run.tasks) == 7
+    assert (config.federation.rounds, config.representation.local_epochs, config.rl.seeds) == (100, 20, 3)
+    assert (config.rl.total_steps, config.rl.eval_every, config.rl.eval_episodes) == (200_000, 5_000, 10)
+    assert config.federation.pretrain_per_seed
+    ids = [c.id for c in plan(config)]
+    assert ids[:3] == ["pretrain/centralized", "pretrain/fedavg", "pretrain/fdrl"]
+    assert len(ids) == 3 + 5 * 2 and "train/raw/window-open-v3" in ids and "pretrain/local" not in ids
+    assert Chunk("fdrl", "drawer-open-v3").depends == ("pretrain/fdrl",) and Chunk("raw", "reach-v3").depends == ()
+    assert [c.id for c in select(plan(config), ["train/*/drawer-open-v3"])][:2] == [
+        "train/local/drawer-open-v3", "train/raw/drawer-open-v3"]
+    with pytest.raises(ConfigError, match="did you mean pretrain/fdrl"):
+        select(plan(config), ["pretrain/fdr"])
+
+
+def test_mini_study_readme_regenerates_exactly(tmp_path, capsys):
+    results = tmp_path / "mini_study"
+    shutil.copytree(MINI, results, ignore=shutil.ignore_patterns("figures"))
+    committed = (MINI / "README.md").read_text()
+    assert study_readme(results) == committed  # from the committed files alone: no time of generation in it
+    assert main(["report", str(results), "--study"]) == 0
+    assert (results / "README.md").read_text() == committed
+    assert (results / "figures" / "learning_curves.png").stat().st_size > 0
+    assert (results / "figures" / "aggregation_weights.png").stat().st_size > 0
+    assert "| `train/fdrl/drawer-open-v3` | committed |" in committed and "**unexplained**" in committed
+
+    # an explanation written by a person: included verbatim, its cell no longer unexplained, never overwritten
+    cell = "drawer-open-v3/fdrl/final_success"
+    text = f"- `{cell}`: 400 steps instead of 200k: nothing is learnt yet.\n"
+    (results / "explanations.md").write_text(text)
+    readme = write_study_readme(results).read_text()
+    assert explained_ids(text) == {cell} and text.strip() in readme
+    assert f"- `{cell}`: " in readme and f"`{cell}`: F-DRL (ours) on drawer-open-v3, final_success: ours 0.00, " \
+        "paper 98.65 — explained below" in readme
+    assert (results / "explanations.md").read_text() == text
+
+    # a committed tree keeps only small outputs, never resume state
+    names = [p.relative_to(MINI).as_posix() for p in MINI.rglob("*") if p.is_file()]
+    assert not [n for n in names if n.endswith((".npz", "checkpoint.safetensors")) or "/clients/" in n
+                or n.startswith("data/")]
+    assert sum(p.stat().st_size for p in MINI.rglob("*") if p.is_file()) < 100_000
+
+
+def test_continuing_runs_only_the_chunks_not_committed(tmp_path, capsys):
+    """Export two chunks (through the CLI, committing each), delete one's manifest, continue on a fresh work dir
+    (another machine with the committed tree): only that chunk runs, and it gives the same bytes."""
+    repo = tmp_path / "repo"
+    results = repo / "results" / "mini"
+    results.mkdir(parents=True)
+    for args in (["init", "-q"], ["config", "user.email", "t@example.org"], ["config", "user.name", "t"]):
+        subprocess.run(["git", "-C", str(repo), *args], check=True)
+    config = tiny("raw")
+    config_file = tmp_path / "study.toml"
+    from fdrl.config import to_toml
+
+    config_file.write_text(to_toml(config))
+    out = tmp_path / "work"
+    cli = ["study", "--config", str(config_file), "--out", str(out), "--results", str(results)]
+    assert main([*cli, "--commit"]) == 0
+    log = subprocess.run(["git", "-C", str(repo), "log", "--format=%s"], capture_output=True, text=True).stdout
+    assert log.split("\n")[:2] == ["study: chunk train/raw/drawer-close-v3", "study: chunk train/raw/reach-v3"]
+    first, second = plan(config)
+    assert [chunk_status(out, results, c) for c in (first, second)] == ["committed", "committed"]
+    old = read_json(manifest_path(results, second))
+    assert old["git"]["commit"] and old["wall_s"] > 0 and old["cpu_s"] > 0 and old["machine"]["cpu_count"] >= 1
+    assert set(old["files"]) == {"rl/raw/drawer-close-v3/seed0/results.csv"}
+    assert old["versions"]["torch"] and old["study_config_sha256"] != old["config_sha256"]
+    first_manifest = manifest_path(results, first).read_bytes()
+
+    manifest_path(results, second).unlink()
+    (results / "rl" / "raw" / "drawer-close-v3" / "seed0" / "results.csv").unlink()
+    capsys.readouterr()
+    assert main([*cli, "--list"]) == 0
+    assert "to run" in capsys.readouterr().out  # (a fresh --out would show "to run" too)
+    outcomes = run_study(config, tmp_path / "other-machine", results)
+    assert [(o.chunk.id, o.ran) for o in outcomes] == [(first.id, False), (second.id, True)]
+    assert outcomes[0].reason == "committed"
+    new = read_json(manifest_path(results, second))
+    assert new["files"] == old["files"]  # bit-identical results.csv from a fresh run directory
+    assert manifest_path(results, first).read_bytes() == first_manifest
+    assert run_study(config, tmp_path / "other-machine", results)[1].ran is False  # nothing left to do
+
+
+def test_train_chunk_uses_the_committed_pretraining(tmp_path):
+    """A pretrained method's train chunk waits for its pretraining, then runs on a machine that has only the
+    committed tree (encoders copied from it, nothing from the pretraining's run directory)."""
+    config = tiny("fdrl", "rl.tasks=drawer-close-v3", "federation.pretrain_per_seed=false")
+    results = tmp_path / "results"
+    skipped = run_study(config, tmp_path / "a", results, only=["train/*"])
+    assert [(o.ran, o.reason) for o in skipped] == [(False, "waits for pretrain/fdrl (not committed yet)")]
+    ran = run_study(config, tmp_path / "a", results, only=["pretrain/fdrl"])
+    assert [o.ran for o in ran] == [True]
+    names = {p.relative_to(results).as_posix() for p in results.rglob("*") if p.is_file()}
+    assert {"pretrain/fdrl/seed0/encoders/reach-v3.safetensors", "pretrain/fdrl/seed0/rounds/round_0002.json",
+            "chunks/pretrain/fdrl.json", "config.toml", "README.md"} <= names
+    assert not [n for n in names if n.endswith(".npz") or "/clients/" in n or n.startswith("data/")]
+
+    outcomes = run_study(config, tmp_path / "b", results)  # another machine: no pretraining run dir there
+    assert [(o.chunk.id, o.ran) for o in outcomes] == [("pretrain/fdrl", False), ("train/fdrl/drawer-close-v3", True)]
+    assert not (tmp_path / "b" / "chunks" / "pretrain").exists()
+    assert (results / "rl" / "fdrl" / "drawer-close-v3" / "seed0" / "results.csv").is_file()
+    assert "checkpoint" not in " ".join(p.name for p in results.rglob("*"))
+
+
+def test_pretrain_chunk_exports_every_pretraining_seed(tmp_path):
+    """Needs per-seed pretraining (issue 12: pretrain/<method>/seed<k>/ for every RL seed); skipped until the
+    pretrain stage writes seed 1."""
+    config = tiny("fedavg", "rl.seeds=2", "federation.pretrain_per_seed=true")
+    results = tmp_path / "results"
+    try:
+        run_study(config, tmp_path / "work", results, only=["pretrain/fedavg"])
+    except DataError as exc:
+        if "pretraining seed 1" in str(exc):
+            pytest.skip("the pretrain stage does not write per-seed pretraining yet (issue 12)")
+        raise
+    manifest = read_json(manifest_path(results, Chunk("fedavg")))
+    assert manifest["pretrain_seeds"] == [0, 1]
+    for seed in (0, 1):
+        for task in ("reach-v3", "drawer-close-v3"):
+            assert f"pretrain/fedavg/seed{seed}/encoders/{task}.safetensors" in manifest["files"]
