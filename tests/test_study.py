@@ -25,7 +25,8 @@ MINI = REPO / "tests" / "data" / "mini_study"
 TINY = ["run.tasks=reach-v3,drawer-close-v3", "run.episode_steps=50", "collect.random_episodes=2",
         "collect.expert_episodes=2", "representation.latent_dim=2", "representation.encoder_hidden=[4]",
         "representation.dynamics_hidden=[4]", "representation.local_epochs=1", "representation.fingerprint_batches=2",
-        "representation.compile=off", "federation.rounds=2", "federation.embedded_workers=1",
+        "representation.compile=off", "representation.batch_size=32",
+        "representation.fingerprint_batch_size=16", "federation.rounds=2", "federation.embedded_workers=1",
         "rl.tasks=reach-v3,drawer-close-v3", "rl.total_steps=200", "rl.learning_starts=50", "rl.eval_every=100",
         "rl.eval_episodes=1", "rl.seeds=1", "rl.checkpoint_every=200", "rl.batch_size=32", "rl.hidden=16,16"]
 
@@ -108,7 +109,8 @@ def test_continuing_runs_only_the_chunks_not_committed(tmp_path, capsys):
     (results / "rl" / "raw" / "drawer-close-v3" / "seed0" / "results.csv").unlink()
     capsys.readouterr()
     assert main([*cli, "--list"]) == 0
-    assert "to run" in capsys.readouterr().out  # (a fresh --out would show "to run" too)
+    assert "│ train/raw/drawer-close-v3 │ started " in capsys.readouterr().out  # its run dir is here, not committed
+    assert chunk_status(tmp_path / "other-machine", results, second) == "to run"
     outcomes = run_study(config, tmp_path / "other-machine", results)
     assert [(o.chunk.id, o.ran) for o in outcomes] == [(first.id, False), (second.id, True)]
     assert outcomes[0].reason == "committed"
