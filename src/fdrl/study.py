@@ -268,6 +268,12 @@ def run_chunk(config: Config, layout: RunLayout, chunk: Chunk, results: RunLayou
         return
     if chunk.method in PRETRAIN_METHODS:
         copy_pretraining(results, layout, chunk.method)
+    from fdrl.rl.stage import make_agents
+
+    trained = sorted({a.task for a in make_agents(config, layout, chunk.method)})
+    if trained != [chunk.task]:  # a train stage that ignores rl.tasks: right results, more time than planned
+        progress.info(f"chunk {chunk.id}: this version's train stage trains {len(trained)} tasks, not only "
+                      f"{chunk.task} (rl.tasks); only {chunk.task}'s results are exported")
     pipeline.train(config, layout, chunk.method, progress)
 
 
