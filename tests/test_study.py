@@ -73,10 +73,11 @@ def test_mini_study_readme_regenerates_exactly(tmp_path, capsys):
     assert (results / "explanations.md").read_text() == text
 
     # a committed tree keeps only small outputs, never resume state
-    names = [p.relative_to(MINI).as_posix() for p in MINI.rglob("*") if p.is_file()]
+    files = [p for p in MINI.rglob("*") if p.is_file() and "figures" not in p.relative_to(MINI).parts]
+    names = [p.relative_to(MINI).as_posix() for p in files]  # (figures/ is regenerated, not committed)
     assert not [n for n in names if n.endswith((".npz", "checkpoint.safetensors")) or "/clients/" in n
                 or n.startswith("data/")]
-    assert sum(p.stat().st_size for p in MINI.rglob("*") if p.is_file()) < 100_000
+    assert sum(p.stat().st_size for p in files) < 100_000
 
 
 def test_continuing_runs_only_the_chunks_not_committed(tmp_path, capsys):
