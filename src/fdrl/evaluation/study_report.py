@@ -200,7 +200,7 @@ def study_readme(results: Path, paper_table: Path = PAPER_TABLE) -> str:
     absolute = ", ".join(f"{k} {a:g} / {r:.0%}" for k, (a, r) in TOLERANCE.items())
     lines += [f"A cell differs when |ours - paper| > max(absolute, relative x paper) ({absolute}), or when ours "
               "orders F-DRL's mean seed std against another method the other way round from the paper. Each "
-              "difference is *unexplained* until `explanations.md` has a line `- `<id>`: why`.", ""]
+              "difference is *unexplained* until `explanations.md` has a line ``- `<id>`: why``.", ""]
     if differences:
         lines += [f"- `{cell}`: {text} — " + ("explained below" if cell in explained else "**unexplained**")
                   for cell, text in differences]
