@@ -16,8 +16,9 @@ from fdrl.cli import main
 from fdrl.config import load_config
 from fdrl.errors import ConfigError, DataError
 from fdrl.evaluation.study_report import explained_ids, study_readme, write_study_readme
-from fdrl.io import read_json
-from fdrl.study import Chunk, chunk_status, manifest_path, plan, run_study, select
+from fdrl.io import read_json, write_json
+from fdrl.pipeline import collect, prepare_run_dir
+from fdrl.study import Chunk, chunk_config, chunk_dir, chunk_status, manifest_path, plan, run_study, select
 
 from .conftest import REPO
 
@@ -128,8 +129,19 @@ def test_train_chunk_uses_the_committed_pretraining(tmp_path):
     results = tmp_path / "results"
     skipped = run_study(config, tmp_path / "a", results, only=["train/*"])
     assert [(o.ran, o.reason) for o in skipped] == [(False, "waits for pretrain/fdrl (not committed yet)")]
+    # an attempt killed after its collection: the rerun resumes in the chunk's run directory
+    killed = chunk_dir(tmp_path / "a", Chunk("fdrl"))
+    pretrain_config = chunk_config(config, Chunk("fdrl"))
+    layout = prepare_run_dir(pretrain_config, killed)
+    collect(pretrain_config, layout)
+    write_json(killed / "study_attempts.json", ["2026-01-01T00:00:00+00:00"])
+    collected = (layout.dataset("reach-v3") / "manifest.json").stat().st_mtime_ns
+    assert chunk_status(tmp_path / "a", results, Chunk("fdrl")) == "started"
     ran = run_study(config, tmp_path / "a", results, only=["pretrain/fdrl"])
     assert [o.ran for o in ran] == [True]
+    assert (layout.dataset("reach-v3") / "manifest.json").stat().st_mtime_ns == collected  # not collected again
+    manifest = read_json(manifest_path(results, Chunk("fdrl")))
+    assert (manifest["attempts"], manifest["first_started_utc"]) == (2, "2026-01-01T00:00:00+00:00")
     names = {p.relative_to(results).as_posix() for p in results.rglob("*") if p.is_file()}
     assert {"pretrain/fdrl/seed0/encoders/reach-v3.safetensors", "pretrain/fdrl/seed0/rounds/round_0002.json",
             "chunks/pretrain/fdrl.json", "config.toml", "README.md"} <= names
