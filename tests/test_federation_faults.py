@@ -18,7 +18,7 @@ from fdrl.cli import main
 from fdrl.config import load_config, to_toml
 from fdrl.errors import DataError, FederationError, TrainingError, check_finite
 from fdrl.evaluation.results import load_rounds
-from fdrl.federation.protocol import round_seed
+from fdrl.federation.protocol import Member, round_seed
 from fdrl.io import load_arrays, read_json
 from fdrl.layout import RunLayout
 from tests.flower_processes import alive, descendants, send
@@ -58,8 +58,8 @@ def test_a_deployed_client_never_uses_the_run_directory_the_server_sends(tmp_pat
     with pytest.raises(FederationError, match="no run-dir in its node config") as info:
         _client_context(message, node())
     assert "--node-config" in str(info.value) and "\n" not in str(info.value)
-    _, layout, method, client, round_number = _client_context(message, node(**{"run-dir": str(tmp_path)}))
-    assert (layout.root, method, client, round_number) == (tmp_path, "fdrl", TASKS[1], 1)
+    _, layout, method, member, round_number = _client_context(message, node(**{"run-dir": str(tmp_path)}))
+    assert (layout.root, method, member, round_number) == (tmp_path, "fdrl", Member(0, TASKS[1]), 1)
     # the simulation engine (one trusted process tree) may use the server's run directory
     _, layout, *_ = _client_context(message, node(), server_paths=True)
     assert layout.root == Path("/etc/evil")

@@ -14,7 +14,7 @@ import pytest
 
 from fdrl.cli import main
 from fdrl.config import load_config
-from fdrl.errors import ConfigError, DataError
+from fdrl.errors import ConfigError
 from fdrl.evaluation.study_report import explained_ids, study_readme, write_study_readme
 from fdrl.io import read_json, write_json
 from fdrl.pipeline import collect, prepare_run_dir
@@ -155,18 +155,16 @@ def test_train_chunk_uses_the_committed_pretraining(tmp_path):
 
 
 def test_pretrain_chunk_exports_every_pretraining_seed(tmp_path):
-    """Needs per-seed pretraining (issue 12: pretrain/<method>/seed<k>/ for every RL seed); skipped until the
-    pretrain stage writes seed 1."""
+    """Per-seed pretraining (pretrain/<method>/seed<k>/ for every RL seed) is exported seed by seed, and a train
+    chunk's RL seed k then loads seed k's committed encoders."""
     config = tiny("fedavg", "rl.seeds=2", "federation.pretrain_per_seed=true")
     results = tmp_path / "results"
-    try:
-        run_study(config, tmp_path / "work", results, only=["pretrain/fedavg"])
-    except DataError as exc:
-        if "pretraining seed 1" in str(exc):
-            pytest.skip("the pretrain stage does not write per-seed pretraining yet (issue 12)")
-        raise
+    run_study(config, tmp_path / "work", results, only=["pretrain/fedavg"])
     manifest = read_json(manifest_path(results, Chunk("fedavg")))
     assert manifest["pretrain_seeds"] == [0, 1]
     for seed in (0, 1):
         for task in ("reach-v3", "drawer-close-v3"):
             assert f"pretrain/fedavg/seed{seed}/encoders/{task}.safetensors" in manifest["files"]
+    run_study(config, tmp_path / "fresh-work", results, only=["train/fedavg/reach-v3"])  # only the committed files
+    for seed in (0, 1):
+        assert (results / "rl" / "fedavg" / "reach-v3" / f"seed{seed}" / "results.csv").is_file()
