@@ -59,7 +59,7 @@ def test_a_deployed_client_never_uses_the_run_directory_the_server_sends(tmp_pat
         _client_context(message, node())
     assert "--node-config" in str(info.value) and "\n" not in str(info.value)
     _, layout, method, client, round_number = _client_context(message, node(**{"run-dir": str(tmp_path)}))
-    assert (layout.root, method, client, round_number) == (tmp_path, "fdrl", TASKS[1], 1)
+    assert (layout.root, method, client.client, client.seed, round_number) == (tmp_path, "fdrl", TASKS[1], 0, 1)
     # the simulation engine (one trusted process tree) may use the server's run directory
     _, layout, *_ = _client_context(message, node(), server_paths=True)
     assert layout.root == Path("/etc/evil")
@@ -77,7 +77,7 @@ def test_sigkill_of_the_main_process_leaves_no_embedded_worker_running(small_dat
     tree: set[int] = set()
     try:
         deadline = time.monotonic() + 300
-        while not (out / "pretrain" / "fdrl" / "rounds" / "round_0001.json").exists():
+        while not RunLayout(out).rounds("fdrl").joinpath("round_0001.json").exists():
             assert proc.poll() is None and time.monotonic() < deadline, "the run stopped before its first round"
             time.sleep(0.05)
         tree = descendants(proc.pid)
@@ -121,8 +121,8 @@ NEEDLES = ["representation loss state_total became nan in stage 'pretrain'",
            "representation.learning_rate", "fdrl pretrain --method fdrl"]
 
 
-def test_one_clients_nan_loss_stops_the_embedded_run_and_the_rerun_resumes(monkeypatch, capsys, small_datasets,
-                                                                           tmp_path):
+def test_one_clients_nan_loss_stops_the_embedded_run_naming_client_round_and_epoch(monkeypatch, capsys,
+                                                                                    small_datasets, tmp_path):
     out = run_dir(small_datasets, tmp_path / "run")
     nan_in_round(monkeypatch, TASKS[1], 2)
     rc = main(["pretrain", *SMOKE, "--set", "federation.rounds=3", "--out", str(out)])
@@ -130,20 +130,61 @@ def test_one_clients_nan_loss_stops_the_embedded_run_and_the_rerun_resumes(monke
     assert rc == 2 and "Traceback" not in err and "\n" not in err, err
     for needle in [*NEEDLES, "epoch 1"]:
         assert needle in err, (needle, err)
-    rounds = out / "pretrain" / "fdrl" / "rounds"
-    assert sorted(p.name for p in rounds.glob("*.json")) == ["round_0001.json"]
-    assert int(load_arrays(out / "pretrain" / "fdrl" / "state.npz")["round"]) == 1
-    stamp = (rounds / "round_0001.json").stat().st_mtime_ns
+    layout = RunLayout(out)
+    assert sorted(p.name for p in layout.rounds("fdrl").glob("*.json")) == ["round_0001.json"]
+    assert int(load_arrays(layout.pretrain("fdrl") / "state.npz")["round"]) == 1
 
-    monkeypatch.undo()
-    config = out / "config.toml"
-    text = config.read_text()
-    assert "learning_rate = 0.0003" in text
-    config.write_text(text.replace("learning_rate = 0.0003", "learning_rate = 0.0001", 1))
+
+DIVERGING_LR = 60.0
+"""A representation learning rate at which the smoke run's loss really overflows, after some rounds completed
+(measured: round 4 of the datasets in conftest.py; 100 overflows in round 1, 40 never in 5 rounds)."""
+
+
+def set_representation_lr(config: Path, value: float) -> None:
+    """The advised fix: edit ``learning_rate`` of the ``[representation]`` table of the run's config.toml."""
+    head, sep, tail = config.read_text().partition("[representation]\n")
+    table, rest_sep, rest = tail.partition("\n[")
+    lines = [f"learning_rate = {value!r}" if line.startswith("learning_rate =") else line for line in
+             table.splitlines()]
+    assert lines != table.splitlines(), "no learning_rate in [representation]"
+    config.write_text(head + sep + "\n".join(lines) + rest_sep + rest)
+
+
+def test_a_real_divergence_stops_the_run_and_the_rerun_resumes_only_after_the_advised_fix(capsys, small_datasets,
+                                                                                          tmp_path):
+    """No fault hook: a too large representation.learning_rate makes the loss overflow. The rerun without a
+    fix diverges again at the same place; after lowering the rate in config.toml it resumes from the last
+    saved round (earlier round logs not rewritten) and completes."""
+    import re
+
+    out, rounds = run_dir(small_datasets, tmp_path / "run"), 6
+    layout = RunLayout(out)
+    args = [*SMOKE, "--set", f"federation.rounds={rounds}", "--set", f"representation.learning_rate={DIVERGING_LR}"]
+    rc = main(["pretrain", *args, "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "Traceback" not in err and "\n" not in err, err
+    found = re.search(r"representation loss \w+ became (nan|inf) in stage 'pretrain' \(method fdrl, client "
+                      r"[\w-]+, pretraining seed 0, round (\d+), epoch \d+\)", err)
+    assert found, err
+    failed = int(found.group(2))
+    assert 2 <= failed <= rounds, f"diverged in round {failed}: choose another DIVERGING_LR ({err})"
+    assert f"pretrain/fdrl/seed0/state.npz keeps round {failed - 1}" in err and "representation.learning_rate" in err
+    kept = {p.name: p.stat().st_mtime_ns for p in layout.rounds("fdrl").glob("*.json")}
+    assert sorted(kept) == [f"round_{r:04d}.json" for r in range(1, failed)]
+
+    assert main(["pretrain", "--method", "fdrl", "--out", str(out)]) == 2  # no fix: the same divergence
+    assert capsys.readouterr().err.strip() == err
+
+    set_representation_lr(layout.config, 1e-4)
+    assert load_config(file=layout.config).representation.learning_rate == 1e-4
+    assert load_config(file=layout.config).rl.learning_rate == 3e-4  # (the RL rate is not the one edited)
     assert main(["pretrain", "--method", "fdrl", "--out", str(out)]) == 0
-    assert (rounds / "round_0001.json").stat().st_mtime_ns == stamp  # resumed, round 1 not redone
-    assert [read_json(rounds / f"round_000{r}.json")["participants"] for r in (2, 3)] == [TASKS, TASKS]
-    assert all(RunLayout(out).encoder("fdrl", t).is_file() for t in TASKS)
+    assert {p.name: p.stat().st_mtime_ns for p in layout.rounds("fdrl").glob("*.json")
+            if p.name in kept} == kept  # resumed: the saved rounds were not redone
+    logs = [read_json(layout.rounds("fdrl") / f"round_{r:04d}.json") for r in range(failed, rounds + 1)]
+    assert [log["participants"] for log in logs] == [TASKS] * len(logs)
+    assert int(load_arrays(layout.pretrain("fdrl") / "state.npz")["round"]) == rounds
+    assert all(layout.encoder("fdrl", t).is_file() for t in TASKS)
 
 
 def test_a_client_that_raises_is_still_excluded_not_stopping_the_run(monkeypatch, small_datasets, tmp_path):
@@ -159,7 +200,7 @@ def test_a_client_that_raises_is_still_excluded_not_stopping_the_run(monkeypatch
 
     monkeypatch.setattr(ClientStack, "train_round", train_round)
     assert main(["pretrain", *SMOKE, "--set", "federation.rounds=1", "--out", str(out)]) == 0
-    log = read_json(out / "pretrain" / "fdrl" / "rounds" / "round_0001.json")
+    log = read_json(RunLayout(out).rounds("fdrl") / "round_0001.json")
     assert log["participants"] == [TASKS[1]] and "RuntimeError: client crashed" in log["excluded"][TASKS[0]]
 
 
@@ -218,7 +259,7 @@ def test_a_stuck_embedded_worker_is_left_out_of_the_round_and_restarted(small_da
                              "federation.embedded_workers=2", "--set", "federation.client_timeout_s=4",
                              "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env,
                             start_new_session=True)
-    rounds = out / "pretrain" / "fdrl" / "rounds"
+    rounds = RunLayout(out).rounds("fdrl")
     stopped = None
     try:
         deadline = time.monotonic() + 300
