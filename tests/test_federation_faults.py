@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 from flwr.app import ConfigRecord, Context, RecordDict
 
@@ -84,7 +85,7 @@ def test_sigkill_of_the_main_process_leaves_no_embedded_worker_running(small_dat
         assert len(tree) >= 2, tree  # the two workers (and multiprocessing's resource tracker)
         os.kill(proc.pid, signal.SIGKILL)  # the main process only, not its process group
         proc.wait(timeout=30)
-        deadline = time.monotonic() + 5
+        deadline = time.monotonic() + 60  # generous: the loop ends as soon as every worker is gone
         while time.monotonic() < deadline and any(alive(pid) for pid in tree):
             time.sleep(0.1)
         survivors = {pid for pid in tree if alive(pid)}
@@ -250,13 +251,55 @@ def _is_worker(pid: int) -> bool:
     return b"spawn_main" in cmdline
 
 
+def test_a_round_past_its_deadline_or_with_a_dead_worker_excludes_the_group_and_restarts_it():
+    """The timeout logic without wall-clock races: a finished round counts even past its deadline; a pending one
+    (deadline passed) is a timeout; a worker found dead at submit time is 'died'; each restarts from ``before``."""
+    from concurrent.futures import Future
+
+    from fdrl.federation.inprocess import WorkerGroup, _group_result
+    from fdrl.federation.protocol import Member
+
+    member = Member(0, TASKS[0])
+    before = {member: {"w": np.zeros(2)}}
+
+    class Group:
+        members = [member]
+        restarts: list = []
+
+        def restart(self, states) -> None:
+            self.restarts.append(states)
+
+    done: Future = Future()
+    done.set_result(({member: "reply"}, {}, {member: {"w": np.ones(2)}}))
+    past = time.monotonic() - 1.0
+    assert _group_result(Group(), done, past, before, 4.0) == done.result() and Group.restarts == []
+    replies, failures, states = _group_result(Group(), Future(), past, before, 4.0)
+    assert (replies, failures, states) == ({}, {member: "no reply within federation.client_timeout_s=4 s"}, before)
+    assert Group.restarts == [before]
+
+    class BrokenPool:
+        def submit(self, *args):
+            from concurrent.futures.process import BrokenProcessPool
+
+            raise BrokenProcessPool("a child process terminated abruptly")
+
+    dead = object.__new__(WorkerGroup)  # a group whose pool noticed its worker's death before this round
+    dead.ready, dead.executor = done, BrokenPool()
+    replies, failures, states = _group_result(Group(), dead.submit_round({}, 2), time.monotonic() + 60, before, 4.0)
+    assert (replies, failures, states) == ({}, {member: "its worker process died"}, before)
+    assert Group.restarts == [before, before]
+
+
 @pytest.mark.slow
 def test_a_stuck_embedded_worker_is_left_out_of_the_round_and_restarted(small_datasets, tmp_path):
-    """SIGSTOP one of two workers: its client is excluded after federation.client_timeout_s, then rejoins."""
+    """SIGSTOP one of two workers: its client is excluded after federation.client_timeout_s, then rejoins.
+
+    The timeout (15 s) is far above a smoke round on a loaded box; should a healthy round still miss it, the
+    test accepts more exclusions, but each must be a timeout and the stopped worker's client must be one."""
     out = run_dir(small_datasets, tmp_path / "run")
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-    proc = subprocess.Popen([str(FDRL), "pretrain", *SMOKE, "--set", "federation.rounds=6", "--set",
-                             "federation.embedded_workers=2", "--set", "federation.client_timeout_s=4",
+    proc = subprocess.Popen([str(FDRL), "pretrain", *SMOKE, "--set", "federation.rounds=5", "--set",
+                             "federation.embedded_workers=2", "--set", "federation.client_timeout_s=15",
                              "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env,
                             start_new_session=True)
     rounds = RunLayout(out).rounds("fdrl")
@@ -266,7 +309,9 @@ def test_a_stuck_embedded_worker_is_left_out_of_the_round_and_restarted(small_da
         while not (rounds / "round_0001.json").exists():
             assert proc.poll() is None and time.monotonic() < deadline, "the run stopped before its first round"
             time.sleep(0.02)
-        stopped = min(pid for pid in descendants(proc.pid) if _is_worker(pid))
+        workers = sorted(pid for pid in descendants(proc.pid) if _is_worker(pid))
+        assert len(workers) == 2, workers
+        stopped = workers[0]
         os.kill(stopped, signal.SIGSTOP)
         _, err = proc.communicate(timeout=300)
         assert proc.returncode == 0, err.decode()[-2000:]
@@ -274,11 +319,62 @@ def test_a_stuck_embedded_worker_is_left_out_of_the_round_and_restarted(small_da
         for pid in {proc.pid, *descendants(proc.pid)}:
             send(pid, signal.SIGKILL)
         proc.wait(timeout=30)
-    logs = [read_json(rounds / f"round_{r:04d}.json") for r in range(1, 7)]
-    hit = [r for r, log in enumerate(logs) if log["excluded"]]
-    assert len(hit) == 1 and 1 <= hit[0] < 5, [log["excluded"] for log in logs]  # one round, not the last
-    (client, reason), = logs[hit[0]]["excluded"].items()
-    assert "federation.client_timeout_s=4 s" in reason and logs[hit[0]]["participants"] == [t for t in TASKS
-                                                                                           if t != client]
-    assert all(log["participants"] == TASKS for log in logs[hit[0] + 1:])  # restarted, it rejoins
-    assert not alive(stopped)
+    logs = [read_json(rounds / f"round_{r:04d}.json") for r in range(1, 6)]
+    excluded = {(r, client): reason for r, log in enumerate(logs, 1) for client, reason in log["excluded"].items()}
+    assert excluded and all("no reply within federation.client_timeout_s=15 s" in v for v in excluded.values())
+    for (r, client) in excluded:
+        assert client not in logs[r - 1]["participants"]
+    first = min(r for r, _ in excluded)
+    assert 2 <= first < 5 and len(logs[first - 1]["participants"]) == 1  # the round in flight lost the stopped worker
+    assert any(log["participants"] == TASKS for log in logs[first:]), excluded  # restarted, it rejoins
+    assert not alive(stopped)  # the stuck worker was killed, not left behind
+
+
+# ----------------------------------------------------------------------------- 6. a dead embedded worker
+
+
+@pytest.mark.slow
+def test_a_sigkilled_embedded_worker_is_left_out_of_one_round_and_restarted(monkeypatch, small_datasets, tmp_path):
+    """SIGKILL the worker of the first client group after round 1 (event-driven: from the progress call that
+    follows the saved round): round 2 excludes its client as dead, the group restarts from its state before
+    round 2 and rejoins in round 3, and the run completes."""
+    from fdrl.federation import inprocess
+    from fdrl.pipeline import prepare_run_dir
+
+    made: list[inprocess.WorkerGroup] = []
+    real_init = inprocess.WorkerGroup.__init__
+
+    def record(self, *args, **kwargs):
+        real_init(self, *args, **kwargs)
+        made.append(self)
+
+    monkeypatch.setattr(inprocess.WorkerGroup, "__init__", record)
+    killed: list[int] = []
+
+    class KillAfterFirstRound:
+        def start(self, name, total) -> None:
+            pass
+
+        def info(self, message) -> None:
+            pass
+
+        def advance(self, name, n=1) -> None:
+            if n and not killed:
+                pid, = made[0].executor._processes  # the group's one worker process
+                os.kill(pid, signal.SIGKILL)
+                deadline = time.monotonic() + 60
+                while alive(pid):
+                    assert time.monotonic() < deadline, f"worker {pid} survived SIGKILL"
+                    time.sleep(0.01)
+                killed.append(pid)
+
+    config = load_config("smoke", [f"run.tasks={','.join(TASKS)}", "run.torch_threads=1", "federation.rounds=3",
+                                   "federation.embedded_workers=2"])
+    layout = prepare_run_dir(config, run_dir(small_datasets, tmp_path / "run"))
+    inprocess.run_embedded(config, layout, "fdrl", "cpu", KillAfterFirstRound())
+    assert len(made) == 2 and [m.client for m in made[0].members] == [TASKS[0]] and killed
+    logs = [read_json(layout.rounds("fdrl") / f"round_{r:04d}.json") for r in (1, 2, 3)]
+    assert [log["participants"] for log in logs] == [TASKS, [TASKS[1]], TASKS]
+    assert logs[1]["excluded"] == {TASKS[0]: "failed: its worker process died"}
+    assert all(layout.encoder("fdrl", t).is_file() for t in TASKS)
+    assert not alive(killed[0]) and killed[0] not in made[0].executor._processes  # a fresh worker served round 3

@@ -168,8 +168,17 @@ class WorkerGroup:
         return self.ready.result()
 
     def submit_round(self, global_params, round_number):
-        self.ready.result()
-        return self.executor.submit(_worker_round, global_params, round_number)
+        """The round's future; a worker that died since the last round gives a future holding BrokenProcessPool
+        (whether the pool noticed the death before this submit or after), so the round excludes its clients."""
+        try:
+            self.ready.result()
+            return self.executor.submit(_worker_round, global_params, round_number)
+        except BrokenProcessPool as exc:
+            from concurrent.futures import Future
+
+            dead: Future = Future()
+            dead.set_exception(exc)
+            return dead
 
     def finish(self, global_params) -> dict[Member, dict]:
         return self.executor.submit(_worker_finish, global_params).result()
