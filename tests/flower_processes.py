@@ -1,4 +1,4 @@
-"""Processes for loopback Flower tests: free ports, waiting for a listener, stopping a whole process tree.
+"""Processes for loopback Flower tests: reserved free ports, waiting for a listener, stopping a process tree.
 
 Flower's SuperLink and SuperNodes start detached children (``flower-superexec``, ClientApp and
 ServerApp processes), so stopping only the process group is not enough: ``stop_all`` also signals
@@ -15,11 +15,54 @@ import subprocess
 import time
 from pathlib import Path
 
+_RESERVED: dict[int, object] = {}
+"""Ports this test process holds (their lock files stay open, so the locks last as long as the process)."""
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+
+def _ephemeral_range() -> tuple[int, int]:
+    try:
+        low, high = map(int, Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split())
+        return low, high
+    except (OSError, ValueError):
+        return 32768, 60999
+
+
+def free_port(low: int = 20000, high: int = 32000) -> int:
+    """A loopback TCP port for a server the test starts, chosen so that nothing else takes it before the server binds.
+
+    Binding port 0 and releasing it (the usual trick) leaves a race: the kernel may hand that ephemeral port to any
+    other process's ``bind(0)`` or outgoing connection before the server binds it. Ports here come from outside the
+    kernel's ephemeral range (``ip_local_port_range``), which the kernel never hands out on its own; other test
+    sessions on the machine (parallel suites) skip a port one of them holds an ``flock`` on; and the port must be
+    free to bind now.
+    """
+    import fcntl
+    import random
+    import tempfile
+
+    ephemeral = _ephemeral_range()
+    locks = Path(tempfile.gettempdir()) / "fdrl-test-ports"
+    locks.mkdir(exist_ok=True)
+    candidates = [port for port in range(low, high) if not ephemeral[0] <= port <= ephemeral[1]
+                  and port not in _RESERVED]
+    random.shuffle(candidates)
+    for port in candidates[:500]:
+        fh = open(locks / f"{port}.lock", "w")  # noqa: SIM115 - kept open: the lock lasts while this process runs
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            fh.close()
+            continue
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                fcntl.flock(fh, fcntl.LOCK_UN)
+                fh.close()
+                continue
+        _RESERVED[port] = fh
+        return port
+    raise RuntimeError(f"no free loopback port in {low}-{high} outside the ephemeral range {ephemeral}")
 
 
 def wait_for_port(port: int, process: subprocess.Popen, timeout: float = 60.0) -> None:

@@ -25,7 +25,7 @@ from fdrl.cli import main
 from fdrl.io import load_arrays, load_tensors, read_json
 from fdrl.layout import RunLayout
 
-from .flower_processes import alive, process_tree
+from .flower_processes import alive, process_tree, send
 
 FDRL = Path(sys.executable).with_name("fdrl")
 TASKS = ["reach-v3", "drawer-close-v3"]
@@ -42,10 +42,34 @@ STATE = str(RunLayout(Path()).pretrain("fdrl", 0) / "state.npz")
 pytestmark = pytest.mark.slow
 
 
-def start(args: list[str], out: Path) -> subprocess.Popen:
+def _start(args: list[str], out: Path) -> subprocess.Popen:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     return subprocess.Popen([str(FDRL), *args, "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             env=env, start_new_session=True, preexec_fn=_interruptible)
+
+
+@pytest.fixture
+def start():
+    """``start(args, out)``: an ``fdrl`` subprocess in its own session, always reaped when the test ends.
+
+    A test that fails before it finishes (or kills) a run, the uninterrupted reference runs included, would
+    otherwise leave it (and Ray's processes, under ``--engine flower``) running: the finalizer SIGKILLs each
+    run's process group and every process of its session or below it."""
+    started: list[subprocess.Popen] = []
+
+    def spawn(args: list[str], out: Path) -> subprocess.Popen:
+        started.append(_start(args, out))
+        return started[-1]
+
+    yield spawn
+    for proc in started:
+        tree = process_tree(proc.pid)  # (the session outlives its leader: orphans are still found)
+        send(proc.pid, signal.SIGKILL, group=True)
+        for pid in tree:
+            send(pid, signal.SIGKILL)
+        proc.wait(timeout=60)
+        if proc.stdout is not None:
+            proc.stdout.close()
 
 
 def _interruptible() -> None:
@@ -107,7 +131,7 @@ def two_runs(small_datasets, tmp_path):
     return runs["reference"], runs["killed"]
 
 
-def test_pretrain_killed_mid_run_resumes_to_identical_outputs(two_runs):
+def test_pretrain_killed_mid_run_resumes_to_identical_outputs(start, two_runs):
     ref, killed = two_runs
     reference = start(PRETRAIN, ref)
     victim = start(PRETRAIN, killed)
@@ -178,7 +202,7 @@ def test_nan_loss_in_pretraining_names_round_and_client_and_writes_no_round(caps
     assert read_json(out / "data" / TASKS[0] / "manifest.json")["task"] == TASKS[0]  # data untouched
 
 
-def test_collect_killed_between_clients_resumes_to_identical_datasets(tmp_path):
+def test_collect_killed_between_clients_resumes_to_identical_datasets(start, tmp_path):
     args = ["collect", "--preset", "smoke", "--set", f"run.tasks={','.join(TASKS)}", "--set", "run.episode_steps=30"]
     ref, killed = tmp_path / "reference", tmp_path / "killed"
     reference = start(args, ref)
@@ -198,7 +222,7 @@ def test_collect_killed_between_clients_resumes_to_identical_datasets(tmp_path):
     assert all(p.stat().st_mtime_ns == mtime for p, mtime in kept.items())  # the complete client was kept
 
 
-def test_run_killed_during_training_resumes_to_identical_results(small_datasets, tmp_path):
+def test_run_killed_during_training_resumes_to_identical_results(start, small_datasets, tmp_path):
     """`fdrl run` (method fdrl, one task) SIGKILLed in the middle of its RL; pretraining is not redone."""
     source, _ = small_datasets
     args = ["run", "--preset", "smoke", "--set", "run.tasks=reach-v3", "--set", "run.methods=fdrl",
@@ -223,7 +247,7 @@ def test_run_killed_during_training_resumes_to_identical_results(small_datasets,
     assert all(p.stat().st_mtime_ns == mtime for p, mtime in pretrained.items())  # pretraining not redone
 
 
-def test_flower_engine_pretrain_killed_resumes_to_the_embedded_result(two_runs):
+def test_flower_engine_pretrain_killed_resumes_to_the_embedded_result(start, two_runs):
     """SIGKILL of `fdrl pretrain --engine flower` (Ray workers, client state in Flower's context lost):
     the rerun resumes from the server state and the clients' checkpoints on disk, matches the embedded
     engine's uninterrupted run byte for byte, and no Ray process outlives the kill."""
@@ -233,7 +257,7 @@ def test_flower_engine_pretrain_killed_resumes_to_the_embedded_result(two_runs):
     rounds = RunLayout(killed).rounds("fdrl", 0)
     tree = kill_when(victim, rounds / "round_0001.json", killed / "stages" / "pretrain-fdrl.done")
     assert len(tree) > 3, tree  # the driver and Ray's processes
-    deadline = time.monotonic() + 30
+    deadline = time.monotonic() + 120  # generous: the loop ends when the last one is gone
     while alive_of(tree) and time.monotonic() < deadline:
         time.sleep(0.5)
     assert not alive_of(tree), f"processes outlived the killed run: {alive_of(tree)}"
@@ -246,7 +270,7 @@ def test_flower_engine_pretrain_killed_resumes_to_the_embedded_result(two_runs):
 
 
 
-def test_ctrl_c_stops_with_one_line_and_the_rerun_resumes(tmp_path):
+def test_ctrl_c_stops_with_one_line_and_the_rerun_resumes(start, tmp_path):
     out = tmp_path / "run"
     args = [*TRAIN, "--set", "rl.total_steps=500"]
     proc = start(args, out)

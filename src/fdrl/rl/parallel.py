@@ -53,6 +53,7 @@ def train_methods(train: TrainStage, config: Config, layout: RunLayout, methods:
     events = context.Queue()
     relay = threading.Thread(target=_relay, args=(events, progress), daemon=True, name="fdrl-progress-relay")
     relay.start()
+    clean = False
     try:
         with ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker,
                                  initargs=(os.getpid(), config.run.torch_threads or 1, events)) as pool:
@@ -64,10 +65,14 @@ def train_methods(train: TrainStage, config: Config, layout: RunLayout, methods:
                     future.cancel()
                 kill_workers(pool)
                 raise failed[0].exception()
-            return [(m, *f.result()) for m, f in zip(methods, futures, strict=True)]
+            results = [(m, *f.result()) for m, f in zip(methods, futures, strict=True)]
+        clean = True  # every worker exited on its own: its events are in the queue, before the sentinel
+        return results
     finally:
         events.put(None)
-        relay.join(timeout=5)
+        # after a clean exit wait for the relay to replay every event (however busy the machine); after a
+        # kill a worker may have died mid-put, so do not wait on the queue for long
+        relay.join(timeout=None if clean else 5)
 
 
 class QueueProgress:
