@@ -91,12 +91,29 @@ def test_t_ci_matches_hand_computation():
     assert high[0] == pytest.approx(10 + half)
 
 
-def test_bootstrap_ci_is_inside_the_data_range_and_contains_the_mean():
+def test_bootstrap_ci_matches_the_exact_resampling_distribution():
+    # seeds 0, 0, 0, 100: a resample's mean is 25 k with k ~ Binomial(4, 1/4) -> P(k=0) = 0.316, P(k<=2) = 0.949,
+    # P(k<=3) = 0.996: the 2.5% quantile is 0 and the 97.5% quantile 75 (2000 draws: ~100 counts from either edge)
+    success = np.array([[0.0, 100.0], [0.0, 100.0], [0.0, 100.0], [100.0, 0.0]])
+    mean, low, high = mean_ci(success, "bootstrap", bootstrap_samples=2000)
+    np.testing.assert_array_equal(mean, [25.0, 75.0])
+    np.testing.assert_array_equal(low, [0.0, 25.0])
+    np.testing.assert_array_equal(high, [75.0, 100.0])
+
+
+def test_bootstrap_ci_equals_an_independent_loop_over_the_same_draws():
     rng = np.random.default_rng(1)
     success = rng.uniform(0, 100, size=(5, 4))
-    mean, low, high = mean_ci(success, "bootstrap", bootstrap_samples=500)
-    assert np.all(low <= mean) and np.all(mean <= high)
-    assert np.all(low >= success.min(axis=0)) and np.all(high <= success.max(axis=0))
+    mean, low, high = mean_ci(success, "bootstrap", bootstrap_samples=500, seed=7)
+    draws = np.random.default_rng(7).integers(0, 5, size=(500, 5))
+    for j in range(4):
+        means = sorted(float(np.mean([success[i, j] for i in row])) for row in draws)
+        # numpy's default percentile: linear interpolation at rank q (n - 1)
+        for q, got in ((0.025, low[j]), (0.975, high[j])):
+            rank = q * (len(means) - 1)
+            lo = int(math.floor(rank))
+            want = means[lo] + (rank - lo) * (means[min(lo + 1, len(means) - 1)] - means[lo])
+            assert got == pytest.approx(want, rel=1e-12)
     assert np.all(high - low > 0)
 
 
@@ -144,7 +161,9 @@ def test_rliable_iqm_of_hand_made_scores():
     out = aggregate_across_tasks({"m": scores, "const": np.full((3, 2), 5.0)}, reps=200)
     assert out["m"].iqm == pytest.approx(np.mean([20.0, 30.0, 40.0, 50.0]))
     assert out["m"].mean == pytest.approx(35.0)
-    assert out["m"].iqm_low <= out["m"].iqm <= out["m"].iqm_high
+    # every stratified resample draws 4 of the task's runs: its IQM lies between the IQM of the smallest possible
+    # draw (the lowest run of each task, 4 times: 0, 10) and of the largest (60, 70); strictly inside for 200 draws
+    assert 5.0 <= out["m"].iqm_low < out["m"].iqm < out["m"].iqm_high <= 65.0
     assert out["const"].iqm_low == pytest.approx(5.0) and out["const"].iqm_high == pytest.approx(5.0)
     again = aggregate_across_tasks({"m": scores}, reps=200)
     assert again["m"].iqm_low == out["m"].iqm_low  # seeded: reproducible

@@ -24,6 +24,27 @@ from fdrl.federation.validation import ReplySpec, validate_reply
 E = np.array([[1.0, 0.0], [0.0, 1.0], [2.0, 0.0]])
 
 
+def eq_9_to_12(summaries: np.ndarray, temperature: float, uniform_mix: float, zscore: bool = False) -> np.ndarray:
+    """Eq 9-12 written out per client with Python floats (an implementation independent of the package's)."""
+    unit = [[x / math.sqrt(sum(v * v for v in row)) for x in row] for row in summaries.tolist()]
+    n, m = len(unit), len(unit[0])
+    mean = [sum(row[j] for row in unit) / n for j in range(m)]
+    norm = math.sqrt(sum(x * x for x in mean))
+    sims = [sum(row[j] * mean[j] for j in range(m)) / norm for row in unit]
+    if zscore:
+        mu = sum(sims) / n
+        sd = math.sqrt(sum((x - mu) ** 2 for x in sims) / n)
+        sims = [(x - mu) / sd for x in sims]
+    top = max(sims)
+    exps = [math.exp((x - top) / temperature) for x in sims]
+    return np.array([uniform_mix * e / sum(exps) + (1 - uniform_mix) / n for e in exps])
+
+
+def test_the_reference_is_the_hand_computed_numbers():
+    np.testing.assert_allclose(eq_9_to_12(E, 0.5, 0.5), [0.374235, 0.251529, 0.374235], atol=1e-6)
+    np.testing.assert_allclose(eq_9_to_12(E, 1.0, 0.5, zscore=True), [0.402530, 0.194940, 0.402530], atol=1e-6)
+
+
 def test_similarity_scores_by_hand():
     # normalised: [1,0], [0,1], [1,0]; mean [2/3, 1/3]; r = [2, 1] / sqrt(5); sim = <e~_i, r>
     np.testing.assert_allclose(similarity_scores(E), [2 / math.sqrt(5), 1 / math.sqrt(5), 2 / math.sqrt(5)],
@@ -157,8 +178,8 @@ def test_server_round_fdrl_weights_match_eq_12_over_valid_replies(normalisation)
     cfg = FederationSection(similarity_temperature=0.5, uniform_mix=0.5, similarity_normalisation=normalisation)
     replies = [_reply("a", 1.0, (1, 0, 0)), _reply("b", 2.0, (0, 1, 0)), _reply("c", 4.0, (2, 0, 0))]
     outcome = server_round("fdrl", 1, ["a", "b", "c"], replies, {}, GLOBAL, SPEC, cfg)
-    w = similarity_weights(E, 0.5, 0.5, normalisation)
-    np.testing.assert_allclose(outcome.log["weights"], w, rtol=1e-12)
+    w = eq_9_to_12(E, 0.5, 0.5, zscore=normalisation == "zscore")
+    np.testing.assert_allclose(outcome.log["weights"], w, rtol=1e-10)
     expected = np.float32(w[0] * 1.0 + w[1] * 2.0 + w[2] * 4.0)
     np.testing.assert_allclose(outcome.global_params["encoder.net.0.bias"], [expected, expected], rtol=1e-6)
 
@@ -190,8 +211,11 @@ def test_zscore_is_eq12_with_the_temperature_times_the_rounds_std():
     std = similarity_scores(e).std()
     np.testing.assert_allclose(similarity_weights(e, 0.7, 0.5, "zscore"), similarity_weights(e, 0.7 * std, 0.5),
                                rtol=1e-10)
-    # "none" is eq 12 exactly (the default argument)
-    np.testing.assert_array_equal(similarity_weights(e, 0.01, 0.5, "none"), similarity_weights(e, 0.01, 0.5))
+    # "none" is eq 12 exactly, and the default; zscore is eq 12 on the standardised scores
+    np.testing.assert_allclose(similarity_weights(e, 0.01, 0.5, "none"), eq_9_to_12(e, 0.01, 0.5), rtol=1e-9)
+    np.testing.assert_allclose(similarity_weights(e, 0.01, 0.5), eq_9_to_12(e, 0.01, 0.5), rtol=1e-9)
+    np.testing.assert_allclose(similarity_weights(e, 0.7, 0.5, "zscore"), eq_9_to_12(e, 0.7, 0.5, zscore=True),
+                               rtol=1e-9)
 
 
 def test_zscore_weights_do_not_depend_on_the_spread_of_the_scores():

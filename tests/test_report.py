@@ -104,13 +104,30 @@ def test_report_writes_every_file_with_real_numbers(tmp_path):
     assert drawer_fdrl["saturated"] == "False"
     assert float(drawer_fdrl["d_mean_seed_std_vs_fedavg"]) < 0  # fdrl was made less noisy than fedavg
     assert all(r["d_auc_of_std_vs_fedavg"] == "" for r in rows if r["method"] != "fdrl")
-    # Table 2's identity: auc_of_std = window x mean_seed_std (window = 7 of 10 checkpoints)
+    # Table 2 recomputed here from the results.csv files (window = 7 of 10 checkpoints, population std)
     for r in rows:
+        curves = np.array([[float(row["success"]) for row in read_csv(layout.rl(r["method"], r["task"], seed) /
+                                                                      "results.csv")] for seed in range(3)])
+        head = curves[:, :7]
         assert int(r["window"]) == 7
-        assert float(r["auc_of_std"]) == pytest.approx(7 * float(r["mean_seed_std"]), rel=1e-4)
+        assert float(r["mean_seed_std"]) == pytest.approx(head.std(axis=0).mean(), rel=1e-5, abs=1e-6)
+        assert float(r["auc_of_std"]) == pytest.approx(head.std(axis=0).sum(), rel=1e-5, abs=1e-6)
+        assert float(r["std_of_auc"]) == pytest.approx(head.sum(axis=1).std(), rel=1e-5, abs=1e-6)
+        assert float(r["final_success"]) == pytest.approx(curves[:, -1].mean(), rel=1e-5)
+    by_key = {(r["method"], r["task"]): r for r in rows}
+    for task in TASKS[1:]:
+        ours, ref = (float(by_key[(m, task)]["mean_seed_std"]) for m in ("fdrl", "fedavg"))
+        assert float(by_key[("fdrl", task)]["d_mean_seed_std_vs_fedavg"]) == pytest.approx(100 * (ours - ref) / ref,
+                                                                                            rel=1e-4)
     aggregate = read_csv(out / "tables" / "aggregate.csv")
     assert [r["method"] for r in aggregate] == METHODS
-    assert all(float(r["iqm_low"]) <= float(r["iqm"]) <= float(r["iqm_high"]) for r in aggregate)
+    for r in aggregate:  # IQM and mean of the 3 seeds x 3 tasks final successes, by hand
+        final = np.sort([float(read_csv(layout.rl(r["method"], t, seed) / "results.csv")[-1]["success"])
+                         for t in TASKS for seed in range(3)])
+        # 9 scores: rliable's IQM (scipy's trim_mean at 25%) drops int(0.25 x 9) = 2 from each end
+        middle = final[2:7].mean()
+        assert float(r["iqm"]) == pytest.approx(middle, rel=1e-5) and float(r["mean"]) == pytest.approx(final.mean(), rel=1e-5)
+        assert float(r["iqm_low"]) <= float(r["iqm"]) <= float(r["iqm_high"])
     assert float(drawer_fdrl["d_mean_seed_std_vs_fedavg_low"]) <= float(drawer_fdrl["d_mean_seed_std_vs_fedavg"])
     assert float(drawer_fdrl["d_std_of_auc_vs_fedavg_high"]) >= float(drawer_fdrl["d_std_of_auc_vs_fedavg_low"])
     assert drawer_fdrl["bootstrap_samples"] == str(config.report.bootstrap_samples)
