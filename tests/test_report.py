@@ -126,7 +126,8 @@ def test_report_writes_every_file_with_real_numbers(tmp_path):
                          for t in TASKS for seed in range(3)])
         # 9 scores: rliable's IQM (scipy's trim_mean at 25%) drops int(0.25 x 9) = 2 from each end
         middle = final[2:7].mean()
-        assert float(r["iqm"]) == pytest.approx(middle, rel=1e-5) and float(r["mean"]) == pytest.approx(final.mean(), rel=1e-5)
+        assert float(r["iqm"]) == pytest.approx(middle, rel=1e-5)
+        assert float(r["mean"]) == pytest.approx(final.mean(), rel=1e-5)
         assert float(r["iqm_low"]) <= float(r["iqm"]) <= float(r["iqm_high"])
     assert float(drawer_fdrl["d_mean_seed_std_vs_fedavg_low"]) <= float(drawer_fdrl["d_mean_seed_std_vs_fedavg"])
     assert float(drawer_fdrl["d_std_of_auc_vs_fedavg_high"]) >= float(drawer_fdrl["d_std_of_auc_vs_fedavg_low"])
