@@ -349,6 +349,14 @@ def test_a_sigkilled_embedded_worker_is_left_out_of_one_round_and_restarted(monk
         made.append(self)
 
     monkeypatch.setattr(inprocess.WorkerGroup, "__init__", record)
+    restarted: list[list[str]] = []
+    real_restart = inprocess.WorkerGroup.restart
+
+    def restart(self, states):
+        restarted.append([m.client for m in self.members])
+        real_restart(self, states)
+
+    monkeypatch.setattr(inprocess.WorkerGroup, "restart", restart)
     killed: list[int] = []
 
     class KillAfterFirstRound:
@@ -377,4 +385,4 @@ def test_a_sigkilled_embedded_worker_is_left_out_of_one_round_and_restarted(monk
     assert [log["participants"] for log in logs] == [TASKS, [TASKS[1]], TASKS]
     assert logs[1]["excluded"] == {TASKS[0]: "failed: its worker process died"}
     assert all(layout.encoder("fdrl", t).is_file() for t in TASKS)
-    assert not alive(killed[0]) and killed[0] not in made[0].executor._processes  # a fresh worker served round 3
+    assert restarted == [[TASKS[0]]] and not alive(killed[0])  # a fresh worker served its client in round 3

@@ -350,3 +350,87 @@ def test_a_method_failing_in_a_worker_raises_its_one_line_error(tmp_path):
     cfg = _config(100, "run.tasks=reach-v3", "rl.parallel_methods=2")
     with pytest.raises(DataError, match="fdrl pretrain --method fdrl"):
         pipeline.train_all(cfg, RunLayout(tmp_path), ["raw", "fdrl"])
+
+
+# ----------------------------------------------------------------------------- replay buffer wrap, episode ends
+
+
+def test_the_replay_buffer_wraps_in_storage_order_and_round_trips():
+    from fdrl.rl.buffer import StackedReplayBuffer
+
+    buffer = StackedReplayBuffer(2, 3, 2, 2, "cpu")
+    for t in range(5):  # capacity 3: steps 3 and 4 overwrite rows 0 and 1
+        v = np.array([[t, t], [10 + t, 10 + t]], np.float32)
+        buffer.add(v, v, v[:, 0], v + 100, np.zeros(2))
+    assert (buffer.position, buffer.size) == (2, 3)
+    assert buffer.data["observations"][:, :, 0].tolist() == [[3, 4, 2], [13, 14, 12]]
+    assert buffer.sample(np.array([[2, 0], [1, 1]])).rewards.tolist() == [[2, 3], [14, 14]]
+    restored = StackedReplayBuffer(2, 3, 2, 2, "cpu")
+    restored.load_state_dict(buffer.state_dict())
+    assert torch.equal(restored.table, buffer.table) and (restored.position, restored.size) == (2, 3)
+    v = np.array([[5, 5], [15, 15]], np.float32)
+    for b in (buffer, restored):
+        b.add(v, v, v[:, 0], v, np.ones(2))
+    assert torch.equal(restored.table, buffer.table) and restored.data["observations"][:, 2, 0].tolist() == [5, 15]
+
+
+def test_resume_across_the_replay_buffers_wrap_gives_the_same_results(tmp_path):
+    """rl.buffer_size 70 < 200 steps: the buffer has wrapped before the checkpoint at step 80 and again after."""
+    cfg = _config(200, "rl.checkpoint_every=80", "rl.buffer_size=70")
+
+    def trainer(directory, checkpoint=None):
+        return _trainer(cfg, _agents(directory, TASKS[1:]), checkpoint)
+
+    uninterrupted = trainer(tmp_path / "a")
+    uninterrupted.run()
+    assert (uninterrupted.buffer.capacity, uninterrupted.buffer.size, uninterrupted.buffer.position) == (70, 70, 60)
+    checkpoint = tmp_path / "b" / "checkpoint.safetensors"
+    trainer(tmp_path / "b", checkpoint).run(stop_at=130)
+    resumed = trainer(tmp_path / "b", checkpoint)
+    resumed.load_checkpoint(checkpoint)
+    assert resumed.step == 80 and (resumed.buffer.size, resumed.buffer.position) == (70, 10)
+    resumed.run()
+    assert resumed.results == uninterrupted.results
+    assert torch.equal(resumed.buffer.table, uninterrupted.buffer.table)
+    want, got = _state(uninterrupted), _state(resumed)
+    assert [k for k in want if not torch.equal(want[k], got[k])] == []
+
+
+@pytest.mark.parametrize("terminate", [True, False])
+def test_terminate_on_success_ends_the_episode_at_its_first_success_and_rewards_are_stored_scaled(tmp_path,
+                                                                                                 terminate):
+    """The scripted reach expert drives the trainer's real environment; every raw reward and success is recorded
+    at the environment. Stored rewards are rl.reward_scale x raw; with rl.terminate_on_success the first success
+    is a terminal transition (done = 1) and the next step starts a new episode; without it, it is not."""
+    from metaworld.policies import ENV_POLICY_MAP
+
+    cfg = _config(100, "run.tasks=reach-v3", "rl.reward_scale=0.25", "run.episode_steps=150",
+                  f"rl.terminate_on_success={str(terminate).lower()}")
+    agents = _agents(tmp_path, ["reach-v3"])
+    td3 = BatchedTD3([a.seed for a in agents], cfg.rl, None, "cpu")
+    trainer = BatchedTrainer(agents, cfg.rl, td3, cfg.run.episode_steps, None,
+                             terminate_on_success=cfg.rl.terminate_on_success)
+    expert, env = ENV_POLICY_MAP["reach-v3"](), trainer.envs[0]
+    seen: list[tuple[float, bool]] = []
+    real_step = env.step
+
+    def step(action):
+        out = real_step(action)
+        seen.append((float(out[1]), bool(out[4].get("success", 0.0))))
+        return out
+
+    env.step = step
+    trainer._actions = lambda: np.clip(expert.get_action(trainer.obs[0]), -1, 1)[None].astype(np.float32)
+    while not any(success for _, success in seen):
+        assert len(seen) < 140, "the expert did not reach the goal within the episode"
+        trainer.env_step()
+    first = len(seen) - 1
+    trainer.env_step()
+    buffer = trainer.buffer
+    stored = buffer.data["rewards"][0, : len(seen)].numpy()
+    np.testing.assert_array_equal(stored, np.float32(0.25) * np.array([r for r, _ in seen], np.float32))
+    dones = buffer.data["dones"][0, : len(seen)].tolist()
+    assert dones == [0.0] * first + [float(terminate), 0.0]
+    assert trainer.resets[0] == (2 if terminate else 1)  # a new episode began right after the first success
+    after = buffer.data["observations"][0, first + 1].numpy()
+    assert np.array_equal(after, buffer.data["next_observations"][0, first].numpy()) != terminate
