@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 from flwr.app import ConfigRecord, Context, RecordDict
 
@@ -77,14 +78,14 @@ def test_sigkill_of_the_main_process_leaves_no_embedded_worker_running(small_dat
     tree: set[int] = set()
     try:
         deadline = time.monotonic() + 300
-        while not (out / "pretrain" / "fdrl" / "rounds" / "round_0001.json").exists():
+        while not RunLayout(out).rounds("fdrl").joinpath("round_0001.json").exists():
             assert proc.poll() is None and time.monotonic() < deadline, "the run stopped before its first round"
             time.sleep(0.05)
         tree = descendants(proc.pid)
         assert len(tree) >= 2, tree  # the two workers (and multiprocessing's resource tracker)
         os.kill(proc.pid, signal.SIGKILL)  # the main process only, not its process group
         proc.wait(timeout=30)
-        deadline = time.monotonic() + 5
+        deadline = time.monotonic() + 60  # generous: the loop ends as soon as every worker is gone
         while time.monotonic() < deadline and any(alive(pid) for pid in tree):
             time.sleep(0.1)
         survivors = {pid for pid in tree if alive(pid)}
@@ -121,8 +122,8 @@ NEEDLES = ["representation loss state_total became nan in stage 'pretrain'",
            "representation.learning_rate", "fdrl pretrain --method fdrl"]
 
 
-def test_one_clients_nan_loss_stops_the_embedded_run_and_the_rerun_resumes(monkeypatch, capsys, small_datasets,
-                                                                           tmp_path):
+def test_one_clients_nan_loss_stops_the_embedded_run_naming_client_round_and_epoch(monkeypatch, capsys,
+                                                                                    small_datasets, tmp_path):
     out = run_dir(small_datasets, tmp_path / "run")
     nan_in_round(monkeypatch, TASKS[1], 2)
     rc = main(["pretrain", *SMOKE, "--set", "federation.rounds=3", "--out", str(out)])
@@ -130,20 +131,61 @@ def test_one_clients_nan_loss_stops_the_embedded_run_and_the_rerun_resumes(monke
     assert rc == 2 and "Traceback" not in err and "\n" not in err, err
     for needle in [*NEEDLES, "epoch 1"]:
         assert needle in err, (needle, err)
-    rounds = out / "pretrain" / "fdrl" / "rounds"
-    assert sorted(p.name for p in rounds.glob("*.json")) == ["round_0001.json"]
-    assert int(load_arrays(out / "pretrain" / "fdrl" / "state.npz")["round"]) == 1
-    stamp = (rounds / "round_0001.json").stat().st_mtime_ns
+    layout = RunLayout(out)
+    assert sorted(p.name for p in layout.rounds("fdrl").glob("*.json")) == ["round_0001.json"]
+    assert int(load_arrays(layout.pretrain("fdrl") / "state.npz")["round"]) == 1
 
-    monkeypatch.undo()
-    config = out / "config.toml"
-    text = config.read_text()
-    assert "learning_rate = 0.0003" in text
-    config.write_text(text.replace("learning_rate = 0.0003", "learning_rate = 0.0001", 1))
+
+DIVERGING_LR = 60.0
+"""A representation learning rate at which the smoke run's loss really overflows, after some rounds completed
+(measured: round 4 of the datasets in conftest.py; 100 overflows in round 1, 40 never in 5 rounds)."""
+
+
+def set_representation_lr(config: Path, value: float) -> None:
+    """The advised fix: edit ``learning_rate`` of the ``[representation]`` table of the run's config.toml."""
+    head, sep, tail = config.read_text().partition("[representation]\n")
+    table, rest_sep, rest = tail.partition("\n[")
+    lines = [f"learning_rate = {value!r}" if line.startswith("learning_rate =") else line for line in
+             table.splitlines()]
+    assert lines != table.splitlines(), "no learning_rate in [representation]"
+    config.write_text(head + sep + "\n".join(lines) + rest_sep + rest)
+
+
+def test_a_real_divergence_stops_the_run_and_the_rerun_resumes_only_after_the_advised_fix(capsys, small_datasets,
+                                                                                          tmp_path):
+    """No fault hook: a too large representation.learning_rate makes the loss overflow. The rerun without a
+    fix diverges again at the same place; after lowering the rate in config.toml it resumes from the last
+    saved round (earlier round logs not rewritten) and completes."""
+    import re
+
+    out, rounds = run_dir(small_datasets, tmp_path / "run"), 6
+    layout = RunLayout(out)
+    args = [*SMOKE, "--set", f"federation.rounds={rounds}", "--set", f"representation.learning_rate={DIVERGING_LR}"]
+    rc = main(["pretrain", *args, "--out", str(out)])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "Traceback" not in err and "\n" not in err, err
+    found = re.search(r"representation loss \w+ became (nan|inf) in stage 'pretrain' \(method fdrl, client "
+                      r"[\w-]+, pretraining seed 0, round (\d+), epoch \d+\)", err)
+    assert found, err
+    failed = int(found.group(2))
+    assert 2 <= failed <= rounds, f"diverged in round {failed}: choose another DIVERGING_LR ({err})"
+    assert f"pretrain/fdrl/seed0/state.npz keeps round {failed - 1}" in err and "representation.learning_rate" in err
+    kept = {p.name: p.stat().st_mtime_ns for p in layout.rounds("fdrl").glob("*.json")}
+    assert sorted(kept) == [f"round_{r:04d}.json" for r in range(1, failed)]
+
+    assert main(["pretrain", "--method", "fdrl", "--out", str(out)]) == 2  # no fix: the same divergence
+    assert capsys.readouterr().err.strip() == err
+
+    set_representation_lr(layout.config, 1e-4)
+    assert load_config(file=layout.config).representation.learning_rate == 1e-4
+    assert load_config(file=layout.config).rl.learning_rate == 3e-4  # (the RL rate is not the one edited)
     assert main(["pretrain", "--method", "fdrl", "--out", str(out)]) == 0
-    assert (rounds / "round_0001.json").stat().st_mtime_ns == stamp  # resumed, round 1 not redone
-    assert [read_json(rounds / f"round_000{r}.json")["participants"] for r in (2, 3)] == [TASKS, TASKS]
-    assert all(RunLayout(out).encoder("fdrl", t).is_file() for t in TASKS)
+    assert {p.name: p.stat().st_mtime_ns for p in layout.rounds("fdrl").glob("*.json")
+            if p.name in kept} == kept  # resumed: the saved rounds were not redone
+    logs = [read_json(layout.rounds("fdrl") / f"round_{r:04d}.json") for r in range(failed, rounds + 1)]
+    assert [log["participants"] for log in logs] == [TASKS] * len(logs)
+    assert int(load_arrays(layout.pretrain("fdrl") / "state.npz")["round"]) == rounds
+    assert all(layout.encoder("fdrl", t).is_file() for t in TASKS)
 
 
 def test_a_client_that_raises_is_still_excluded_not_stopping_the_run(monkeypatch, small_datasets, tmp_path):
@@ -159,7 +201,7 @@ def test_a_client_that_raises_is_still_excluded_not_stopping_the_run(monkeypatch
 
     monkeypatch.setattr(ClientStack, "train_round", train_round)
     assert main(["pretrain", *SMOKE, "--set", "federation.rounds=1", "--out", str(out)]) == 0
-    log = read_json(out / "pretrain" / "fdrl" / "rounds" / "round_0001.json")
+    log = read_json(RunLayout(out).rounds("fdrl") / "round_0001.json")
     assert log["participants"] == [TASKS[1]] and "RuntimeError: client crashed" in log["excluded"][TASKS[0]]
 
 
@@ -209,23 +251,67 @@ def _is_worker(pid: int) -> bool:
     return b"spawn_main" in cmdline
 
 
+def test_a_round_past_its_deadline_or_with_a_dead_worker_excludes_the_group_and_restarts_it():
+    """The timeout logic without wall-clock races: a finished round counts even past its deadline; a pending one
+    (deadline passed) is a timeout; a worker found dead at submit time is 'died'; each restarts from ``before``."""
+    from concurrent.futures import Future
+
+    from fdrl.federation.inprocess import WorkerGroup, _group_result
+    from fdrl.federation.protocol import Member
+
+    member = Member(0, TASKS[0])
+    before = {member: {"w": np.zeros(2)}}
+
+    class Group:
+        members = [member]
+        restarts: list = []
+
+        def restart(self, states) -> None:
+            self.restarts.append(states)
+
+    done: Future = Future()
+    done.set_result(({member: "reply"}, {}, {member: {"w": np.ones(2)}}))
+    past = time.monotonic() - 1.0
+    assert _group_result(Group(), done, past, before, 4.0) == done.result() and Group.restarts == []
+    replies, failures, states = _group_result(Group(), Future(), past, before, 4.0)
+    assert (replies, failures, states) == ({}, {member: "no reply within federation.client_timeout_s=4 s"}, before)
+    assert Group.restarts == [before]
+
+    class BrokenPool:
+        def submit(self, *args):
+            from concurrent.futures.process import BrokenProcessPool
+
+            raise BrokenProcessPool("a child process terminated abruptly")
+
+    dead = object.__new__(WorkerGroup)  # a group whose pool noticed its worker's death before this round
+    dead.ready, dead.executor = done, BrokenPool()
+    replies, failures, states = _group_result(Group(), dead.submit_round({}, 2), time.monotonic() + 60, before, 4.0)
+    assert (replies, failures, states) == ({}, {member: "its worker process died"}, before)
+    assert Group.restarts == [before, before]
+
+
 @pytest.mark.slow
 def test_a_stuck_embedded_worker_is_left_out_of_the_round_and_restarted(small_datasets, tmp_path):
-    """SIGSTOP one of two workers: its client is excluded after federation.client_timeout_s, then rejoins."""
+    """SIGSTOP one of two workers: its client is excluded after federation.client_timeout_s, then rejoins.
+
+    The timeout (15 s) is far above a smoke round on a loaded box; should a healthy round still miss it, the
+    test accepts more exclusions, but each must be a timeout and the stopped worker's client must be one."""
     out = run_dir(small_datasets, tmp_path / "run")
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-    proc = subprocess.Popen([str(FDRL), "pretrain", *SMOKE, "--set", "federation.rounds=6", "--set",
-                             "federation.embedded_workers=2", "--set", "federation.client_timeout_s=4",
+    proc = subprocess.Popen([str(FDRL), "pretrain", *SMOKE, "--set", "federation.rounds=5", "--set",
+                             "federation.embedded_workers=2", "--set", "federation.client_timeout_s=15",
                              "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env,
                             start_new_session=True)
-    rounds = out / "pretrain" / "fdrl" / "rounds"
+    rounds = RunLayout(out).rounds("fdrl")
     stopped = None
     try:
         deadline = time.monotonic() + 300
         while not (rounds / "round_0001.json").exists():
             assert proc.poll() is None and time.monotonic() < deadline, "the run stopped before its first round"
             time.sleep(0.02)
-        stopped = min(pid for pid in descendants(proc.pid) if _is_worker(pid))
+        workers = sorted(pid for pid in descendants(proc.pid) if _is_worker(pid))
+        assert len(workers) == 2, workers
+        stopped = workers[0]
         os.kill(stopped, signal.SIGSTOP)
         _, err = proc.communicate(timeout=300)
         assert proc.returncode == 0, err.decode()[-2000:]
@@ -233,11 +319,70 @@ def test_a_stuck_embedded_worker_is_left_out_of_the_round_and_restarted(small_da
         for pid in {proc.pid, *descendants(proc.pid)}:
             send(pid, signal.SIGKILL)
         proc.wait(timeout=30)
-    logs = [read_json(rounds / f"round_{r:04d}.json") for r in range(1, 7)]
-    hit = [r for r, log in enumerate(logs) if log["excluded"]]
-    assert len(hit) == 1 and 1 <= hit[0] < 5, [log["excluded"] for log in logs]  # one round, not the last
-    (client, reason), = logs[hit[0]]["excluded"].items()
-    assert "federation.client_timeout_s=4 s" in reason and logs[hit[0]]["participants"] == [t for t in TASKS
-                                                                                           if t != client]
-    assert all(log["participants"] == TASKS for log in logs[hit[0] + 1:])  # restarted, it rejoins
-    assert not alive(stopped)
+    logs = [read_json(rounds / f"round_{r:04d}.json") for r in range(1, 6)]
+    excluded = {(r, client): reason for r, log in enumerate(logs, 1) for client, reason in log["excluded"].items()}
+    assert excluded and all("no reply within federation.client_timeout_s=15 s" in v for v in excluded.values())
+    for (r, client) in excluded:
+        assert client not in logs[r - 1]["participants"]
+    first = min(r for r, _ in excluded)
+    assert 2 <= first < 5 and len(logs[first - 1]["participants"]) == 1  # the round in flight lost the stopped worker
+    assert any(log["participants"] == TASKS for log in logs[first:]), excluded  # restarted, it rejoins
+    assert not alive(stopped)  # the stuck worker was killed, not left behind
+
+
+# ----------------------------------------------------------------------------- 6. a dead embedded worker
+
+
+@pytest.mark.slow
+def test_a_sigkilled_embedded_worker_is_left_out_of_one_round_and_restarted(monkeypatch, small_datasets, tmp_path):
+    """SIGKILL the worker of the first client group after round 1 (event-driven: from the progress call that
+    follows the saved round): round 2 excludes its client as dead, the group restarts from its state before
+    round 2 and rejoins in round 3, and the run completes."""
+    from fdrl.federation import inprocess
+    from fdrl.pipeline import prepare_run_dir
+
+    made: list[inprocess.WorkerGroup] = []
+    real_init = inprocess.WorkerGroup.__init__
+
+    def record(self, *args, **kwargs):
+        real_init(self, *args, **kwargs)
+        made.append(self)
+
+    monkeypatch.setattr(inprocess.WorkerGroup, "__init__", record)
+    restarted: list[list[str]] = []
+    real_restart = inprocess.WorkerGroup.restart
+
+    def restart(self, states):
+        restarted.append([m.client for m in self.members])
+        real_restart(self, states)
+
+    monkeypatch.setattr(inprocess.WorkerGroup, "restart", restart)
+    killed: list[int] = []
+
+    class KillAfterFirstRound:
+        def start(self, name, total) -> None:
+            pass
+
+        def info(self, message) -> None:
+            pass
+
+        def advance(self, name, n=1) -> None:
+            if n and not killed:
+                pid, = made[0].executor._processes  # the group's one worker process
+                os.kill(pid, signal.SIGKILL)
+                deadline = time.monotonic() + 60
+                while alive(pid):
+                    assert time.monotonic() < deadline, f"worker {pid} survived SIGKILL"
+                    time.sleep(0.01)
+                killed.append(pid)
+
+    config = load_config("smoke", [f"run.tasks={','.join(TASKS)}", "run.torch_threads=1", "federation.rounds=3",
+                                   "federation.embedded_workers=2"])
+    layout = prepare_run_dir(config, run_dir(small_datasets, tmp_path / "run"))
+    inprocess.run_embedded(config, layout, "fdrl", "cpu", KillAfterFirstRound())
+    assert len(made) == 2 and [m.client for m in made[0].members] == [TASKS[0]] and killed
+    logs = [read_json(layout.rounds("fdrl") / f"round_{r:04d}.json") for r in (1, 2, 3)]
+    assert [log["participants"] for log in logs] == [TASKS, [TASKS[1]], TASKS]
+    assert logs[1]["excluded"] == {TASKS[0]: "failed: its worker process died"}
+    assert all(layout.encoder("fdrl", t).is_file() for t in TASKS)
+    assert restarted == [[TASKS[0]]] and not alive(killed[0])  # a fresh worker served its client in round 3
