@@ -138,8 +138,10 @@ class RepresentationSection:
     dynamics_hidden: list[int] = param([64, 64], "hidden layers of the action-conditioned module F_phi (section "
                                        "4.1 gives the sizes, not the activation: ReLU as E_theta's)", source="paper")
     dynamics_form: str = param("paper", "F_phi output: paper = MLP([z, a]) (section 4.1); residual = z + MLP([z, a]) "
-                               "(with weight_wrong_action 0.1 it beats the trivial z(s) on held-out episodes, the "
-                               "paper form does not: measured)", source="paper", choices=("paper", "residual"))
+                               "(use with weight_wrong_action 0.1); after the final fit at paper size neither beats "
+                               "the trivial z(s) on most clients (median 1.65x paper form, 1.76x residual at 20 "
+                               "epochs: docs/experiments/validity-2026-12-15.md)", source="paper",
+                               choices=("paper", "residual"))
     learning_rate: float = param(1e-4, "Adam learning rate of E_theta and F_phi", source="paper", min=0.0)
     batch_size: int = param(128, "minibatch size of local representation learning", source="paper", min=2)
     local_epochs: int = param(20, "passes over the client's training split per federated round", source="paper", min=1)
@@ -167,7 +169,8 @@ class RepresentationSection:
     final_dynamics_epochs: int = param(
         20, "after the last round, epochs of eq 6-8 fitting each client's F_phi to its frozen exported encoder "
         "E_theta^(R) (which F_phi never met: it trained against the pre-aggregation local encoder); 0 = export "
-        "the pair as trained", min=0, paper=0)
+        "the pair as trained; 20 took F_phi's held-out MSE from 567x to 1.65x the trivial z(s') ~ z(s) (median of 7 "
+        "clients, paper size), 50 gave no more (docs/experiments/validity-2026-12-15.md)", min=0, paper=0)
     weight_dynamics: float = param(1.0, "w_dyn in eq 8", min=0.0)
     weight_wrong_action: float = param(1.0, "w_wa in eq 8; at T 0.1 it outweighs eq 6 and makes F worse than the "
                                        "trivial z(s) (measured; 0.1 with the residual form)", min=0.0)
@@ -199,8 +202,9 @@ class FederationSection:
     similarity_temperature: float = param(
         1.0, "T of eq 12's softmax over the similarity scores; with similarity_normalisation = zscore it counts in "
         "units of the round's std of sim_i (1: a client one std above the mean gets e times the weight of an average "
-        "one); with none it is eq 12's T on raw cosines, where 0.01 kept weights selective at demo size (raw cosines "
-        "are 0.98-0.999; configs/paper.toml uses 0.01); the paper gives no value", min=1e-8)
+        "one; chosen from paper-sized runs, 0.5 is sharper at twice the churn); with none it is eq 12's T on raw "
+        "cosines, where 0.01 kept weights selective at demo size only (raw cosines are 0.98-0.999; configs/paper.toml "
+        "uses 0.01); the paper gives no value", min=1e-8)
     uniform_mix: float = param(0.5, "alpha of eq 12: weight of the similarity softmax vs the uniform prior 1/N",
                                min=0.0, max=1.0)
     global_mix: float = param(1.0, "alpha of eq 14: 1 = overwrite local theta by the global one (FedAvg), "
@@ -211,7 +215,8 @@ class FederationSection:
     similarity_normalisation: str = param(
         "zscore", "scores fed to eq 12's softmax: none = sim_i as written (eq 12 exactly); zscore = sim_i "
         "standardised over the round's clients, (sim_i - mean) / std, so T counts in units of that round's spread "
-        "(scale-free: the spread of sim_i falls to ~0.002 at the paper's size, where a fixed T gives uniform weights)",
+        "(scale-free: at the paper's size the spread of sim_i is ~0.004 and eq 12 with T 0.01 gave 6.92-7.00 effective "
+        "clients of 7, zscore with T 1 gave 5.5-6.7 with a stable order; docs/experiments/validity-2026-12-15.md)",
         choices=("none", "zscore"), paper="none")
     pretrain_per_seed: bool = param(
         True, "RL seed k of fdrl/fedavg/centralized uses representations pretrained with seed k (all seeds in one "
