@@ -268,7 +268,8 @@ def test_stages_use_the_configured_device(no_cuda, monkeypatch, tmp_path):
 
     monkeypatch.setattr(inprocess, "run_embedded", lambda config, layout, method, device, progress: capture(
         "pretrain")(method, device))
-    monkeypatch.setattr(rl_stage, "build_td3", lambda config, layout, method, agents, device: capture("train")(device))
+    monkeypatch.setattr(rl_stage, "build_td3", lambda config, layout, method, agents, device, *rest: capture("train")(
+        device))
     monkeypatch.setattr(parallel, "train_methods", lambda train, config, layout, methods, device, progress: capture(
         "train_all")(device))
     config = smoke("run.device=cpu")

@@ -73,18 +73,26 @@ def fsync_directory(directory: Path | str) -> None:
 
 
 @contextmanager
-def exclusive_lock(path: Path) -> Iterator[None]:
-    """Hold an exclusive advisory lock on ``path`` (created if needed) across processes; POSIX only."""
+def exclusive_lock(path: Path, blocking: bool = True) -> Iterator[bool]:
+    """Hold an exclusive advisory lock on ``path`` (created if needed) across processes; POSIX only.
+
+    Yields True while the lock is held; with ``blocking=False`` it yields False at once when another process
+    holds it (the body then runs without the lock, and should skip its work).
+    """
     try:
         import fcntl
     except ImportError:  # Windows: no lock; a stage time of methods trained side by side may be lost there
-        yield
+        yield True
         return
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "a") as fh:
-        fcntl.flock(fh, fcntl.LOCK_EX)
         try:
-            yield
+            fcntl.flock(fh, fcntl.LOCK_EX if blocking else fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            yield False
+            return
+        try:
+            yield True
         finally:
             fcntl.flock(fh, fcntl.LOCK_UN)
 

@@ -55,7 +55,7 @@ from fdrl import pipeline
 from fdrl.config import PRETRAIN_METHODS, Config, downstream_tasks, set_value, to_toml
 from fdrl.errors import ConfigError, DataError
 from fdrl.federation.seeds import pretrain_seeds
-from fdrl.io import atomic_path, read_json, write_json
+from fdrl.io import atomic_path, exclusive_lock, read_json, write_json
 from fdrl.layout import RunLayout
 from fdrl.progress import NULL_PROGRESS, Progress
 
@@ -300,27 +300,6 @@ def export_chunk(config: Config, layout: RunLayout, chunk: Chunk, results: RunLa
     return path
 
 
-@contextmanager
-def _try_lock(path: Path) -> Iterator[bool]:
-    """A non-blocking exclusive lock on ``path``: yields False when another process holds it."""
-    try:
-        import fcntl
-    except ImportError:  # pragma: no cover - no locks on Windows: run one process per study there
-        yield True
-        return
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "a") as fh:
-        try:
-            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            yield False
-            return
-        try:
-            yield True
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)
-
-
 def _attempts(layout: RunLayout) -> list[str]:
     path = layout.root / "study_attempts.json"
     return list(read_json(path)) if path.is_file() else []
@@ -358,7 +337,7 @@ def _run_one(config, out, results_layout, chunk, study_sha, progress, write_read
     if waiting:
         return ChunkRun(chunk, False, f"waits for {', '.join(waiting)} (not committed yet)")
     directory = chunk_dir(out, chunk)
-    with _try_lock(directory.parent / f".{directory.name}.lock") as mine:
+    with exclusive_lock(directory.parent / f".{directory.name}.lock", blocking=False) as mine:
         if not mine:
             return ChunkRun(chunk, False, "running in another process")
         if manifest_path(results, chunk).is_file():  # another process finished it meanwhile
