@@ -43,11 +43,11 @@ def run_ours(cfg, tasks, seed_index: int, reward_scales: list[float], out: Path,
     td3.actor_optimizer.lr = actor_lr or cfg.rl.learning_rate
     td3.critic_optimizer.lr = critic_lr or cfg.rl.learning_rate
     checkpoint = out / "ours" / "checkpoint.safetensors"
-    trainer = BatchedTrainer(agents, cfg.rl, td3, cfg.run.episode_steps, checkpoint, cfg.rl.terminate_on_success)
-    trainer.reward_scale[:] = [rs for _, rs in variants]
-    if checkpoint.is_file():
-        trainer.load_checkpoint(checkpoint)
-    trainer.run()
+    with BatchedTrainer(agents, cfg.rl, td3, cfg.run.episode_steps, checkpoint, cfg.rl.terminate_on_success) as trainer:
+        trainer.reward_scale[:] = [rs for _, rs in variants]
+        if checkpoint.is_file():
+            trainer.load_checkpoint(checkpoint)
+        trainer.run()
     return [(f"ours rs={rs:g}", t, rows) for (t, rs), rows in zip(variants, trainer.results, strict=True)]
 
 

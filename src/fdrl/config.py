@@ -274,6 +274,11 @@ class RLSection:
         0, "methods whose train stages run at once (`fdrl train`, `fdrl run`), one worker process each; 0 = auto: "
         "one per usable CPU core, at most one per method, on the CPU (1 on a GPU); results are identical for any "
         "value (each method is its own trainer)", min=0, effect="execution")
+    env_workers: int = param(
+        0, "processes that step the agents' training and evaluation environments (shared-memory actions and "
+        "observations, fdrl.rl.vecenv); 1 = in the trainer's own process; 0 = auto: 1 on the CPU (rl.parallel_methods "
+        "already gives each core a trainer; 2 workers measured no faster on a 2-core box, docs/scaling.md), one per "
+        "usable core but the trainer's on a GPU; results are identical for any value", min=0, effect="execution")
     reward_scale: float = param(
         1.0, "multiplier on rewards stored in the replay buffer (1 = TD3 as written); 0.1 lowered tanh saturation of "
         "the actor (window-open 100% -> 47% of |a|>0.99 at 20k steps) but not success within 25k steps (1 seed; "

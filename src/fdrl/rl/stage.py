@@ -80,11 +80,11 @@ def train(config: Config, layout: RunLayout, method: str, progress: Progress = N
     offline = offline_data(config, layout, agents, device) if method == "local" else None
     td3 = build_td3(config, layout, method, agents, device, offline)
     checkpoint = checkpoint_path(layout, method)
-    trainer = BatchedTrainer(agents, config.rl, td3, config.run.episode_steps, checkpoint,
-                             config.rl.terminate_on_success, offline)
-    if checkpoint.is_file():
-        trainer.load_checkpoint(checkpoint)
-        progress.info(f"train {method}: resuming {len(agents)} agents at step {trainer.step}")
-    trainer.run(progress, name=f"train {method}")
+    with BatchedTrainer(agents, config.rl, td3, config.run.episode_steps, checkpoint,
+                        config.rl.terminate_on_success, offline) as trainer:  # closing reaps any env workers
+        if checkpoint.is_file():
+            trainer.load_checkpoint(checkpoint)
+            progress.info(f"train {method}: resuming {len(agents)} agents at step {trainer.step}")
+        trainer.run(progress, name=f"train {method}")
     write_text(marker, f"{len(agents)} agents x {config.rl.total_steps} steps\n")
     return True

@@ -5,10 +5,14 @@ from which all of its randomness is drawn (warm-up actions, exploration noise, m
 target smoothing noise, and for ``local`` the offline rows, pairs and wrong actions of eq 1-8), so
 agent k behaves exactly as it would alone with the same seed.
 
+The environments are stepped in this process or, with ``rl.env_workers`` >= 2, in worker processes
+(``fdrl.rl.vecenv``); either gives the same transitions and results. A trainer that made workers must be
+closed (``close``, or use it as a context manager).
+
 Checkpoints (one safetensors file for the batch) hold the networks, Adam states, replay buffers,
 generator states and results; environments are restored by replaying their resets and the actions
 of the current episode from the buffer (MuJoCo is deterministic), so a resumed run continues with
-the same results as an uninterrupted one.
+the same results as an uninterrupted one, with any number of environment workers.
 """
 
 from __future__ import annotations
@@ -21,7 +25,7 @@ import numpy as np
 import torch
 
 from fdrl.config import RLSection
-from fdrl.envs import ACTION_DIM, OBS_DIM, make_env
+from fdrl.envs import ACTION_DIM, OBS_DIM
 from fdrl.errors import DataError, check_finite
 from fdrl.io import atomic_path, write_text
 from fdrl.live import log_scalars
@@ -29,6 +33,7 @@ from fdrl.progress import NULL_PROGRESS, Progress
 from fdrl.rl.buffer import Batch, StackedReplayBuffer
 from fdrl.rl.local import OfflineData, RepresentationBatch
 from fdrl.rl.td3 import BatchedTD3
+from fdrl.rl.vecenv import env_workers, make_envs
 
 RESULT_COLUMNS = ("method", "task", "seed", "step", "success", "return")
 
@@ -67,15 +72,12 @@ def write_results(agent: AgentSpec, rows: list[tuple[int, float, float]]) -> Non
     write_text(agent.directory / "results.csv", "\n".join(lines) + "\n")
 
 
-def _obs(x) -> np.ndarray:
-    return np.asarray(x, dtype=np.float32)
-
-
 class BatchedTrainer:
     """Trains ``agents`` with one ``BatchedTD3``; ``run`` steps to ``cfg.total_steps``.
 
     ``offline``: the agents' offline datasets, needed (and only used) when ``td3`` trains its representation
-    (``local``, ``fdrl.rl.local``).
+    (``local``, ``fdrl.rl.local``). The environments run in ``env_workers(cfg.env_workers, K, td3.device)``
+    processes (1 = this one).
     """
 
     def __init__(self, agents: list[AgentSpec], cfg: RLSection, td3: BatchedTD3, episode_steps: int,
@@ -91,20 +93,36 @@ class BatchedTrainer:
         self.reward_scale = np.full(K, cfg.reward_scale, np.float32)  # per agent (the learning check varies it)
         self.buffer = StackedReplayBuffer(K, min(cfg.buffer_size, cfg.total_steps), OBS_DIM, ACTION_DIM, td3.device)
         self.rngs = [np.random.default_rng(a.seed) for a in agents]
-        self.envs = [make_env(a.task, a.env_seed, episode_steps) for a in agents]
-        self._eval_envs: list | None = None  # made on first use: make_env costs seconds (50 goal resets)
+        specs = {"train": [(a.task, a.env_seed) for a in agents], "eval": [(a.task, a.eval_seed) for a in agents]}
+        self.envs = make_envs(specs, episode_steps, env_workers(cfg.env_workers, K, td3.device))
         self.step = 0
         self.resets = [0] * K
         self.evaluations = 0
         self.episode_start = [0] * K
         self.results: list[list[tuple[int, float, float]]] = [[] for _ in agents]
         self.last_losses: dict[str, torch.Tensor] = {}
-        self.obs = np.stack([self._reset(k) for k in range(K)])
+        try:
+            self.obs = self._reset(np.arange(K))
+        except BaseException:
+            self.close()
+            raise
 
-    def _reset(self, k: int) -> np.ndarray:
-        self.resets[k] += 1
-        self.episode_start[k] = self.step
-        return _obs(self.envs[k].reset()[0])
+    def _reset(self, indices: np.ndarray) -> np.ndarray:
+        """Reset the training environments of agents ``indices``: their first observations."""
+        for k in indices:
+            self.resets[k] += 1
+            self.episode_start[k] = self.step
+        return self.envs.reset("train", indices)
+
+    def close(self) -> None:
+        """Stop and reap the environment workers (if any); the trainer cannot step afterwards."""
+        self.envs.close()
+
+    def __enter__(self) -> BatchedTrainer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     # ------------------------------------------------------------------ one environment step of every agent
 
@@ -120,21 +138,16 @@ class BatchedTrainer:
     def env_step(self) -> None:
         """Act, step every environment, store the transitions (line 10), reset finished episodes."""
         actions = self._actions()
-        K = len(self.agents)
-        next_obs = np.empty((K, OBS_DIM), np.float32)
-        rewards, dones, ended = np.empty(K, np.float32), np.zeros(K, np.float32), np.zeros(K, bool)
-        for k, env in enumerate(self.envs):
-            o, r, terminated, truncated, info = env.step(actions[k])
-            next_obs[k], rewards[k] = _obs(o), r
-            success = bool(info.get("success", 0.0))
-            terminal = terminated or (self.terminate_on_success and success)
-            dones[k] = float(terminal)  # a truncation is not terminal: the TD target bootstraps from s'
-            ended[k] = terminal or truncated
-        self.buffer.add(self.obs, actions, rewards * self.reward_scale, next_obs, dones)
+        step = self.envs.step("train", actions)
+        terminal = step.terminated | (self.terminate_on_success & step.success)
+        dones = terminal.astype(np.float32)  # a truncation is not terminal: the TD target bootstraps from s'
+        rewards = step.reward.astype(np.float32)
+        self.buffer.add(self.obs, actions, rewards * self.reward_scale, step.obs, dones)
         self.step += 1
-        self.obs = next_obs
-        for k in np.flatnonzero(ended):
-            self.obs[k] = self._reset(k)
+        self.obs = step.obs
+        ended = np.flatnonzero(terminal | step.truncated)
+        if len(ended):
+            self.obs[ended] = self._reset(ended)
 
     def sample_minibatch(self) -> tuple[Batch, torch.Tensor]:
         """Each agent's minibatch and target smoothing noise [K, B, 4], drawn from its own generator."""
@@ -158,33 +171,27 @@ class BatchedTrainer:
 
     # ------------------------------------------------------------------ evaluation
 
-    @property
-    def eval_envs(self) -> list:
-        """Each agent's evaluation environment (its own seed, separate from the training environment)."""
-        if self._eval_envs is None:
-            self._eval_envs = [make_env(a.task, a.eval_seed, self.episode_steps) for a in self.agents]
-        return self._eval_envs
-
     def evaluate(self) -> tuple[np.ndarray, np.ndarray]:
-        """``eval_episodes`` episodes of each agent's deterministic policy on its own evaluation environment.
+        """``eval_episodes`` episodes of each agent's deterministic policy on its own evaluation environment
+        (its own seed, separate from the training environment; stepped where the training ones are).
 
         Returns success rate in percent and mean return per agent. An episode succeeds when
         ``info['success']`` is true at any step; it runs to truncation (or termination).
         """
-        K, episodes, envs = len(self.agents), self.cfg.eval_episodes, self.eval_envs
+        K, episodes = len(self.agents), self.cfg.eval_episodes
         self.evaluations += 1
         successes, returns = np.zeros((K, episodes)), np.zeros((K, episodes))
+        everyone = np.arange(K)
         for e in range(episodes):
-            obs = np.stack([_obs(env.reset()[0]) for env in envs])
+            obs = self.envs.reset("eval", everyone)
             running = np.ones(K, bool)
             for _ in range(self.episode_steps):
                 actions = self.td3.act(torch.as_tensor(obs, device=self.td3.device)[:, None])[:, 0].cpu().numpy()
-                for k in np.flatnonzero(running):
-                    o, r, terminated, truncated, info = envs[k].step(np.clip(actions[k], -1.0, 1.0))
-                    obs[k] = _obs(o)
-                    returns[k, e] += r
-                    successes[k, e] = max(successes[k, e], float(bool(info.get("success", 0.0))))
-                    running[k] = not (terminated or truncated)
+                step = self.envs.step("eval", np.clip(actions, -1.0, 1.0), running)
+                obs[running] = step.obs[running]
+                returns[running, e] += step.reward[running]
+                successes[running, e] = np.maximum(successes[running, e], step.success[running])
+                running &= ~(step.terminated | step.truncated)
                 if not running.any():
                     break
         return 100.0 * successes.mean(axis=1), returns.mean(axis=1)
@@ -273,26 +280,27 @@ class BatchedTrainer:
             rng.bit_generator.state = rng_state
         self.results = [[tuple(row) for row in rows] for rows in state["results"]]
         self.evaluations = state["evaluations"]
-        for k in range(len(self.agents)):
-            self.obs[k] = self._replay_environment(k, path)
-            for _ in range(self.evaluations * self.cfg.eval_episodes):
-                self.eval_envs[k].reset()
+        self.obs = self._replay_environments(path)
+        K = len(self.agents)
+        if self.evaluations:
+            self.envs.replay("eval", [self.evaluations * self.cfg.eval_episodes] * K, [None] * K)
 
-    def _replay_environment(self, k: int, path: Path) -> np.ndarray:
-        """Rebuild agent k's training environment: the same number of resets, then this episode's actions."""
-        agent, env = self.agents[k], self.envs[k]
-        obs = self.obs[k]
-        for _ in range(self.resets[k] - 1):  # the fresh trainer's environment has been reset once already
-            obs = _obs(env.reset()[0])
-        steps = self.step - self.episode_start[k]
-        if steps > self.buffer.capacity:
-            raise DataError(f"checkpoint {path}: the current episode is longer than the replay buffer; "
-                            f"raise rl.buffer_size or start over")
-        actions = self.buffer.data["actions"][k]
-        for t in range(self.episode_start[k], self.step):
-            obs = _obs(env.step(actions[t % self.buffer.capacity].cpu().numpy())[0])
-        if steps and not np.allclose(obs, self.buffer.data["next_observations"][k, (self.step - 1) %
-                                                                                 self.buffer.capacity].cpu().numpy()):
-            raise DataError(f"checkpoint {path}: replaying {agent.task}'s episode did not reproduce its state; "
-                            f"delete the checkpoint to start over")
-        return obs
+    def _replay_environments(self, path: Path) -> np.ndarray:
+        """Rebuild every agent's training environment: the same number of resets, then this episode's actions."""
+        capacity, K = self.buffer.capacity, len(self.agents)
+        episodes = []
+        for k in range(K):
+            if self.step - self.episode_start[k] > capacity:
+                raise DataError(f"checkpoint {path}: the current episode is longer than the replay buffer; "
+                                f"raise rl.buffer_size or start over")
+            rows = [t % capacity for t in range(self.episode_start[k], self.step)]
+            episodes.append(self.buffer.data["actions"][k, rows].cpu().numpy() if rows else None)
+        # the fresh trainer's environments have been reset once already
+        replayed = self.envs.replay("train", [r - 1 for r in self.resets], episodes)
+        obs = np.where(np.isnan(replayed).all(axis=1, keepdims=True), self.obs, replayed)
+        for k in range(K):
+            saved = self.buffer.data["next_observations"][k, (self.step - 1) % capacity].cpu().numpy()
+            if episodes[k] is not None and not np.allclose(obs[k], saved):
+                raise DataError(f"checkpoint {path}: replaying {self.agents[k].task}'s episode did not reproduce "
+                                f"its state; delete the checkpoint to start over")
+        return obs.astype(np.float32)
