@@ -9,6 +9,12 @@ ratios to one SB3 process measured in the same run.
     python benchmarks/td3_throughput.py --agents 1,3,6,21 --steps 300 --repeats 3 --precision fp32,bf16
     python benchmarks/td3_throughput.py --breakdown --agents 1,21 --precision fp32,bf16 --steps 40
     python benchmarks/td3_throughput.py --agents 21 --parallel 21 --threads 1   # + two trainers side by side
+    python benchmarks/td3_throughput.py --no-sb3 --size demo --agents 14,21 --env-workers 1,2 --threads 1
+
+``--env-workers 1,2`` times each K with its environments in this process (1) and in W worker processes
+(``rl.env_workers``), same run, interleaved; the table adds the wall ms per step of the environment step (acting,
+stepping, buffer add) and of the update. ``--size demo`` uses the demo preset's networks, batch and episodes
+(2x128, batch 128, 200-step episodes) instead of the paper's (2x256, batch 256, 500 steps).
 
 ``--breakdown`` splits one step's CPU time (``time.process_time``, so other processes on a shared machine
 do not count) into the environment step, the minibatch draw and the phases of ``BatchedTD3.update``, and
@@ -55,6 +61,8 @@ class Sample(NamedTuple):
     rate: float
     cpu_rate: float
     update_ms: float = float("nan")
+    env_wall_ms: float = float("nan")
+    update_wall_ms: float = float("nan")
 
 
 def _time_sb3(model, steps: int) -> tuple[float, float]:
@@ -82,17 +90,22 @@ def sb3_parallel(processes: int, steps: int, threads: int) -> Sample:
     return Sample(sum(steps / wall for wall, _ in times), processes * steps / sum(cpu for _, cpu in times))
 
 
-def our_trainer(agents: int, precision: str):
-    """Our batched trainer with ``agents`` agents on the tasks in turn, its buffer warmed up."""
+SIZES = {"paper": ([], 500), "demo": (["rl.hidden=128,128", "rl.batch_size=128"], 200)}
+"""--size: config overrides and episode length (the demo preset's networks, batch and episodes, or the paper's)."""
+
+
+def our_trainer(agents: int, precision: str, env_workers: int = 1, size: str = "paper", device: str = "cpu"):
+    """Our batched trainer with ``agents`` agents on the tasks in turn, its buffer warmed up; close it when done."""
     from fdrl.config import load_config
     from fdrl.rl.td3 import BatchedTD3
     from fdrl.rl.train import AgentSpec, BatchedTrainer
 
+    overrides, episode_steps = SIZES[size]
     cfg = load_config(None, ["rl.total_steps=100000", f"rl.learning_starts={WARMUP}", f"rl.precision={precision}",
-                             "rl.eval_every=100000"])
+                             "rl.eval_every=100000", f"rl.env_workers={env_workers}", *overrides])
     specs = [AgentSpec("raw", TASKS[k % len(TASKS)], 0, k, Path("/nonexistent")) for k in range(agents)]
-    td3 = BatchedTD3([a.seed for a in specs], cfg.rl, None, "cpu")
-    trainer = BatchedTrainer(specs, cfg.rl, td3, 500, None)
+    td3 = BatchedTD3([a.seed for a in specs], cfg.rl, None, device)
+    trainer = BatchedTrainer(specs, cfg.rl, td3, episode_steps, None)
     for _ in range(WARMUP + 20):
         trainer.env_step()
         if trainer.step > WARMUP:
@@ -118,15 +131,21 @@ def ours_parallel(processes: int, agents: int, precision: str, steps: int, threa
 
 def time_ours(trainer, steps: int) -> Sample:
     """``steps`` steps of the full loop (env step + update) of every agent."""
-    update_cpu, start, cpu = 0.0, time.perf_counter(), time.process_time()
+    update_cpu, env_wall, update_wall = 0.0, 0.0, 0.0
+    start, cpu = time.perf_counter(), time.process_time()
     for _ in range(steps):
+        t0 = time.perf_counter()
         trainer.env_step()
-        t = time.process_time()
+        t, t1 = time.process_time(), time.perf_counter()
         trainer.train_step()
         update_cpu += time.process_time() - t
+        if trainer.td3.device.type == "cuda":
+            torch.cuda.synchronize()
+        env_wall, update_wall = env_wall + t1 - t0, update_wall + time.perf_counter() - t1
     wall, cpu = time.perf_counter() - start, time.process_time() - cpu
     agents = len(trainer.agents)
-    return Sample(agents * steps / wall, agents * steps / cpu, 1e3 * update_cpu / (steps * agents))
+    return Sample(agents * steps / wall, agents * steps / cpu, 1e3 * update_cpu / (steps * agents),
+                  1e3 * env_wall / steps, 1e3 * update_wall / steps)
 
 
 # ---------------------------------------------------------------------- --breakdown: where one step's time goes
@@ -270,6 +289,9 @@ def main() -> None:
     parser.add_argument("--breakdown", action="store_true",
                         help="instead: CPU time per phase of one step, and the matmul floor of the same shapes")
     parser.add_argument("--no-sb3", action="store_true")
+    parser.add_argument("--env-workers", default="1", help="comma list of rl.env_workers per K (1 = in process)")
+    parser.add_argument("--size", default="paper", choices=sorted(SIZES), help="networks, batch and episode length")
+    parser.add_argument("--device", default="cpu", help="torch device of our trainers (cpu or cuda)")
     parser.add_argument("--parallel", default="", help="comma list of K: also two of our K-agent trainers side by "
                         "side (processes), for each precision")
     args = parser.parse_args()
@@ -287,21 +309,29 @@ def main() -> None:
         sb3 = _sb3_model(0)
         configs += [("SB3 TD3, 1 process", lambda: sb3_sample(sb3, args.steps)),
                     ("SB3 TD3, 2 processes", lambda: sb3_parallel(2, args.steps, max(1, args.threads // 2)))]
+    opened = []
     for k in (int(x) for x in args.agents.split(",")):
-        trainer = our_trainer(k, "fp32")
-        for precision in args.precision.split(","):  # one trainer per K; the precision is switched per window
-            def window(t=trainer, p=precision):
-                t.td3.cfg.precision = p
-                return time_ours(t, args.steps)
-            configs.append((f"ours K={k} {precision}", window))
+        for w in (int(x) for x in args.env_workers.split(",")):
+            trainer = our_trainer(k, "fp32", w, args.size, args.device)
+            opened.append(trainer)
+            where = "" if args.env_workers == "1" else (" in-process" if w <= 1 else f" W={trainer.envs.workers}")
+            for precision in args.precision.split(","):  # one trainer per (K, W); precision switched per window
+                def window(t=trainer, p=precision):
+                    t.td3.cfg.precision = p
+                    return time_ours(t, args.steps)
+                configs.append((f"ours K={k} {precision}{where}", window))
     for k in (int(x) for x in args.parallel.split(",") if x):
         for precision in args.precision.split(","):
             configs.append((f"ours 2 x K={k} {precision}",
                             lambda k=k, p=precision: ours_parallel(2, k, p, args.steps, max(1, args.threads // 2))))
     samples: dict[str, list[Sample]] = {name: [] for name, _ in configs}
-    for _ in range(args.repeats):  # interleaved, so load changes on the shared machine hit every row alike
-        for name, fn in configs:
-            samples[name].append(fn())
+    try:
+        for _ in range(args.repeats):  # interleaved, so load changes on the shared machine hit every row alike
+            for name, fn in configs:
+                samples[name].append(fn())
+    finally:
+        for trainer in opened:
+            trainer.close()
 
     def median(name: str, field: str) -> float:
         return statistics.median(getattr(x, field) for x in samples[name])
@@ -310,13 +340,14 @@ def main() -> None:
     base, cpu_base = (median(first, "rate"), median(first, "cpu_rate")) if not args.no_sb3 else (float("nan"),) * 2
     print(f"threads={args.threads}, {args.steps} timed steps, median of {args.repeats} (min-max), "
           f"load average {os.getloadavg()[0]:.2f} at the end")
-    print(f"{'configuration':24s} {'agent-steps/s':>22s} {'x SB3':>6s} {'per CPU-s':>10s} {'x SB3':>6s} "
-          f"{'CPU ms/update/agent':>20s}")
+    print(f"{'configuration':30s} {'agent-steps/s':>22s} {'x SB3':>6s} {'per CPU-s':>10s} {'x SB3':>6s} "
+          f"{'CPU ms/update/agent':>20s} {'env ms/step':>12s} {'update ms/step':>15s}")
     for name, _ in configs:
         rates = [x.rate for x in samples[name]]
         rate, cpu_rate = median(name, "rate"), median(name, "cpu_rate")
-        print(f"{name:24s} {rate:8.1f} ({min(rates):5.1f}-{max(rates):5.1f}) {rate / base:6.2f} {cpu_rate:10.1f} "
-              f"{cpu_rate / cpu_base:6.2f} {median(name, 'update_ms'):20.2f}")
+        print(f"{name:30s} {rate:8.1f} ({min(rates):5.1f}-{max(rates):5.1f}) {rate / base:6.2f} {cpu_rate:10.1f} "
+              f"{cpu_rate / cpu_base:6.2f} {median(name, 'update_ms'):20.2f} {median(name, 'env_wall_ms'):12.2f} "
+              f"{median(name, 'update_wall_ms'):15.2f}")
 
 if __name__ == "__main__":
     main()
