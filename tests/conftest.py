@@ -30,3 +30,16 @@ def small_datasets(tmp_path_factory, small_collect_cfg):
     for task in ("reach-v3", "drawer-close-v3"):
         manifests[task] = collect_client(task, small_collect_cfg, 0, layout.dataset(task), episode_steps=150)
     return layout, manifests
+
+
+def pytest_collection_modifyitems(config, items):
+    """Tests marked ``cuda`` run only where torch sees a CUDA device (benchmarks/device_check.sh runs them)."""
+    cuda = [item for item in items if item.get_closest_marker("cuda")]
+    if not cuda:
+        return
+    import torch
+
+    if not torch.cuda.is_available():
+        skip = pytest.mark.skip(reason="needs a CUDA device (torch.cuda.is_available() is False)")
+        for item in cuda:
+            item.add_marker(skip)
