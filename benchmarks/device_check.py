@@ -163,6 +163,7 @@ def slice_(args) -> None:
     made = time.perf_counter()
     td3 = BatchedTD3([a.seed for a in agents], cfg.rl, None, args.device)
     trainer = BatchedTrainer(agents, cfg.rl, td3, episode, None)
+    trainer.envs.open("eval")  # else the first evaluation would include making them
     made = time.perf_counter() - made
     phases = {"warmup": 0.0, "train": 0.0, "eval": 0.0}
     cpu = dict.fromkeys(phases, 0.0)  # this process's CPU seconds (in-process stepping: the whole cost)

@@ -45,7 +45,7 @@ if [ $FETCH = 1 ]; then
 fi
 
 START=$(date +%s)
-LIMIT=${DEVICE_CHECK_LIMIT_S:-470}
+LIMIT=${DEVICE_CHECK_LIMIT_S:-$([ $DRY = 1 ] && echo 900 || echo 470)}  # the dry run: a loaded 2-core box
 WORK=runs/device-check
 rm -rf "$WORK"; mkdir -p "$WORK"
 RESULTS=$WORK/results.jsonl
@@ -102,7 +102,8 @@ CHECK=("$PY" benchmarks/device_check.py --results "$RESULTS" --work "$WORK")
 
 if [ $DRY = 1 ]; then
   DEVICE=cpu
-  section tests 120 "$PY" -m pytest -q -p no:cacheprovider -m cuda tests/test_cuda.py tests/test_env_workers.py -k "cuda or auto"
+  section tests 120 "$PY" -m pytest -q -p no:cacheprovider -m "cuda or not slow" tests/test_cuda.py \
+    tests/test_env_workers.py -k "cuda or auto"
   section throughput 120 "${CHECK[@]}" throughput --tiny --device $DEVICE --agents 3 --env-workers 1,2 --steps 20 \
     --warmup 40 --repeats 1
   section pretrain 150 "${CHECK[@]}" pretrain --tiny --device $DEVICE --rounds 2

@@ -108,6 +108,10 @@ class InProcessEnvs(_Envs):
     workers = 1
     pids: list[int] = []
 
+    def open(self, group: str) -> None:
+        """Make ``group``'s environments now (else on first use)."""
+        self._group(group, range(self.K))
+
     def reset(self, group: str, indices) -> np.ndarray:
         """Reset environments ``indices`` of ``group``: their first observations [len(indices), OBS_DIM]."""
         self._group(group, range(self.K))
@@ -284,6 +288,12 @@ class WorkerEnvs:
             if mine:
                 out[i] = mine
         return out
+
+    def open(self, group: str) -> None:
+        """Make ``group``'s environments now, in every worker at once (else on first use)."""
+        for i in range(self.workers):
+            self._send(i, ("reset", group, []))
+        self._gather(range(self.workers), f"making the {group} environments")
 
     def reset(self, group: str, indices) -> np.ndarray:
         by_worker = self._workers_of(indices)
