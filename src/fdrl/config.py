@@ -277,8 +277,9 @@ class RLSection:
     env_workers: int = param(
         0, "processes that step the agents' training and evaluation environments (shared-memory actions and "
         "observations, fdrl.rl.vecenv); 1 = in the trainer's own process; 0 = auto: 1 on the CPU (rl.parallel_methods "
-        "already gives each core a trainer; 2 workers measured no faster on a 2-core box, docs/scaling.md), one per "
-        "usable core but the trainer's on a GPU; results are identical for any value", min=0, effect="execution")
+        "already gives each core a trainer; 2 workers measured 0.81-1.12x of in-process on this 2-core box, "
+        "docs/scaling.md), one per usable core but the trainer's on a GPU; results are identical for any value",
+        min=0, effect="execution")
     reward_scale: float = param(
         1.0, "multiplier on rewards stored in the replay buffer (1 = TD3 as written); 0.1 lowered tanh saturation of "
         "the actor (window-open 100% -> 47% of |a|>0.99 at 20k steps) but not success within 25k steps (1 seed; "
