@@ -160,6 +160,19 @@ def test_unknown_task_lists_valid_ones():
     assert all(task in message for task in TASKS)
 
 
+def test_downstream_tasks_must_be_clients():
+    message = _message(["run.tasks=reach-v3,drawer-close-v3", "rl.tasks=drawer-open-v3"])
+    assert "rl.tasks lists 'drawer-open-v3', which is not a client" in message and "\n" not in message
+    assert "reach-v3, drawer-close-v3" in message  # names the clients it may choose from
+    assert "twice" in _message(["run.tasks=reach-v3,drawer-close-v3", "rl.tasks=reach-v3,reach-v3"])
+    from fdrl.config import downstream_tasks
+
+    both = ["run.tasks=reach-v3,drawer-close-v3"]
+    assert downstream_tasks(load_config(None, both)) == ["reach-v3", "drawer-close-v3"]  # empty = every client
+    assert downstream_tasks(load_config(None, [*both, "rl.tasks=drawer-close-v3,reach-v3"])) == [
+        "reach-v3", "drawer-close-v3"]  # in run.tasks order
+
+
 def test_unknown_method_and_preset():
     assert "unknown method 'fdlr'" in _message(["run.methods=fdlr"])
     with pytest.raises(ConfigError, match="unknown preset 'smok'.*did you mean smoke"):
