@@ -1,15 +1,19 @@
-# The two commands: `make demo` and `make test`. Both build .venv from scratch if needed.
+# The two commands: `make demo` and `make test`. Both build .venv from scratch if needed, always with the
+# pinned versions of constraints.txt (pyproject.toml holds ranges; an unconstrained torch is a CUDA build).
+# `make bench` adds the benchmarks' extra (stable-baselines3).
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test venv lint clean
+PIP_INSTALL := $(BIN)/python -m pip install --quiet -c constraints.txt
 
-$(STAMP): pyproject.toml
+.PHONY: demo test venv bench lint clean
+
+$(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e ".[dev]"
+	$(PIP_INSTALL) -e ".[dev]"
 	touch $(STAMP)
 
 venv: $(STAMP)
@@ -20,6 +24,9 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q tests
+
+bench: $(STAMP)
+	$(PIP_INSTALL) -e ".[dev,bench]"
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

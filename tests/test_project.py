@@ -18,4 +18,25 @@ def test_ci_runs_make_test_and_rejects_empty_runs():
 def test_makefile_has_demo_and_test_on_the_project_venv():
     makefile = (REPO / "Makefile").read_text()
     assert "demo:" in makefile and "test:" in makefile
-    assert 'pip install --quiet -e ".[dev]"' in makefile and "--preset demo" in makefile
+    assert "pip install --quiet -c constraints.txt" in makefile and '-e ".[dev]"' in makefile
+    assert "--preset demo" in makefile
+
+
+def test_exact_pins_live_in_the_constraints_file_and_dev_leaves_out_sb3():
+    """pyproject.toml declares ranges; constraints.txt the tested versions (torch's CPU build) that make uses."""
+    import tomllib
+
+    project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
+    assert not [d for d in project["dependencies"] if "==" in d]
+    assert any(d.startswith("scipy") for d in project["dependencies"])
+    assert not any("stable-baselines3" in d for d in project["optional-dependencies"]["dev"])
+    assert any("stable-baselines3" in d for d in project["optional-dependencies"]["bench"])
+    pins = [line.split("#")[0].strip() for line in (REPO / "constraints.txt").read_text().splitlines()]
+    assert "torch==2.13.0" in pins and "metaworld==3.1.1" in pins
+    assert "$(STAMP): pyproject.toml constraints.txt" in (REPO / "Makefile").read_text()
+
+
+def test_tests_do_not_import_stable_baselines3():
+    module = "stable_" + "baselines3"  # (spelled in two parts so that this file passes its own check)
+    for path in sorted((REPO / "tests").glob("*.py")):
+        assert f"import {module}" not in path.read_text() and f"from {module}" not in path.read_text(), path.name

@@ -1,13 +1,16 @@
-"""Worker processes: how many cores this process may use, and workers that die with their parent."""
+"""Worker processes: how many cores this process may use, and worker pools that die with their parent."""
 
 from __future__ import annotations
 
 import ctypes
+import multiprocessing
 import os
 import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 
 
 def usable_cores() -> int:
@@ -43,7 +46,32 @@ def _poll_parent(parent: int, poll_s: float) -> None:
     os._exit(1)
 
 
-def kill_workers(executor) -> None:
-    """SIGKILL every worker process of a ``ProcessPoolExecutor`` (no public way before Python 3.14)."""
-    for process in list((getattr(executor, "_processes", None) or {}).values()):
-        process.kill()
+class WorkerPool(ProcessPoolExecutor):
+    """A ``ProcessPoolExecutor`` of spawned workers that die with this process and that ``kill`` can SIGKILL.
+
+    Each worker arms ``watch_parent`` and reports its pid (through a queue) before ``initializer`` runs;
+    ``kill`` SIGKILLs this process's live children (``multiprocessing.active_children``) among those pids,
+    so a pid reused by an unrelated process after a worker exited is never signalled.
+    """
+
+    def __init__(self, workers: int, initializer: Callable[..., None] | None = None, initargs: tuple = ()) -> None:
+        context = multiprocessing.get_context("spawn")
+        self.worker_pids: set[int] = set()
+        self.pid_reports = context.SimpleQueue()
+        super().__init__(workers, mp_context=context, initializer=_start_worker,
+                         initargs=(os.getpid(), self.pid_reports, initializer, tuple(initargs)))
+
+    def kill(self) -> None:
+        """SIGKILL every worker that has started (a task running in it ends with it; pending ones stay queued)."""
+        while not self.pid_reports.empty():
+            self.worker_pids.add(self.pid_reports.get())
+        for process in multiprocessing.active_children():
+            if process.pid in self.worker_pids:
+                process.kill()
+
+
+def _start_worker(parent: int, pid_reports, initializer: Callable[..., None] | None, initargs: tuple) -> None:
+    watch_parent(parent)
+    pid_reports.put(os.getpid())
+    if initializer is not None:
+        initializer(*initargs)

@@ -17,7 +17,6 @@ applies (a client error still excludes only that client).
 
 from __future__ import annotations
 
-import os
 import time
 from collections.abc import Mapping, Sequence
 from concurrent.futures import TimeoutError as FutureTimeout
@@ -39,7 +38,7 @@ from fdrl.io import write_json
 from fdrl.layout import RunLayout
 from fdrl.progress import NULL_PROGRESS, Progress
 from fdrl.representation.step import planned_steps, use_compiled_step
-from fdrl.workers import kill_workers, usable_cores, watch_parent
+from fdrl.workers import WorkerPool, usable_cores
 
 
 def robust_client_round(stack, group: Sequence[Member], data: Sequence[ClientData],
@@ -113,9 +112,8 @@ _GROUP: ClientGroup | None = None
 """The client group of a worker process (set by ``_init_worker``)."""
 
 
-def _init_worker(parent: int, threads: int, *args) -> None:
+def _init_worker(threads: int, *args) -> None:
     global _GROUP
-    watch_parent(parent)
     import torch
 
     torch.set_num_threads(threads)
@@ -137,7 +135,7 @@ def _worker_finish(global_params):
 class WorkerGroup:
     """A ``ClientGroup`` in its own process (one torch thread), for ``federation.embedded_workers`` > 1.
 
-    The worker dies with this process (``watch_parent``), also when this one is SIGKILLed. A round is
+    The worker dies with this process (``WorkerPool``), also when this one is SIGKILLed. A round is
     submitted once the worker has started and loaded its data, so its timeout counts only the round.
     """
 
@@ -148,18 +146,13 @@ class WorkerGroup:
         self._start(states)
 
     def _start(self, states: Mapping[Member, dict[str, np.ndarray]] | None) -> None:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
-
         threads = self.args[0].run.torch_threads or 1
-        self.executor = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
-                                            initializer=_init_worker,
-                                            initargs=(os.getpid(), threads, *self.args, states))
+        self.executor = WorkerPool(1, initializer=_init_worker, initargs=(threads, *self.args, states))
         self.ready = self.executor.submit(_worker_compiled)  # starts the worker now
 
     def restart(self, states: Mapping[Member, dict[str, np.ndarray]]) -> None:
         """Kill the worker (e.g. stuck in a round) and start a fresh one holding ``states``."""
-        kill_workers(self.executor)
+        self.executor.kill()
         self.executor.shutdown(wait=True, cancel_futures=True)
         self._start(states)
 

@@ -1,9 +1,9 @@
-"""Adam (Kingma & Ba 2015) over a fixed list of tensors: one fused kernel per step, gradients passed in.
+"""Adam (Kingma & Ba 2015) over a fixed list of tensors, stepped with gradients passed in.
 
-The update is ``torch.optim.Adam(fused=True)``'s (the same ``_fused_adam_`` kernel, so the same numbers)
-without the optimiser framework around it (param groups, hooks, per-step state checks), which cost as
-much CPU time as the kernel itself for one agent's 155k critic parameters (benchmarks/td3_throughput.py).
-The checkpoint keys are ``torch.optim.Adam``'s: ``<i>.exp_avg``, ``<i>.exp_avg_sq``, ``<i>.step``.
+A thin layer over ``torch.optim.Adam(fused=True)``, public API only: ``step(grads)`` hands this step's
+gradients to the optimiser (``.grad``), steps it and drops them, so the callers never keep ``.grad``
+around between updates. The checkpoint keys are ``torch.optim.Adam``'s per-parameter state flattened:
+``<i>.exp_avg``, ``<i>.exp_avg_sq``, ``<i>.step`` (the keys of earlier fdrl checkpoints too).
 """
 
 from __future__ import annotations
@@ -13,6 +13,8 @@ from collections.abc import Iterable, Sequence
 import torch
 from torch.autograd.graph import increment_version
 
+KEYS = ("exp_avg", "exp_avg_sq", "step")
+
 
 class Adam:
     """Adam with bias correction, no weight decay; ``step(grads)`` updates ``params`` in place."""
@@ -20,32 +22,65 @@ class Adam:
     def __init__(self, params: Iterable[torch.Tensor], lr: float, betas: tuple[float, float] = (0.9, 0.999),
                  eps: float = 1e-8) -> None:
         self.params = [p for p in params]
-        self.lr, self.betas, self.eps = lr, betas, eps
-        self.exp_avgs = [torch.zeros_like(p, memory_format=torch.preserve_format) for p in self.params]
-        self.exp_avg_sqs = [torch.zeros_like(p, memory_format=torch.preserve_format) for p in self.params]
-        # one step counter per tensor, as the fused kernel reads them (all equal: every tensor steps together)
-        self.steps = [torch.zeros((), dtype=torch.float32, device=p.device) for p in self.params]
+        self.optimizer = torch.optim.Adam(self.params, lr=lr, betas=betas, eps=eps, fused=True)
+        # every tensor's state exists from the start (zeros, step 0: what Adam's first step creates), so a
+        # checkpoint written before the first step holds every key
+        self._load({i: {"exp_avg": torch.zeros_like(p, memory_format=torch.preserve_format),
+                        "exp_avg_sq": torch.zeros_like(p, memory_format=torch.preserve_format),
+                        "step": torch.zeros((), dtype=torch.float32, device=p.device)}
+                    for i, p in enumerate(self.params)})
+
+    @property
+    def lr(self) -> float:
+        return self.optimizer.param_groups[0]["lr"]
+
+    @lr.setter
+    def lr(self, value: float) -> None:
+        self.optimizer.param_groups[0]["lr"] = value
+
+    @property
+    def exp_avgs(self) -> list[torch.Tensor]:
+        """First moments, one per parameter (``steps``, ``exp_avg_sqs``: step counters, second moments)."""
+        return self._state("exp_avg")
+
+    @property
+    def exp_avg_sqs(self) -> list[torch.Tensor]:
+        return self._state("exp_avg_sq")
+
+    @property
+    def steps(self) -> list[torch.Tensor]:
+        return self._state("step")
+
+    def _state(self, key: str) -> list[torch.Tensor]:
+        return [self.optimizer.state[p][key] for p in self.params]
 
     @torch.no_grad()
     def step(self, grads: Sequence[torch.Tensor]) -> None:
         """theta <- theta - lr m_hat / (sqrt(v_hat) + eps) with this step's ``grads`` (one per parameter)."""
-        torch._foreach_add_(self.steps, 1.0)
-        torch._fused_adam_(self.params, list(grads), self.exp_avgs, self.exp_avg_sqs, [], self.steps, lr=self.lr,
-                           beta1=self.betas[0], beta2=self.betas[1], weight_decay=0.0, eps=self.eps, amsgrad=False,
-                           maximize=False)
-        increment_version(self.params)  # the fused kernel does not mark its in-place writes (CastCache reads them)
+        for p, g in zip(self.params, grads, strict=True):
+            p.grad = g
+        self.optimizer.step()
+        self.optimizer.zero_grad(set_to_none=True)
+        # the fused kernel does not mark its in-place writes; networks.CastCache tells a change by them
+        increment_version(self.params)
 
     def state_dict(self) -> dict[str, torch.Tensor]:
-        state = {}
-        for i, (m, v, s) in enumerate(zip(self.exp_avgs, self.exp_avg_sqs, self.steps, strict=True)):
-            state.update({f"{i}.exp_avg": m, f"{i}.exp_avg_sq": v, f"{i}.step": s})
-        return state
+        state = self.optimizer.state_dict()["state"]
+        return {f"{i}.{k}": state[i][k] for i in range(len(self.params)) for k in KEYS}
 
     @torch.no_grad()
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
-        """Restore ``state_dict``'s tensors; a tensor without saved moments (never stepped) keeps zeros."""
-        for i, (m, v, s) in enumerate(zip(self.exp_avgs, self.exp_avg_sqs, self.steps, strict=True)):
+        """Restore ``state_dict``'s tensors (copies); a tensor without saved moments (never stepped) keeps zeros."""
+        current = self.optimizer.state_dict()["state"]
+        restored = {}
+        for i in range(len(self.params)):
             if f"{i}.step" in state:
-                m.copy_(state[f"{i}.exp_avg"])
-                v.copy_(state[f"{i}.exp_avg_sq"])
-                s.copy_(state[f"{i}.step"].reshape(()))
+                restored[i] = {"exp_avg": state[f"{i}.exp_avg"].clone(), "exp_avg_sq": state[f"{i}.exp_avg_sq"].clone(),
+                               "step": state[f"{i}.step"].reshape(()).clone()}
+            else:
+                restored[i] = current[i]
+        self._load(restored)
+
+    def _load(self, per_param: dict[int, dict[str, torch.Tensor]]) -> None:
+        self.optimizer.load_state_dict({"state": per_param,
+                                        "param_groups": self.optimizer.state_dict()["param_groups"]})

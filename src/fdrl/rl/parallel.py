@@ -4,23 +4,22 @@ Each method is its own batched trainer with its own checkpoint, seeds and files,
 side by side changes no result; it only uses the cores that one trainer (one torch thread) leaves idle.
 ``rl.parallel_methods`` = 0 (auto) runs one worker per usable core, at most one per method, on the CPU;
 1 runs the methods one after another in this process. Workers report progress through a queue (the
-CLI still owns the output) and die with this process (``fdrl.workers.watch_parent``).
+CLI still owns the output) and die with this process (``fdrl.workers.WorkerPool``).
 """
 
 from __future__ import annotations
 
 import multiprocessing
-import os
 import queue
 import threading
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_EXCEPTION, wait
 
 from fdrl.config import Config
 from fdrl.layout import RunLayout
 from fdrl.progress import Progress
-from fdrl.workers import kill_workers, usable_cores, watch_parent
+from fdrl.workers import WorkerPool, usable_cores
 
 TrainStage = Callable[[Config, RunLayout, str, Progress], bool]
 """``pipeline.train``: one method's train stage; returns whether it did work."""
@@ -54,15 +53,14 @@ def train_methods(train: TrainStage, config: Config, layout: RunLayout, methods:
     relay = threading.Thread(target=_relay, args=(events, progress), daemon=True, name="fdrl-progress-relay")
     relay.start()
     try:
-        with ProcessPoolExecutor(workers, mp_context=context, initializer=_init_worker,
-                                 initargs=(os.getpid(), config.run.torch_threads or 1, events)) as pool:
+        with WorkerPool(workers, initializer=_init_worker, initargs=(config.run.torch_threads or 1, events)) as pool:
             futures = [pool.submit(_train_one, train, config, layout, m) for m in methods]
             done, _ = wait(futures, return_when=FIRST_EXCEPTION)
             failed = [f for f in futures if f in done and f.exception() is not None]
             if failed:  # stop the other methods now (they resume from their checkpoints on a rerun)
                 for future in futures:
                     future.cancel()
-                kill_workers(pool)
+                pool.kill()
                 raise failed[0].exception()
             return [(m, *f.result()) for m, f in zip(methods, futures, strict=True)]
     finally:
@@ -99,9 +97,8 @@ _EVENTS = None
 """This worker's progress queue (set by ``_init_worker``)."""
 
 
-def _init_worker(parent: int, threads: int, events) -> None:
+def _init_worker(threads: int, events) -> None:
     global _EVENTS
-    watch_parent(parent)
     import torch
 
     torch.set_num_threads(threads)
