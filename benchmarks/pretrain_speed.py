@@ -157,7 +157,7 @@ def embedded_paper(cache: Path, work: Path, rounds: int, epochs: int, threads: i
 
 
 def flower_overhead(cache: Path, work: Path, rounds: int, epochs: int) -> dict[str, float]:
-    from fdrl.federation.flower_app import run_simulation
+    from fdrl.federation.flower.simulation import run_simulation
 
     smoke = ["run.episode_steps=100", "collect.random_episodes=2", "collect.expert_episodes=2"]
     data = dataset(cache / "smoke", smoke)

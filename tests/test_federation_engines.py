@@ -306,11 +306,13 @@ def test_flower_simulation_matches_the_embedded_runner_bit_for_bit(embedded_fdrl
 
 @pytest.mark.slow
 def test_flower_client_that_raises_in_one_round_does_not_stop_the_run(data_dir, tmp_path):
-    from fdrl.federation.flower_app import make_client_app, run_simulation
+    from fdrl.federation.flower.simulation import run_simulation
+
+    from .flower_faults import faulty_client_app
 
     tasks = TASKS[:2]
     config, layout = make_run(data_dir, tmp_path / "run", "federation.engine=flower", tasks=tasks)
-    run_simulation(config, layout, "fedavg", client_app=make_client_app(fail_at={tasks[1]: 1}, simulation=True))
+    run_simulation(config, layout, "fedavg", client_app=faulty_client_app(fail_at={tasks[1]: 1}))
     first = read_json(layout.rounds("fedavg") / "round_0001.json")
     second = read_json(layout.rounds("fedavg") / "round_0002.json")
     assert first["participants"] == [tasks[0]] and first["weights"] == [1.0, 0.0]
@@ -333,7 +335,7 @@ class CrashAfter(NullProgress):
 
 @pytest.mark.slow
 def test_flower_run_killed_after_a_round_resumes_with_the_same_result(embedded_fdrl, data_dir, tmp_path):
-    from fdrl.federation.flower_app import run_simulation
+    from fdrl.federation.flower.simulation import run_simulation
 
     config, layout = make_run(data_dir, tmp_path / "run", "federation.engine=flower")
     with pytest.raises(RuntimeError, match="server crashed"):

@@ -21,6 +21,7 @@ from fdrl.evaluation.results import load_rounds
 from fdrl.federation.protocol import round_seed
 from fdrl.io import load_arrays, read_json
 from fdrl.layout import RunLayout
+from tests.flower_faults import faulty_client_app
 from tests.flower_processes import alive, descendants, send
 
 FDRL = Path(sys.executable).with_name("fdrl")
@@ -40,7 +41,7 @@ def run_dir(small_datasets, out: Path) -> Path:
 
 
 def train_message(server_dir: str) -> SimpleNamespace:
-    """What ``_client_context`` reads of a server's train message (a real Message needs a live run)."""
+    """What ``client_context`` reads of a server's train message (a real Message needs a live run)."""
     config = load_config("smoke", [f"run.tasks={','.join(TASKS)}"])
     record = ConfigRecord({"config-toml": to_toml(config), "method": "fdrl", "run-dir": server_dir, "fdrl-round": 1})
     return SimpleNamespace(content=RecordDict({"config": record}))
@@ -52,16 +53,16 @@ def node(**config) -> Context:
 
 
 def test_a_deployed_client_never_uses_the_run_directory_the_server_sends(tmp_path):
-    from fdrl.federation.flower_app import _client_context
+    from fdrl.federation.flower.client_app import client_context
 
     message = train_message("/etc/evil")
     with pytest.raises(FederationError, match="no run-dir in its node config") as info:
-        _client_context(message, node())
+        client_context(message, node())
     assert "--node-config" in str(info.value) and "\n" not in str(info.value)
-    _, layout, method, client, round_number = _client_context(message, node(**{"run-dir": str(tmp_path)}))
-    assert (layout.root, method, client, round_number) == (tmp_path, "fdrl", TASKS[1], 1)
+    _, layout, method, member, round_number = client_context(message, node(**{"run-dir": str(tmp_path)}))
+    assert (layout.root, method, member.client, member.seed, round_number) == (tmp_path, "fdrl", TASKS[1], 0, 1)
     # the simulation engine (one trusted process tree) may use the server's run directory
-    _, layout, *_ = _client_context(message, node(), server_paths=True)
+    _, layout, *_ = client_context(message, node(), server_paths=True)
     assert layout.root == Path("/etc/evil")
 
 
@@ -109,7 +110,7 @@ def nan_in_round(monkeypatch, client: str, round_number: int, seed: int = 0) -> 
         history = real(self, data, epochs, seeds)
         if target in seeds:
             check_finite(float("nan"), what="representation loss state_total",
-                         where=f"client {list(seeds).index(target)}, epoch {epochs - 1}")
+                         where=f"client {list(seeds).index(target)}, epoch {epochs - 1}", epoch=epochs - 1)
         return history
 
     monkeypatch.setattr(ClientStack, "train_round", train_round)
@@ -165,14 +166,14 @@ def test_a_client_that_raises_is_still_excluded_not_stopping_the_run(monkeypatch
 
 @pytest.mark.slow
 def test_one_clients_nan_loss_stops_the_flower_run_with_the_same_error(small_datasets, tmp_path):
-    from fdrl.federation.flower_app import make_client_app, run_simulation
+    from fdrl.federation.flower.simulation import run_simulation
     from fdrl.pipeline import prepare_run_dir
 
     config = load_config("smoke", [f"run.tasks={','.join(TASKS)}", "run.torch_threads=1",
                                    "representation.local_epochs=2", "federation.rounds=3"])
     layout = prepare_run_dir(config, run_dir(small_datasets, tmp_path / "run"))
     with pytest.raises(TrainingError) as info:
-        run_simulation(config, layout, "fdrl", client_app=make_client_app(diverge_at={TASKS[1]: 2}, simulation=True))
+        run_simulation(config, layout, "fdrl", client_app=faulty_client_app(diverge_at={TASKS[1]: 2}))
     for needle in [*NEEDLES, "epoch 0"]:
         assert needle in str(info.value), (needle, str(info.value))
     assert sorted(p.name for p in layout.rounds("fdrl").glob("*.json")) == ["round_0001.json"]

@@ -38,7 +38,7 @@ def spy_client_app(record_dir: Path, poison: dict[tuple[int, int], str]):
     from flwr.app import Array, Message
     from flwr.clientapp import ClientApp
 
-    from fdrl.federation.flower_app import make_client_app
+    from fdrl.federation.flower.client_app import make_client_app
     from fdrl.io import save_arrays, write_json
 
     inner = make_client_app(simulation=True)
@@ -85,7 +85,7 @@ def flower_run(small_datasets, tmp_path_factory):
     """The recorded, poisoned 2-round Flower simulation (run once for the tests of this module)."""
     import torch
 
-    from fdrl.federation.flower_app import run_simulation
+    from fdrl.federation.flower.simulation import run_simulation
 
     torch.set_num_threads(1)
     source, _ = small_datasets

@@ -555,8 +555,12 @@ def load_config(
     preset: str | None = None,
     overrides: list[str] | tuple[str, ...] = (),
     file: Path | None = None,
+    text: str | None = None,
 ) -> Config:
-    """Defaults, then a preset (``configs/<preset>.toml``) or a config file, then ``key=value`` overrides."""
+    """Defaults, then a preset (``configs/<preset>.toml``), a config file or config ``text`` (TOML, e.g. what
+    ``to_toml`` wrote and a Flower message carries), then ``key=value`` overrides."""
+    if sum(x is not None for x in (preset, file, text)) > 1:
+        raise ValueError("load_config takes one of preset, file and text")
     config = Config()
     if preset is not None:
         path = CONFIG_DIR / f"{preset}.toml"
@@ -568,6 +572,8 @@ def load_config(
         file = path
     if file is not None:
         _apply_mapping(config, read_toml(file), str(file))
+    if text is not None:
+        _apply_mapping(config, parse_toml(text, "the config text"), "the config text")
     for item in overrides:
         key, sep, value = item.partition("=")
         if not sep:
@@ -586,6 +592,14 @@ def read_toml(path: Path) -> dict[str, Any]:
         raise ConfigError(f"config file {path} does not exist") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"config file {path} is not valid TOML ({exc}); fix the syntax") from None
+
+
+def parse_toml(text: str, origin: str) -> dict[str, Any]:
+    """``tomllib.loads`` with a syntax error as a one-line ``ConfigError`` naming ``origin``."""
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{origin} is not valid TOML ({exc}); fix the syntax") from None
 
 
 def _parse_scalar(text: str) -> Any:

@@ -28,21 +28,24 @@ class FederationError(FdrlError):
 
 
 class NonFiniteError(TrainingError):
-    """A NaN or inf loss; ``what``, ``value`` and ``where`` let a caller name more context (client, round)."""
+    """A NaN or inf loss; ``what``, ``value``, ``where`` and ``epoch`` (the local epoch, -1 when none applies)
+    let a caller name more context (client, round)."""
 
-    def __init__(self, message: str, what: str = "", value: float = float("nan"), where: str = "") -> None:
+    def __init__(self, message: str, what: str = "", value: float = float("nan"), where: str = "",
+                 epoch: int = -1) -> None:
         super().__init__(message)
-        self.what, self.value, self.where = what, value, where
+        self.what, self.value, self.where, self.epoch = what, value, where, epoch
 
     def __reduce__(self):  # picklable across worker processes with its fields
-        return type(self), (str(self), self.what, self.value, self.where)
+        return type(self), (str(self), self.what, self.value, self.where, self.epoch)
 
 
-def check_finite(value: float, *, what: str, where: str) -> float:
-    """Raise ``NonFiniteError`` (a ``TrainingError``) naming ``what`` and ``where`` if ``value`` is NaN or inf."""
+def check_finite(value: float, *, what: str, where: str, epoch: int = -1) -> float:
+    """Raise ``NonFiniteError`` (a ``TrainingError``) naming ``what`` and ``where`` if ``value`` is NaN or inf;
+    ``epoch`` (if the check is inside an epoch loop) is kept as the error's field."""
     if value != value or value in (float("inf"), float("-inf")):
         raise NonFiniteError(
             f"{what} became {value} at {where}; the last good checkpoint is kept. Lower the learning rate in "
             "the run directory's config.toml (or check the data), then resume with `fdrl <stage> --out RUN_DIR`.",
-            what, value, where)
+            what, value, where, epoch)
     return value

@@ -29,7 +29,7 @@ from fdrl.data import ClientData
 from fdrl.errors import NonFiniteError
 from fdrl.federation.client import client_round, create_stack, finish_clients, initial_global, to_numpy
 from fdrl.federation.methods import client_ids, encoder_paths, load_client, publish_encoders, summary_dim
-from fdrl.federation.protocol import ClientReply, Member, divergence_error, failed_epoch
+from fdrl.federation.protocol import ClientReply, Member, divergence_error
 from fdrl.federation.records import ServerState, client_states, load_state, restore_clients, save_state, write_round
 from fdrl.federation.seeds import pretrain_seeds
 from fdrl.federation.strategies import server_round
@@ -65,7 +65,7 @@ def robust_client_round(stack, group: Sequence[Member], data: Sequence[ClientDat
             (replies[member],) = client_round(single, [member], [data[i]], global_params, round_number, config)
             stack.load_state_arrays(i, to_numpy(single.state_arrays(0)))
         except NonFiniteError as exc:
-            raise divergence_error(method, member.client, round_number, exc.what, exc.value, failed_epoch(exc),
+            raise divergence_error(method, member.client, round_number, exc.what, exc.value, exc.epoch,
                                    member.seed) from None
         except Exception as exc:  # noqa: BLE001
             failures[member] = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"

@@ -11,13 +11,12 @@ whose loss became NaN or inf sends no arrays: both engines stop the run with ``d
 
 from __future__ import annotations
 
-import re
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from fdrl.errors import NonFiniteError, TrainingError
+from fdrl.errors import TrainingError
 
 POOLED_CLIENT = "pooled"
 """Client id of the centralized baseline: one client holding the pooled data of every task."""
@@ -83,12 +82,6 @@ def init_seed(seed: int) -> int:
 def final_fit_seed(seed: int, client: str) -> int:
     """The seed of ``client``'s final F_phi fit (minibatch order, wrong actions) and its diagnostics."""
     return derive_seed(seed, "final-fit", client)
-
-
-def failed_epoch(exc: NonFiniteError) -> int:
-    """The local epoch in which a stack of one client hit a non-finite loss (-1 if not named)."""
-    match = re.search(r"epoch (\d+)", exc.where)
-    return int(match.group(1)) if match else -1
 
 
 def divergence_error(method: str, client: str, round_number: int, what: str, value: float, epoch: int,

@@ -33,7 +33,7 @@ def pretrain(config: Config, layout: RunLayout, method: str, progress: Progress 
     device = str(resolve_device(config.run.device))  # (cuda without a GPU: one ConfigError before any round)
     engine = config.federation.engine
     if engine == "flower":
-        from fdrl.federation.flower_app import run_simulation
+        from fdrl.federation.flower.simulation import run_simulation
 
         run_simulation(config, layout, method, progress)
     else:

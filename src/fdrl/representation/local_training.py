@@ -351,7 +351,8 @@ class ClientStack:
                 means = table[:len(plan.first), i].mean(axis=0)
                 record = {k: float(v) for k, v in zip(LOSS_TERMS, means, strict=True)}
                 for key in ("state_total", "state_action_total"):
-                    check_finite(record[key], what=f"representation loss {key}", where=f"client {i}, epoch {epoch}")
+                    check_finite(record[key], what=f"representation loss {key}", where=f"client {i}, epoch {epoch}",
+                                 epoch=epoch)
                 history[i].append(record)
         return history
 

@@ -1,0 +1,91 @@
+"""fdrl's server and clients in Flower's simulation engine (Ray): one virtual SuperNode per client."""
+
+from __future__ import annotations
+
+import logging
+import os
+import tempfile
+from contextlib import contextmanager
+from pathlib import Path
+
+from flwr.clientapp import ClientApp
+
+from fdrl.config import Config
+from fdrl.errors import FederationError
+from fdrl.federation.flower.client_app import simulation_app
+from fdrl.federation.flower.server_app import make_server_app
+from fdrl.federation.methods import client_ids, encoder_path
+from fdrl.federation.records import load_state
+from fdrl.federation.seeds import pretrain_seeds
+from fdrl.layout import RunLayout
+from fdrl.progress import NULL_PROGRESS, Progress
+
+
+@contextmanager
+def flower_environment(directory: Path):
+    """Flower and Ray state in ``directory``: no telemetry, no runtime installs, no writes to ~/.flwr."""
+    keys = {"FLWR_HOME": str(directory / "flwr"), "FLWR_TELEMETRY_ENABLED": "0",
+            "FLWR_DISABLE_RUNTIME_DEPENDENCY_INSTALLATION": "1", "RAY_TMPDIR": str(directory),
+            "RAY_DEDUP_LOGS": "0", "RAY_ACCEL_ENV_VAR_OVERRIDE_ON_ZERO": "0"}
+    previous = {k: os.environ.get(k) for k in keys}
+    os.environ.update(keys)
+    flwr_logger = logging.getLogger("flwr")
+    level = flwr_logger.level
+    flwr_logger.setLevel(logging.ERROR)  # the CLI prints; Flower's INFO/WARNING lines would interleave
+    try:
+        yield
+    finally:
+        flwr_logger.setLevel(level)
+        for k, v in previous.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def run_simulation(config: Config, layout: RunLayout, method: str, progress: Progress = NULL_PROGRESS,
+                   client_app: ClientApp | None = None) -> None:
+    """``method``'s rounds in Flower's simulation engine (Ray), one virtual SuperNode per client.
+
+    ``client_app`` replaces fdrl's ``simulation_app`` (tests wrap it to record or inject faults).
+    """
+    from flwr.simulation import run_simulation as flower_run_simulation
+
+    n = len(client_ids(config, method))
+    cpus = max(1, min(config.federation.client_cpus, os.cpu_count() or 1))
+    errors: list[BaseException] = []  # what stopped the ServerApp (the engine logs it instead of raising)
+    server = make_server_app(config, layout, method, progress, errors)
+    backend = {"client_resources": {"num_cpus": cpus, "num_gpus": 0.0},
+               "init_args": {"num_cpus": os.cpu_count() or 1, "num_gpus": 0, "include_dashboard": False,
+                             "logging_level": logging.ERROR, "log_to_driver": False}}
+    with tempfile.TemporaryDirectory(prefix="fdrl-ray-", dir="/tmp") as tmp, flower_environment(Path(tmp)):
+        try:
+            flower_run_simulation(server_app=server, client_app=client_app or simulation_app, num_supernodes=n,
+                                  backend_config=backend)
+        except Exception:
+            if not errors:
+                raise
+        finally:
+            _shutdown_ray()
+    if errors:
+        raise errors[0]
+    for seed in pretrain_seeds(config):
+        state = load_state(layout, method, seed)
+        if state is None or state.round < config.federation.rounds:
+            done = 0 if state is None else state.round
+            raise FederationError(f"the Flower simulation of {method} stopped after round {done} of "
+                                  f"{config.federation.rounds} (pretraining seed {seed}); see the log above, then "
+                                  f"rerun to resume")
+        if not all(encoder_path(layout, method, c, seed).is_file() for c in client_ids(config, method)):
+            raise FederationError(f"the Flower simulation of {method} finished without every encoder file of "
+                                  f"pretraining seed {seed}; rerun")
+
+
+def _shutdown_ray() -> None:
+    try:
+        import ray
+
+        if ray.is_initialized():
+            ray.shutdown()
+    except Exception:  # noqa: BLE001 - best effort cleanup
+        pass
