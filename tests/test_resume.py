@@ -170,8 +170,8 @@ def test_nan_loss_in_pretraining_names_round_and_client_and_writes_no_round(caps
     rc = main([*PRETRAIN, "--set", "representation.learning_rate=1e30", "--out", str(out)])
     err = capsys.readouterr().err.strip()
     assert rc == 2 and "Traceback" not in err and "\n" not in err, err
-    for needle in ("in stage 'pretrain' (method fdrl, client reach-v3, pretraining seed 0, round 1, epoch 0", "representation loss",
-                   "nothing was saved", "representation.learning_rate"):
+    for needle in ("in stage 'pretrain' (method fdrl, client reach-v3, pretraining seed 0, round 1, epoch 0",
+                   "representation loss", "nothing was saved", "representation.learning_rate"):
         assert needle in err, (needle, err)
     assert not (out / STATE).exists()
     assert not list(out.glob(ROUNDS))
