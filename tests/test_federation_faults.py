@@ -78,7 +78,7 @@ def test_sigkill_of_the_main_process_leaves_no_embedded_worker_running(small_dat
     tree: set[int] = set()
     try:
         deadline = time.monotonic() + 300
-        while not (out / "pretrain" / "fdrl" / "rounds" / "round_0001.json").exists():
+        while not (RunLayout(out).rounds("fdrl") / "round_0001.json").exists():
             assert proc.poll() is None and time.monotonic() < deadline, "the run stopped before its first round"
             time.sleep(0.05)
         tree = descendants(proc.pid)
@@ -131,9 +131,9 @@ def test_one_clients_nan_loss_stops_the_embedded_run_and_the_rerun_resumes(monke
     assert rc == 2 and "Traceback" not in err and "\n" not in err, err
     for needle in [*NEEDLES, "epoch 1"]:
         assert needle in err, (needle, err)
-    rounds = out / "pretrain" / "fdrl" / "rounds"
+    rounds = RunLayout(out).rounds("fdrl")
     assert sorted(p.name for p in rounds.glob("*.json")) == ["round_0001.json"]
-    assert int(load_arrays(out / "pretrain" / "fdrl" / "state.npz")["round"]) == 1
+    assert int(load_arrays(RunLayout(out).pretrain("fdrl") / "state.npz")["round"]) == 1
     stamp = (rounds / "round_0001.json").stat().st_mtime_ns
 
     monkeypatch.undo()
@@ -160,7 +160,7 @@ def test_a_client_that_raises_is_still_excluded_not_stopping_the_run(monkeypatch
 
     monkeypatch.setattr(ClientStack, "train_round", train_round)
     assert main(["pretrain", *SMOKE, "--set", "federation.rounds=1", "--out", str(out)]) == 0
-    log = read_json(out / "pretrain" / "fdrl" / "rounds" / "round_0001.json")
+    log = read_json(RunLayout(out).rounds("fdrl") / "round_0001.json")
     assert log["participants"] == [TASKS[1]] and "RuntimeError: client crashed" in log["excluded"][TASKS[0]]
 
 
@@ -219,7 +219,7 @@ def test_a_stuck_embedded_worker_is_left_out_of_the_round_and_restarted(small_da
                              "federation.embedded_workers=2", "--set", "federation.client_timeout_s=4",
                              "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env,
                             start_new_session=True)
-    rounds = out / "pretrain" / "fdrl" / "rounds"
+    rounds = RunLayout(out).rounds("fdrl")
     stopped = None
     try:
         deadline = time.monotonic() + 300
