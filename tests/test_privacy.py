@@ -119,7 +119,9 @@ def test_client_sends_only_the_shared_encoder_and_the_fingerprint(flower_run):
         assert meta["array_records"] == {"arrays": sorted(shared)}, stem
         metrics = meta["metric_records"]["metrics"]
         losses = {k for k in metrics if k.startswith("loss.")}
-        assert set(metrics) - losses == {"num-examples", "partition-id", "summary"}, stem
+        diagnostics = {k for k in metrics if k.startswith("diag.")}  # held-out F_phi scalars (one each)
+        assert set(metrics) - losses - diagnostics == {"num-examples", "partition-id", "summary"}, stem
+        assert all(isinstance(metrics[k], float) for k in diagnostics), stem
         assert len(metrics["summary"]) == dim * (dim + 1) // 2  # the Gram upper triangle, nothing per sample
         assert all(len(metrics[k]) == config.representation.local_epochs for k in losses)  # one scalar per epoch
         assert meta["config_records"] == {"info": {"client": TASKS[int(stem[7])]}}, stem
@@ -129,8 +131,10 @@ def test_client_sends_only_the_shared_encoder_and_the_fingerprint(flower_run):
     export = sent_messages(record_dir, "query-export")
     assert sorted(export) == ["query-export-p0-r3", "query-export-p1-r3"]
     for meta, arrays in export.values():
-        assert meta["record_dict_keys"] == ["info"] and not arrays
+        assert meta["record_dict_keys"] == ["info", "metrics"] and not arrays
         assert set(meta["config_records"]["info"]) == {"client", "path"}
+        fit = meta["metric_records"]["metrics"]  # the final F_phi fit's held-out diagnostics: scalars
+        assert all(k.startswith(("before.", "after.")) and isinstance(v, float) for k, v in fit.items())
 
 
 @pytest.mark.slow
@@ -150,6 +154,7 @@ def test_nothing_sent_is_shaped_or_valued_like_data(flower_run, small_datasets):
 
         model = sum(a.size for a in initial_global(config).values())
         scalars = 2 + len(metrics["summary"]) + sum(len(v) for k, v in metrics.items() if k.startswith("loss."))
+        scalars += sum(1 for k in metrics if k.startswith("diag."))
         assert sent.size == model + scalars  # fixed by the model and the epochs, whatever the data size
         values = set(sent.astype(np.float32).tolist())
         for table in (data.train.observations[:50], data.train.actions[:50]):
