@@ -9,7 +9,9 @@ from flwr.app import ConfigRecord, Context, Message, Metadata, MetricRecord, Rec
 
 from fdrl.config import load_config, to_toml
 from fdrl.errors import FederationError
-from fdrl.federation.flower_app import FdrlStrategy, _client_context, reply_to_records
+from fdrl.federation.flower.client_app import client_context
+from fdrl.federation.flower.messages import reply_to_records
+from fdrl.federation.flower.server_app import FdrlStrategy
 from fdrl.federation.protocol import ClientReply
 from fdrl.io import read_json
 from fdrl.layout import RunLayout
@@ -40,17 +42,17 @@ def train_message(**extra) -> Message:
 def test_a_message_without_fdrl_config_names_the_server_app_to_run(tmp_path):
     bare = message(RecordDict({"config": ConfigRecord({"lr": 0.1})}))  # e.g. Flower's own FedAvg ServerApp
     with pytest.raises(FederationError, match="carries no fdrl config") as info:
-        _client_context(bare, node(0, tmp_path))
-    assert "fdrl.federation.flower_app:server_app" in str(info.value) and "\n" not in str(info.value)
+        client_context(bare, node(0, tmp_path))
+    assert "fdrl.federation.flower.server_app:server_app" in str(info.value) and "\n" not in str(info.value)
 
 
 @pytest.mark.parametrize("partition", [2, -1])
 def test_a_partition_id_without_a_client_names_the_valid_range(tmp_path, partition):
     with pytest.raises(FederationError) as info:
-        _client_context(train_message(), node(partition, tmp_path))
+        client_context(train_message(), node(partition, tmp_path))
     assert str(info.value) == (f"node partition-id {partition} has no client: fdrl has 2 "
                                f"(set --node-config partition-id=0..1)")
-    *_, member, round_number = _client_context(train_message(), node(1, tmp_path))  # the valid one works
+    *_, member, round_number = client_context(train_message(), node(1, tmp_path))  # the valid one works
     assert (member.client, round_number) == (TASKS[1], 1)
 
 

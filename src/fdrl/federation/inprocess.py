@@ -17,7 +17,6 @@ applies (a client error still excludes only that client).
 
 from __future__ import annotations
 
-import os
 import time
 from collections.abc import Mapping, Sequence
 from concurrent.futures import TimeoutError as FutureTimeout
@@ -30,7 +29,7 @@ from fdrl.data import ClientData
 from fdrl.errors import NonFiniteError
 from fdrl.federation.client import client_round, create_stack, finish_clients, initial_global, to_numpy
 from fdrl.federation.methods import client_ids, encoder_paths, load_client, publish_encoders, summary_dim
-from fdrl.federation.protocol import ClientReply, Member, divergence_error, failed_epoch
+from fdrl.federation.protocol import ClientReply, Member, divergence_error
 from fdrl.federation.records import ServerState, client_states, load_state, restore_clients, save_state, write_round
 from fdrl.federation.seeds import pretrain_seeds
 from fdrl.federation.strategies import server_round
@@ -39,7 +38,7 @@ from fdrl.io import write_json
 from fdrl.layout import RunLayout
 from fdrl.progress import NULL_PROGRESS, Progress
 from fdrl.representation.step import planned_steps, use_compiled_step
-from fdrl.workers import kill_workers, usable_cores, watch_parent
+from fdrl.workers import WorkerPool, usable_cores
 
 
 def robust_client_round(stack, group: Sequence[Member], data: Sequence[ClientData],
@@ -66,7 +65,7 @@ def robust_client_round(stack, group: Sequence[Member], data: Sequence[ClientDat
             (replies[member],) = client_round(single, [member], [data[i]], global_params, round_number, config)
             stack.load_state_arrays(i, to_numpy(single.state_arrays(0)))
         except NonFiniteError as exc:
-            raise divergence_error(method, member.client, round_number, exc.what, exc.value, failed_epoch(exc),
+            raise divergence_error(method, member.client, round_number, exc.what, exc.value, exc.epoch,
                                    member.seed) from None
         except Exception as exc:  # noqa: BLE001
             failures[member] = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
@@ -113,9 +112,8 @@ _GROUP: ClientGroup | None = None
 """The client group of a worker process (set by ``_init_worker``)."""
 
 
-def _init_worker(parent: int, threads: int, *args) -> None:
+def _init_worker(threads: int, *args) -> None:
     global _GROUP
-    watch_parent(parent)
     import torch
 
     torch.set_num_threads(threads)
@@ -137,7 +135,7 @@ def _worker_finish(global_params):
 class WorkerGroup:
     """A ``ClientGroup`` in its own process (one torch thread), for ``federation.embedded_workers`` > 1.
 
-    The worker dies with this process (``watch_parent``), also when this one is SIGKILLed. A round is
+    The worker dies with this process (``WorkerPool``), also when this one is SIGKILLed. A round is
     submitted once the worker has started and loaded its data, so its timeout counts only the round.
     """
 
@@ -148,18 +146,13 @@ class WorkerGroup:
         self._start(states)
 
     def _start(self, states: Mapping[Member, dict[str, np.ndarray]] | None) -> None:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
-
         threads = self.args[0].run.torch_threads or 1
-        self.executor = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
-                                            initializer=_init_worker,
-                                            initargs=(os.getpid(), threads, *self.args, states))
+        self.executor = WorkerPool(1, initializer=_init_worker, initargs=(threads, *self.args, states))
         self.ready = self.executor.submit(_worker_compiled)  # starts the worker now
 
     def restart(self, states: Mapping[Member, dict[str, np.ndarray]]) -> None:
         """Kill the worker (e.g. stuck in a round) and start a fresh one holding ``states``."""
-        kill_workers(self.executor)
+        self.executor.kill()
         self.executor.shutdown(wait=True, cancel_futures=True)
         self._start(states)
 
