@@ -139,7 +139,7 @@ def _resolve(args: argparse.Namespace, warn) -> tuple:
 
 def _main(args: argparse.Namespace, console, error_console=None) -> int:
     from fdrl import pipeline
-    from fdrl.config import METHODS, PRETRAIN_METHODS
+    from fdrl.config import METHODS, PRETRAIN_METHODS, check_method
 
     if args.command == "study":
         return _study(args, console)
@@ -168,13 +168,13 @@ def _main(args: argparse.Namespace, console, error_console=None) -> int:
             console.print(f"collected {len(done)} dataset(s) in {layout.data}" if done
                           else f"nothing to do: every dataset in {layout.data} is complete")
         elif args.command == "pretrain":
-            pipeline.check_method(args.method, PRETRAIN_METHODS, "pretraining")  # before any collection
+            check_method(args.method, PRETRAIN_METHODS, "pretraining")  # before any collection
             pipeline.collect(config, layout, progress)
             did = pipeline.pretrain(config, layout, args.method, progress)
             console.print(f"pretrained {args.method} in {layout.pretrain_method(args.method)}" if did
                           else f"nothing to do: {args.method} pretraining is complete")
         elif args.command == "train":
-            methods = [pipeline.check_method(args.method, METHODS, "training")] if args.method else config.run.methods
+            methods = [check_method(args.method, METHODS, "training")] if args.method else config.run.methods
             for method, did, _ in pipeline.train_all(config, layout, methods, progress):
                 console.print(f"trained {method}" if did else f"nothing to do: {method} training is complete")
         elif args.command == "run":

@@ -340,6 +340,15 @@ class Config:
     report: ReportSection = field(default_factory=ReportSection)
 
 
+def check_method(method: str, allowed: tuple[str, ...] = METHODS, stage: str = "training") -> str:
+    """``method`` if ``stage`` knows it (``allowed``), else a one-line ``ConfigError`` naming the nearest valid one."""
+    if method not in allowed:
+        nearest = difflib.get_close_matches(method, allowed, n=1)
+        hint = f" (did you mean {nearest[0]}?)" if nearest else ""
+        raise ConfigError(f"method {method!r} has no {stage} stage{hint}; choose one of {', '.join(allowed)}")
+    return method
+
+
 def downstream_tasks(config: Config) -> list[str]:
     """The tasks that train TD3 (``rl.tasks``, in ``run.tasks`` order; empty = every client)."""
     return [t for t in config.run.tasks if t in config.rl.tasks] if config.rl.tasks else list(config.run.tasks)

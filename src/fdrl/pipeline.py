@@ -6,7 +6,6 @@ already complete and resumes what was interrupted. The CLI calls these functions
 
 from __future__ import annotations
 
-import difflib
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -14,7 +13,16 @@ from datetime import UTC, datetime
 from functools import partial
 from pathlib import Path
 
-from fdrl.config import METHODS, PRETRAIN_METHODS, Config, config_changes, load_config, read_toml, to_toml
+from fdrl.config import (
+    METHODS,
+    PRETRAIN_METHODS,
+    Config,
+    check_method,
+    config_changes,
+    load_config,
+    read_toml,
+    to_toml,
+)
 from fdrl.data import collect_client, dataset_complete
 from fdrl.devices import resolve_device
 from fdrl.errors import ConfigError, DataError
@@ -89,15 +97,6 @@ def collect(config: Config, layout: RunLayout, progress: Progress = NULL_PROGRES
     if done_now:
         record_stage_time(layout, "collect", time.perf_counter() - start)
     return done_now
-
-
-def check_method(method: str, allowed: tuple[str, ...], stage: str) -> str:
-    """``method`` if ``stage`` knows it, else a one-line ``ConfigError`` naming the nearest valid one."""
-    if method not in allowed:
-        nearest = difflib.get_close_matches(method, allowed, n=1)
-        hint = f" (did you mean {nearest[0]}?)" if nearest else ""
-        raise ConfigError(f"method {method!r} has no {stage} stage{hint}; choose one of {', '.join(allowed)}")
-    return method
 
 
 def _timed(layout: RunLayout, stage: str, run) -> bool:

@@ -9,24 +9,18 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from fdrl.config import PRETRAIN_METHODS, Config
+from fdrl.config import PRETRAIN_METHODS, Config, check_method
 from fdrl.data import ClientData, load_client_data
-from fdrl.errors import ConfigError
 from fdrl.federation.client import pooled_data
 from fdrl.federation.protocol import POOLED_CLIENT, Member
 from fdrl.io import write_bytes
 from fdrl.layout import RunLayout
 
 
-def check_method(method: str) -> str:
-    if method not in PRETRAIN_METHODS:
-        raise ConfigError(f"method {method!r} has no pretraining stage; choose one of {', '.join(PRETRAIN_METHODS)}")
-    return method
-
-
 def client_ids(config: Config, method: str) -> list[str]:
     """The client ids of ``method`` in the order every round log and weight vector uses."""
-    return [POOLED_CLIENT] if check_method(method) == "centralized" else list(config.run.tasks)
+    check_method(method, PRETRAIN_METHODS, "pretraining")
+    return [POOLED_CLIENT] if method == "centralized" else list(config.run.tasks)
 
 
 def members(config: Config, method: str, seeds: list[int]) -> list[Member]:

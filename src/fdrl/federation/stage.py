@@ -9,9 +9,8 @@ from __future__ import annotations
 
 import time
 
-from fdrl.config import Config
+from fdrl.config import PRETRAIN_METHODS, Config, check_method
 from fdrl.devices import resolve_device
-from fdrl.federation.methods import check_method
 from fdrl.federation.seeds import pretrain_seeds
 from fdrl.io import write_json
 from fdrl.layout import RunLayout
@@ -24,7 +23,7 @@ def marker(layout: RunLayout, method: str):
 
 def pretrain(config: Config, layout: RunLayout, method: str, progress: Progress = NULL_PROGRESS) -> bool:
     """Pretrain ``method`` (fdrl, fedavg or centralized); False if it was already complete."""
-    check_method(method)
+    check_method(method, PRETRAIN_METHODS, "pretraining")
     done = marker(layout, method)
     if done.is_file() and all(layout.encoder(method, task, k).is_file()
                               for task in config.run.tasks for k in pretrain_seeds(config)):
