@@ -434,3 +434,46 @@ def test_terminate_on_success_ends_the_episode_at_its_first_success_and_rewards_
     assert trainer.resets[0] == (2 if terminate else 1)  # a new episode began right after the first success
     after = buffer.data["observations"][0, first + 1].numpy()
     assert np.array_equal(after, buffer.data["next_observations"][0, first].numpy()) != terminate
+
+
+def test_loss_window_means_by_hand():
+    from fdrl.live import LossWindow
+
+    window = LossWindow()
+    window.add({"critic_loss": torch.tensor([1.0, 4.0])})
+    window.add({"critic_loss": torch.tensor([3.0, 8.0]), "actor_loss": torch.tensor([-2.0, 5.0])})
+    means = window.means()
+    torch.testing.assert_close(means["critic_loss"], torch.tensor([2.0, 6.0]))  # (1+3)/2, (4+8)/2
+    torch.testing.assert_close(means["actor_loss"], torch.tensor([-2.0, 5.0]))  # the actor's own count: 1 update
+    assert window.means() == {}  # a new window starts empty
+
+
+def test_tensorboard_gets_each_windows_mean_losses_and_steps_per_second(tmp_path, monkeypatch):
+    """The logged ``loss/critic_loss`` is the mean of every update's critic loss since the last evaluation (not the
+    last minibatch's value), per agent."""
+    from fdrl.rl import train as train_module
+
+    cfg = _config(200)
+    agents = [AgentSpec("raw", t, 0, 11 + i, tmp_path / t, tmp_path / "tb" / t) for i, t in enumerate(TASKS)]
+    logged, updates = [], []
+    monkeypatch.setattr(train_module, "log_scalars", lambda directory, step, scalars: logged.append(
+        (directory, step, dict(scalars))))
+    with _trainer(cfg, agents) as trainer:
+        update = trainer.td3.update
+
+        def recording_update(*args):
+            losses = update(*args)
+            updates.append((trainer.step, losses["critic_loss"].clone()))
+            return losses
+
+        trainer.td3.update = recording_update
+        trainer.run()
+    assert {step for _, step, _ in logged} == {100, 200}
+    for k, task in enumerate(TASKS):
+        for step, previous in ((100, 0), (200, 100)):
+            (scalars,) = [s for d, t, s in logged if t == step and d == tmp_path / "tb" / task]
+            window = [v[k] for s, v in updates if previous < s <= step]
+            assert len(window) == step - max(previous, cfg.rl.learning_starts)
+            assert scalars["loss/critic_loss"] == pytest.approx(float(torch.stack(window).mean()), rel=1e-6)
+            assert scalars["loss/critic_loss"] != pytest.approx(float(window[-1]), rel=1e-9)  # not the last one
+            assert scalars["steps_per_second"] > 0 and "success" in scalars

@@ -1,12 +1,19 @@
 """Live view: TensorBoard event files in ``RUN_DIR/tensorboard/<stage>/<name>`` while a run goes.
 
-``tensorboard --logdir RUN_DIR`` then shows pretraining losses per client and round, aggregation
-weights, and RL success and return per agent. Writers are cached per directory; ``close_all`` flushes.
+``tensorboard --logdir RUN_DIR`` then shows pretraining losses and held-out diagnostics per client and
+round, aggregation weights, and per RL agent its success and return, the mean of every loss term over each
+evaluation window, environment steps per second and the run's hyperparameters (the resolved config, as text).
+Writers are cached per directory; ``close_all`` flushes.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from fdrl.config import Config
 
 _writers: dict[Path, object] = {}
 
@@ -27,6 +34,45 @@ def log_scalars(directory: Path, step: int, scalars: dict[str, float]) -> None:
     for tag, value in scalars.items():
         w.add_scalar(tag, float(value), global_step=int(step))
     w.flush()
+
+
+def log_text(directory: Path, tag: str, text: str) -> None:
+    """Write ``text`` under ``tag`` (step 0), e.g. the run's resolved config as its hyperparameters."""
+    w = writer(directory)
+    w.add_text(tag, text, global_step=0)
+    w.flush()
+
+
+def log_hyperparameters(config: Config, directories: Iterable[Path]) -> None:
+    """The run's resolved config (TOML) as the ``hyperparameters`` text of each TensorBoard directory."""
+    from fdrl.config import to_toml
+
+    text = "```toml\n" + to_toml(config) + "```"
+    for directory in directories:
+        log_text(directory, "hyperparameters", text)
+
+
+class LossWindow:
+    """Running sums of per-agent losses between two evaluations, for their means over the window.
+
+    ``add`` takes one update's ``name -> [K]`` losses (the actor's only every ``policy_delay`` updates, so each
+    name keeps its own count); ``means`` returns ``name -> [K]`` means and starts a new window.
+    """
+
+    def __init__(self) -> None:
+        self.sums: dict[str, object] = {}
+        self.counts: dict[str, int] = {}
+
+    def add(self, losses: dict) -> None:
+        for name, value in losses.items():
+            value = value.detach()
+            self.sums[name] = value.clone() if name not in self.sums else self.sums[name] + value
+            self.counts[name] = self.counts.get(name, 0) + 1
+
+    def means(self) -> dict:
+        out = {name: total / self.counts[name] for name, total in self.sums.items()}
+        self.sums, self.counts = {}, {}
+        return out
 
 
 def close_all() -> None:

@@ -14,6 +14,7 @@ from fdrl.devices import resolve_device
 from fdrl.federation.seeds import pretrain_seeds
 from fdrl.io import write_json
 from fdrl.layout import RunLayout
+from fdrl.live import log_hyperparameters
 from fdrl.progress import NULL_PROGRESS, Progress
 
 
@@ -30,6 +31,7 @@ def pretrain(config: Config, layout: RunLayout, method: str, progress: Progress 
         return False  # (a deleted encoder file is written again from the saved state, rounds not redone)
     start = time.perf_counter()
     device = str(resolve_device(config.run.device))  # (cuda without a GPU: one ConfigError before any round)
+    log_hyperparameters(config, [layout.tensorboard / "pretrain" / method / f"seed{k}" for k in pretrain_seeds(config)])
     engine = config.federation.engine
     if engine == "flower":
         from fdrl.federation.flower.simulation import run_simulation

@@ -18,6 +18,7 @@ from fdrl.errors import ConfigError, DataError
 from fdrl.federation.seeds import encoder_seed
 from fdrl.io import write_text
 from fdrl.layout import RunLayout
+from fdrl.live import log_hyperparameters
 from fdrl.progress import NULL_PROGRESS, Progress
 from fdrl.rl.embeddings import StackedRepresentation, load_frozen
 from fdrl.rl.local import OfflineData, load_offline_data
@@ -77,6 +78,7 @@ def train(config: Config, layout: RunLayout, method: str, progress: Progress = N
     if marker.is_file() and all((a.directory / "results.csv").is_file() for a in agents):
         return False  # (a deleted results.csv is rewritten from the final checkpoint, nothing retrained)
     device = resolve_device(config.run.device)
+    log_hyperparameters(config, [a.tensorboard for a in agents if a.tensorboard is not None])
     offline = offline_data(config, layout, agents, device) if method == "local" else None
     td3 = build_td3(config, layout, method, agents, device, offline)
     checkpoint = checkpoint_path(layout, method)

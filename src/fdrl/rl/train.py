@@ -18,6 +18,7 @@ the same results as an uninterrupted one, with any number of environment workers
 from __future__ import annotations
 
 import json
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,7 +29,7 @@ from fdrl.config import RLSection
 from fdrl.envs import ACTION_DIM, OBS_DIM
 from fdrl.errors import DataError, check_finite
 from fdrl.io import atomic_path, write_text
-from fdrl.live import log_scalars
+from fdrl.live import LossWindow, log_scalars
 from fdrl.progress import NULL_PROGRESS, Progress
 from fdrl.rl.buffer import Batch, StackedReplayBuffer
 from fdrl.rl.local import OfflineData, RepresentationBatch
@@ -101,6 +102,8 @@ class BatchedTrainer:
         self.episode_start = [0] * K
         self.results: list[list[tuple[int, float, float]]] = [[] for _ in agents]
         self.last_losses: dict[str, torch.Tensor] = {}
+        self.loss_window = LossWindow()  # every update's losses since the last evaluation (TensorBoard means)
+        self._window_start = (time.perf_counter(), 0)  # wall clock and step at the window's start (steps/s)
         try:
             self.obs = self._reset(np.arange(K))
         except BaseException:
@@ -168,6 +171,7 @@ class BatchedTrainer:
         batch, noise = self.sample_minibatch()
         representation_batch = None if self.offline is None else self.sample_representation_batch()
         self.last_losses = self.td3.update(batch, noise, representation_batch)
+        self.loss_window.add(self.last_losses)
 
     # ------------------------------------------------------------------ evaluation
 
@@ -204,15 +208,21 @@ class BatchedTrainer:
                              f"step {self.step}")
 
     def record_evaluation(self) -> None:
+        """Evaluate, append each agent's results row, and log to TensorBoard: success, return, every loss term's
+        mean over the updates since the last evaluation (``loss/<term>``) and the window's steps per second."""
         self.check_losses()
+        started, first_step = self._window_start
+        steps_per_second = (self.step - first_step) / max(time.perf_counter() - started, 1e-9)
         success, returns = self.evaluate()
+        means = {name: value.cpu().numpy() for name, value in self.loss_window.means().items()}
         for k, agent in enumerate(self.agents):
             self.results[k].append((self.step, float(success[k]), float(returns[k])))
             write_results(agent, self.results[k])
             if agent.tensorboard is not None:
-                scalars = {"success": success[k], "return": returns[k]}
-                scalars.update({n: float(v[k]) for n, v in self.last_losses.items()})
+                scalars = {"success": success[k], "return": returns[k], "steps_per_second": steps_per_second}
+                scalars.update({f"loss/{n}": float(v[k]) for n, v in means.items()})
                 log_scalars(agent.tensorboard, self.step, scalars)
+        self._window_start = (time.perf_counter(), self.step)
 
     # ------------------------------------------------------------------ the loop
 
