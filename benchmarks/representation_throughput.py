@@ -64,6 +64,9 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--synthetic", action="store_true")
     parser.add_argument("--compiled", action="store_true", help="also the compiled step (representation.compile)")
+    parser.add_argument("--autograd", action="store_true",
+                        help="also the autograd step (priors/dynamics losses once, torch.func.grad), eager and compiled")
+    parser.add_argument("--clients", type=int, default=CLIENTS, help="clients of the stacked rows")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     cfg = RepresentationSection()
@@ -77,17 +80,26 @@ def main() -> None:
     train_modules_epoch(encoder, dynamics, optimizer, train, plan, cfg)  # warm-up
     naive = median_of(args.repeats, lambda: train_modules_epoch(encoder, dynamics, optimizer, train, plan, cfg))
 
-    stacks = {n: ClientStack.create(cfg, list(range(n))) for n in (1, CLIENTS)}
-    if args.compiled:  # representation.compile = on: the whole step under torch.compile
-        stacks |= {-n: ClientStack.create(cfg, list(range(n)), compiled=True) for n in (1, CLIENTS)}
-    results = {}
-    for key, stack in stacks.items():
-        n = abs(key)
+    clients = args.clients
+    forms = [("hand", False), *([("hand", True)] if args.compiled else []),
+             *([("autograd", False), ("autograd", True)] if args.autograd else [])]
+    stacks = {}
+    for form, compiled in forms:  # representation.compile = on: the whole step under torch.compile
+        for n in (1, clients):
+            stack = ClientStack.create(cfg, list(range(n)), compiled=compiled)
+            stack.autograd = form == "autograd"
+            stacks[form, compiled, n] = stack
+    for (_, _, n), stack in stacks.items():
         stack.train_round([train] * n, 1, list(range(n)))  # warm-up (and the compile)
-        results[key] = median_of(args.repeats, lambda s=stack, n=n: s.train_round([train] * n, 1, list(range(n))))
-    summaries = median_of(args.repeats, lambda: stacks[CLIENTS].summaries([validation] * CLIENTS,
-                                                                          list(range(CLIENTS))))
-    paper_round = timed(lambda: stacks[1].train_round([train], EPOCHS, [0]))
+    runs = {key: [] for key in stacks}
+    for _ in range(args.repeats):  # interleaved, so that a change of load hits every row alike
+        for (form, compiled, n), stack in stacks.items():
+            runs[form, compiled, n].append(timed(lambda s=stack, n=n: s.train_round([train] * n, 1, list(range(n)))))
+    results = {key: (statistics.median(r[0] for r in rs), statistics.median(r[1] for r in rs))
+               for key, rs in runs.items()}
+    summaries = median_of(args.repeats, lambda: stacks["hand", False, clients].summaries([validation] * clients,
+                                                                                       list(range(clients))))
+    paper_round = timed(lambda: stacks["hand", False, 1].train_round([train], EPOCHS, [0]))
 
     def row(name: str, clients: int, epoch: tuple[float, float]) -> None:
         per_step = [t / steps_per_epoch * 1e3 for t in epoch]
@@ -101,16 +113,17 @@ def main() -> None:
           "| speed-up vs naive |")
     print("|---|---|---|---|---|---|")
     row("naive loop (nn.Module + torch Adam)", 1, naive)
-    row("ClientStack, 1 client", 1, results[1])
-    row(f"ClientStack, {CLIENTS} clients in one step", CLIENTS, results[CLIENTS])
-    if args.compiled:
-        row("ClientStack compiled, 1 client", 1, results[-1])
-        row(f"ClientStack compiled, {CLIENTS} clients", CLIENTS, results[-CLIENTS])
-    total_stack = ROUNDS * (EPOCHS * results[CLIENTS][0] + summaries[0])
+    for (form, compiled, n), result in results.items():
+        row(f"ClientStack {form}{' compiled' if compiled else ''}, {n} client{'s' if n > 1 else ''}", n, result)
+    total_stack = ROUNDS * (EPOCHS * results["hand", False, clients][0] + summaries[0])
     total_naive = ROUNDS * EPOCHS * CLIENTS * naive[0]
     print()
     print(f"one paper-sized round ({EPOCHS} epochs) for one client, ClientStack: {paper_round[0]:.1f} s wall "
           f"({paper_round[1]:.1f} s cpu); naive loop: {EPOCHS * naive[0]:.1f} s (extrapolated)")
+    if args.autograd and args.compiled:
+        hand, auto = results["hand", True, clients], results["autograd", True, clients]
+        print(f"compiled autograd / compiled hand step, {clients} clients: wall {auto[0] / hand[0]:.3f}, "
+              f"cpu {auto[1] / hand[1]:.3f}")
     print(f"summaries of {CLIENTS} clients per round: {summaries[0] * 1e3:.0f} ms")
     print(f"paper-sized pretraining ({CLIENTS} clients x {ROUNDS} rounds x {EPOCHS} epochs), extrapolated: "
           f"ClientStack {total_stack / 60:.1f} min, naive per-client loop {total_naive / 60:.1f} min "

@@ -38,7 +38,13 @@ from fdrl.representation.dynamics import cosine
 from fdrl.representation.fingerprint import client_summary
 from fdrl.representation.networks import DynamicsModule, StateEncoder, build_networks, save_representation
 from fdrl.representation.stacked import AdamState, ParamTable, StackedMLP, adam_scalars, adam_step
-from fdrl.representation.step import LOSS_TERMS, compiled_train_step, objective_and_output_grads
+from fdrl.representation.step import (
+    LOSS_TERMS,
+    autograd_train_step,
+    compiled_autograd_train_step,
+    compiled_train_step,
+    objective_and_output_grads,
+)
 
 # ----------------------------------------------------------------------------- sampling
 
@@ -149,6 +155,7 @@ class ClientStack:
     def __init__(self, cfg: RepresentationSection, params: torch.Tensor, table: ParamTable, adam: AdamState,
                  obs_mean: np.ndarray, obs_std: np.ndarray, device: torch.device | str = "cpu", compiled: bool = False):
         self.cfg = cfg
+        self.autograd = False  # prototype: autograd step
         self.compiled = compiled  # train with step.compiled_train_step instead of the eager step
         self.params = params  # [N, P]
         self.table = table
@@ -322,10 +329,12 @@ class ClientStack:
     def _step(self, tables: tuple[torch.Tensor, ...], indices: list[torch.Tensor], step: int, active: np.ndarray
               ) -> torch.Tensor:
         """One training step of every client (rows where ``active`` is False skip it); the losses [N, K]."""
-        if self.compiled:
+        if self.autograd or self.compiled:
             step_size, bc2_sqrt = adam_scalars(self.adam, self.cfg.learning_rate, active, self.device)
             keep = torch.as_tensor(active, device=self.device).unsqueeze(1)
-            return compiled_train_step()(self.params, self.adam.exp_avg, self.adam.exp_avg_sq, step_size, bc2_sqrt,
+            fn = (compiled_autograd_train_step() if self.compiled else autograd_train_step) if self.autograd \
+                else compiled_train_step()
+            return fn(self.params, self.adam.exp_avg, self.adam.exp_avg_sq, step_size, bc2_sqrt,
                                          keep, tables, tuple(idx[step] for idx in indices), self.table, self.cfg,
                                          self.adam.betas, self.adam.eps)
         losses = self._losses_and_grads(*self._gather(tables, indices, step))

@@ -21,9 +21,9 @@ import torch
 
 from fdrl.config import Config, RepresentationSection
 from fdrl.errors import ConfigError
-from fdrl.representation.dynamics import STATE_ACTION_TERMS
+from fdrl.representation.dynamics import STATE_ACTION_TERMS, state_action_losses
 from fdrl.representation.fused import state_action_losses_and_grads, state_losses_and_grads
-from fdrl.representation.priors import STATE_TERMS
+from fdrl.representation.priors import STATE_TERMS, state_losses
 from fdrl.representation.stacked import ParamTable, adam_update, mlp_backward, mlp_forward
 
 LOSS_TERMS = (*STATE_TERMS, "state_total", *STATE_ACTION_TERMS, "state_action_total")
@@ -129,3 +129,76 @@ def planned_steps(config: Config, train_rows: Sequence[int]) -> int:
 def has_cpp_compiler() -> bool:
     """Whether inductor can find a C++ compiler (``$CXX``, g++, clang++ or c++ on the PATH)."""
     return any(shutil.which(c) for c in (os.environ.get("CXX", ""), "g++", "clang++", "c++") if c)
+
+
+# ----------------------------------------------------------------------------- autograd (prototype for the benchmark)
+
+def stacked_mlp(layers: Sequence[torch.Tensor], x: torch.Tensor) -> torch.Tensor:
+    """A stacked Linear/ReLU MLP: ``layers`` = [W_0 [N, out, in], b_0 [N, out], ...], x [N, rows, in]."""
+    count = len(layers) // 2
+    for k in range(count):
+        x = torch.baddbmm(layers[2 * k + 1].unsqueeze(1), x, layers[2 * k].transpose(1, 2))
+        if k < count - 1:
+            x = torch.relu(x)
+    return x
+
+
+def step_losses(encoder: Sequence[torch.Tensor], dynamics: Sequence[torch.Tensor], states: torch.Tensor,
+                actions: torch.Tensor, rewards: torch.Tensor, cfg: RepresentationSection) -> torch.Tensor:
+    """Every loss term [N, K] (``LOSS_TERMS``) of one step of N clients: eq 1-5 on z, eq 6-8 on F_phi(z.detach())."""
+    batch = cfg.batch_size
+    z1, z1_next, z2, z2_next = stacked_mlp(encoder, states).split(batch, dim=1)
+    a1, a2, a_wrong = actions.split(batch, dim=1)
+    r1, r2 = rewards.split(batch, dim=1)
+    losses = state_losses(z1, z1_next, z2, z2_next, a1, a2, r1, r2, cfg)
+    z_s, z_target = z1.detach(), z1_next.detach()  # stop-gradient of section 3.4.1
+    inputs = torch.cat([torch.cat([z_s, a1], dim=-1), torch.cat([z_s, a_wrong], dim=-1)], dim=1)
+    z_pred, z_pred_wrong = stacked_mlp(dynamics, inputs).split(batch, dim=1)
+    if cfg.dynamics_form == "residual":
+        z_pred, z_pred_wrong = z_pred + z_s, z_pred_wrong + z_s
+    losses |= state_action_losses(z_pred, z_pred_wrong, z_target, cfg)
+    return torch.stack([losses[k] for k in LOSS_TERMS], dim=1)
+
+
+_USE_FUNC_GRAD = False
+_TOTALS = [LOSS_TERMS.index("state_total"), LOSS_TERMS.index("state_action_total")]
+
+
+def autograd_train_step(params: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: torch.Tensor,
+                        step_size: torch.Tensor, bc2_sqrt: torch.Tensor, keep: torch.Tensor,
+                        tables: tuple[torch.Tensor, ...], indices: tuple[torch.Tensor, ...], table: ParamTable,
+                        cfg: RepresentationSection, betas: tuple[float, float], eps: float) -> torch.Tensor:
+    """``train_step`` with autograd (``torch.func.grad``) on ``step_losses`` instead of hand-derived gradients."""
+    n = params.shape[0]
+    states, actions, rewards = (t[i.reshape(-1)].view(n, i.shape[1], *t.shape[1:])
+                                for t, i in zip(tables, indices, strict=True))
+    count = len(table.views(params, "encoder"))
+
+    def objective(layers: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        losses = step_losses(layers[:count], layers[count:], states, actions, rewards, cfg)
+        return losses[:, _TOTALS].sum(), losses.detach()
+
+    leaves = table.views(params, "encoder") + table.views(params, "dynamics")
+    if torch.compiler.is_compiling() or _USE_FUNC_GRAD:
+        grads, losses = torch.func.grad(objective, has_aux=True)(leaves)
+    else:
+        leaves = [p.detach().requires_grad_() for p in leaves]
+        with torch.enable_grad():
+            total, losses = objective(leaves)
+            grads = torch.autograd.grad(total, leaves)
+    grad = torch.cat([g.reshape(n, -1) for g in grads], dim=1)
+    new_params, new_avg, new_avg_sq = adam_update(params, grad, exp_avg, exp_avg_sq, step_size, bc2_sqrt, betas, eps)
+    params.copy_(torch.where(keep, new_params, params))
+    exp_avg.copy_(torch.where(keep, new_avg, exp_avg))
+    exp_avg_sq.copy_(torch.where(keep, new_avg_sq, exp_avg_sq))
+    return losses
+
+
+_COMPILED_AUTOGRAD: Callable[..., torch.Tensor] | None = None
+
+
+def compiled_autograd_train_step() -> Callable[..., torch.Tensor]:
+    global _COMPILED_AUTOGRAD
+    if _COMPILED_AUTOGRAD is None:
+        _COMPILED_AUTOGRAD = torch.compile(autograd_train_step, dynamic=False, fullgraph=True)
+    return _COMPILED_AUTOGRAD
