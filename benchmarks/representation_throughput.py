@@ -10,6 +10,22 @@ step, samples per second (transitions per second, batch 128), the wall time of o
 epochs, plus the per-round summaries). The box is shared and noisy: every row is the median of
 ``--repeats`` runs, and the naive loop is the baseline measured in the same run; CPU time (process
 time) is shown beside wall time because it is less sensitive to other processes.
+
+Issue 15: the step's gradients were hand-derived (``fused.py``, a hand-written stacked backward) until
+this run decided for autograd on the loss written once (``--synthetic --compiled --repeats 7``, one
+thread, the rows interleaved in one process, load ~9-11 on this 2-core box; ms per step, median):
+
+| step (7 clients, batch 128)         | wall ms/step | cpu ms/step |
+|---|---|---|
+| hand gradients, eager               | 17.30 | 6.41 |
+| hand gradients, compiled (default)  | 12.03 | 4.73 |
+| autograd (torch.func.grad), eager   | 32.29 | 12.57 |
+| autograd, compiled                  | 12.62 | 5.06 |
+
+compiled autograd / compiled hand: 1.049 wall, 1.070 CPU (within the 10% of the decision rule, so the hand
+path was deleted). Eager, ``torch.autograd.grad`` instead of ``torch.func.grad`` (what eager runs now):
+10.03 vs 6.35 CPU ms per step for the hand path (1.58x slower, a separate run of 5 interleaved repeats).
+One client: hand compiled 1.01, autograd compiled 1.06 CPU ms per step.
 """
 
 from __future__ import annotations
@@ -64,8 +80,6 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--synthetic", action="store_true")
     parser.add_argument("--compiled", action="store_true", help="also the compiled step (representation.compile)")
-    parser.add_argument("--autograd", action="store_true",
-                        help="also the autograd step (priors/dynamics losses once, torch.func.grad), eager and compiled")
     parser.add_argument("--clients", type=int, default=CLIENTS, help="clients of the stacked rows")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -81,25 +95,20 @@ def main() -> None:
     naive = median_of(args.repeats, lambda: train_modules_epoch(encoder, dynamics, optimizer, train, plan, cfg))
 
     clients = args.clients
-    forms = [("hand", False), *([("hand", True)] if args.compiled else []),
-             *([("autograd", False), ("autograd", True)] if args.autograd else [])]
-    stacks = {}
-    for form, compiled in forms:  # representation.compile = on: the whole step under torch.compile
-        for n in (1, clients):
-            stack = ClientStack.create(cfg, list(range(n)), compiled=compiled)
-            stack.autograd = form == "autograd"
-            stacks[form, compiled, n] = stack
-    for (_, _, n), stack in stacks.items():
+    forms = [False, True] if args.compiled else [False]  # representation.compile = on: the step under torch.compile
+    stacks = {(compiled, n): ClientStack.create(cfg, list(range(n)), compiled=compiled)
+              for compiled in forms for n in (1, clients)}
+    for (_, n), stack in stacks.items():
         stack.train_round([train] * n, 1, list(range(n)))  # warm-up (and the compile)
     runs = {key: [] for key in stacks}
     for _ in range(args.repeats):  # interleaved, so that a change of load hits every row alike
-        for (form, compiled, n), stack in stacks.items():
-            runs[form, compiled, n].append(timed(lambda s=stack, n=n: s.train_round([train] * n, 1, list(range(n)))))
+        for (compiled, n), stack in stacks.items():
+            runs[compiled, n].append(timed(lambda s=stack, n=n: s.train_round([train] * n, 1, list(range(n)))))
     results = {key: (statistics.median(r[0] for r in rs), statistics.median(r[1] for r in rs))
                for key, rs in runs.items()}
-    summaries = median_of(args.repeats, lambda: stacks["hand", False, clients].summaries([validation] * clients,
+    summaries = median_of(args.repeats, lambda: stacks[False, clients].summaries([validation] * clients,
                                                                                        list(range(clients))))
-    paper_round = timed(lambda: stacks["hand", False, 1].train_round([train], EPOCHS, [0]))
+    paper_round = timed(lambda: stacks[False, 1].train_round([train], EPOCHS, [0]))
 
     def row(name: str, clients: int, epoch: tuple[float, float]) -> None:
         per_step = [t / steps_per_epoch * 1e3 for t in epoch]
@@ -113,17 +122,17 @@ def main() -> None:
           "| speed-up vs naive |")
     print("|---|---|---|---|---|---|")
     row("naive loop (nn.Module + torch Adam)", 1, naive)
-    for (form, compiled, n), result in results.items():
-        row(f"ClientStack {form}{' compiled' if compiled else ''}, {n} client{'s' if n > 1 else ''}", n, result)
-    total_stack = ROUNDS * (EPOCHS * results["hand", False, clients][0] + summaries[0])
+    for (compiled, n), result in results.items():
+        row(f"ClientStack{' compiled' if compiled else ''}, {n} client{'s' if n > 1 else ''}", n, result)
+    total_stack = ROUNDS * (EPOCHS * results[False, clients][0] + summaries[0])
     total_naive = ROUNDS * EPOCHS * CLIENTS * naive[0]
     print()
     print(f"one paper-sized round ({EPOCHS} epochs) for one client, ClientStack: {paper_round[0]:.1f} s wall "
           f"({paper_round[1]:.1f} s cpu); naive loop: {EPOCHS * naive[0]:.1f} s (extrapolated)")
-    if args.autograd and args.compiled:
-        hand, auto = results["hand", True, clients], results["autograd", True, clients]
-        print(f"compiled autograd / compiled hand step, {clients} clients: wall {auto[0] / hand[0]:.3f}, "
-              f"cpu {auto[1] / hand[1]:.3f}")
+    if args.compiled:
+        eager, compiled = results[False, clients], results[True, clients]
+        print(f"compiled / eager step, {clients} clients: wall {compiled[0] / eager[0]:.3f}, "
+              f"cpu {compiled[1] / eager[1]:.3f}")
     print(f"summaries of {CLIENTS} clients per round: {summaries[0] * 1e3:.0f} ms")
     print(f"paper-sized pretraining ({CLIENTS} clients x {ROUNDS} rounds x {EPOCHS} epochs), extrapolated: "
           f"ClientStack {total_stack / 60:.1f} min, naive per-client loop {total_naive / 60:.1f} min "

@@ -17,7 +17,7 @@ from fdrl.config import CollectSection, load_config
 from fdrl.data import collect_episodes, episodes_to_transitions
 from fdrl.errors import ConfigError
 from fdrl.representation.local_training import ClientStack, epoch_plan
-from fdrl.representation.step import has_cpp_compiler, use_compiled_step
+from fdrl.representation.step import has_cpp_compiler, step_gradients, use_compiled_step
 from tests.test_representation_stack import CFG, assert_same_state, client_data
 
 
@@ -63,11 +63,12 @@ def test_compiled_step_equals_eager_to_float_rounding_and_keeps_clients_apart(tr
     # one step from the same parameters: the same losses but for rounding
     rng = np.random.default_rng(0)
     plans = [epoch_plan(len(d), CFG.batch_size, rng, CFG.pair_sampling) for d in data]
+    grad = _flat(_first_gradients(eager, data, plans))
     first = [stack._step(*_first_step(stack, data, plans)) for stack in (eager, compiled)]
     torch.testing.assert_close(first[1], first[0], rtol=1e-5, atol=1e-7)
     # and the same Adam step, except where the gradient is rounding noise (e.g. the last encoder bias, whose
     # true gradient is 0): there Adam's first step is +-lr by the noise's sign, in both forms
-    gap, real = (compiled.params - eager.params).abs(), eager.grad.abs() > 1e-6
+    gap, real = (_flat(compiled.params) - _flat(eager.params)).abs(), grad.abs() > 1e-6
     assert gap[real].max() <= 1e-6 and gap.max() <= 2.01 * CFG.learning_rate
 
     # whole epochs (masked steps included): those sign flips make the runs drift apart slowly (measured
@@ -77,7 +78,7 @@ def test_compiled_step_equals_eager_to_float_rounding_and_keeps_clients_apart(tr
         for ours, theirs in zip(histories[1][client], histories[0][client], strict=True):
             for key in ("state_total", "variance", "causality", "dynamics", "wrong_action"):
                 assert ours[key] == pytest.approx(theirs[key], rel=1e-2), key
-    np.testing.assert_allclose(compiled.params.numpy(), eager.params.numpy(), atol=20 * CFG.learning_rate)
+    np.testing.assert_allclose(_flat(compiled.params).numpy(), _flat(eager.params).numpy(), atol=20 * CFG.learning_rate)
     assert compiled.adam.steps.tolist() == eager.adam.steps.tolist() == [1 + 2 * 9, 1 + 2 * 6]
 
     # no operation mixes clients: the same two clients in the other order give the same numbers, bit for bit
@@ -94,3 +95,16 @@ def _first_step(stack: ClientStack, data, plans):
     tables = stack._client_tables(data)
     indices, mask = stack._epoch_indices(plans, tables[3], len(tables[1]))
     return tables[:3], indices, 0, mask[0]
+
+
+def _first_gradients(stack: ClientStack, data, plans) -> list[torch.Tensor]:
+    """d loss / d params of every client at the first step of ``plans`` (eager autograd)."""
+    tables, indices, _, _ = _first_step(stack, data, plans)
+    n = len(stack)
+    batch = [t[i[0].reshape(-1)].view(n, i.shape[2], *t.shape[1:]) for t, i in zip(tables, indices, strict=True)]
+    return step_gradients(stack.params, len(list(stack.encoder.parameters())), *batch, CFG)[0]
+
+
+def _flat(tensors) -> torch.Tensor:
+    """[N, P]: each client's tensors one after another."""
+    return torch.cat([t.reshape(t.shape[0], -1) for t in tensors], dim=1)

@@ -17,7 +17,7 @@ from fdrl.errors import DataError, TrainingError
 from fdrl.representation.local_training import ClientStack, epoch_plan
 from fdrl.representation.networks import build_networks, load_representation
 from fdrl.representation.reference import make_optimizer, module_losses, train_modules_epoch
-from fdrl.representation.stacked import AdamState, adam_step
+from fdrl.representation.step import LOSS_TERMS, AdamState, masked_adam, step_gradients
 
 CFG = RepresentationSection(batch_size=32, fingerprint_batches=3, fingerprint_batch_size=16)
 
@@ -80,7 +80,7 @@ def test_create_initialises_each_client_like_a_lone_seeded_client():
 
 
 def test_stack_step_matches_the_plain_module_reference(reach):
-    """Batched losses and hand-written gradients == nn.Module + autograd on the same batch (to float rounding)."""
+    """Batched losses and gradients (stacked layers) == nn.Module + autograd on the same batch (to float rounding)."""
     train, _ = reach
     stack = ClientStack.create(CFG, [7])
     torch.manual_seed(7)
@@ -88,11 +88,12 @@ def test_stack_step_matches_the_plain_module_reference(reach):
     plan = epoch_plan(len(train), CFG.batch_size, np.random.default_rng(0), CFG.pair_sampling)
     states, actions, rewards, offsets = stack._client_tables([train])
     indices, _ = stack._epoch_indices([plan], offsets, len(actions))
-    ours = stack._losses_and_grads(*stack._gather((states, actions, rewards), indices, 0))
+    batch = [table[idx[0].reshape(-1)].view(1, idx.shape[2], *table.shape[1:])
+             for table, idx in zip((states, actions, rewards), indices, strict=True)]
+    our_grads, ours = step_gradients(stack.params, 6, *batch, CFG)
     theirs = module_losses(encoder, dynamics, train, plan.first[0], plan.second[0], plan.wrong[0], CFG)
-    for key in ours:
-        assert ours[key].item() == pytest.approx(theirs[key].item(), rel=1e-5), key
-    our_grads = stack.table.views(stack.grad, "encoder") + stack.table.views(stack.grad, "dynamics")
+    for k, key in enumerate(LOSS_TERMS):
+        assert ours[0, k].item() == pytest.approx(theirs[key].item(), rel=1e-5), key
     params = [*encoder.parameters(), *dynamics.parameters()]
     their_grads = torch.autograd.grad(theirs["state_total"] + theirs["state_action_total"], params)
     for part in (slice(0, 6), slice(6, 12)):  # E_theta, F_phi; a bias whose true gradient is 0 holds only rounding
@@ -103,18 +104,21 @@ def test_stack_step_matches_the_plain_module_reference(reach):
 
 def test_adam_step_matches_torch_adam_and_masked_rows_stay_put():
     torch.manual_seed(0)
-    start = torch.randn(2, 50)
-    params, state = start.clone(), AdamState.zeros(2, 50)
+    start = torch.randn(2, 5, 10)
+    params = [start.clone()]
+    state = AdamState.zeros(params)
     reference = torch.nn.Parameter(start[0].clone())
     optimizer = torch.optim.Adam([reference], lr=1e-2)
     for step in range(5):
-        grad = torch.randn(2, 50) * 10.0 ** (-step)
-        adam_step(params, grad, state, lr=1e-2, mask=np.array([True, False]))
+        grad = torch.randn(2, 5, 10) * 10.0 ** (-step)
+        mask = np.array([True, False])
+        masked_adam(params, [grad], state.exp_avg, state.exp_avg_sq, *state.scalars(1e-2, mask, "cpu"),
+                    torch.as_tensor(mask), state.betas, state.eps)
         reference.grad = grad[0].clone()
         optimizer.step()
-        torch.testing.assert_close(params[0], reference.detach(), rtol=1e-6, atol=1e-7)
-    assert torch.equal(params[1], start[1]) and state.steps.tolist() == [5, 0]
-    assert torch.equal(state.exp_avg[1], torch.zeros(50))
+        torch.testing.assert_close(params[0][0], reference.detach(), rtol=1e-6, atol=1e-7)
+    assert torch.equal(params[0][1], start[1]) and state.steps.tolist() == [5, 0]
+    assert torch.equal(state.exp_avg[0][1], torch.zeros(5, 10))
 
 
 def test_stack_of_one_tracks_the_module_reference_over_epochs(reach):

@@ -12,14 +12,14 @@ Flower engine (one client per process) agree exactly. Clients with fewer minibat
 the trailing steps of the largest client (a mask on Adam). Adam moments persist across rounds (the
 paper is silent; our documented choice). ``centralized`` pretraining is a stack of 1 on pooled data.
 
-Speed: layers are ``baddbmm`` over the stack with a hand-written backward (``stacked.StackedMLP``), the
-gradients of eq 1-8 are hand-derived (``fused``, tested against autograd on ``priors``/``dynamics``),
-Adam is elementwise on one flat [N, P] table, and every step reuses the same buffers. On a shared
-machine use one torch thread (``run.torch_threads = 1``): OpenMP threads that wait for a busy core
-make every op many times slower. ``benchmarks/representation_throughput.py`` measures it. That eager
-step is the reference; ``compiled=True`` (``representation.compile``: on, or auto, the default, for long
-embedded runs) runs the whole step as one function under ``torch.compile`` instead (``step.train_step``):
-less CPU per step, results equal to eager only to float rounding (still no operation mixes clients).
+Speed: the networks are ``nn.stacked.StackedMLP``s (one ``baddbmm`` per layer over the stack), the loss
+is ``priors``/``dynamics`` written once, autograd computes the gradients and Adam is elementwise with a
+row mask (``step.train_step``). On a shared machine use one torch thread (``run.torch_threads = 1``):
+OpenMP threads that wait for a busy core make every op many times slower.
+``benchmarks/representation_throughput.py`` measures it. The eager step is the reference;
+``compiled=True`` (``representation.compile``: on, or auto, the default, for long embedded runs) runs the
+same function under ``torch.compile``: less CPU per step, results equal to eager only to float rounding
+(still no operation mixes clients).
 """
 
 from __future__ import annotations
@@ -32,19 +32,13 @@ import torch
 
 from fdrl.config import RepresentationSection
 from fdrl.data import Transitions, minibatch_indices
-from fdrl.envs import ACTION_DIM, OBS_DIM
+from fdrl.envs import OBS_DIM
 from fdrl.errors import DataError, check_finite
+from fdrl.nn.stacked import StackedMLP
 from fdrl.representation.dynamics import cosine
 from fdrl.representation.fingerprint import client_summary
 from fdrl.representation.networks import DynamicsModule, StateEncoder, build_networks, save_representation
-from fdrl.representation.stacked import AdamState, ParamTable, StackedMLP, adam_scalars, adam_step
-from fdrl.representation.step import (
-    LOSS_TERMS,
-    autograd_train_step,
-    compiled_autograd_train_step,
-    compiled_train_step,
-    objective_and_output_grads,
-)
+from fdrl.representation.step import LOSS_TERMS, AdamState, compiled_train_step, train_step
 
 # ----------------------------------------------------------------------------- sampling
 
@@ -96,6 +90,10 @@ def observation_stats(observations: np.ndarray, std_floor: float) -> tuple[np.nd
 
 
 # ----------------------------------------------------------------------------- validation and summaries
+
+
+def _linears(module: torch.nn.Module) -> list[torch.nn.Linear]:
+    return [m for m in module.net if isinstance(m, torch.nn.Linear)]
 
 
 def _tensor(x: np.ndarray, device: torch.device | str) -> torch.Tensor:
@@ -150,76 +148,81 @@ def fingerprint_summary(encoder: StateEncoder, dynamics: DynamicsModule, transit
 
 
 class ClientStack:
-    """N clients' E_theta, F_phi and optimiser states as stacked tensors (client i = index i)."""
+    """N clients' E_theta, F_phi (``StackedMLP``s) and optimiser states as stacked tensors (client i = index i)."""
 
-    def __init__(self, cfg: RepresentationSection, params: torch.Tensor, table: ParamTable, adam: AdamState,
+    def __init__(self, cfg: RepresentationSection, encoder: StackedMLP, dynamics: StackedMLP, adam: AdamState,
                  obs_mean: np.ndarray, obs_std: np.ndarray, device: torch.device | str = "cpu", compiled: bool = False):
         self.cfg = cfg
-        self.autograd = False  # prototype: autograd step
         self.compiled = compiled  # train with step.compiled_train_step instead of the eager step
-        self.params = params  # [N, P]
-        self.table = table
+        self.encoder, self.dynamics = encoder.requires_grad_(False), dynamics.requires_grad_(False)
+        named = [(f"encoder.{k}", v) for k, v in encoder.named_parameters()]
+        named += [(f"dynamics.{k}", v) for k, v in dynamics.named_parameters()]
+        self.names = [k for k, _ in named]  # encoder.net.0.weight, ..., dynamics.net.4.bias
+        self.params = [v for _, v in named]  # [N, ...] each
+        self.by_name = dict(named)
         self.adam = adam
         self.obs_mean = obs_mean  # [N, 39]
         self.obs_std = obs_std  # [N, 39]
-        self.stats_set = np.zeros(len(params), bool)
+        self.stats_set = np.zeros(len(obs_mean), bool)
         self.device = torch.device(device)
-        self.grad = torch.zeros_like(params)  # d loss / d params of the last step, [N, P]
-        batch = cfg.batch_size
-        self._encoder = StackedMLP(table.views(params, "encoder"), table.views(self.grad, "encoder"), 4 * batch)
-        self._dynamics = StackedMLP(table.views(params, "dynamics"), table.views(self.grad, "dynamics"), 2 * batch)
-        self._dynamics_inputs = torch.empty(len(params), 2 * batch, cfg.latent_dim + ACTION_DIM, device=device)
-        self._batch_buffers: list[torch.Tensor] | None = None
 
     @classmethod
     def create(cls, cfg: RepresentationSection, seeds: list[int], device: str | torch.device = "cpu",
                compiled: bool = False) -> ClientStack:
         """Client i initialised exactly as a lone client with ``seeds[i]`` (PyTorch's default init under that seed).
 
-        ``compiled``: train with the compiled whole step (``step.train_step``; equal to eager to float rounding).
+        ``compiled``: train with the compiled step (``step.train_step``; equal to eager to float rounding).
         """
-        rows, table = [], None
+        members = []
         for seed in seeds:
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(seed)
-                encoder, dynamics = build_networks(cfg)
-            modules = {"encoder": encoder, "dynamics": dynamics}
-            table = table or ParamTable(modules)
-            rows.append(table.flatten(modules))
-        params = torch.stack(rows).to(device)
+                members.append(build_networks(cfg))
+        encoder = StackedMLP.from_linears([_linears(e) for e, _ in members]).to(device)
+        dynamics = StackedMLP.from_linears([_linears(d) for _, d in members]).to(device)
         n = len(seeds)
-        return cls(cfg, params, table, AdamState.zeros(n, table.size, device),
+        return cls(cfg, encoder, dynamics, AdamState.zeros([*encoder.parameters(), *dynamics.parameters()]),
                    np.zeros((n, OBS_DIM), np.float32), np.ones((n, OBS_DIM), np.float32), device, compiled)
 
     def __len__(self) -> int:
-        return self.params.shape[0]
+        return len(self.obs_mean)
 
     # ------------------------------------------------------------------ parameters and state
 
     def get_params(self, i: int) -> dict[str, np.ndarray]:
         """Client i's parameters by name: ``encoder.net.0.weight``, ..., ``dynamics.net.4.bias`` (copies)."""
-        row = self.params[i].detach().cpu().numpy()
-        return {s.name: row[s.offset:s.offset + s.size].reshape(s.shape).copy() for s in self.table.slots}
+        return {name: p[i].detach().cpu().numpy().copy() for name, p in zip(self.names, self.params, strict=True)}
 
     def set_params(self, i: int, params: dict[str, np.ndarray]) -> None:
         """Overwrite some or all of client i's parameters (e.g. only ``encoder.*`` after aggregation)."""
         with torch.no_grad():
             for name, value in params.items():
-                slot = self.table.by_name.get(name)
-                if slot is None:
+                target = self.by_name.get(name)
+                if target is None:
                     raise DataError(f"unknown representation parameter {name!r}; expected names like "
-                                    f"{self.table.slots[0].name}")
+                                    f"{self.names[0]}")
                 value = np.asarray(value, dtype=np.float32)
-                if value.shape != slot.shape:
-                    raise DataError(f"parameter {name} has shape {value.shape}, expected {slot.shape}; "
+                if value.shape != tuple(target.shape[1:]):
+                    raise DataError(f"parameter {name} has shape {value.shape}, expected {tuple(target.shape[1:])}; "
                                     f"the sender uses another architecture")
-                self.params[i, slot.offset:slot.offset + slot.size] = _tensor(value.reshape(-1), self.device)
+                target[i] = _tensor(value, self.device)
+
+    @property
+    def _size(self) -> int:
+        """Parameters per client: the length of the flat Adam moment vectors of ``state_arrays``."""
+        return sum(p[0].numel() for p in self.params)
 
     def state_arrays(self, i: int) -> dict[str, np.ndarray]:
-        """Everything client i keeps across rounds: parameters, Adam moments and step, input standardisation."""
+        """Everything client i keeps across rounds: parameters, Adam moments and step, input standardisation.
+
+        The moments are flat vectors [P], the parameters one after another in ``names`` order.
+        """
+        def flat(tensors: list[torch.Tensor]) -> np.ndarray:
+            return torch.cat([t[i].reshape(-1) for t in tensors]).cpu().numpy()
+
         return self.get_params(i) | {
-            "adam.exp_avg": self.adam.exp_avg[i].cpu().numpy().copy(),
-            "adam.exp_avg_sq": self.adam.exp_avg_sq[i].cpu().numpy().copy(),
+            "adam.exp_avg": flat(self.adam.exp_avg),
+            "adam.exp_avg_sq": flat(self.adam.exp_avg_sq),
             "adam.step": np.array([self.adam.steps[i]], np.int64),
             "encoder.obs_mean": self.obs_mean[i].copy(),
             "encoder.obs_std": self.obs_std[i].copy(),
@@ -233,12 +236,14 @@ class ClientStack:
         if missing:
             raise DataError(f"client state lacks {', '.join(sorted(missing))}; it was not written by "
                             f"ClientStack.state_arrays, start the client afresh")
-        self.set_params(i, {k: v for k, v in arrays.items() if k in self.table.by_name})
-        for name, target in (("adam.exp_avg", self.adam.exp_avg), ("adam.exp_avg_sq", self.adam.exp_avg_sq)):
-            if arrays[name].shape != (self.table.size,):
+        self.set_params(i, {k: v for k, v in arrays.items() if k in self.by_name})
+        for name, targets in (("adam.exp_avg", self.adam.exp_avg), ("adam.exp_avg_sq", self.adam.exp_avg_sq)):
+            if arrays[name].shape != (self._size,):
                 raise DataError(f"client state {name} has shape {arrays[name].shape}, expected "
-                                f"({self.table.size},); it comes from another architecture")
-            target[i] = _tensor(arrays[name], self.device)
+                                f"({self._size},); it comes from another architecture")
+            parts = torch.split(_tensor(arrays[name], self.device), [t[0].numel() for t in targets])
+            for target, part in zip(targets, parts, strict=True):
+                target[i] = part.view(target.shape[1:])
         self.adam.steps[i] = int(arrays["adam.step"][0])
         self.obs_mean[i], self.obs_std[i] = arrays["encoder.obs_mean"], arrays["encoder.obs_std"]
         self.stats_set[i] = bool(arrays["stats_set"][0])
@@ -246,12 +251,9 @@ class ClientStack:
     def modules(self, i: int) -> tuple[StateEncoder, DynamicsModule]:
         """Client i as ordinary ``nn.Module``s (eval mode) holding copies of its parameters."""
         encoder, dynamics = build_networks(self.cfg)
-        state = {k: torch.from_numpy(v) for k, v in self.get_params(i).items()}
-        encoder.load_state_dict({k.removeprefix("encoder."): v for k, v in state.items() if k.startswith("encoder.")}
-                                | {"obs_mean": torch.from_numpy(self.obs_mean[i].copy()),
-                                   "obs_std": torch.from_numpy(self.obs_std[i].copy())})
-        dynamics.load_state_dict({k.removeprefix("dynamics."): v for k, v in state.items()
-                                  if k.startswith("dynamics.")})
+        encoder.load_state_dict(self.encoder.member_state(i) | {"obs_mean": torch.from_numpy(self.obs_mean[i].copy()),
+                                                                "obs_std": torch.from_numpy(self.obs_std[i].copy())})
+        dynamics.load_state_dict(self.dynamics.member_state(i))
         return encoder.to(self.device).eval(), dynamics.to(self.device).eval()
 
     def export(self, i: int, path: Path | str) -> None:
@@ -260,27 +262,6 @@ class ClientStack:
         save_representation(path, encoder, dynamics)
 
     # ------------------------------------------------------------------ training
-
-    def _losses_and_grads(self, states: torch.Tensor, actions: torch.Tensor, rewards: torch.Tensor
-                          ) -> dict[str, torch.Tensor]:
-        """Every loss term [N] of one step, and d(L_state + L_SA)/d params into ``self.grad``.
-
-        states [N, 4B, 39] = (s_t1, s'_t1, s_t2, s'_t2), actions [N, 3B, 4] = (a_t1, a_t2, a~_t1),
-        rewards [N, 2B] = (r_t1, r_t2). The gradients of eq 1-8 are the hand-derived ones of ``fused``.
-        """
-        z = self._encoder.forward(states)
-        losses, grad_z, grad_pred = objective_and_output_grads(z, self._predict, actions, rewards, self.cfg)
-        self._encoder.backward(grad_z)
-        self._dynamics.backward(grad_pred)
-        return losses
-
-    def _predict(self, z1: torch.Tensor, a1: torch.Tensor, a_wrong: torch.Tensor) -> torch.Tensor:
-        """F_phi's MLP on [z1, a1] then [z1, a_wrong], through the reused input buffer."""
-        inputs, batch, latent = self._dynamics_inputs, z1.shape[1], z1.shape[-1]
-        for half, action in ((inputs[:, :batch], a1), (inputs[:, batch:], a_wrong)):
-            half[..., :latent].copy_(z1)
-            half[..., latent:].copy_(action)
-        return self._dynamics.forward(inputs)
 
     def _client_tables(self, data: list[Transitions]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[int]]:
         """All clients' rows in one table: states [2T, 39] (s then s', standardised), actions [T, 4], rewards [T]."""
@@ -316,30 +297,16 @@ class ClientStack:
             r_idx.append(np.concatenate([first, second], axis=1))
         return [torch.as_tensor(np.stack(x, axis=1), device=self.device) for x in (s_idx, a_idx, r_idx)], mask
 
-    def _gather(self, tables: tuple[torch.Tensor, ...], indices: list[torch.Tensor], step: int
-                ) -> list[torch.Tensor]:
-        """One step's states [N, 4B, 39], actions [N, 3B, 4] and rewards [N, 2B], in reused buffers."""
-        if self._batch_buffers is None:
-            self._batch_buffers = [torch.empty(idx.shape[1:] + table.shape[1:], device=self.device)
-                                   for table, idx in zip(tables, indices, strict=True)]
-        return [torch.index_select(table, 0, idx[step].reshape(-1), out=buf.view(-1, *table.shape[1:]))
-                .view(buf.shape) for table, idx, buf in zip(tables, indices, self._batch_buffers, strict=True)]
-
     @torch.no_grad()
     def _step(self, tables: tuple[torch.Tensor, ...], indices: list[torch.Tensor], step: int, active: np.ndarray
               ) -> torch.Tensor:
         """One training step of every client (rows where ``active`` is False skip it); the losses [N, K]."""
-        if self.autograd or self.compiled:
-            step_size, bc2_sqrt = adam_scalars(self.adam, self.cfg.learning_rate, active, self.device)
-            keep = torch.as_tensor(active, device=self.device).unsqueeze(1)
-            fn = (compiled_autograd_train_step() if self.compiled else autograd_train_step) if self.autograd \
-                else compiled_train_step()
-            return fn(self.params, self.adam.exp_avg, self.adam.exp_avg_sq, step_size, bc2_sqrt,
-                                         keep, tables, tuple(idx[step] for idx in indices), self.table, self.cfg,
-                                         self.adam.betas, self.adam.eps)
-        losses = self._losses_and_grads(*self._gather(tables, indices, step))
-        adam_step(self.params, self.grad, self.adam, self.cfg.learning_rate, None if active.all() else active)
-        return torch.stack([losses[k] for k in LOSS_TERMS], dim=1)
+        step_size, bc2_sqrt = self.adam.scalars(self.cfg.learning_rate, active, self.device)
+        keep = torch.as_tensor(active, device=self.device)
+        fn = compiled_train_step() if self.compiled else train_step
+        return fn(self.params, self.adam.exp_avg, self.adam.exp_avg_sq, step_size, bc2_sqrt, keep, tables,
+                  tuple(idx[step] for idx in indices), len(list(self.encoder.parameters())), self.cfg,
+                  self.adam.betas, self.adam.eps)
 
     def train_round(self, data: list[Transitions], epochs: int, seeds: list[int]) -> list[list[dict[str, float]]]:
         """``epochs`` passes over each client's training split; per client, per epoch, the mean of each loss term.

@@ -1,14 +1,19 @@
-"""One training step of a ``ClientStack`` as one function: the form ``representation.compile`` compiles.
+"""One training step of a ``ClientStack``: eq 1-8 written once, autograd for the gradients, a masked Adam.
 
-``objective_and_output_grads`` is the part both step forms share: the split of one step's batches,
-eq 1-5 on z (``fused.state_losses_and_grads``), F_phi on the detached z(s) (stop-gradient), eq 6-8
-(``fused.state_action_losses_and_grads``). The eager step (``ClientStack._losses_and_grads`` then
-``stacked.adam_step``) runs it with preallocated buffers; ``train_step`` runs the whole step -- gather,
-forward, hand-derived gradients, backward, Adam -- as one pure function of tensors, which
-``torch.compile`` (inductor) turns into a few fused C++ loops around the matmuls: a paper-sized round
-ran 1.39x faster than eager on a quiet box (7 clients, real data, ``benchmarks/pretrain_speed.py``).
-Compiled results equal eager ones to float rounding, not bit for bit (inductor fuses and reorders the
-elementwise and reduction arithmetic; ``tests/test_representation_compile.py`` measures the deviation).
+``step_losses`` encodes one step's four state batches with E_theta, evaluates eq 1-5 (``priors.state_losses``)
+on z, F_phi on the detached z(s) (the stop-gradient of section 3.4.1) and eq 6-8
+(``dynamics.state_action_losses``), for N clients at once ([N, B, D] tensors, one loss per client).
+``train_step`` differentiates the clients' summed totals (client i's loss depends only on client i's
+parameters, so its gradient is client i's own) and takes one ``masked_adam`` step. It is a pure function
+of tensors: eagerly it is the reference (client i in a stack equals client i alone bit for bit), and
+``torch.compile`` (``representation.compile``) turns forward, backward and Adam into a few fused C++
+loops around the matmuls. Compiled results equal eager ones to float rounding, not bit for bit (inductor
+fuses and reorders the arithmetic; ``tests/test_representation_compile.py`` measures the deviation).
+
+Measured (``benchmarks/representation_throughput.py --synthetic --compiled --autograd``, 7 clients,
+batch 128, one thread, same run, load ~9 on 2 cores): this step compiled took 1.05x the wall time (1.07x
+CPU) of the former hand-derived-gradient step compiled, so the hand path was deleted; eagerly it takes
+~1.6x the hand path's CPU time (10.0 vs 6.4 ms per step: autograd's graph and allocations).
 """
 
 from __future__ import annotations
@@ -16,75 +21,129 @@ from __future__ import annotations
 import os
 import shutil
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from fdrl.config import Config, RepresentationSection
 from fdrl.errors import ConfigError
+from fdrl.nn.stacked import mlp_forward
 from fdrl.representation.dynamics import STATE_ACTION_TERMS, state_action_losses
-from fdrl.representation.fused import state_action_losses_and_grads, state_losses_and_grads
 from fdrl.representation.priors import STATE_TERMS, state_losses
-from fdrl.representation.stacked import ParamTable, adam_update, mlp_backward, mlp_forward
 
 LOSS_TERMS = (*STATE_TERMS, "state_total", *STATE_ACTION_TERMS, "state_action_total")
 """Keys of every per-epoch loss dict, in this order."""
-
-Predict = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
-"""(z1, a1, a_wrong) -> F_phi's MLP output for [z1, a1] then [z1, a_wrong], [N, 2B, D]."""
+_TOTALS = [LOSS_TERMS.index("state_total"), LOSS_TERMS.index("state_action_total")]
 
 
-def objective_and_output_grads(z: torch.Tensor, predict: Predict, actions: torch.Tensor, rewards: torch.Tensor,
-                               cfg: RepresentationSection
-                               ) -> tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]:
-    """Every loss term [N] of one step (eq 1-8), d L_state / d z [N, 4B, D] and d L_SA / d F-output [N, 2B, D].
+def step_losses(encoder: Sequence[torch.Tensor], dynamics: Sequence[torch.Tensor], states: torch.Tensor,
+                actions: torch.Tensor, rewards: torch.Tensor, cfg: RepresentationSection) -> torch.Tensor:
+    """Every loss term [N, K] (``LOSS_TERMS``) of one step of N clients (eq 1-8).
 
-    z = E_theta(s_t1, s'_t1, s_t2, s'_t2) [N, 4B, D], actions [N, 3B, 4] = (a_t1, a_t2, a~_t1), rewards
-    [N, 2B] = (r_t1, r_t2). F_phi sees z(s) and z(s') as constants, so eq 6-8 never reach theta.
+    ``encoder``/``dynamics``: stacked layers [W_0 [N, out, in], b_0 [N, out], ...]; states [N, 4B, 39] =
+    (s_t1, s'_t1, s_t2, s'_t2) standardised, actions [N, 3B, 4] = (a_t1, a_t2, a~_t1), rewards [N, 2B].
     """
     batch = cfg.batch_size
-    z1, z1_next, z2, z2_next = z.split(batch, dim=1)
+    z1, z1_next, z2, z2_next = mlp_forward(encoder, states).split(batch, dim=1)
     a1, a2, a_wrong = actions.split(batch, dim=1)
     r1, r2 = rewards.split(batch, dim=1)
-    losses, grad_z = state_losses_and_grads(z1, z1_next, z2, z2_next, a1, a2, r1, r2, cfg)
-    z_pred, z_pred_wrong = predict(z1, a1, a_wrong).split(batch, dim=1)
+    losses = state_losses(z1, z1_next, z2, z2_next, a1, a2, r1, r2, cfg)
+    z_s, z_target = z1.detach(), z1_next.detach()  # stop-gradient: eq 6-8 train F_phi only
+    inputs = torch.cat([torch.cat([z_s, a1], dim=-1), torch.cat([z_s, a_wrong], dim=-1)], dim=1)
+    z_pred, z_pred_wrong = mlp_forward(dynamics, inputs).split(batch, dim=1)
     if cfg.dynamics_form == "residual":
-        z_pred, z_pred_wrong = z_pred + z1, z_pred_wrong + z1
-    sa_losses, grad_out = state_action_losses_and_grads(z_pred, z_pred_wrong, z1_next, cfg)
-    return losses | sa_losses, torch.cat(grad_z, dim=1), torch.cat(grad_out, dim=1)
+        z_pred, z_pred_wrong = z_pred + z_s, z_pred_wrong + z_s
+    losses |= state_action_losses(z_pred, z_pred_wrong, z_target, cfg)
+    return torch.stack([losses[k] for k in LOSS_TERMS], dim=1)
 
 
-def train_step(params: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: torch.Tensor, step_size: torch.Tensor,
-               bc2_sqrt: torch.Tensor, keep: torch.Tensor, tables: tuple[torch.Tensor, ...],
-               indices: tuple[torch.Tensor, ...], table: ParamTable, cfg: RepresentationSection,
+def step_gradients(params: Sequence[torch.Tensor], encoder_tensors: int, states: torch.Tensor,
+                   actions: torch.Tensor, rewards: torch.Tensor, cfg: RepresentationSection
+                   ) -> tuple[list[torch.Tensor], torch.Tensor]:
+    """d(L_state + L_SA)/d params of every client, and the losses [N, K]; ``params`` = encoder's then F_phi's.
+
+    Eagerly ``torch.autograd.grad``; under ``torch.compile`` ``torch.func.grad`` (the form dynamo traces).
+    """
+    def objective(layers: Sequence[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        losses = step_losses(layers[:encoder_tensors], layers[encoder_tensors:], states, actions, rewards, cfg)
+        return losses[:, _TOTALS].sum(), losses.detach()
+
+    if torch.compiler.is_compiling():
+        grads, losses = torch.func.grad(objective, has_aux=True)(list(params))
+        return list(grads), losses
+    leaves = [p.detach().requires_grad_() for p in params]
+    with torch.enable_grad():
+        total, losses = objective(leaves)
+        return list(torch.autograd.grad(total, leaves)), losses
+
+
+# ----------------------------------------------------------------------------- Adam with a row mask
+
+
+@dataclass
+class AdamState:
+    """Stacked Adam moments (one [N, ...] tensor per parameter) and per-client step counts (PyTorch's defaults)."""
+
+    exp_avg: list[torch.Tensor]
+    exp_avg_sq: list[torch.Tensor]
+    steps: np.ndarray  # [N] int64
+    betas: tuple[float, float] = (0.9, 0.999)
+    eps: float = 1e-8
+
+    @classmethod
+    def zeros(cls, params: Sequence[torch.Tensor]) -> AdamState:
+        return cls([torch.zeros_like(p) for p in params], [torch.zeros_like(p) for p in params],
+                   np.zeros(params[0].shape[0], np.int64))
+
+    def scalars(self, lr: float, active: np.ndarray, device: torch.device | str) -> tuple[torch.Tensor, torch.Tensor]:
+        """Count one step for the ``active`` rows; their lr / (1 - b1^t) and sqrt(1 - b2^t), [N] each.
+
+        Computed in float64 on the host from the per-row step counts t, then rounded to float32.
+        """
+        b1, b2 = self.betas
+        self.steps = self.steps + np.asarray(active, bool)
+        t = np.maximum(self.steps, 1).astype(np.float64)
+        return (torch.tensor(lr / (1.0 - b1 ** t), dtype=torch.float32, device=device),
+                torch.tensor(np.sqrt(1.0 - b2 ** t), dtype=torch.float32, device=device))
+
+
+def masked_adam(params: Sequence[torch.Tensor], grads: Sequence[torch.Tensor], exp_avgs: Sequence[torch.Tensor],
+                exp_avg_sqs: Sequence[torch.Tensor], step_size: torch.Tensor, bc2_sqrt: torch.Tensor,
+                keep: torch.Tensor, betas: tuple[float, float], eps: float) -> None:
+    """One Adam step of stacked tensors [N, ...] in place; rows where ``keep`` [N] is False stay exactly as they are.
+
+    m = b1 m + (1 - b1) g;  v = b2 v + (1 - b2) g^2;  p -= (lr / (1 - b1^t)) m / (sqrt(v) / sqrt(1 - b2^t) + eps),
+    with ``step_size`` = lr / (1 - b1^t) and ``bc2_sqrt`` = sqrt(1 - b2^t) per row (``AdamState.scalars``).
+    Every operation is elementwise, so a row's result does not depend on the other rows.
+    """
+    b1, b2 = betas
+    for p, g, m, v in zip(params, grads, exp_avgs, exp_avg_sqs, strict=True):
+        shape = (-1,) + (1,) * (p.dim() - 1)
+        row_keep, size, bc2 = keep.view(shape), step_size.view(shape), bc2_sqrt.view(shape)
+        new_m = m * b1 + g * (1.0 - b1)
+        new_v = v * b2 + (g * g) * (1.0 - b2)
+        new_p = p - (new_m / (new_v.sqrt() / bc2 + eps)) * size
+        p.copy_(torch.where(row_keep, new_p, p))
+        m.copy_(torch.where(row_keep, new_m, m))
+        v.copy_(torch.where(row_keep, new_v, v))
+
+
+def train_step(params: list[torch.Tensor], exp_avgs: list[torch.Tensor], exp_avg_sqs: list[torch.Tensor],
+               step_size: torch.Tensor, bc2_sqrt: torch.Tensor, keep: torch.Tensor, tables: tuple[torch.Tensor, ...],
+               indices: tuple[torch.Tensor, ...], encoder_tensors: int, cfg: RepresentationSection,
                betas: tuple[float, float], eps: float) -> torch.Tensor:
-    """One step of N clients; updates ``params``, ``exp_avg``, ``exp_avg_sq`` [N, P] in place; losses [N, K].
+    """One step of N clients: updates ``params`` and the moments in place; returns the losses [N, K].
 
     ``tables`` = (states [2T, 39], actions [T, 4], rewards [T]) of all clients and ``indices`` this
-    step's rows into them ([N, 4B], [N, 3B], [N, 2B], as ``ClientStack._epoch_indices``); ``step_size``,
-    ``bc2_sqrt`` [N, 1] from ``stacked.adam_scalars``; rows where ``keep`` [N, 1] is False stay as they are.
+    step's rows into them ([N, 4B], [N, 3B], [N, 2B], as ``ClientStack._epoch_indices``).
     """
-    n = params.shape[0]
+    n = params[0].shape[0]
     states, actions, rewards = (t[i.reshape(-1)].view(n, i.shape[1], *t.shape[1:])
                                 for t, i in zip(tables, indices, strict=True))
-    encoder, dynamics = table.views(params, "encoder"), table.views(params, "dynamics")
-    encoded = mlp_forward(encoder, states)
-    inputs: list[torch.Tensor] = []
-
-    def predict(z1: torch.Tensor, a1: torch.Tensor, a_wrong: torch.Tensor) -> torch.Tensor:
-        inputs.append(torch.cat([torch.cat([z1, a1], dim=-1), torch.cat([z1, a_wrong], dim=-1)], dim=1))
-        predicted.extend(mlp_forward(dynamics, inputs[0]))
-        return predicted[-1]
-
-    predicted: list[torch.Tensor] = []
-    losses, grad_z, grad_pred = objective_and_output_grads(encoded[-1], predict, actions, rewards, cfg)
-    grads = (mlp_backward(encoder, states, encoded, grad_z)
-             + mlp_backward(dynamics, inputs[0], predicted, grad_pred))
-    grad = torch.cat([g.reshape(n, -1) for g in grads], dim=1)
-    new_params, new_avg, new_avg_sq = adam_update(params, grad, exp_avg, exp_avg_sq, step_size, bc2_sqrt, betas, eps)
-    params.copy_(torch.where(keep, new_params, params))
-    exp_avg.copy_(torch.where(keep, new_avg, exp_avg))
-    exp_avg_sq.copy_(torch.where(keep, new_avg_sq, exp_avg_sq))
-    return torch.stack([losses[k] for k in LOSS_TERMS], dim=1)
+    grads, losses = step_gradients(params, encoder_tensors, states, actions, rewards, cfg)
+    masked_adam(params, grads, exp_avgs, exp_avg_sqs, step_size, bc2_sqrt, keep, betas, eps)
+    return losses
 
 
 _COMPILED: Callable[..., torch.Tensor] | None = None
@@ -129,76 +188,3 @@ def planned_steps(config: Config, train_rows: Sequence[int]) -> int:
 def has_cpp_compiler() -> bool:
     """Whether inductor can find a C++ compiler (``$CXX``, g++, clang++ or c++ on the PATH)."""
     return any(shutil.which(c) for c in (os.environ.get("CXX", ""), "g++", "clang++", "c++") if c)
-
-
-# ----------------------------------------------------------------------------- autograd (prototype for the benchmark)
-
-def stacked_mlp(layers: Sequence[torch.Tensor], x: torch.Tensor) -> torch.Tensor:
-    """A stacked Linear/ReLU MLP: ``layers`` = [W_0 [N, out, in], b_0 [N, out], ...], x [N, rows, in]."""
-    count = len(layers) // 2
-    for k in range(count):
-        x = torch.baddbmm(layers[2 * k + 1].unsqueeze(1), x, layers[2 * k].transpose(1, 2))
-        if k < count - 1:
-            x = torch.relu(x)
-    return x
-
-
-def step_losses(encoder: Sequence[torch.Tensor], dynamics: Sequence[torch.Tensor], states: torch.Tensor,
-                actions: torch.Tensor, rewards: torch.Tensor, cfg: RepresentationSection) -> torch.Tensor:
-    """Every loss term [N, K] (``LOSS_TERMS``) of one step of N clients: eq 1-5 on z, eq 6-8 on F_phi(z.detach())."""
-    batch = cfg.batch_size
-    z1, z1_next, z2, z2_next = stacked_mlp(encoder, states).split(batch, dim=1)
-    a1, a2, a_wrong = actions.split(batch, dim=1)
-    r1, r2 = rewards.split(batch, dim=1)
-    losses = state_losses(z1, z1_next, z2, z2_next, a1, a2, r1, r2, cfg)
-    z_s, z_target = z1.detach(), z1_next.detach()  # stop-gradient of section 3.4.1
-    inputs = torch.cat([torch.cat([z_s, a1], dim=-1), torch.cat([z_s, a_wrong], dim=-1)], dim=1)
-    z_pred, z_pred_wrong = stacked_mlp(dynamics, inputs).split(batch, dim=1)
-    if cfg.dynamics_form == "residual":
-        z_pred, z_pred_wrong = z_pred + z_s, z_pred_wrong + z_s
-    losses |= state_action_losses(z_pred, z_pred_wrong, z_target, cfg)
-    return torch.stack([losses[k] for k in LOSS_TERMS], dim=1)
-
-
-_USE_FUNC_GRAD = False
-_TOTALS = [LOSS_TERMS.index("state_total"), LOSS_TERMS.index("state_action_total")]
-
-
-def autograd_train_step(params: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: torch.Tensor,
-                        step_size: torch.Tensor, bc2_sqrt: torch.Tensor, keep: torch.Tensor,
-                        tables: tuple[torch.Tensor, ...], indices: tuple[torch.Tensor, ...], table: ParamTable,
-                        cfg: RepresentationSection, betas: tuple[float, float], eps: float) -> torch.Tensor:
-    """``train_step`` with autograd (``torch.func.grad``) on ``step_losses`` instead of hand-derived gradients."""
-    n = params.shape[0]
-    states, actions, rewards = (t[i.reshape(-1)].view(n, i.shape[1], *t.shape[1:])
-                                for t, i in zip(tables, indices, strict=True))
-    count = len(table.views(params, "encoder"))
-
-    def objective(layers: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-        losses = step_losses(layers[:count], layers[count:], states, actions, rewards, cfg)
-        return losses[:, _TOTALS].sum(), losses.detach()
-
-    leaves = table.views(params, "encoder") + table.views(params, "dynamics")
-    if torch.compiler.is_compiling() or _USE_FUNC_GRAD:
-        grads, losses = torch.func.grad(objective, has_aux=True)(leaves)
-    else:
-        leaves = [p.detach().requires_grad_() for p in leaves]
-        with torch.enable_grad():
-            total, losses = objective(leaves)
-            grads = torch.autograd.grad(total, leaves)
-    grad = torch.cat([g.reshape(n, -1) for g in grads], dim=1)
-    new_params, new_avg, new_avg_sq = adam_update(params, grad, exp_avg, exp_avg_sq, step_size, bc2_sqrt, betas, eps)
-    params.copy_(torch.where(keep, new_params, params))
-    exp_avg.copy_(torch.where(keep, new_avg, exp_avg))
-    exp_avg_sq.copy_(torch.where(keep, new_avg_sq, exp_avg_sq))
-    return losses
-
-
-_COMPILED_AUTOGRAD: Callable[..., torch.Tensor] | None = None
-
-
-def compiled_autograd_train_step() -> Callable[..., torch.Tensor]:
-    global _COMPILED_AUTOGRAD
-    if _COMPILED_AUTOGRAD is None:
-        _COMPILED_AUTOGRAD = torch.compile(autograd_train_step, dynamic=False, fullgraph=True)
-    return _COMPILED_AUTOGRAD
