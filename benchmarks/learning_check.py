@@ -90,11 +90,11 @@ def saturation(checkpoint: Path, hidden: list[int]) -> list[tuple[float, list[fl
     with |pi(s)| > 0.99, and the median |pre-tanh activation| of each action dimension (above ~10 the tanh's
     derivative is below 1e-8, Adam's epsilon: that dimension no longer learns)."""
     from fdrl.io import load_tensors
-    from fdrl.rl.networks import StackedMLP
+    from fdrl.nn.stacked import StackedMLP
 
     tensors = load_tensors(checkpoint)
-    K = tensors["actor.layers.0.weight"].shape[0]
-    actor = StackedMLP([torch.Generator() for _ in range(K)], [39, *hidden, 4], "linear")  # pre-tanh outputs
+    K = tensors["actor.net.0.weight"].shape[0]
+    actor = StackedMLP.seeded([torch.Generator() for _ in range(K)], [39, *hidden, 4], "linear")  # pre-tanh outputs
     actor.load_state_dict({k[len("actor."):]: v for k, v in tensors.items() if k.startswith("actor.")})
     end = int(tensors["buffer.position"].reshape(-1)[0]) if "buffer.position" in tensors else None
     observations = tensors["buffer.observations"][:, :end][:, -5000:]

@@ -171,6 +171,13 @@ def matmul_floor_ms(agents: int, dtype: torch.dtype, repeats: int = 5) -> tuple[
     return 1e3 * best, sum(2 * n * m * k * o * c for n, m, k, o, c in matmul_shapes(agents)) / 1e9
 
 
+def set_precision(td3, precision: str) -> None:
+    """Switch a trainer's ``rl.precision`` in place: the config and its networks' compute dtype."""
+    td3.cfg.precision = precision
+    for module in (td3.actor, td3.critic.net, td3.actor_target, td3.critic_target.net):
+        module.compute_dtype = torch.bfloat16 if precision == "bf16" else None
+
+
 def step_phases(trainer) -> dict[str, float]:
     """CPU seconds of each phase of one training-loop step (env step + the phases of ``BatchedTD3.update``)."""
     td3, times = trainer.td3, {}
@@ -188,7 +195,7 @@ def step_phases(trainer) -> dict[str, float]:
     lap("minibatch + noise draw")
     critic_loss, z = td3.critic_loss(batch, noise)
     lap("critic fwd (target + online)")
-    grads = td3.gradients(critic_loss, "critic")
+    grads = torch.autograd.grad(critic_loss.sum(), td3.critic_params)
     lap("critic bwd")
     td3.critic_optimizer.step(grads)
     lap("Adam")
@@ -196,7 +203,7 @@ def step_phases(trainer) -> dict[str, float]:
     if td3.updates % td3.cfg.policy_delay == 0:
         actor_loss, _ = td3.actor_loss(batch.observations, z)
         lap("actor fwd")
-        grads = td3.gradients(actor_loss, "actor")
+        grads = torch.autograd.grad(actor_loss.sum(), td3.actor_params)
         lap("actor bwd")
         td3.actor_optimizer.step(grads)
         lap("Adam")
@@ -279,7 +286,7 @@ def main() -> None:
         for k in (int(x) for x in args.agents.split(",")):
             trainer = our_trainer(k, "fp32")
             for precision in args.precision.split(","):
-                trainer.td3.cfg.precision = precision
+                set_precision(trainer.td3, precision)
                 print_breakdown(trainer, args.steps, args.repeats)
         return
     configs: list[tuple[str, object]] = []
@@ -291,7 +298,7 @@ def main() -> None:
         trainer = our_trainer(k, "fp32")
         for precision in args.precision.split(","):  # one trainer per K; the precision is switched per window
             def window(t=trainer, p=precision):
-                t.td3.cfg.precision = p
+                set_precision(t.td3, p)
                 return time_ours(t, args.steps)
             configs.append((f"ours K={k} {precision}", window))
     for k in (int(x) for x in args.parallel.split(",") if x):

@@ -170,7 +170,7 @@ def test_train_stage_of_each_method_writes_its_results(encoder_run, method):
     saved = load_tensors(stage.checkpoint_path(layout, method))
     if method in PRETRAIN_METHODS:
         original = load_tensors(layout.encoder(method, TASKS[0], encoder_seed(cfg, 0)))
-        assert torch.equal(saved["representation.encoder.layers.0.weight"][0], original["encoder.net.0.weight"].t())
+        assert torch.equal(saved["representation.encoder.net.0.weight"][0], original["encoder.net.0.weight"])
     elif method == "local":
         agents = stage.make_agents(cfg, layout, method)
         fresh = StackedRepresentation(agent_generators([a.seed for a in agents], 4), cfg.representation)
@@ -206,11 +206,11 @@ def test_rl_seed_k_loads_the_encoders_of_its_pretraining_seed(tmp_path, per_seed
     agents = stage.make_agents(cfg, layout, "fedavg")
     assert [(a.task, a.seed_index) for a in agents] == [(t, k) for t in TASKS for k in (0, 1)]
     td3 = stage.build_td3(cfg, layout, "fedavg", agents, torch.device("cpu"))
-    weights = td3.representation.encoder.layers[0].weight
+    weights = td3.representation.encoder.linears[0].weight
     for k, agent in enumerate(agents):
         expected_seed = agent.seed_index if per_seed else 0
         file = load_tensors(layout.encoder("fedavg", agent.task, expected_seed))
-        assert torch.equal(weights[k], file["encoder.net.0.weight"].t()), (agent.task, agent.seed_index)
+        assert torch.equal(weights[k], file["encoder.net.0.weight"]), (agent.task, agent.seed_index)
     assert not torch.equal(weights[0], weights[1]) if per_seed else torch.equal(weights[0], weights[1])
 
 

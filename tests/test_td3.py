@@ -8,9 +8,10 @@ import pytest
 import torch
 
 from fdrl.config import RepresentationSection, RLSection
+from fdrl.nn.stacked import StackedMLP
 from fdrl.rl.buffer import Batch
 from fdrl.rl.embeddings import load_frozen
-from fdrl.rl.networks import StackedMLP, TwinCritic, agent_generators
+from fdrl.rl.networks import TwinCritic, agent_generators
 from fdrl.rl.td3 import BatchedTD3, polyak_update, smoothed_target_action, td3_target
 
 torch.set_num_threads(1)
@@ -61,22 +62,21 @@ def test_polyak_update_moves_targets_by_tau():
 
 def test_stacked_mlp_equals_per_agent_linear_layers():
     gens = agent_generators([3, 4], 1)
-    mlp = StackedMLP(gens, [5, 7, 2], "tanh")
+    mlp = StackedMLP.seeded(gens, [5, 7, 2], "tanh")
     x = torch.randn(2, 6, 5)
-    for k in range(2):
-        w0, b0 = mlp.layers[0].weight[k], mlp.layers[0].bias[k]
-        w1, b1 = mlp.layers[1].weight[k], mlp.layers[1].bias[k]
-        expected = torch.tanh(torch.relu(x[k] @ w0 + b0) @ w1 + b1)
-        assert torch.allclose(mlp(x)[k], expected, atol=1e-6)
+    for k in range(2):  # member k is nn.Linear's layout and names
+        member = torch.nn.Sequential(torch.nn.Linear(5, 7), torch.nn.ReLU(), torch.nn.Linear(7, 2))
+        member.load_state_dict({name.removeprefix("net."): v for name, v in mlp.member_state(k).items()})
+        assert torch.allclose(mlp(x)[k], torch.tanh(member(x[k])), atol=1e-6)
     # agent 4's weights do not depend on which other agents share the stack
-    alone = StackedMLP(agent_generators([4], 1), [5, 7, 2], "tanh")
-    assert torch.equal(alone.layers[0].weight[0], mlp.layers[0].weight[1])
+    alone = StackedMLP.seeded(agent_generators([4], 1), [5, 7, 2], "tanh")
+    assert torch.equal(alone.linears[0].weight[0], mlp.linears[0].weight[1])
 
 
 def test_fused_twin_critic_equals_two_separate_critics():
     critic = TwinCritic(agent_generators([1, 2], 2), agent_generators([1, 2], 3), 6, [8, 8])
-    q1_alone = StackedMLP(agent_generators([1, 2], 2), [6, 8, 8, 1])
-    q2_alone = StackedMLP(agent_generators([1, 2], 3), [6, 8, 8, 1])
+    q1_alone = StackedMLP.seeded(agent_generators([1, 2], 2), [6, 8, 8, 1])
+    q2_alone = StackedMLP.seeded(agent_generators([1, 2], 3), [6, 8, 8, 1])
     x = torch.randn(2, 5, 6)
     q1, q2 = critic(x)
     assert torch.allclose(q1, q1_alone(x).squeeze(-1), atol=1e-6)
@@ -146,7 +146,7 @@ def test_frozen_encoders_unchanged_while_actor_gradient_flows_through_dynamics(e
     # the critic's only dependence on the action is through z(s, a): the actor's gradient must still be non-zero
     s = _batch(2).observations
     with torch.no_grad():
-        td3.critic.net.layers[0].weight[:, 39:43].zero_()  # rows of the raw action a in [s, a, z, z_sa]
+        td3.critic.net.linears[0].weight[:, :, 39:43].zero_()  # rows of the raw action a in [s, a, z, z_sa]
     z = rep.z(s)
     pi = td3.actor(td3.actor_input(s, z))
     loss = -td3.critic.q1(td3.critic_input(s, pi, z)).mean(dim=1).sum()
@@ -181,17 +181,29 @@ def test_lean_adam_equals_torch_adam_and_restores_its_state():
     assert all(torch.equal(a, b) for a, b in zip(ours, copy_params, strict=True))
 
 
-def test_cast_cache_recasts_only_after_an_in_place_change():
-    from fdrl.rl.networks import CastCache
+def test_lean_adam_takes_non_contiguous_gradients():
+    """autograd's gradient of a weight used as W^T is a transposed view; the fused kernel must not mis-pair it."""
+    from fdrl.rl.optim import Adam
 
-    p = torch.nn.Parameter(torch.tensor([1.0, 2.0 + 2**-10]))
-    cache = CastCache([p], torch.bfloat16, requires_grad=True)
-    first = cache.get()[0]
-    assert first.dtype == torch.bfloat16 and first.requires_grad and first.tolist() == [1.0, 2.0]
-    assert cache.get()[0] is first  # nothing changed: no recast
+    grad = torch.tensor([[1.0, -1.0], [-1.0, 1.0], [1.0, 1.0]]).t()  # [2, 3], strides (1, 2)
+    ours, theirs = torch.zeros(2, 3), torch.zeros(2, 3, requires_grad=True)
+    Adam([ours], lr=1.0).step([grad])
+    reference = torch.optim.Adam([theirs], lr=1.0, fused=True)
+    theirs.grad = grad.contiguous()
+    reference.step()
+    assert torch.equal(ours, theirs.detach()) and torch.allclose(ours, -grad.sign())
+
+
+def test_bf16_weight_cache_recasts_only_after_an_in_place_change_and_passes_fp32_gradients():
+    mlp = StackedMLP([(torch.tensor([[[1.0, 2.0 + 2**-10]]]), torch.zeros(1, 1))], compute_dtype=torch.bfloat16)
     with torch.no_grad():
-        p.mul_(3.0)
-    assert cache.get()[0].tolist() == [3.0, 6.0]
+        first = mlp.weights()[0]
+        assert first.dtype == torch.bfloat16 and first.tolist() == [[[1.0, 2.0]]]
+        assert mlp.weights()[0] is first  # nothing changed: no recast
+        mlp.linears[0].weight.mul_(3.0)
+        assert mlp.weights()[0].tolist() == [[[3.0, 6.0]]]
+    grad = torch.autograd.grad(mlp(torch.ones(1, 1, 2)).float().sum(), mlp.linears[0].weight)[0]
+    assert grad.dtype == torch.float32 and grad.tolist() == [[[1.0, 1.0]]]
 
 
 def test_bf16_copies_give_autocasts_gradients_and_follow_every_update():
@@ -201,19 +213,25 @@ def test_bf16_copies_give_autocasts_gradients_and_follow_every_update():
     for i in range(3):  # past an actor and target update
         td3.update(_batch(2, seed=10 + i), noise)
     for name in ("actor", "critic", "actor_target", "critic_target"):
-        params = list(getattr(td3, name).parameters())
-        assert all(torch.equal(c, p.detach().bfloat16()) for c, p in zip(td3.weights(name), params, strict=True))
+        module = getattr(td3, name)
+        stack = module.net if isinstance(module, TwinCritic) else module
+        with torch.no_grad():
+            copies = stack.weights()
+        assert all(torch.equal(c, p.detach().bfloat16()) for c, p in zip(copies, stack.parameters(), strict=True))
     critic_loss, _ = td3.critic_loss(batch, noise)
-    ours = td3.gradients(critic_loss, "critic")
+    ours = torch.autograd.grad(critic_loss.sum(), td3.critic_params)
+    fp32 = {name: list(getattr(td3, name).parameters()) for name in ("actor_target", "critic", "critic_target")}
     with torch.autocast("cpu", dtype=torch.bfloat16):  # the reference: autocast casting the fp32 parameters
         s, a, r, s_next, done = batch
         with torch.no_grad():
-            a_next = smoothed_target_action(td3.actor_target(s_next), noise, cfg.target_noise_clip)
-            y = td3_target(r, done, *(q.float() for q in td3.critic_target(td3.critic_input(s_next, a_next, None))),
-                           cfg.gamma)
-        q1, q2 = td3.critic(td3.critic_input(s, a, None))
-        loss = ((q1.float() - y) ** 2).mean(dim=1) + ((q2.float() - y) ** 2).mean(dim=1)
-    reference = torch.autograd.grad(loss.sum(), list(td3.critic.parameters()))
+            a_next = smoothed_target_action(td3.actor_target(s_next, fp32["actor_target"]), noise,
+                                            cfg.target_noise_clip)
+            q_next = td3.critic_target.net(td3.critic_input(s_next, a_next, None).repeat(2, 1, 1),
+                                           fp32["critic_target"]).squeeze(-1).float()
+            y = td3_target(r, done, q_next[:2], q_next[2:], cfg.gamma)
+        q = td3.critic.net(td3.critic_input(s, a, None).repeat(2, 1, 1), fp32["critic"]).squeeze(-1).float()
+        loss = ((q[:2] - y) ** 2).mean(dim=1) + ((q[2:] - y) ** 2).mean(dim=1)
+    reference = torch.autograd.grad(loss.sum(), fp32["critic"])
     assert all(g.dtype == torch.float32 for g in ours)
     assert all(torch.allclose(g, h, rtol=1e-5, atol=1e-7) for g, h in zip(ours, reference, strict=True))
 
@@ -235,11 +253,11 @@ def test_actor_preactivation_penalty_adds_lambda_mean_u_squared_and_pulls_u_back
 
     # with the critic's action gradient switched off, only the penalty acts: |u| shrinks with every actor step
     with torch.no_grad():
-        penalised.critic.net.layers[0].weight[:, 39:43].zero_()
+        penalised.critic.net.linears[0].weight[:, :, 39:43].zero_()
     before = u.abs().mean()
     for _ in range(20):
         loss, _ = penalised.actor_loss(s, None)
-        penalised.actor_optimizer.step(penalised.gradients(loss, "actor"))
+        penalised.actor_optimizer.step(torch.autograd.grad(loss.sum(), penalised.actor_params))
     assert penalised.actor.pre_activation(s).abs().mean() < 0.5 * before
 
 

@@ -18,7 +18,7 @@ from torch import nn
 from fdrl.config import RepresentationSection
 from fdrl.envs import ACTION_DIM, OBS_DIM
 from fdrl.errors import DataError
-from fdrl.rl.networks import StackedMLP
+from fdrl.nn.stacked import StackedMLP
 
 
 class StackedRepresentation(nn.Module):
@@ -27,8 +27,8 @@ class StackedRepresentation(nn.Module):
     def __init__(self, generators: Sequence[torch.Generator], cfg: RepresentationSection) -> None:
         super().__init__()
         K, D = len(generators), cfg.latent_dim
-        self.encoder = StackedMLP(generators, [OBS_DIM, *cfg.encoder_hidden, D])
-        self.dynamics = StackedMLP(generators, [D + ACTION_DIM, *cfg.dynamics_hidden, D])
+        self.encoder = StackedMLP.seeded(generators, [OBS_DIM, *cfg.encoder_hidden, D])
+        self.dynamics = StackedMLP.seeded(generators, [D + ACTION_DIM, *cfg.dynamics_hidden, D])
         self.register_buffer("obs_mean", torch.zeros(K, 1, OBS_DIM))
         self.register_buffer("obs_std", torch.ones(K, 1, OBS_DIM))
         self.residual = cfg.dynamics_form == "residual"
@@ -72,14 +72,13 @@ def load_frozen(paths: Sequence[Path], device: torch.device | str = "cpu") -> St
     with torch.no_grad():
         for k, ((encoder, dynamics), path) in enumerate(zip(pairs, paths, strict=True)):
             for stacked, module in ((rep.encoder, encoder), (rep.dynamics, dynamics)):
-                linears = _linears(module)
-                shapes = [(lay.weight.shape[2], lay.weight.shape[1]) for lay in stacked.layers]
-                if [tuple(lin.weight.shape) for lin in linears] != shapes:
+                # nn.Sequential's names (net.0.weight, ...) and nn.Linear's layout: the stack's member layout
+                state = {name: v for name, v in module.state_dict().items() if name.startswith("net.")}
+                if {n: v.shape for n, v in state.items()} != {n: v.shape[1:] for n, v in stacked.state_dict().items()}:
                     raise DataError(f"{path}: its layer shapes differ from {paths[0]}'s; the encoders of one "
                                     f"method must share an architecture: rerun `fdrl pretrain`")
-                for lin, lay in zip(linears, stacked.layers, strict=True):
-                    lay.weight[k].copy_(lin.weight.t())
-                    lay.bias[k, 0].copy_(lin.bias)
+                for name, p in stacked.named_parameters():
+                    p[k].copy_(state[name])
             rep.obs_mean[k, 0].copy_(encoder.obs_mean)
             rep.obs_std[k, 0].copy_(encoder.obs_std)
     return rep.freeze().to(device)

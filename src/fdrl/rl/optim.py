@@ -30,7 +30,10 @@ class Adam:
     def step(self, grads: Sequence[torch.Tensor]) -> None:
         """theta <- theta - lr m_hat / (sqrt(v_hat) + eps) with this step's ``grads`` (one per parameter)."""
         torch._foreach_add_(self.steps, 1.0)
-        torch._fused_adam_(self.params, list(grads), self.exp_avgs, self.exp_avg_sqs, [], self.steps, lr=self.lr,
+        # the fused kernel walks memory in order, ignoring strides: a transposed gradient (autograd's for a weight
+        # used as W^T) would be paired with the wrong elements, so each gradient is made contiguous (a no-op if it is)
+        grads = [g.contiguous() for g in grads]
+        torch._fused_adam_(self.params, grads, self.exp_avgs, self.exp_avg_sqs, [], self.steps, lr=self.lr,
                            beta1=self.betas[0], beta2=self.betas[1], weight_decay=0.0, eps=self.eps, amsgrad=False,
                            maximize=False)
         increment_version(self.params)  # the fused kernel does not mark its in-place writes (CastCache reads them)

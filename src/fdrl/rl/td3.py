@@ -27,10 +27,11 @@ import torch
 from fdrl.config import RepresentationSection, RLSection
 from fdrl.envs import ACTION_DIM, OBS_DIM
 from fdrl.errors import DataError
+from fdrl.nn.stacked import StackedMLP
 from fdrl.rl.buffer import Batch
 from fdrl.rl.embeddings import StackedRepresentation
 from fdrl.rl.local import RepresentationBatch, representation_loss
-from fdrl.rl.networks import CastCache, StackedMLP, TwinCritic, agent_generators
+from fdrl.rl.networks import TwinCritic, agent_generators
 from fdrl.rl.optim import Adam
 
 
@@ -73,9 +74,12 @@ class BatchedTD3:
         self.representation = representation
         self.representation_cfg = None if representation is None else train_representation
         D = representation.latent_dim if representation is not None else 0
-        self.actor = StackedMLP(agent_generators(seeds, 1), [OBS_DIM + D, *cfg.hidden, ACTION_DIM], "tanh")
+        # rl.precision = bf16: each network computes with a bf16 copy of its weights, recast after each change
+        dtype = torch.bfloat16 if cfg.precision == "bf16" else None
+        self.actor = StackedMLP.seeded(agent_generators(seeds, 1), [OBS_DIM + D, *cfg.hidden, ACTION_DIM], "tanh",
+                                       dtype)
         self.critic = TwinCritic(agent_generators(seeds, 2), agent_generators(seeds, 3),
-                                 OBS_DIM + ACTION_DIM + 2 * D, cfg.hidden)
+                                 OBS_DIM + ACTION_DIM + 2 * D, cfg.hidden, dtype)
         self.actor.to(self.device)
         self.critic.to(self.device)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
@@ -91,7 +95,6 @@ class BatchedTD3:
             self.representation_optimizer = Adam(self.trained_representation,
                                                  lr=self.representation_cfg.learning_rate)
         self.updates = 0
-        self._casts: dict[str, CastCache] = {}
 
     # ------------------------------------------------------------------ inputs of the networks
 
@@ -99,23 +102,6 @@ class BatchedTD3:
         if self.cfg.precision == "bf16":
             return torch.autocast(self.device.type, dtype=torch.bfloat16)
         return contextlib.nullcontext()
-
-    def weights(self, network: str) -> list[torch.Tensor] | None:
-        """The tensors ``network`` ("actor", "critic", "actor_target", "critic_target") computes with: its bf16
-        copies under ``rl.precision = bf16`` (cast once per change, not per matmul), else None (its parameters)."""
-        if self.cfg.precision != "bf16":
-            return None
-        if network not in self._casts:
-            module = getattr(self, network)
-            self._casts[network] = CastCache(list(module.parameters()), torch.bfloat16,
-                                             requires_grad=network in ("actor", "critic"))
-        return self._casts[network].get()
-
-    def gradients(self, loss: torch.Tensor, network: str, extra: Sequence[torch.Tensor] = ()) -> list[torch.Tensor]:
-        """fp32 gradients of ``loss.sum()`` for ``network``'s parameters (through their bf16 copies) and ``extra``."""
-        copies = self.weights(network)
-        leaves = [*(list(getattr(self, network).parameters()) if copies is None else copies), *extra]
-        return [g.float() for g in torch.autograd.grad(loss.sum(), leaves)]
 
     def actor_input(self, s: torch.Tensor, z: torch.Tensor | None) -> torch.Tensor:
         """[s, z(s)] (or s for raw states)."""
@@ -137,7 +123,7 @@ class BatchedTD3:
         Always fp32 (``rl.precision`` is the precision of the updates): one row per agent is too small for
         bf16 to pay for its casts.
         """
-        return self.actor(self.actor_input(observations, self.embed(observations)))
+        return self.actor(self.actor_input(observations, self.embed(observations)), self.actor_params)
 
     # ------------------------------------------------------------------ one TD3 update of every agent
 
@@ -158,7 +144,7 @@ class BatchedTD3:
         critic_loss, z = self.critic_loss(batch, target_noise)
         losses = {"critic_loss": critic_loss.detach()}
         if not self.trains_representation:
-            self.critic_optimizer.step(self.gradients(critic_loss, "critic"))
+            self.critic_optimizer.step(torch.autograd.grad(critic_loss.sum(), self.critic_params))
         else:
             if representation_batch is None:
                 raise ValueError("a BatchedTD3 that trains its representation needs a representation_batch")
@@ -173,7 +159,7 @@ class BatchedTD3:
         if self.updates % self.cfg.policy_delay == 0:
             actor_loss, actor_terms = self.actor_loss(batch.observations, z)
             # gradients for the actor only: the critics' (and F_phi's) weight gradients are never computed
-            self.actor_optimizer.step(self.gradients(actor_loss, "actor"))
+            self.actor_optimizer.step(torch.autograd.grad(actor_loss.sum(), self.actor_params))
             self.update_targets()
             losses["actor_loss"] = actor_loss.detach()
             losses |= actor_terms
@@ -192,20 +178,18 @@ class BatchedTD3:
                 z = self.embed(s)
             with torch.no_grad():
                 z_next = self.embed(s_next)
-                a_next = smoothed_target_action(self.actor_target(self.actor_input(s_next, z_next),
-                                                                  self.weights("actor_target")),
-                                                target_noise, cfg.target_noise_clip)
-                q1_next, q2_next = self.critic_target(self.critic_input(s_next, a_next, z_next),
-                                                      self.weights("critic_target"))
+                a_next = smoothed_target_action(self.actor_target(self.actor_input(s_next, z_next)), target_noise,
+                                                cfg.target_noise_clip)
+                q1_next, q2_next = self.critic_target(self.critic_input(s_next, a_next, z_next))
                 y = td3_target(r, done, q1_next.float(), q2_next.float(), cfg.gamma)
 
-            q1, q2 = self.critic(self.critic_input(s, a, z), self.weights("critic"))
+            q1, q2 = self.critic(self.critic_input(s, a, z))
             critic_loss = per_agent_mse(q1.float(), y) + per_agent_mse(q2.float(), y)
         return critic_loss, z
 
     def end_to_end_gradients(self, loss: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         """``local``: the gradients of ``loss`` (TD loss + eq 1-8) for the critics and for E_theta and F_phi."""
-        grads = self.gradients(loss, "critic", self.trained_representation)
+        grads = torch.autograd.grad(loss.sum(), [*self.critic_params, *self.trained_representation])
         n = len(self.critic_params)
         return grads[:n], grads[n:]
 
@@ -220,8 +204,8 @@ class BatchedTD3:
         """
         with self._autocast():
             z_actor = None if z is None else z.detach()
-            u = self.actor.pre_activation(self.actor_input(s, z_actor), self.weights("actor"))
-            q_loss = -self.critic.q1(self.critic_input(s, torch.tanh(u), z_actor), self.weights("critic"))
+            u = self.actor.pre_activation(self.actor_input(s, z_actor))
+            q_loss = -self.critic.q1(self.critic_input(s, torch.tanh(u), z_actor))
             q_loss = q_loss.float().mean(dim=1)
         preactivation = u.float().pow(2).mean(dim=(1, 2))
         penalty = self.cfg.actor_preactivation_penalty
@@ -246,6 +230,9 @@ class BatchedTD3:
         return state
 
     def load_state_dict(self, state: dict[str, torch.Tensor]) -> None:
+        if "actor.layers.0.weight" in state:
+            raise DataError("the checkpoint stores its networks in the old [K, in, out] layout (actor.layers.*), "
+                            "from before fdrl.nn.stacked; delete the run's rl checkpoint.safetensors to start over")
         for name, module in self._modules().items():
             prefix = f"{name}."
             module.load_state_dict({k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)})
