@@ -25,7 +25,10 @@ thread, the rows interleaved in one process, load ~9-11 on this 2-core box; ms p
 compiled autograd / compiled hand: 1.049 wall, 1.070 CPU (within the 10% of the decision rule, so the hand
 path was deleted). Eager, ``torch.autograd.grad`` instead of ``torch.func.grad`` (what eager runs now):
 10.03 vs 6.35 CPU ms per step for the hand path (1.58x slower, a separate run of 5 interleaved repeats).
-One client: hand compiled 1.01, autograd compiled 1.06 CPU ms per step.
+One client: hand compiled 1.01, autograd compiled 1.06 CPU ms per step. Rechecked with the final code
+(StackedMLP layers, per-tensor masked Adam) against the hand path of 1b6d427 imported in the same process
+(7 interleaved repeats, 7 clients, synthetic data, load ~12, CPU ms per step): hand eager 7.37, autograd eager
+11.13 (1.51x); hand compiled 5.48, autograd compiled 5.86 (1.07x, wall 1.07x).
 """
 
 from __future__ import annotations

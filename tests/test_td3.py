@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from fdrl.config import RepresentationSection, RLSection
+from fdrl.errors import DataError
 from fdrl.nn.stacked import StackedMLP
 from fdrl.rl.buffer import Batch
 from fdrl.rl.embeddings import load_frozen
@@ -322,3 +323,10 @@ def test_local_representation_has_its_own_adam_at_the_representation_learning_ra
     assert float(td3.representation_optimizer.steps[0]) == 1.0
     with pytest.raises(ValueError, match="representation_batch"):
         td3.update(_batch(2), torch.zeros(2, 8, 4))
+
+
+def test_a_checkpoint_of_the_old_layout_is_refused_with_what_to_do():
+    td3 = BatchedTD3([0], SMALL, None, "cpu")
+    old = {k.replace(".net.", ".layers."): v for k, v in td3.state_dict().items()}
+    with pytest.raises(DataError, match="old \\[K, in, out\\] layout.*delete"):
+        td3.load_state_dict(old)

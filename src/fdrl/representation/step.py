@@ -10,10 +10,10 @@ of tensors: eagerly it is the reference (client i in a stack equals client i alo
 loops around the matmuls. Compiled results equal eager ones to float rounding, not bit for bit (inductor
 fuses and reorders the arithmetic; ``tests/test_representation_compile.py`` measures the deviation).
 
-Measured (``benchmarks/representation_throughput.py --synthetic --compiled --autograd``, 7 clients,
-batch 128, one thread, same run, load ~9 on 2 cores): this step compiled took 1.05x the wall time (1.07x
-CPU) of the former hand-derived-gradient step compiled, so the hand path was deleted; eagerly it takes
-~1.6x the hand path's CPU time (10.0 vs 6.4 ms per step: autograd's graph and allocations).
+Measured against the former hand-derived-gradient step in the same process (7 clients, batch 128, one
+thread, loaded 2-core box; ``benchmarks/representation_throughput.py`` docstring): compiled, this step takes
+1.05-1.07x its time, so the hand path was deleted (issue 15); eagerly ~1.5-1.6x its CPU time (11.1 vs 7.4
+ms per step: autograd's graph and allocations), which the Flower engine and short runs pay.
 """
 
 from __future__ import annotations
