@@ -27,7 +27,7 @@ def mlp_forward(layers: Sequence[torch.Tensor], x: torch.Tensor) -> torch.Tensor
     for k in range(count):
         x = torch.baddbmm(layers[2 * k + 1].unsqueeze(1), x, layers[2 * k].transpose(1, 2))
         if k < count - 1:
-            x = torch.relu(x)
+            x = x.relu_()  # in place on the fresh matmul output (baddbmm's backward does not need it)
     return x
 
 
@@ -52,7 +52,7 @@ class _CachedCast(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None]:
-        return grad.to(ctx.dtype), None
+        return grad.to(ctx.dtype, memory_format=torch.contiguous_format), None  # the parameter's layout
 
 
 class StackedMLP(nn.Module):
@@ -96,12 +96,6 @@ class StackedMLP(nn.Module):
     @property
     def linears(self) -> list[StackedLinear]:
         return [m for m in self.net if isinstance(m, StackedLinear)]
-
-    @property
-    def sizes(self) -> list[int]:
-        """[in, hidden..., out]."""
-        linears = self.linears
-        return [linears[0].weight.shape[2], *(lin.weight.shape[1] for lin in linears)]
 
     def weights(self) -> list[torch.Tensor]:
         """The tensors the forward computes with: the parameters, or their cached ``compute_dtype`` copies."""
