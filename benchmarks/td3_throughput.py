@@ -180,6 +180,8 @@ def set_precision(td3, precision: str) -> None:
 
 def step_phases(trainer) -> dict[str, float]:
     """CPU seconds of each phase of one training-loop step (env step + the phases of ``BatchedTD3.update``)."""
+    from fdrl.nn.stacked import gradients
+
     td3, times = trainer.td3, {}
     start = time.process_time()
 
@@ -195,7 +197,7 @@ def step_phases(trainer) -> dict[str, float]:
     lap("minibatch + noise draw")
     critic_loss, z = td3.critic_loss(batch, noise)
     lap("critic fwd (target + online)")
-    grads = torch.autograd.grad(critic_loss.sum(), td3.critic_params)
+    grads = gradients(critic_loss, [td3.critic])
     lap("critic bwd")
     td3.critic_optimizer.step(grads)
     lap("Adam")
@@ -203,7 +205,7 @@ def step_phases(trainer) -> dict[str, float]:
     if td3.updates % td3.cfg.policy_delay == 0:
         actor_loss, _ = td3.actor_loss(batch.observations, z)
         lap("actor fwd")
-        grads = torch.autograd.grad(actor_loss.sum(), td3.actor_params)
+        grads = gradients(actor_loss, [td3.actor])
         lap("actor bwd")
         td3.actor_optimizer.step(grads)
         lap("Adam")

@@ -9,7 +9,7 @@ import torch
 
 from fdrl.config import RepresentationSection, RLSection
 from fdrl.errors import DataError
-from fdrl.nn.stacked import StackedMLP
+from fdrl.nn.stacked import StackedMLP, gradients
 from fdrl.rl.buffer import Batch
 from fdrl.rl.embeddings import load_frozen
 from fdrl.rl.networks import TwinCritic, agent_generators
@@ -195,7 +195,7 @@ def test_lean_adam_takes_non_contiguous_gradients():
     assert torch.equal(ours, theirs.detach()) and torch.allclose(ours, -grad.sign())
 
 
-def test_bf16_weight_cache_recasts_only_after_an_in_place_change_and_passes_fp32_gradients():
+def test_bf16_weight_cache_recasts_only_after_an_in_place_change_and_gives_fp32_gradients():
     mlp = StackedMLP([(torch.tensor([[[1.0, 2.0 + 2**-10]]]), torch.zeros(1, 1))], compute_dtype=torch.bfloat16)
     with torch.no_grad():
         first = mlp.weights()[0]
@@ -203,7 +203,7 @@ def test_bf16_weight_cache_recasts_only_after_an_in_place_change_and_passes_fp32
         assert mlp.weights()[0] is first  # nothing changed: no recast
         mlp.linears[0].weight.mul_(3.0)
         assert mlp.weights()[0].tolist() == [[[3.0, 6.0]]]
-    grad = torch.autograd.grad(mlp(torch.ones(1, 1, 2)).float().sum(), mlp.linears[0].weight)[0]
+    grad = gradients(mlp(torch.ones(1, 1, 2)).float(), [mlp])[0]
     assert grad.dtype == torch.float32 and grad.tolist() == [[[1.0, 1.0]]]
 
 
@@ -220,7 +220,7 @@ def test_bf16_copies_give_autocasts_gradients_and_follow_every_update():
             copies = stack.weights()
         assert all(torch.equal(c, p.detach().bfloat16()) for c, p in zip(copies, stack.parameters(), strict=True))
     critic_loss, _ = td3.critic_loss(batch, noise)
-    ours = torch.autograd.grad(critic_loss.sum(), td3.critic_params)
+    ours = gradients(critic_loss, [td3.critic])
     fp32 = {name: list(getattr(td3, name).parameters()) for name in ("actor_target", "critic", "critic_target")}
     with torch.autocast("cpu", dtype=torch.bfloat16):  # the reference: autocast casting the fp32 parameters
         s, a, r, s_next, done = batch
@@ -258,7 +258,7 @@ def test_actor_preactivation_penalty_adds_lambda_mean_u_squared_and_pulls_u_back
     before = u.abs().mean()
     for _ in range(20):
         loss, _ = penalised.actor_loss(s, None)
-        penalised.actor_optimizer.step(torch.autograd.grad(loss.sum(), penalised.actor_params))
+        penalised.actor_optimizer.step(gradients(loss, [penalised.actor]))
     assert penalised.actor.pre_activation(s).abs().mean() < 0.5 * before
 
 

@@ -7,9 +7,9 @@ layers sit in an ``nn.Sequential`` with a ReLU between them (``net.0``, ``net.2`
 parameters carry the names of ``representation.networks.mlp`` (``net.0.weight``, ``net.4.bias``).
 
 ``compute_dtype`` (``torch.bfloat16`` for ``rl.precision = bf16``): the module keeps a copy of its weights in
-that dtype, recast only after a parameter changed in place (its version counter: optimiser steps, Polyak),
-and differentiable: the gradient with respect to a copy reaches the fp32 parameter, cast back. Under bf16
-autocast every matmul would otherwise cast its fp32 weights again (measured: ~17% of a critic update).
+that dtype, recast only after a parameter changed in place (its version counter: optimiser steps, Polyak);
+``gradients`` differentiates through the copies and casts back. Under bf16 autocast every matmul would
+otherwise cast its fp32 weights again (measured: ~17% of a critic update).
 """
 
 from __future__ import annotations
@@ -32,27 +32,20 @@ def mlp_forward(layers: Sequence[torch.Tensor], x: torch.Tensor) -> torch.Tensor
 
 
 class StackedLinear(nn.Module):
-    """N linear layers ``y_k = x_k W_k^T + b_k``; weight ``[N, out, in]``, bias ``[N, out]``."""
+    """N linear layers ``y_k = x_k W_k^T + b_k``; weight ``[N, out, in]``, bias ``[N, out]``.
+
+    The weight is stored in memory as ``[N, in, out]`` (it is that tensor's transpose view), so the matmul
+    operand ``W^T`` is contiguous and autograd's gradient ``x^T g`` comes out in the weight's own strides (an
+    optimiser then walks parameter and gradient in the same memory order, without a copy).
+    """
 
     def __init__(self, weight: torch.Tensor, bias: torch.Tensor) -> None:
         super().__init__()
-        self.weight, self.bias = nn.Parameter(weight), nn.Parameter(bias)
+        self.weight = nn.Parameter(weight.detach().transpose(1, 2).contiguous().transpose(1, 2))
+        self.bias = nn.Parameter(bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return torch.baddbmm(self.bias.unsqueeze(1), x, self.weight.transpose(1, 2))
-
-
-class _CachedCast(torch.autograd.Function):
-    """The cached low-precision copy of a parameter in the forward; its gradient, cast back, in the backward."""
-
-    @staticmethod
-    def forward(ctx, param: torch.Tensor, copy: torch.Tensor) -> torch.Tensor:
-        ctx.dtype = param.dtype
-        return copy.view_as(copy)
-
-    @staticmethod
-    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None]:
-        return grad.to(ctx.dtype, memory_format=torch.contiguous_format), None  # the parameter's layout
 
 
 class StackedMLP(nn.Module):
@@ -83,7 +76,7 @@ class StackedMLP(nn.Module):
         weights = []
         for i, o in zip(sizes[:-1], sizes[1:], strict=True):
             bound = 1.0 / math.sqrt(i)  # nn.Linear's default (kaiming_uniform with a=sqrt(5))
-            weights.append((uniform((i, o), bound).transpose(1, 2).contiguous(), uniform((1, o), bound)[:, 0]))
+            weights.append((uniform((i, o), bound).transpose(1, 2), uniform((1, o), bound)[:, 0]))
         return cls(weights, output, compute_dtype)
 
     @classmethod
@@ -98,22 +91,25 @@ class StackedMLP(nn.Module):
         return [m for m in self.net if isinstance(m, StackedLinear)]
 
     def weights(self) -> list[torch.Tensor]:
-        """The tensors the forward computes with: the parameters, or their cached ``compute_dtype`` copies."""
+        """The tensors the forward computes with: the parameters, or their cached ``compute_dtype`` copies.
+
+        The copies are leaves (requiring grad where the parameters do): ``gradients`` differentiates with respect
+        to them and casts back, which is autocast's gradient of the fp32 parameters.
+        """
         params = list(self.parameters())
         if self.compute_dtype is None:
             return params
         if (self._cache is None or any(a is not b for a, b in zip(self._cache[0], params, strict=True))
                 or self._cache[1][0].device != params[0].device):  # new parameters, or moved
-            self._cache = (params, [p.detach().to(self.compute_dtype) for p in params], [-1] * len(params))
+            copies = [p.detach().to(self.compute_dtype).requires_grad_(p.requires_grad) for p in params]
+            self._cache = (params, copies, [p._version for p in params])
         sources, copies, versions = self._cache
         now = [p._version for p in sources]
         if now != versions:
             with torch.no_grad():
                 torch._foreach_copy_(copies, [p.detach() for p in sources])
             self._cache = (sources, copies, now)
-        if not torch.is_grad_enabled() or not any(p.requires_grad for p in sources):
-            return copies
-        return [_CachedCast.apply(p, c) for p, c in zip(sources, copies, strict=True)]
+        return copies
 
     def forward(self, x: torch.Tensor, params: Sequence[torch.Tensor] | None = None) -> torch.Tensor:
         u = self.pre_activation(x, params)
@@ -130,3 +126,15 @@ class StackedMLP(nn.Module):
     def member_state(self, k: int) -> dict[str, torch.Tensor]:
         """Member k's parameters by name (``net.0.weight``, ...), as an ``nn.Sequential`` MLP holds them (copies)."""
         return {name: p[k].detach().clone() for name, p in self.named_parameters()}
+
+
+def gradients(loss: torch.Tensor, networks: Sequence[nn.Module], extra: Sequence[torch.Tensor] = ()
+              ) -> list[torch.Tensor]:
+    """fp32 d loss.sum() / d (every parameter of ``networks``, in ``parameters()`` order, then ``extra``).
+
+    A ``StackedMLP`` with a ``compute_dtype`` is differentiated through its cached copies (``weights()``), the
+    gradient cast back to the parameter's dtype; only what leads to these tensors is computed.
+    """
+    leaves = [w for net in networks for m in net.modules() if isinstance(m, StackedMLP) for w in m.weights()]
+    leaves += list(extra)
+    return [g.float() for g in torch.autograd.grad(loss.sum(), leaves)]

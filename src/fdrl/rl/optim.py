@@ -30,13 +30,19 @@ class Adam:
     def step(self, grads: Sequence[torch.Tensor]) -> None:
         """theta <- theta - lr m_hat / (sqrt(v_hat) + eps) with this step's ``grads`` (one per parameter)."""
         torch._foreach_add_(self.steps, 1.0)
-        # the fused kernel walks memory in order, ignoring strides: a transposed gradient (autograd's for a weight
-        # used as W^T) would be paired with the wrong elements, so each gradient is made contiguous (a no-op if it is)
+        # the fused kernel pairs elements by memory position (it copies a non-contiguous parameter, not its
+        # gradient): every tensor goes in as a contiguous view in its parameter's memory order (a transposed
+        # weight, fdrl.nn.stacked, then costs no copy), a gradient laid out otherwise is copied into that order
+        orders = [None if p.is_contiguous() else _memory_order(p) for p in self.params]
+        params, exp_avgs, exp_avg_sqs, grads = (
+            [t if o is None else t.permute(o) for t, o in zip(ts, orders, strict=True)]
+            for ts in (self.params, self.exp_avgs, self.exp_avg_sqs, grads))
         grads = [g.contiguous() for g in grads]
-        torch._fused_adam_(self.params, grads, self.exp_avgs, self.exp_avg_sqs, [], self.steps, lr=self.lr,
+        torch._fused_adam_(params, grads, exp_avgs, exp_avg_sqs, [], self.steps, lr=self.lr,
                            beta1=self.betas[0], beta2=self.betas[1], weight_decay=0.0, eps=self.eps, amsgrad=False,
                            maximize=False)
-        increment_version(self.params)  # the fused kernel does not mark its in-place writes (CastCache reads them)
+        # the fused kernel does not mark its in-place writes (the bf16 weight cache of fdrl.nn.stacked reads them)
+        increment_version(self.params)
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         state = {}
@@ -52,3 +58,8 @@ class Adam:
                 m.copy_(state[f"{i}.exp_avg"])
                 v.copy_(state[f"{i}.exp_avg_sq"])
                 s.copy_(state[f"{i}.step"].reshape(()))
+
+
+def _memory_order(t: torch.Tensor) -> list[int]:
+    """The permutation of ``t``'s dims that lists them from the largest stride down (identity if contiguous)."""
+    return sorted(range(t.dim()), key=lambda d: -t.stride(d))

@@ -27,7 +27,7 @@ import torch
 from fdrl.config import RepresentationSection, RLSection
 from fdrl.envs import ACTION_DIM, OBS_DIM
 from fdrl.errors import DataError
-from fdrl.nn.stacked import StackedMLP
+from fdrl.nn.stacked import StackedMLP, gradients
 from fdrl.rl.buffer import Batch
 from fdrl.rl.embeddings import StackedRepresentation
 from fdrl.rl.local import RepresentationBatch, representation_loss
@@ -144,7 +144,7 @@ class BatchedTD3:
         critic_loss, z = self.critic_loss(batch, target_noise)
         losses = {"critic_loss": critic_loss.detach()}
         if not self.trains_representation:
-            self.critic_optimizer.step(torch.autograd.grad(critic_loss.sum(), self.critic_params))
+            self.critic_optimizer.step(gradients(critic_loss, [self.critic]))
         else:
             if representation_batch is None:
                 raise ValueError("a BatchedTD3 that trains its representation needs a representation_batch")
@@ -159,7 +159,7 @@ class BatchedTD3:
         if self.updates % self.cfg.policy_delay == 0:
             actor_loss, actor_terms = self.actor_loss(batch.observations, z)
             # gradients for the actor only: the critics' (and F_phi's) weight gradients are never computed
-            self.actor_optimizer.step(torch.autograd.grad(actor_loss.sum(), self.actor_params))
+            self.actor_optimizer.step(gradients(actor_loss, [self.actor]))
             self.update_targets()
             losses["actor_loss"] = actor_loss.detach()
             losses |= actor_terms
@@ -189,7 +189,7 @@ class BatchedTD3:
 
     def end_to_end_gradients(self, loss: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         """``local``: the gradients of ``loss`` (TD loss + eq 1-8) for the critics and for E_theta and F_phi."""
-        grads = torch.autograd.grad(loss.sum(), [*self.critic_params, *self.trained_representation])
+        grads = gradients(loss, [self.critic], self.trained_representation)
         n = len(self.critic_params)
         return grads[:n], grads[n:]
 
