@@ -28,7 +28,8 @@ path was deleted). Eager, ``torch.autograd.grad`` instead of ``torch.func.grad``
 One client: hand compiled 1.01, autograd compiled 1.06 CPU ms per step. Rechecked with the final code
 (StackedMLP layers, per-tensor masked Adam) against the hand path of 1b6d427 imported in the same process
 (7 interleaved repeats, 7 clients, synthetic data, load ~12, CPU ms per step): hand eager 7.37, autograd eager
-11.13 (1.51x); hand compiled 5.48, autograd compiled 5.86 (1.07x, wall 1.07x).
+11.13 (1.51x); hand compiled 5.48, autograd compiled 5.86 (1.07x, wall 1.07x). With the weights held as
+[N, in, out] in memory (66f3e6e), 5 repeats, load ~5.5: eager 5.25 vs 7.60 (1.45x), compiled 3.76 vs 3.95 (1.05x).
 """
 
 from __future__ import annotations

@@ -12,8 +12,8 @@ fuses and reorders the arithmetic; ``tests/test_representation_compile.py`` meas
 
 Measured against the former hand-derived-gradient step in the same process (7 clients, batch 128, one
 thread, loaded 2-core box; ``benchmarks/representation_throughput.py`` docstring): compiled, this step takes
-1.05-1.07x its time, so the hand path was deleted (issue 15); eagerly ~1.5-1.6x its CPU time (11.1 vs 7.4
-ms per step: autograd's graph and allocations), which the Flower engine and short runs pay.
+1.05-1.07x its time, so the hand path was deleted (issue 15); eagerly ~1.45-1.6x its CPU time (autograd's
+graph and allocations), which the Flower engine and short runs pay.
 """
 
 from __future__ import annotations
