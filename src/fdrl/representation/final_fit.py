@@ -54,5 +54,5 @@ def fit_dynamics(encoder: StateEncoder, dynamics: DynamicsModule, train: Transit
             optimiser.step()
             total, steps = total + loss.item(), steps + 1
         history.append(total / steps)
-        check_finite(history[-1], what="final F_phi fit loss state_action_total", where=f"epoch {epoch}")
+        check_finite(history[-1], what="final F_phi fit loss state_action_total", where=f"epoch {epoch}", epoch=epoch)
     return history

@@ -58,10 +58,13 @@ class Adam:
     def step(self, grads: Sequence[torch.Tensor]) -> None:
         """theta <- theta - lr m_hat / (sqrt(v_hat) + eps) with this step's ``grads`` (one per parameter)."""
         for p, g in zip(self.params, grads, strict=True):
-            p.grad = g
+            # the fused kernel pairs parameter and gradient elements by memory position: a gradient laid out
+            # otherwise than its parameter (fdrl.nn.stacked keeps weights as transposed views) is copied into
+            # the parameter's strides first
+            p.grad = g if g.stride() == p.stride() else torch.empty_like(p).copy_(g)
         self.optimizer.step()
         self.optimizer.zero_grad(set_to_none=True)
-        # the fused kernel does not mark its in-place writes; networks.CastCache tells a change by them
+        # the fused kernel does not mark its in-place writes; fdrl.nn.stacked's bf16 cache tells a change by them
         increment_version(self.params)
 
     def state_dict(self) -> dict[str, torch.Tensor]:
