@@ -195,6 +195,30 @@ def test_lean_adam_takes_non_contiguous_gradients():
     assert torch.equal(ours, theirs.detach()) and torch.allclose(ours, -grad.sign())
 
 
+def test_lean_adam_on_transposed_parameters_restores_its_moments_in_their_strides():
+    """fdrl.nn.stacked keeps weights as transposed views; a checkpoint's moments come back contiguous. A restored
+    optimiser must continue exactly like the original (the fused kernel pairs elements by memory position)."""
+    from fdrl.rl.optim import Adam
+
+    g = torch.Generator().manual_seed(1)
+
+    def transposed() -> torch.Tensor:
+        return torch.randn(3, 2, generator=g).t()  # [2, 3] with strides (1, 2), like a stacked weight
+
+    weight = transposed()
+    adam = Adam([weight], lr=1e-2)
+    for _ in range(2):
+        adam.step([transposed()])
+    saved = {k: v.contiguous().clone() for k, v in adam.state_dict().items()}  # what safetensors gives back
+    copy = weight.clone().t().contiguous().t()  # the same values in the same (transposed) strides
+    restored = Adam([copy], lr=1e-2)
+    restored.load_state_dict(saved)
+    grad = transposed()
+    adam.step([grad])
+    restored.step([grad])
+    assert torch.equal(weight, copy)
+
+
 def test_bf16_weight_cache_recasts_only_after_an_in_place_change_and_gives_fp32_gradients():
     mlp = StackedMLP([(torch.tensor([[[1.0, 2.0 + 2**-10]]]), torch.zeros(1, 1))], compute_dtype=torch.bfloat16)
     with torch.no_grad():

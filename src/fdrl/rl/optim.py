@@ -87,3 +87,10 @@ class Adam:
     def _load(self, per_param: dict[int, dict[str, torch.Tensor]]) -> None:
         self.optimizer.load_state_dict({"state": per_param,
                                         "param_groups": self.optimizer.state_dict()["param_groups"]})
+        # moments in their parameter's strides: the fused kernel pairs elements by memory position, and a
+        # checkpoint's tensors come back contiguous while fdrl.nn.stacked's weights are transposed views
+        for param in self.params:
+            state = self.optimizer.state[param]
+            for key in ("exp_avg", "exp_avg_sq"):
+                if state[key].stride() != param.stride():
+                    state[key] = torch.empty_like(param).copy_(state[key])
