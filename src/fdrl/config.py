@@ -390,10 +390,14 @@ class Deviations:
 
 
 def _effective(config: Config, key: str, value: Any) -> Any:
-    """The value a key means for the run: ``rl.tasks`` listing every client means the same as empty."""
+    """The value a key means for the run: ``rl.tasks`` listing every client means the same as empty; the order
+    of ``run.methods`` means nothing (each method is its own pretraining and trainer), so it is compared in
+    ``METHODS`` order."""
     if key == "rl.tasks":
         tasks = downstream_tasks(config)
         return [] if tasks == list(config.run.tasks) else tasks
+    if key == "run.methods":
+        return [m for m in METHODS if m in value]
     return value
 
 

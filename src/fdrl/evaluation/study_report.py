@@ -16,11 +16,12 @@ import math
 import re
 from pathlib import Path
 
-from fdrl.config import PRETRAIN_METHODS, downstream_tasks
+from fdrl.config import PRETRAIN_METHODS, deviations, downstream_tasks
 from fdrl.errors import DataError
 from fdrl.evaluation import plots, tables
 from fdrl.evaluation.report import WEIGHT_METHODS
-from fdrl.evaluation.results import load_curves, load_rounds
+from fdrl.evaluation.results import load_curves, load_final_fit, load_rounds
+from fdrl.federation.seeds import pretrain_seeds
 from fdrl.io import read_json, write_text
 
 PAPER_TABLE = Path(__file__).resolve().parents[3] / "results" / "paper" / "table2.csv"
@@ -228,16 +229,36 @@ def study_readme(results: Path, paper_table: Path = PAPER_TABLE) -> str:
         lines += ["No train chunk committed yet.", ""]
 
     lines += ["## Fig. 5 analogue: aggregation weights", ""]
-    rounds = [load_rounds(layout, m) for m in WEIGHT_METHODS if m in methods]
-    rounds = [r for r in rounds if r.weights is not None]
+    seeds = pretrain_seeds(config)
+    every_seed = [load_rounds(layout, m, k) for m in WEIGHT_METHODS if m in methods for k in seeds]
+    every_seed = [r for r in every_seed if r.weights is not None]
+    rounds = [r for r in every_seed if r.seed == seeds[0]]
     if rounds:
         plots.save_png(plots.weight_heatmap(rounds), figures / "aggregation_weights.png")
-        lines += [tables.markdown_table(tables.weights_cells(tables.weights_table(rounds))), "",
+        lines += [tables.markdown_table(tables.weights_cells(tables.weights_table(every_seed))), "",
                   "![Aggregation weights](figures/aggregation_weights.png)", "",
                   "*Aggregation weights per round (pretraining seed 0), clients sorted by mean weight; right: "
                   "effective clients 1/Σw² and the spread of sim_i.*", ""]
     else:
         lines += ["No pretraining of " + " or ".join(WEIGHT_METHODS) + " committed yet.", ""]
+
+    lines += ["## Representation diagnostics: F_phi against the trivial predictor", ""]
+    fits = [f for m in methods if m in PRETRAIN_METHODS for k in seeds if (f := load_final_fit(layout, m, k))]
+    if fits:
+        lines += ["Held-out (validation split) MSE of z(s, a) = F_phi(z(s), a) against z(s'), divided by that of the "
+                  "trivial predictor z(s') ~ z(s) (below 1: F_phi beats it), and the wrong-action accuracy (0.5 = "
+                  "chance), for the exported pair before and after the final F_phi fit "
+                  "(`representation.final_dynamics_epochs`).", "",
+                  tables.markdown_table(tables.final_fit_cells(tables.final_fit_table(fits))), ""]
+    else:
+        lines += ["No pretraining committed yet.", ""]
+
+    lines += ["## Deviations from the paper", ""]
+    found = deviations(config)
+    lines += ["Generated from the config sources (`fdrl.config.deviations`): the values in force that differ from "
+              "the paper's, for every method.", ""]
+    lines += [tables.markdown_table(tables.deviation_cells(found.differs, True)) if found.differs
+              else "None.", ""]
 
     versions = _versions(manifests)
     lines += ["## Versions", ""]
