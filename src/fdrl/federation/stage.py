@@ -31,7 +31,6 @@ def pretrain(config: Config, layout: RunLayout, method: str, progress: Progress 
         return False  # (a deleted encoder file is written again from the saved state, rounds not redone)
     start = time.perf_counter()
     device = str(resolve_device(config.run.device))  # (cuda without a GPU: one ConfigError before any round)
-    log_hyperparameters(config, [layout.tensorboard / "pretrain" / method / f"seed{k}" for k in pretrain_seeds(config)])
     engine = config.federation.engine
     if engine == "flower":
         from fdrl.federation.flower.simulation import run_simulation
@@ -42,6 +41,8 @@ def pretrain(config: Config, layout: RunLayout, method: str, progress: Progress 
 
         run_embedded(config, layout, method, device, progress)
     seconds = time.perf_counter() - start
+    # after the rounds: a pretraining that fails (bad data) leaves the run directory as it was
+    log_hyperparameters(config, [layout.tensorboard / "pretrain" / method / f"seed{k}" for k in pretrain_seeds(config)])
     write_json(done, {"method": method, "engine": engine, "rounds": config.federation.rounds,
                       "clients": len(config.run.tasks), "seeds": pretrain_seeds(config), "seconds": seconds})
     return True

@@ -78,7 +78,6 @@ def train(config: Config, layout: RunLayout, method: str, progress: Progress = N
     if marker.is_file() and all((a.directory / "results.csv").is_file() for a in agents):
         return False  # (a deleted results.csv is rewritten from the final checkpoint, nothing retrained)
     device = resolve_device(config.run.device)
-    log_hyperparameters(config, [a.tensorboard for a in agents if a.tensorboard is not None])
     offline = offline_data(config, layout, agents, device) if method == "local" else None
     td3 = build_td3(config, layout, method, agents, device, offline)
     checkpoint = checkpoint_path(layout, method)
@@ -87,6 +86,8 @@ def train(config: Config, layout: RunLayout, method: str, progress: Progress = N
         if checkpoint.is_file():
             trainer.load_checkpoint(checkpoint)
             progress.info(f"train {method}: resuming {len(agents)} agents at step {trainer.step}")
+        # once every input (encoders, checkpoint) loaded: a stage that fails on bad input writes nothing
+        log_hyperparameters(config, [a.tensorboard for a in agents if a.tensorboard is not None])
         trainer.run(progress, name=f"train {method}")
     write_text(marker, f"{len(agents)} agents x {config.rl.total_steps} steps\n")
     return True
