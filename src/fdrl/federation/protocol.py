@@ -97,5 +97,6 @@ def divergence_error(method: str, client: str, round_number: int, what: str, val
             else "no round had completed, nothing was saved")
     return TrainingError(f"{what} became {value} in stage 'pretrain' (method {method}, {at}); {kept}. Lower "
                          f"representation.learning_rate in the run directory's config.toml (or check {client}'s "
-                         f"data), then rerun `fdrl pretrain --method {method} --out RUN_DIR` to resume (should it diverge "
-                         f"again at once, the saved state is itself too far gone: delete RUN_DIR/pretrain/{method})")
+                         f"data), then rerun `fdrl pretrain --method {method} --out RUN_DIR` to resume (should it "
+                         f"diverge again at once, the saved state is itself too far gone: delete "
+                         f"RUN_DIR/pretrain/{method})")
