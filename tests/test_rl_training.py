@@ -410,7 +410,7 @@ def test_terminate_on_success_ends_the_episode_at_its_first_success_and_rewards_
     td3 = BatchedTD3([a.seed for a in agents], cfg.rl, None, "cpu")
     trainer = BatchedTrainer(agents, cfg.rl, td3, cfg.run.episode_steps, None,
                              terminate_on_success=cfg.rl.terminate_on_success)
-    expert, env = ENV_POLICY_MAP["reach-v3"](), trainer.envs[0]
+    expert, env = ENV_POLICY_MAP["reach-v3"](), trainer.envs.envs["train"][0]  # in-process: the real env object
     seen: list[tuple[float, bool]] = []
     real_step = env.step
 
