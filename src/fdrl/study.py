@@ -46,8 +46,7 @@ import resource
 import shutil
 import subprocess
 import time
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -352,15 +351,17 @@ def _run_one(config, out, results_layout, chunk, study_sha, progress, write_read
         wall0, cpu0 = time.perf_counter(), _cpu_seconds()
         run_chunk(cfg, layout, chunk, results_layout, progress)
         wall, cpu = time.perf_counter() - wall0, _cpu_seconds() - cpu0
+        from fdrl.evaluation.report import package_versions  # (matplotlib: imported only when a chunk is done)
+
         provenance = {
-            "git": git_state(), "versions": _package_versions(), "machine": machine(),
+            "git": git_state(), "versions": package_versions(), "machine": machine(),
             "device": _device(cfg), "started_utc": started, "finished_utc": _utc_now(),
             "first_started_utc": attempts[0], "attempts": len(attempts),
             "wall_s": wall, "cpu_s": cpu,
             "time_note": "wall_s and cpu_s: the attempt that finished the chunk (process + finished children); "
                          "earlier, killed attempts are not counted",
         }
-        with _results_lock(out):
+        with exclusive_lock(Path(out) / ".results.lock"):
             path = export_chunk(cfg, layout, chunk, results_layout, study_sha, provenance)
             write_readme(results)
             if after_export is not None:
@@ -368,22 +369,8 @@ def _run_one(config, out, results_layout, chunk, study_sha, progress, write_read
     return ChunkRun(chunk, True, "ran", wall, path)
 
 
-@contextmanager
-def _results_lock(out: Path) -> Iterator[None]:
-    from fdrl.io import exclusive_lock
-
-    with exclusive_lock(Path(out) / ".results.lock"):
-        yield
-
-
-def _package_versions() -> dict[str, str]:
-    from fdrl.evaluation.report import package_versions
-
-    return package_versions()
-
-
 def _device(config: Config) -> str:
-    from fdrl.rl.stage import resolve_device
+    from fdrl.devices import resolve_device
 
     device = resolve_device(config.run.device)
     if device.type == "cuda":
