@@ -55,6 +55,13 @@ def _add_config_options(parser: argparse.ArgumentParser, with_out: bool = True) 
         parser.add_argument("--out", type=Path, default=None, help=f"run directory (default {DEFAULT_OUT})")
 
 
+def _add_executor_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--executor", choices=("local", "ray"), default=None,
+                        help="local (this machine, default) or ray (one Ray task per method's stage; run.executor)")
+    parser.add_argument("--address", default=None, metavar="auto|HOST:PORT",
+                        help="the Ray cluster for --executor ray (default: a local Ray for this run; run.address)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fdrl", description="F-DRL: federated dynamics-aware representation "
                                      "learning for robust multi-task RL on MetaWorld")
@@ -70,11 +77,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--engine", choices=("embedded", "flower"), default=None,
                    help="embedded (in-process, default) or flower (Flower simulation engine)")
     p.add_argument("--device", default=None, help="cpu, cuda or auto")
+    _add_executor_options(p)
 
     p = sub.add_parser("train", help="downstream TD3 with frozen embeddings (Algorithm 2)")
     _add_config_options(p)
     p.add_argument("--method", default=None, help="one method (default: every method in run.methods)")
     p.add_argument("--device", default=None, help="cpu, cuda or auto")
+    _add_executor_options(p)
 
     p = sub.add_parser("report", help="Table 2, Fig. 4 and Fig. 5 from a run directory")
     p.add_argument("run_dir", type=Path, nargs="?", default=None)
@@ -99,6 +108,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="every stage for every method, skipping what is complete")
     _add_config_options(p)
     p.add_argument("--device", default=None, help="cpu, cuda or auto")
+    _add_executor_options(p)
     return parser
 
 
@@ -117,6 +127,10 @@ def _resolve(args: argparse.Namespace, warn) -> tuple:
         extra.append(f"federation.engine={args.engine}")
     if getattr(args, "device", None):
         extra.append(f"run.device={args.device}")
+    if getattr(args, "executor", None):
+        extra.append(f"run.executor={args.executor}")
+    if getattr(args, "address", None) is not None:
+        extra.append(f'run.address="{args.address}"')  # a TOML string: HOST:PORT is no TOML literal either way
     existing = (out / "config.toml").is_file()
     if args.preset is None and args.config is None and not extra and existing:
         config, layout = open_run_dir(out)

@@ -113,6 +113,20 @@ class RunSection:
         1, "torch intra-op threads (0 = all cores); 1 because our small batched matmuls gain little from more "
         "and OpenMP threads waiting for a busy core made steps 10-20x slower on a shared 2-core box (measured); "
         "parallelism comes from federation.embedded_workers and batched agents instead", min=0, effect="rounding")
+    executor: str = param(
+        "local", "where the pretrain and train stages run: local = this machine (rl.parallel_methods worker "
+        "processes); ray = one Ray task per method's pretraining and per method's training, on the cluster at "
+        "run.address (fdrl.ray_executor; needs the ray extra); results are identical for either (docs/scaling.md)",
+        choices=("local", "ray"), effect="execution")
+    address: str = param(
+        "", "the Ray cluster of run.executor = ray: empty = a local Ray started for this invocation (one CPU per "
+        "usable core); auto = the cluster `ray start` runs on this machine; HOST:PORT = its head node's GCS address "
+        "(`ray start --head` prints it). Every node must see the run directory at the same path (shared filesystem)",
+        effect="execution")
+    task_retries: int = param(
+        3, "times a Ray task whose worker process or node died is started again (it resumes from the stage's last "
+        "checkpoint: rl.checkpoint_every steps, every pretraining round); errors raised by the stage are not "
+        "retried", min=0, effect="execution")
 
 
 @dataclass
@@ -673,12 +687,14 @@ EXECUTION_IF: dict[str, tuple[Callable[[Config], bool], str]] = {
     "federation.embedded_workers": (_eager, "representation.compile = off"),
     "federation.auto_workers_min_steps": (_eager, "representation.compile = off"),
     "rl.parallel_methods": (_fixed_threads, "run.torch_threads > 0"),
+    "run.executor": (_fixed_threads, "run.torch_threads > 0"),
 }
 """``execution`` keys that are bit-identical only under a condition, else ``rounding``. The federation keys
 decide how clients are grouped into stacks and processes, and ``representation.compile = auto`` decides per stack
 (a Flower client compiles only with ``on``), so a change can swap a compiled step for an eager one. With
 ``run.torch_threads = 0`` (all cores) the train stage runs all cores in this process but one thread per method
-worker, and RL is not bitwise independent of the thread count (docs/reliability.md)."""
+worker (and a Ray task as many as it requested CPUs), and RL is not bitwise independent of the thread count
+(docs/reliability.md)."""
 
 
 @dataclass(frozen=True)

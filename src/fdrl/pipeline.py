@@ -109,7 +109,16 @@ def _timed(layout: RunLayout, stage: str, run) -> bool:
 
 
 def pretrain(config: Config, layout: RunLayout, method: str, progress: Progress = NULL_PROGRESS) -> bool:
-    """Federated (or pooled) representation pretraining for ``method``; returns False if already complete."""
+    """Federated (or pooled) representation pretraining for ``method``, here or (``run.executor = ray``) as a Ray
+    task; returns False if already complete."""
+    check_method(method, PRETRAIN_METHODS, "pretraining")
+    if config.run.executor == "ray":
+        return _on_ray(config, layout, [method], [], progress)[0][1]
+    return pretrain_local(config, layout, method, progress)
+
+
+def pretrain_local(config: Config, layout: RunLayout, method: str, progress: Progress = NULL_PROGRESS) -> bool:
+    """``pretrain`` in this process (what a Ray task runs)."""
     check_method(method, PRETRAIN_METHODS, "pretraining")
     from fdrl.federation import stage
 
@@ -117,7 +126,13 @@ def pretrain(config: Config, layout: RunLayout, method: str, progress: Progress 
 
 
 def train(config: Config, layout: RunLayout, method: str, progress: Progress = NULL_PROGRESS) -> bool:
-    """Downstream TD3 for every (task, seed) of ``method``; returns False if already complete."""
+    """Downstream TD3 for every (task, seed) of ``method``, here or (``run.executor = ray``) as a Ray task;
+    returns False if already complete."""
+    return train_all(config, layout, [method], progress)[0][1]
+
+
+def train_local(config: Config, layout: RunLayout, method: str, progress: Progress = NULL_PROGRESS) -> bool:
+    """``train`` of one method in this process (what a method worker and a Ray task run)."""
     check_method(method, METHODS, "training")
     from fdrl.rl import stage
 
@@ -126,13 +141,26 @@ def train(config: Config, layout: RunLayout, method: str, progress: Progress = N
 
 def train_all(config: Config, layout: RunLayout, methods: Sequence[str],
               progress: Progress = NULL_PROGRESS) -> list[tuple[str, bool, float]]:
-    """``train`` for every method, several at once where ``rl.parallel_methods`` allows (``fdrl.rl.parallel``);
-    ``(method, did work, wall seconds)`` per method, in order."""
+    """``train`` for every method: as Ray tasks (``run.executor = ray``), else several at once where
+    ``rl.parallel_methods`` allows (``fdrl.rl.parallel``); ``(method, did work, wall seconds)`` per method, in
+    order."""
     for method in methods:
         check_method(method, METHODS, "training")
+    if config.run.executor == "ray":
+        done = {stage: (did, seconds) for stage, did, seconds in _on_ray(config, layout, [], methods, progress)}
+        return [(m, *done[f"train/{m}"]) for m in methods]
     from fdrl.rl.parallel import train_methods
 
-    return train_methods(train, config, layout, methods, str(resolve_device(config.run.device)), progress)
+    return train_methods(train_local, config, layout, methods, str(resolve_device(config.run.device)), progress)
+
+
+def _on_ray(config: Config, layout: RunLayout, pretrain: Sequence[str], train: Sequence[str],
+            progress: Progress) -> list[tuple[str, bool, float]]:
+    """``fdrl.ray_executor.run_stages`` in a Ray session of its own: ``(stage, did work, seconds)`` per task."""
+    from fdrl.ray_executor import ray_session, run_stages
+
+    with ray_session(config):
+        return list(run_stages(config, layout, pretrain, train, progress))
 
 
 def report(config: Config, layout: RunLayout, progress: Progress = NULL_PROGRESS) -> Path:
@@ -204,11 +232,22 @@ def run_all(config: Config, layout: RunLayout, progress: Progress = NULL_PROGRES
                       + (f"done in {seconds:.1f} s" if did else "already complete"))
         progress.advance("run: all stages")
 
-    for name, step in steps:
-        start = time.perf_counter()
-        finished(name, step(), time.perf_counter() - start)
-    for method, did, seconds in train_all(config, layout, methods, progress):  # several methods at once
-        finished(f"train/{method}", did, seconds)
+    if config.run.executor == "ray":  # collect here, then every pretraining and training as Ray tasks
+        from fdrl.ray_executor import ray_session, run_stages
+
+        with ray_session(config):  # a bad address stops the run before anything is collected
+            name, step = steps[0]
+            start = time.perf_counter()
+            finished(name, step(), time.perf_counter() - start)
+            pretrain_methods = [m for m in methods if m in PRETRAIN_METHODS]
+            for stage, did, seconds in run_stages(config, layout, pretrain_methods, methods, progress):
+                finished(stage, did, seconds)  # in the order the tasks finish
+    else:
+        for name, step in steps:
+            start = time.perf_counter()
+            finished(name, step(), time.perf_counter() - start)
+        for method, did, seconds in train_all(config, layout, methods, progress):  # several methods at once
+            finished(f"train/{method}", did, seconds)
     start = time.perf_counter()
     finished("report", write_report_if_stale(), time.perf_counter() - start)
     return summary

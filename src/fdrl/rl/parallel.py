@@ -22,7 +22,7 @@ from fdrl.progress import Progress
 from fdrl.workers import WorkerPool, usable_cores
 
 TrainStage = Callable[[Config, RunLayout, str, Progress], bool]
-"""``pipeline.train``: one method's train stage; returns whether it did work."""
+"""``pipeline.train_local``: one method's train stage; returns whether it did work."""
 
 
 def parallel_methods(config: Config, methods: int, device: str) -> int:

@@ -1,0 +1,227 @@
+"""The pretrain and train stages as Ray tasks (``run.executor = ray``), on a local Ray or an existing cluster.
+
+Each method's pretraining (all its seeds: one batched job, ``federation.pretrain_per_seed``) and each method's
+training (all its agents: one batched trainer) is one Ray task with a CPU/GPU request; a method's train task takes
+its pretrain task's result as an argument, so Ray starts it when that pretraining is done and the other methods'
+tasks run meanwhile. The tasks run the local stages themselves (``fdrl.pipeline.pretrain_local`` and
+``train_local``) on the run directory, which every node must see at the same path (a shared filesystem; a
+pyarrow-URI storage is not supported, docs/scaling.md). A task whose worker or node dies is retried by Ray
+(``max_retries = run.task_retries``) and resumes from the stage's last checkpoint in the run directory; an error
+the stage raises is not retried (it would repeat) and stops the run with its one-line message. Results equal
+the local executor's byte for byte: each task is the same deterministic stage on the same files.
+
+Progress calls of the tasks reach the caller's ``Progress`` through a Ray queue (``fdrl.rl.parallel.QueueProgress``).
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from fdrl.config import Config
+from fdrl.errors import ConfigError, FdrlError, TrainingError
+from fdrl.layout import RunLayout
+from fdrl.progress import NULL_PROGRESS, Progress
+from fdrl.rl.parallel import QueueProgress, _relay
+from fdrl.workers import usable_cores
+
+StageFn = Callable[[Config, RunLayout, str, Progress], bool]
+"""``fdrl.pipeline.pretrain_local`` / ``train_local``: one method's stage on this machine; whether it did work."""
+
+RAY_MISSING = "run.executor = ray needs Ray: pip install 'fdrl[ray]' (or use --executor local)"
+
+
+def _import_ray():
+    try:
+        import ray
+    except ModuleNotFoundError:
+        raise ConfigError(RAY_MISSING) from None
+    return ray
+
+
+def parse_address(address: str) -> tuple[str, int] | None:
+    """``(host, port)`` of ``run.address`` HOST:PORT (``ray://`` allowed), None for empty or ``auto``; else a
+    one-line ``ConfigError``."""
+    if address in ("", "auto"):
+        return None
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ConfigError(f"run.address = {address!r} is not auto or HOST:PORT (e.g. 10.0.0.5:6379, as `ray start "
+                          f"--head` prints it); fix --address")
+    return host.strip("[]"), int(port)
+
+
+def check_address(address: str, timeout_s: float = 5.0) -> None:
+    """A one-line ``ConfigError`` if nothing listens at ``run.address`` (before Ray would retry for a minute)."""
+    target = parse_address(address)
+    if target is None:
+        return
+    try:
+        with socket.create_connection(target, timeout=timeout_s):
+            pass
+    except OSError as exc:
+        reason = exc.strerror or type(exc).__name__
+        raise ConfigError(f"no Ray cluster answers at run.address {address} ({reason}); start one with `ray start "
+                          f"--head --port {target[1]}` on that host, or check --address") from None
+
+
+@contextmanager
+def ray_session(config: Config) -> Iterator[None]:
+    """Ray connected for the stages: the caller's connection if ``ray.init`` already ran, else the cluster at
+    ``run.address`` (disconnected afterwards) or, for an empty address, a local Ray of one CPU per usable core
+    and this machine's GPUs, in a temporary directory, shut down afterwards."""
+    ray = _import_ray()
+    check_address(config.run.address)
+    if ray.is_initialized():
+        yield
+        return
+    quiet = {"include_dashboard": False, "logging_level": logging.ERROR, "log_to_driver": False}
+    with tempfile.TemporaryDirectory(prefix="fdrl-ray-", dir="/tmp") as tmp:  # short: Ray's socket paths
+        try:
+            if config.run.address:
+                del quiet["include_dashboard"]  # (a setting of the cluster, not of a driver)
+                ray.init(address=config.run.address, **quiet)
+            else:
+                import torch
+
+                # more CPUs than the machine has would hang Ray (as in the Flower simulation engine)
+                ray.init(num_cpus=usable_cores(), num_gpus=torch.cuda.device_count(), _temp_dir=tmp, **quiet)
+        except ConnectionError as exc:
+            raise ConfigError(f"cannot connect to the Ray cluster at run.address {config.run.address or 'auto'} "
+                              f"({str(exc).splitlines()[0]}); start one with `ray start --head`") from None
+        try:
+            yield
+        finally:
+            ray.shutdown()
+
+
+def task_resources(config: Config) -> dict[str, float]:
+    """One task's request: ``run.torch_threads`` CPUs (at least 1, at most the largest node's, or Ray would wait
+    forever) and one GPU for ``run.device = cuda``, or for ``auto`` on a cluster that has GPUs."""
+    ray = _import_ray()
+    nodes = [node["Resources"] for node in ray.nodes() if node["Alive"]]
+    most_cpus = max((int(r.get("CPU", 0)) for r in nodes), default=1)
+    gpus = sum(r.get("GPU", 0) for r in nodes)
+    if config.run.device == "cuda" and not gpus:
+        raise ConfigError("run.device = cuda but the Ray cluster has no GPU; use --device auto or cpu, or add a GPU "
+                          "node (`ray start --address HEAD:PORT --num-gpus 1`)")
+    wants_gpu = config.run.device == "cuda" or (config.run.device == "auto" and gpus > 0)
+    return {"num_cpus": max(1, min(max(1, config.run.torch_threads), most_cpus)), "num_gpus": 1 if wants_gpu else 0}
+
+
+def check_shared_run_dir(layout: RunLayout) -> None:
+    """A one-line ``ConfigError`` if a Ray node with CPUs does not see this run directory's ``config.toml`` (with
+    the same text) at the same path."""
+    ray = _import_ray()
+    from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+    text = layout.config.read_text()
+    nodes = [n for n in ray.nodes() if n["Alive"] and n["Resources"].get("CPU", 0) > 0]
+    probe = ray.remote(num_cpus=0, max_retries=0)(_reads)
+    refs = [probe.options(scheduling_strategy=NodeAffinitySchedulingStrategy(n["NodeID"], soft=False))
+            .remote(str(layout.config)) for n in nodes]
+    for node, seen in zip(nodes, ray.get(refs), strict=True):
+        if seen != text:
+            raise ConfigError(f"Ray node {node['NodeManagerAddress']} does not see the run directory {layout.root} "
+                              f"(its config.toml); put the run directory on a filesystem every node mounts at the "
+                              f"same path")
+
+
+def _reads(path: str) -> str | None:
+    return Path(path).read_text() if Path(path).is_file() else None
+
+
+def _stage_task(stage: StageFn, config: Config, layout: RunLayout, method: str, events, threads: int,
+                _after: Any = None) -> tuple[bool, float]:
+    """In a Ray worker: one method's stage with ``threads`` torch threads, progress through ``events``;
+    ``_after`` is the result of the task this one waits for (Ray resolves it before the call)."""
+    import torch
+
+    torch.set_num_threads(threads)
+    progress = QueueProgress(events)
+    start = time.perf_counter()
+    try:
+        return stage(config, layout, method, progress), time.perf_counter() - start
+    finally:
+        progress.flush()
+
+
+def _local_stages() -> dict[str, StageFn]:
+    from fdrl import pipeline
+
+    return {"pretrain": pipeline.pretrain_local, "train": pipeline.train_local}
+
+
+def run_stages(config: Config, layout: RunLayout, pretrain: Sequence[str], train: Sequence[str],
+               progress: Progress = NULL_PROGRESS, stages: Mapping[str, StageFn] | None = None,
+               ) -> Iterator[tuple[str, bool, float]]:
+    """Pretrain every method of ``pretrain`` and train every method of ``train`` as Ray tasks (in a
+    ``ray_session``); yields ``(stage, did work, wall seconds)`` as each task finishes, ``stage`` being
+    ``pretrain/<method>`` or ``train/<method>``.
+
+    ``train/<m>`` waits for ``pretrain/<m>`` where both are asked for. The first failing task's error is raised
+    (an ``FdrlError`` as itself, a worker that died more than ``run.task_retries`` times as a ``TrainingError``)
+    after the other tasks are cancelled; a rerun resumes each stage from its own checkpoints. ``stages`` replaces
+    the local stage functions (tests wrap them to inject faults).
+    """
+    ray = _import_ray()
+    from ray.util.queue import Queue
+
+    if config.federation.engine == "flower" and pretrain:
+        raise ConfigError("run.executor = ray runs each pretraining as a Ray task; federation.engine = flower would "
+                          "start a Ray of its own inside it: use --engine embedded with --executor ray")
+    stages = dict(stages or _local_stages())
+    layout = RunLayout(layout.root.resolve())  # a worker's working directory is not ours
+    if config.run.address:
+        check_shared_run_dir(layout)
+    resources = task_resources(config)
+    threads = config.run.torch_threads or int(resources["num_cpus"])
+    events = Queue(actor_options={"num_cpus": 0})
+    relay = threading.Thread(target=_relay, args=(events, progress), daemon=True, name="fdrl-ray-progress-relay")
+    relay.start()
+
+    def submit(kind: str, method: str, after: Any = None):
+        task = ray.remote(max_retries=config.run.task_retries, retry_exceptions=False, **resources)(_stage_task)
+        return task.options(name=f"fdrl {kind}/{method}").remote(stages[kind], config, layout, method, events,
+                                                                threads, after)
+
+    names: dict[Any, str] = {}
+    pretrained = {}
+    for method in pretrain:
+        pretrained[method] = submit("pretrain", method)
+        names[pretrained[method]] = f"pretrain/{method}"
+    for method in train:
+        names[submit("train", method, pretrained.get(method))] = f"train/{method}"
+    pending = list(names)
+    try:
+        while pending:
+            (ref,), pending = ray.wait(pending, num_returns=1)
+            did, seconds = _result(ray, ref, names[ref], config.run.task_retries)
+            yield names[ref], did, seconds
+    finally:
+        for ref in pending:  # after a failure (or a caller that stopped early): stop the rest
+            ray.cancel(ref, force=True)
+        events.put(None)
+        relay.join(timeout=5)
+        events.shutdown()
+
+
+def _result(ray, ref, name: str, retries: int) -> tuple[bool, float]:
+    """A finished task's ``(did work, seconds)``; its error as a one-line ``FdrlError`` where it is one, a worker
+    or node that died on every try as a ``TrainingError``."""
+    try:
+        return ray.get(ref)
+    except ray.exceptions.RayTaskError as exc:
+        if isinstance(exc.cause, FdrlError):
+            raise exc.cause from None
+        raise
+    except (ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError, ray.exceptions.OutOfMemoryError) as exc:
+        raise TrainingError(f"the Ray worker running {name} died {retries + 1} time(s) ({type(exc).__name__}); "
+                            f"rerun to resume it from its last checkpoint, or raise run.task_retries") from None
