@@ -78,7 +78,8 @@ def test_stored_config_is_compared_by_value_not_text(tmp_path):
 
 @pytest.mark.parametrize("change", ["federation.client_timeout_s=30.5", "rl.checkpoint_every=500",
                                     "federation.client_cpus=2", "report.ci_method=bootstrap",
-                                    "federation.embedded_workers=2"])
+                                    "federation.embedded_workers=2", "run.executor=ray", "run.address=auto",
+                                    "run.task_retries=0"])
 def test_execution_and_report_keys_change_silently_and_the_stored_config_shows_them(tmp_path, change):
     base = ("representation.compile=off",)  # (embedded_workers is bit-identical only with an eager step)
     layout = prepare_run_dir(smoke(*base), tmp_path / "run")
@@ -115,11 +116,11 @@ def test_rounding_keys_change_with_one_warning(tmp_path, change, key):
     assert invocation["changed"][key]["effect"] == "rounding"
 
 
-def test_parallel_methods_is_rounding_only_when_threads_follow_the_machine():
-    assert [c.effect for c in config_changes(smoke(), smoke("rl.parallel_methods=1"))] == ["execution"]
+@pytest.mark.parametrize("change", ["rl.parallel_methods=1", "run.executor=ray"])
+def test_parallel_methods_and_executor_are_rounding_only_when_threads_follow_the_machine(change):
+    assert [c.effect for c in config_changes(smoke(), smoke(change))] == ["execution"]
     threads0 = "run.torch_threads=0"
-    assert [c.effect for c in config_changes(smoke(threads0), smoke(threads0, "rl.parallel_methods=1"))] == [
-        "rounding"]
+    assert [c.effect for c in config_changes(smoke(threads0), smoke(threads0, change))] == ["rounding"]
 
 
 @pytest.mark.parametrize(("change", "shown"), [
@@ -163,7 +164,8 @@ def test_every_key_has_an_effect_and_the_known_ones_are_classified():
     assert changes["rl.eval_episodes"] == changes["rl.precision"] == changes["run.methods"] == "result"
     assert changes["run.device"] == changes["run.torch_threads"] == changes["representation.compile"] == "rounding"
     for key in ("federation.client_timeout_s", "federation.client_cpus", "rl.checkpoint_every",
-                "rl.parallel_methods", "federation.embedded_workers", "federation.engine"):
+                "rl.parallel_methods", "federation.embedded_workers", "federation.engine", "run.executor",
+                "run.address", "run.task_retries"):
         assert changes[key] == "execution", key
     assert all(v == "report" for k, v in changes.items() if k.startswith("report."))
 

@@ -16,6 +16,7 @@ Progress calls of the tasks reach the caller's ``Progress`` through a Ray queue 
 from __future__ import annotations
 
 import logging
+import os
 import socket
 import tempfile
 import threading
@@ -83,7 +84,7 @@ def ray_session(config: Config) -> Iterator[None]:
         yield
         return
     quiet = {"include_dashboard": False, "logging_level": logging.ERROR, "log_to_driver": False}
-    with tempfile.TemporaryDirectory(prefix="fdrl-ray-", dir="/tmp") as tmp:  # short: Ray's socket paths
+    with tempfile.TemporaryDirectory(prefix="fdrl-ray-", dir="/tmp") as tmp, _ray_environment():  # short paths
         try:
             if config.run.address:
                 del quiet["include_dashboard"]  # (a setting of the cluster, not of a driver)
@@ -100,6 +101,21 @@ def ray_session(config: Config) -> Iterator[None]:
             yield
         finally:
             ray.shutdown()
+
+
+@contextmanager
+def _ray_environment() -> Iterator[None]:
+    """Keep Ray's current handling of ``CUDA_VISIBLE_DEVICES`` for tasks that request no GPU without its
+    FutureWarning (each task requests the GPU it uses, ``task_resources``), unless the user set it."""
+    key = "RAY_ACCEL_ENV_VAR_OVERRIDE_ON_ZERO"
+    if key in os.environ:
+        yield
+        return
+    os.environ[key] = "0"
+    try:
+        yield
+    finally:
+        os.environ.pop(key, None)
 
 
 def task_resources(config: Config) -> dict[str, float]:

@@ -1,0 +1,145 @@
+"""The Ray executor (``run.executor = ray``) on a real local Ray: the same bytes as the local executor, a task
+whose worker dies is retried from its checkpoint, bad addresses and failing stages are one line.
+
+One Ray (2 CPUs, started by the ``ray_cluster`` fixture, shut down after the module) serves every test; the
+sweep is the smoke preset cut to two clients, one downstream task and two methods (fedavg: a pretraining and a
+train task that waits for it; raw: a train task alone). ``-m "not ray"`` skips the module; so does a missing Ray.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import socket
+from pathlib import Path
+
+import pytest
+
+ray = pytest.importorskip("ray")
+
+from fdrl import pipeline  # noqa: E402
+from fdrl.cli import main  # noqa: E402
+from fdrl.config import load_config  # noqa: E402
+from fdrl.errors import DataError  # noqa: E402
+from fdrl.layout import RunLayout  # noqa: E402
+from fdrl.progress import RecordingProgress  # noqa: E402
+
+pytestmark = pytest.mark.ray
+
+TASKS = ("reach-v3", "drawer-close-v3")
+SWEEP = ["run.tasks=reach-v3,drawer-close-v3", "rl.tasks=reach-v3", "run.methods=fedavg,raw"]
+OUTPUTS = ("pretrain/fedavg/**/*", "rl/*/checkpoint.safetensors", "rl/*/*/seed0/results.csv")
+"""Every file the stages write that the results depend on (not timings, logs or the report's HTML)."""
+
+
+def files(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes()
+            for pattern in OUTPUTS for p in sorted(root.glob(pattern)) if p.is_file()}
+
+
+def run_dir(root: Path, small_datasets) -> RunLayout:
+    """A run directory holding the session's datasets (collection is then skipped: the same data for every run)."""
+    source, _ = small_datasets
+    for task in TASKS:
+        shutil.copytree(source.dataset(task), root / "data" / task)
+    return RunLayout(root)
+
+
+@pytest.fixture(scope="module")
+def ray_cluster(tmp_path_factory):
+    """A local Ray of 2 CPUs for this module; its GCS address (``run.address``)."""
+    os.environ.setdefault("RAY_ACCEL_ENV_VAR_OVERRIDE_ON_ZERO", "0")  # (as fdrl.ray_executor: no FutureWarning)
+    ray.init(num_cpus=2, num_gpus=0, include_dashboard=False, logging_level=logging.ERROR, log_to_driver=False,
+             _temp_dir=str(tmp_path_factory.mktemp("ray")))
+    try:
+        yield ray.get_runtime_context().gcs_address
+    finally:
+        ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory, small_datasets):
+    """The sweep's outputs with the local executor."""
+    config = load_config("smoke", SWEEP)
+    layout = run_dir(tmp_path_factory.mktemp("local"), small_datasets)
+    pipeline.prepare_run_dir(config, layout.root)
+    assert pipeline.pretrain(config, layout, "fedavg")
+    assert [did for _, did, _ in pipeline.train_all(config, layout, ["fedavg", "raw"])] == [True, True]
+    return files(layout.root)
+
+
+def test_ray_run_equals_the_local_executor(ray_cluster, reference, small_datasets, tmp_path, capsys):
+    out = run_dir(tmp_path / "ray", small_datasets).root
+    args = ["run", "--preset", "smoke", *(a for s in SWEEP for a in ("--set", s)), "--out", str(out)]
+    assert main([*args, "--executor", "ray", "--address", ray_cluster]) == 0
+    printed = capsys.readouterr().out
+    for stage in ("pretrain/fedavg", "train/fedavg", "train/raw"):
+        assert f"{stage}: done in" in printed  # each task's finish reached the CLI
+    assert "train raw" in printed and "300/300" in printed  # and the tasks' own progress bars
+    got = files(out)
+    assert got.keys() == reference.keys() and len(got) >= 8
+    assert [k for k in reference if got[k] != reference[k]] == []
+    stored = load_config(file=out / "config.toml")
+    assert (stored.run.executor, stored.run.address) == ("ray", ray_cluster)
+    # the local executor may take the run over (an execution key): it finds every stage complete
+    assert main([*args, "--executor", "local"]) == 0
+    printed = capsys.readouterr().out
+    for stage in ("collect", "pretrain/fedavg", "train/fedavg", "train/raw"):
+        assert f"{stage}: already complete" in printed
+
+
+def test_a_task_whose_worker_dies_is_retried_from_its_checkpoint(ray_cluster, reference, small_datasets, tmp_path):
+    import cloudpickle
+
+    from fdrl.ray_executor import run_stages
+    from tests import ray_faults
+
+    cloudpickle.register_pickle_by_value(ray_faults)  # Ray workers cannot import the tests package
+    config = load_config("smoke", [*SWEEP, "run.executor=ray", "rl.checkpoint_every=100"])  # execution keys
+    layout = run_dir(tmp_path / "ray", small_datasets)
+    pipeline.prepare_run_dir(config, layout.root)
+    markers = tmp_path / "markers"
+    markers.mkdir()
+    stages = {kind: ray_faults.DiesOnce(stage, kind, markers) for kind, stage in
+              (("pretrain", pipeline.pretrain_local), ("train", pipeline.train_local))}
+    done = list(run_stages(config, layout, ["fedavg"], ["fedavg", "raw"], RecordingProgress(), stages))
+    assert sorted((stage, did) for stage, did, _ in done) == [("pretrain/fedavg", True), ("train/fedavg", True),
+                                                             ("train/raw", True)]
+    assert sorted(p.name for p in markers.glob("*.died")) == ["pretrain-fedavg.died", "train-fedavg.died",
+                                                             "train-raw.died"]
+    attempts = (markers / "attempts.log").read_text().splitlines()
+    assert sorted(attempts) == sorted(f"{s} {a}" for s in ("pretrain/fedavg", "train/fedavg", "train/raw")
+                                      for a in ("fresh", "resumed"))
+    got = files(layout.root)
+    assert got.keys() == reference.keys()
+    assert [k for k in reference if got[k] != reference[k]] == []
+
+
+def test_a_stage_error_in_a_task_is_its_one_line_error(ray_cluster, tmp_path):
+    config = load_config("smoke", ["run.tasks=reach-v3", "run.executor=ray"])
+    with pytest.raises(DataError, match="fdrl pretrain --method fdrl") as error:  # no encoders: never pretrained
+        pipeline.train_all(config, RunLayout(tmp_path), ["raw", "fdrl"])
+    assert "\n" not in str(error.value)
+
+
+def closed_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]  # closed once the socket is: nothing listens there
+
+
+@pytest.mark.parametrize(("address", "says"), [
+    (f"127.0.0.1:{closed_port()}", "no Ray cluster answers at run.address 127.0.0.1:"),
+    ("head-node", "is not auto or HOST:PORT"),
+    ("10.0.0.5:99999", "is not auto or HOST:PORT"),
+])
+def test_a_bad_address_is_one_line_before_anything_is_collected(tmp_path, capsys, address, says):
+    out = tmp_path / "run"
+    rc = main(["run", "--preset", "smoke", "--set", "run.tasks=reach-v3", "--out", str(out), "--executor", "ray",
+               "--address", address])
+    err = capsys.readouterr().err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert rc == 2 and len(lines) == 1 and "Traceback" not in err, err
+    assert says in lines[0] and "--address" in lines[0]
+    assert not (out / "data").exists()
