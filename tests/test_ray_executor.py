@@ -1,9 +1,10 @@
 """The Ray executor (``run.executor = ray``) on a real local Ray: the same bytes as the local executor, a task
 whose worker dies is retried from its checkpoint, bad addresses and failing stages are one line.
 
-One Ray (2 CPUs, started by the ``ray_cluster`` fixture, shut down after the module) serves every test; the
-sweep is the smoke preset cut to two clients, one downstream task and two methods (fedavg: a pretraining and a
-train task that waits for it; raw: a train task alone). ``-m "not ray"`` skips the module; so does a missing Ray.
+One Ray cluster (two nodes of 1 CPU on loopback, started by the ``ray_cluster`` fixture, shut down after the
+module) serves every test; the sweep is the smoke preset cut to two clients, one downstream task and two methods
+(fedavg: a pretraining and a train task that waits for it; raw: a train task alone). ``-m "not ray"`` skips the
+module; so does a missing Ray.
 """
 
 from __future__ import annotations
@@ -47,15 +48,22 @@ def run_dir(root: Path, small_datasets) -> RunLayout:
 
 
 @pytest.fixture(scope="module")
-def ray_cluster(tmp_path_factory):
-    """A local Ray of 2 CPUs for this module; its GCS address (``run.address``)."""
+def ray_cluster():
+    """Two Ray nodes of 1 CPU each on this machine (``ray.cluster_utils.Cluster``: two real raylets) for this
+    module, this process connected as the driver; yields the head's GCS address (``run.address``)."""
+    from ray.cluster_utils import Cluster
+
     os.environ.setdefault("RAY_ACCEL_ENV_VAR_OVERRIDE_ON_ZERO", "0")  # (as fdrl.ray_executor: no FutureWarning)
-    ray.init(num_cpus=2, num_gpus=0, include_dashboard=False, logging_level=logging.ERROR, log_to_driver=False,
-             _temp_dir=str(tmp_path_factory.mktemp("ray")))
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1, "num_gpus": 0, "include_dashboard": False})
     try:
-        yield ray.get_runtime_context().gcs_address
+        cluster.add_node(num_cpus=1, num_gpus=0)
+        ray.init(address=cluster.address, logging_level=logging.ERROR, log_to_driver=False)
+        cluster.wait_for_nodes()
+        assert sum(node["Alive"] for node in ray.nodes()) == 2
+        yield cluster.address
     finally:
         ray.shutdown()
+        cluster.shutdown()
 
 
 @pytest.fixture(scope="module")
@@ -69,6 +77,7 @@ def reference(tmp_path_factory, small_datasets):
     return files(layout.root)
 
 
+@pytest.mark.slow
 def test_ray_run_equals_the_local_executor(ray_cluster, reference, small_datasets, tmp_path, capsys):
     out = run_dir(tmp_path / "ray", small_datasets).root
     args = ["run", "--preset", "smoke", *(a for s in SWEEP for a in ("--set", s)), "--out", str(out)]
@@ -89,6 +98,7 @@ def test_ray_run_equals_the_local_executor(ray_cluster, reference, small_dataset
         assert f"{stage}: already complete" in printed
 
 
+@pytest.mark.slow
 def test_a_task_whose_worker_dies_is_retried_from_its_checkpoint(ray_cluster, reference, small_datasets, tmp_path):
     import cloudpickle
 
