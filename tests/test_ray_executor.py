@@ -22,7 +22,7 @@ ray = pytest.importorskip("ray")
 from fdrl import pipeline  # noqa: E402
 from fdrl.cli import main  # noqa: E402
 from fdrl.config import load_config  # noqa: E402
-from fdrl.errors import DataError  # noqa: E402
+from fdrl.errors import ConfigError, DataError  # noqa: E402
 from fdrl.layout import RunLayout  # noqa: E402
 from fdrl.progress import RecordingProgress  # noqa: E402
 
@@ -133,6 +133,13 @@ def test_a_stage_error_in_a_task_is_its_one_line_error(ray_cluster, tmp_path):
     assert "\n" not in str(error.value)
 
 
+def test_the_flower_engine_inside_a_ray_task_is_refused_in_one_line(ray_cluster, tmp_path):
+    config = load_config("smoke", ["run.tasks=reach-v3", "run.executor=ray", "federation.engine=flower"])
+    with pytest.raises(ConfigError, match="use --engine embedded with --executor ray"):
+        pipeline.pretrain(config, RunLayout(tmp_path), "fdrl")
+    assert not (tmp_path / "pretrain").exists()
+
+
 def closed_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -144,7 +151,7 @@ def closed_port() -> int:
     ("head-node", "is not auto or HOST:PORT"),
     ("10.0.0.5:99999", "is not auto or HOST:PORT"),
 ])
-def test_a_bad_address_is_one_line_before_anything_is_collected(tmp_path, capsys, address, says):
+def test_a_bad_address_is_one_line_before_anything_is_written(tmp_path, capsys, address, says):
     out = tmp_path / "run"
     rc = main(["run", "--preset", "smoke", "--set", "run.tasks=reach-v3", "--out", str(out), "--executor", "ray",
                "--address", address])
@@ -152,4 +159,4 @@ def test_a_bad_address_is_one_line_before_anything_is_collected(tmp_path, capsys
     lines = [line for line in err.splitlines() if line.strip()]
     assert rc == 2 and len(lines) == 1 and "Traceback" not in err, err
     assert says in lines[0] and "--address" in lines[0]
-    assert not (out / "data").exists()
+    assert not out.exists()

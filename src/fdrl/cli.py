@@ -117,7 +117,6 @@ def _resolve(args: argparse.Namespace, warn) -> tuple:
     ``config.toml`` unless ``--preset``/``--config`` is given. A command that trains checks ``run.device`` before
     anything is written (``cuda`` without a GPU stops here, before any collection); ``collect`` uses no device."""
     from fdrl.config import load_config
-    from fdrl.devices import resolve_device
     from fdrl.pipeline import open_run_dir, prepare_run_dir
     from fdrl.progress import RecordingProgress
 
@@ -134,21 +133,33 @@ def _resolve(args: argparse.Namespace, warn) -> tuple:
     existing = (out / "config.toml").is_file()
     if args.preset is None and args.config is None and not extra and existing:
         config, layout = open_run_dir(out)
-        if args.command != "collect":
-            resolve_device(config.run.device)
+        _check_execution(config, args.command)
         return config, layout
     if args.command == "train" and args.preset is None and args.config is None and not existing:
         raise DataError(f"{out} is not a run directory (no config.toml); check --out, or create it with "
                         f"`fdrl pretrain` / `fdrl run` (or pass --preset to train raw/local from scratch)")
     on_stored = args.preset is None and args.config is None and existing
     config = load_config(args.preset, extra, file=out / "config.toml" if on_stored else args.config)
-    if args.command != "collect":
-        resolve_device(config.run.device)
+    _check_execution(config, args.command)
     recorder = RecordingProgress()
     layout = prepare_run_dir(config, out, recorder)
     for message in recorder.messages:
         warn(message)
     return config, layout
+
+
+def _check_execution(config, command: str) -> None:
+    """Before anything is written or collected: ``run.device`` for a command that trains, and for the Ray
+    executor whether ``run.address`` is well formed and answers."""
+    from fdrl.devices import resolve_device
+
+    if command == "collect":
+        return
+    resolve_device(config.run.device)
+    if config.run.executor == "ray":
+        from fdrl.ray_executor import check_address
+
+        check_address(config.run.address)
 
 
 def _main(args: argparse.Namespace, console, error_console=None) -> int:

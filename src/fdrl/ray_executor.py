@@ -105,8 +105,9 @@ def ray_session(config: Config) -> Iterator[None]:
 
 @contextmanager
 def _ray_environment() -> Iterator[None]:
-    """Keep Ray's current handling of ``CUDA_VISIBLE_DEVICES`` for tasks that request no GPU without its
-    FutureWarning (each task requests the GPU it uses, ``task_resources``), unless the user set it."""
+    """Ray's coming handling of tasks that request no GPU (``CUDA_VISIBLE_DEVICES`` left alone), as the Flower
+    simulation engine sets it, which also silences Ray's FutureWarning; unless the user set it. Each task requests
+    the GPU it uses (``task_resources``), and a ``run.device = cpu`` task does not touch one."""
     key = "RAY_ACCEL_ENV_VAR_OVERRIDE_ON_ZERO"
     if key in os.environ:
         yield
@@ -195,7 +196,7 @@ def run_stages(config: Config, layout: RunLayout, pretrain: Sequence[str], train
                           "start a Ray of its own inside it: use --engine embedded with --executor ray")
     stages = dict(stages or _local_stages())
     layout = RunLayout(layout.root.resolve())  # a worker's working directory is not ours
-    if config.run.address:
+    if config.run.address or sum(node["Alive"] for node in ray.nodes()) > 1:  # (a local Ray is this machine)
         check_shared_run_dir(layout)
     resources = task_resources(config)
     threads = config.run.torch_threads or int(resources["num_cpus"])
@@ -203,8 +204,9 @@ def run_stages(config: Config, layout: RunLayout, pretrain: Sequence[str], train
     relay = threading.Thread(target=_relay, args=(events, progress), daemon=True, name="fdrl-ray-progress-relay")
     relay.start()
 
+    task = ray.remote(max_retries=config.run.task_retries, retry_exceptions=False, **resources)(_stage_task)
+
     def submit(kind: str, method: str, after: Any = None):
-        task = ray.remote(max_retries=config.run.task_retries, retry_exceptions=False, **resources)(_stage_task)
         return task.options(name=f"fdrl {kind}/{method}").remote(stages[kind], config, layout, method, events,
                                                                 threads, after)
 
@@ -215,17 +217,20 @@ def run_stages(config: Config, layout: RunLayout, pretrain: Sequence[str], train
         names[pretrained[method]] = f"pretrain/{method}"
     for method in train:
         names[submit("train", method, pretrained.get(method))] = f"train/{method}"
-    pending = list(names)
+    pending, clean = list(names), False
     try:
         while pending:
             (ref,), pending = ray.wait(pending, num_returns=1)
             did, seconds = _result(ray, ref, names[ref], config.run.task_retries)
             yield names[ref], did, seconds
+        clean = True
     finally:
         for ref in pending:  # after a failure (or a caller that stopped early): stop the rest
             ray.cancel(ref, force=True)
         events.put(None)
-        relay.join(timeout=5)
+        # every task returned after its last put: wait for the relay to replay them all; after a failure a
+        # worker may have died mid-put, so do not wait long
+        relay.join(timeout=None if clean else 5)
         events.shutdown()
 
 
