@@ -21,6 +21,7 @@ import socket
 import tempfile
 import threading
 import time
+import uuid
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
@@ -134,21 +135,27 @@ def task_resources(config: Config) -> dict[str, float]:
 
 
 def check_shared_run_dir(layout: RunLayout) -> None:
-    """A one-line ``ConfigError`` if a Ray node with CPUs does not see this run directory's ``config.toml`` (with
-    the same text) at the same path."""
+    """A one-line ``ConfigError`` if a Ray node with CPUs does not see this run directory at the same path: a tiny
+    task on every such node reads a token file that this process writes there (and removes afterwards)."""
     ray = _import_ray()
     from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
-    text = layout.config.read_text()
-    nodes = [n for n in ray.nodes() if n["Alive"] and n["Resources"].get("CPU", 0) > 0]
-    probe = ray.remote(num_cpus=0, max_retries=0)(_reads)
-    refs = [probe.options(scheduling_strategy=NodeAffinitySchedulingStrategy(n["NodeID"], soft=False))
-            .remote(str(layout.config)) for n in nodes]
-    for node, seen in zip(nodes, ray.get(refs), strict=True):
-        if seen != text:
-            raise ConfigError(f"Ray node {node['NodeManagerAddress']} does not see the run directory {layout.root} "
-                              f"(its config.toml); put the run directory on a filesystem every node mounts at the "
-                              f"same path")
+    token = uuid.uuid4().hex
+    probe_file = layout.root / f".ray-probe-{token}"
+    layout.root.mkdir(parents=True, exist_ok=True)
+    probe_file.write_text(token)
+    try:
+        nodes = [n for n in ray.nodes() if n["Alive"] and n["Resources"].get("CPU", 0) > 0]
+        probe = ray.remote(num_cpus=0, max_retries=0)(_reads)
+        refs = [probe.options(scheduling_strategy=NodeAffinitySchedulingStrategy(n["NodeID"], soft=False))
+                .remote(str(probe_file)) for n in nodes]
+        seen = ray.get(refs)
+    finally:
+        probe_file.unlink()
+    for node, text in zip(nodes, seen, strict=True):
+        if text != token:
+            raise ConfigError(f"Ray node {node['NodeManagerAddress']} does not see the run directory {layout.root}; "
+                              f"put it on a filesystem every node mounts at the same path")
 
 
 def _reads(path: str) -> str | None:
