@@ -22,7 +22,7 @@ ray = pytest.importorskip("ray")
 from fdrl import pipeline  # noqa: E402
 from fdrl.cli import main  # noqa: E402
 from fdrl.config import load_config  # noqa: E402
-from fdrl.errors import ConfigError, DataError  # noqa: E402
+from fdrl.errors import ConfigError, DataError, TrainingError  # noqa: E402
 from fdrl.layout import RunLayout  # noqa: E402
 from fdrl.progress import RecordingProgress  # noqa: E402
 
@@ -124,6 +124,26 @@ def test_a_task_whose_worker_dies_is_retried_from_its_checkpoint(ray_cluster, re
     got = files(layout.root)
     assert got.keys() == reference.keys()
     assert [k for k in reference if got[k] != reference[k]] == []
+
+
+def test_a_worker_dying_on_every_try_stops_with_one_line_and_keeps_the_checkpoint(ray_cluster, tmp_path):
+    import cloudpickle
+
+    from fdrl.ray_executor import run_stages
+    from tests import ray_faults
+
+    cloudpickle.register_pickle_by_value(ray_faults)
+    config = load_config("smoke", ["run.tasks=reach-v3", "run.executor=ray", "rl.checkpoint_every=100",
+                                   "run.task_retries=0"])
+    layout = RunLayout(tmp_path / "run")
+    markers = tmp_path / "markers"
+    markers.mkdir()
+    stages = {"train": ray_faults.DiesOnce(pipeline.train_local, "train", markers)}
+    with pytest.raises(TrainingError, match="train/raw died 1 time") as error:
+        list(run_stages(config, layout, [], ["raw"], RecordingProgress(), stages))
+    assert "\n" not in str(error.value) and "rerun to resume" in str(error.value)
+    assert (markers / "attempts.log").read_text() == "train/raw fresh\n"  # not retried
+    assert ray_faults.checkpoint_of(layout, "train", "raw").is_file()  # what a rerun resumes from
 
 
 def test_a_stage_error_in_a_task_is_its_one_line_error(ray_cluster, tmp_path):
