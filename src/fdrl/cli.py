@@ -6,6 +6,7 @@ import argparse
 import os
 import sys
 import time
+from contextlib import nullcontext
 from pathlib import Path
 
 from fdrl.errors import DataError, FdrlError
@@ -55,6 +56,17 @@ def _add_config_options(parser: argparse.ArgumentParser, with_out: bool = True) 
         parser.add_argument("--out", type=Path, default=None, help=f"run directory (default {DEFAULT_OUT})")
 
 
+def _add_track_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--track", action="store_true", help="mirror the TensorBoard scalars and the config to "
+                        "Weights & Biases (needs `pip install 'fdrl[track]'`)")
+    parser.add_argument("--wandb-project", default="fdrl", help="W&B project (default fdrl)")
+    parser.add_argument("--wandb-entity", default=None, help="W&B entity (default: your account's)")
+    parser.add_argument("--wandb-name", default=None, help="W&B run name (default RUN_DIR-COMMAND[-METHOD])")
+    parser.add_argument("--wandb-mode", choices=("online", "offline"), default=None,
+                        help="offline writes the run under WANDB_DIR (default RUN_DIR) without a network, for "
+                        "`wandb sync` later (default: WANDB_MODE, else online)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fdrl", description="F-DRL: federated dynamics-aware representation "
                                      "learning for robust multi-task RL on MetaWorld")
@@ -70,11 +82,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--engine", choices=("embedded", "flower"), default=None,
                    help="embedded (in-process, default) or flower (Flower simulation engine)")
     p.add_argument("--device", default=None, help="cpu, cuda or auto")
+    _add_track_options(p)
 
     p = sub.add_parser("train", help="downstream TD3 with frozen embeddings (Algorithm 2)")
     _add_config_options(p)
     p.add_argument("--method", default=None, help="one method (default: every method in run.methods)")
     p.add_argument("--device", default=None, help="cpu, cuda or auto")
+    _add_track_options(p)
 
     p = sub.add_parser("report", help="Table 2, Fig. 4 and Fig. 5 from a run directory")
     p.add_argument("run_dir", type=Path, nargs="?", default=None)
@@ -99,6 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="every stage for every method, skipping what is complete")
     _add_config_options(p)
     p.add_argument("--device", default=None, help="cpu, cuda or auto")
+    _add_track_options(p)
     return parser
 
 
@@ -158,11 +173,17 @@ def _main(args: argparse.Namespace, console, error_console=None) -> int:
         return 0
 
     error_console = error_console or console
+    if getattr(args, "track", False):
+        from fdrl.tracking import require_wandb
+
+        require_wandb()  # before the run directory is written
     config, layout = _resolve(args, lambda message: error_console.print(message, highlight=False, soft_wrap=True,
                                                                         markup=False))
     _set_threads(config.run.torch_threads)
     start = time.perf_counter()
-    with RichProgress(console) as progress:
+    with RichProgress(console) as progress, _tracking(args, config, layout) as run:
+        if run is not None:
+            console.print(f"tracking: W&B run {run.name} ({run.settings.mode}) in {run.dir}", soft_wrap=True)
         if args.command == "collect":
             done = pipeline.collect(config, layout, progress)
             console.print(f"collected {len(done)} dataset(s) in {layout.data}" if done
@@ -183,6 +204,18 @@ def _main(args: argparse.Namespace, console, error_console=None) -> int:
             _print_summary(console, summary)
     console.print(f"done in {time.perf_counter() - start:.1f} s; run directory {layout.root}")
     return 0
+
+
+def _tracking(args: argparse.Namespace, config, layout):
+    """With ``--track``: a context that mirrors the command's scalars to a W&B run (``fdrl.tracking``) and
+    yields it; else one that yields None."""
+    if not getattr(args, "track", False):
+        return nullcontext()
+    from fdrl.tracking import TrackOptions, tracked
+
+    method = getattr(args, "method", None)
+    name = args.wandb_name or "-".join([layout.root.name, args.command] + ([method] if method else []))
+    return tracked(config, layout, TrackOptions(args.wandb_project, args.wandb_entity, name, args.wandb_mode))
 
 
 def _study(args: argparse.Namespace, console) -> int:

@@ -3,12 +3,13 @@
 ``tensorboard --logdir RUN_DIR`` then shows pretraining losses and held-out diagnostics per client and
 round, aggregation weights, and per RL agent its success and return, the mean of every loss term over each
 evaluation window, environment steps per second and the run's hyperparameters (the resolved config, as text).
-Writers are cached per directory; ``close_all`` flushes.
+Writers are cached per directory; ``close_all`` flushes. A mirror (``add_mirror``, e.g. ``fdrl.tracking``'s
+Weights & Biases run) receives every ``log_scalars`` call as well, in the process that makes it.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -16,6 +17,8 @@ if TYPE_CHECKING:
     from fdrl.config import Config
 
 _writers: dict[Path, object] = {}
+Mirror = Callable[[Path, int, dict[str, float]], None]
+_mirrors: list[Mirror] = []
 
 
 def writer(directory: Path):
@@ -34,6 +37,17 @@ def log_scalars(directory: Path, step: int, scalars: dict[str, float]) -> None:
     for tag, value in scalars.items():
         w.add_scalar(tag, float(value), global_step=int(step))
     w.flush()
+    for mirror in _mirrors:
+        mirror(directory, int(step), {tag: float(value) for tag, value in scalars.items()})
+
+
+def add_mirror(mirror: Mirror) -> None:
+    """Send every later ``log_scalars(directory, step, scalars)`` to ``mirror`` too (until ``remove_mirror``)."""
+    _mirrors.append(mirror)
+
+
+def remove_mirror(mirror: Mirror) -> None:
+    _mirrors.remove(mirror)
 
 
 def log_text(directory: Path, tag: str, text: str) -> None:
