@@ -253,6 +253,38 @@ def test_fedavg_and_centralized(data_dir, tmp_path):
     assert len(blobs) == 1  # every task gets the same pooled encoder
 
 
+@pytest.mark.parametrize("share_dynamics", [True, False])
+def test_partial_global_mix_and_share_dynamics_through_real_rounds(data_dir, tmp_path, share_dynamics):
+    """Eq 13 and 14 by hand from the saved pieces: the last round's global parameters are the logged weights
+    times the clients' saved parameters, and each exported client is mix * global + (1 - mix) * local for the
+    shared names (the encoder, plus F_phi with ``share_dynamics``); unshared F_phi stays the client's own."""
+    from fdrl.federation.records import load_state
+    from fdrl.io import load_tensors
+
+    mix, tasks = 0.3, TASKS[:2]
+    config, layout = make_run(data_dir, tmp_path / "run", f"federation.global_mix={mix}", "rl.seeds=1",
+                              f"federation.share_dynamics={str(share_dynamics).lower()}",
+                              "representation.final_dynamics_epochs=0", tasks=tasks)  # export the pair as trained
+    assert pretrain(config, layout, "fdrl")
+    state = load_state(layout, "fdrl")
+    weights = read_json(layout.rounds("fdrl") / f"round_{config.federation.rounds:04d}.json")["weights"]
+    shared = {n for n in state.global_params}
+    assert {n.split(".")[0] for n in shared} == ({"encoder", "dynamics"} if share_dynamics else {"encoder"})
+    for name in shared:
+        by_hand = sum(w * state.clients[t][name].astype(np.float64) for w, t in zip(weights, tasks, strict=True))
+        np.testing.assert_array_equal(state.global_params[name], by_hand.astype(np.float32))
+    for task in tasks:
+        exported, local = load_tensors(layout.encoder("fdrl", task)), state.clients[task]
+        for name in (n for n in exported if ".net." in n):
+            got = exported[name].numpy()
+            if name in shared:
+                mixed = mix * state.global_params[name].astype(np.float64) + (1 - mix) * local[name].astype(np.float64)
+                np.testing.assert_array_equal(got, mixed.astype(np.float32))
+                assert not np.array_equal(got, local[name]) and not np.array_equal(got, state.global_params[name])
+            else:
+                np.testing.assert_array_equal(got, local[name])
+
+
 def test_a_client_that_raises_is_excluded_and_the_others_are_unchanged(data_dir, tmp_path):
     from fdrl.data import load_client_data
     from fdrl.federation.client import client_round, create_stack, initial_global
@@ -302,6 +334,22 @@ def test_flower_simulation_matches_the_embedded_runner_bit_for_bit(embedded_fdrl
     assert encoder_files(layout, "fdrl") == encoder_files(reference, "fdrl")
     got, want = global_params(layout, "fdrl"), global_params(reference, "fdrl")
     assert sorted(got) == sorted(want) and all(np.array_equal(got[k], want[k]) for k in want)
+
+
+@pytest.mark.slow
+def test_flower_simulation_of_centralized_matches_the_embedded_runner_bit_for_bit(data_dir, tmp_path):
+    """The pooled baseline (one client, ``pooled``) through a Flower SuperNode equals the embedded run."""
+    runs = {}
+    for engine in ("embedded", "flower"):
+        config, layout = make_run(data_dir, tmp_path / engine, f"federation.engine={engine}", "rl.seeds=1")
+        assert pretrain(config, layout, "centralized") is True
+        runs[engine] = layout
+    got, want = runs["flower"], runs["embedded"]
+    assert round_files(got, "centralized") == round_files(want, "centralized") != {}
+    assert encoder_files(got, "centralized") == encoder_files(want, "centralized")
+    assert read_json(got.rounds("centralized") / "round_0001.json")["clients"] == ["pooled"]
+    g, w = global_params(got, "centralized"), global_params(want, "centralized")
+    assert sorted(g) == sorted(w) and all(np.array_equal(g[k], w[k]) for k in w)
 
 
 @pytest.mark.slow
