@@ -1,13 +1,35 @@
-"""Test-only faults for fdrl's Flower ClientApp: a client that raises, or whose loss becomes NaN, in a round.
+"""Test-only Flower mods around fdrl's real ClientApp: a client that raises, or whose loss becomes NaN, in a round.
 
-``faulty_client_app`` wraps the real ``simulation_app`` in a Flower mod, built inside a function so that
-Ray pickles the handlers by value into its worker processes (where a monkeypatch of the test process
-would not reach). The production ClientApp has no fault hooks.
+``wrapped_client_app`` puts a Flower mod around the real simulation ClientApp (test_privacy's recording spy
+uses it too); ``faulty_client_app`` is one such mod. Both are built inside functions so that Ray pickles the
+handlers by value into its worker processes (where a monkeypatch of the test process would not reach). The
+production ClientApp has no fault hooks.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
+
+
+def wrapped_client_app(mod: Callable):
+    """fdrl's simulation ClientApp (its ``train`` and ``export`` handlers) behind the Flower mod ``mod``
+    (``mod(message, context, call_next) -> Message``)."""
+    from flwr.clientapp import ClientApp
+
+    from fdrl.federation.flower.client_app import make_client_app
+
+    inner = make_client_app(simulation=True)
+    outer = ClientApp(mods=[mod])
+
+    @outer.train()
+    def train(message, context):
+        return inner(message, context)
+
+    @outer.query("export")
+    def export(message, context):
+        return inner(message, context)
+
+    return outer
 
 
 def faulty_client_app(fail_at: Mapping[str, int] | None = None, diverge_at: Mapping[str, int] | None = None):
@@ -15,13 +37,10 @@ def faulty_client_app(fail_at: Mapping[str, int] | None = None, diverge_at: Mapp
     its loss becomes NaN in round ``diverge_at[c]`` (through ``check_finite``, as local training checks it)."""
     from unittest import mock
 
-    from flwr.clientapp import ClientApp
-
     from fdrl.errors import check_finite
     from fdrl.federation.flower import client_app
 
     failures, divergences = dict(fail_at or {}), dict(diverge_at or {})
-    inner = client_app.make_client_app(simulation=True)
 
     def diverging_round(stack, members, data, global_params, round_number, config):
         check_finite(float("nan"), what="representation loss state_total", where="client 0, epoch 0", epoch=0)
@@ -36,14 +55,4 @@ def faulty_client_app(fail_at: Mapping[str, int] | None = None, diverge_at: Mapp
                     return call_next(message, context)
         return call_next(message, context)
 
-    outer = ClientApp(mods=[inject])
-
-    @outer.train()
-    def train(message, context):
-        return inner(message, context)
-
-    @outer.query("export")
-    def export(message, context):
-        return inner(message, context)
-
-    return outer
+    return wrapped_client_app(inject)

@@ -26,6 +26,8 @@ from fdrl.config import load_config
 from fdrl.io import load_arrays, read_json
 from fdrl.pipeline import prepare_run_dir
 
+from .flower_faults import wrapped_client_app
+
 TASKS = ["reach-v3", "drawer-close-v3"]
 POISON = {(1, 1): "nan", (0, 2): "shape"}  # (partition id, round) -> how the reply is damaged
 
@@ -33,15 +35,11 @@ POISON = {(1, 1): "nan", (0, 2): "shape"}  # (partition id, round) -> how the re
 def spy_client_app(record_dir: Path, poison: dict[tuple[int, int], str]):
     """The real fdrl ClientApp wrapped in a mod that records (and possibly poisons) each reply.
 
-    Built inside a function so that Ray pickles the handlers by value into its worker processes.
+    Built inside a function so that Ray pickles the mod by value into its worker processes.
     """
     from flwr.app import Array, Message
-    from flwr.clientapp import ClientApp
 
-    from fdrl.federation.flower.client_app import make_client_app
     from fdrl.io import save_arrays, write_json
-
-    inner = make_client_app(simulation=True)
 
     def record_and_poison(message: Message, context, call_next) -> Message:
         reply = call_next(message, context)
@@ -67,17 +65,7 @@ def spy_client_app(record_dir: Path, poison: dict[tuple[int, int], str]):
         })
         return reply
 
-    outer = ClientApp(mods=[record_and_poison])
-
-    @outer.train()
-    def train(message, context):
-        return inner(message, context)
-
-    @outer.query("export")
-    def export(message, context):
-        return inner(message, context)
-
-    return outer
+    return wrapped_client_app(record_and_poison)
 
 
 @pytest.fixture(scope="module")

@@ -111,8 +111,9 @@ class RunSection:
                                "500 environment steps\"; MetaWorld truncates at 500)", source="paper", min=1, max=500)
     torch_threads: int = param(
         1, "torch intra-op threads (0 = all cores); 1 because our small batched matmuls gain little from more "
-        "and OpenMP threads waiting for a busy core made steps 10-20x slower on a shared 2-core box (measured); "
-        "parallelism comes from federation.embedded_workers and batched agents instead", min=0, effect="rounding")
+        "and OpenMP threads waiting for a busy core slow every step on a shared machine; parallelism comes from "
+        "federation.embedded_workers and batched agents instead (docs/experiments/settings.md)", min=0,
+        effect="rounding")
 
 
 @dataclass
@@ -138,9 +139,8 @@ class RepresentationSection:
     dynamics_hidden: list[int] = param([64, 64], "hidden layers of the action-conditioned module F_phi (section "
                                        "4.1 gives the sizes, not the activation: ReLU as E_theta's)", source="paper")
     dynamics_form: str = param("paper", "F_phi output: paper = MLP([z, a]) (section 4.1); residual = z + MLP([z, a]) "
-                               "(use with weight_wrong_action 0.1); after the final fit at paper size neither beats "
-                               "the trivial z(s) on most clients (median 1.65x paper form, 1.76x residual at 20 "
-                               "epochs: docs/experiments/validity-2026-12-15.md)", source="paper",
+                               "(use with weight_wrong_action 0.1); how each compares with the trivial z(s') ~ z(s): "
+                               "docs/experiments/validity-2026-12-15.md", source="paper",
                                choices=("paper", "residual"))
     learning_rate: float = param(1e-4, "Adam learning rate of E_theta and F_phi", source="paper", min=0.0)
     batch_size: int = param(128, "minibatch size of local representation learning", source="paper", min=2)
@@ -168,12 +168,12 @@ class RepresentationSection:
         "(reward_masked, Jonschkowski & Brock 2015)", source="paper", choices=("paper", "reward_masked"))
     final_dynamics_epochs: int = param(
         20, "after the last round, epochs of eq 6-8 fitting each client's F_phi to its frozen exported encoder "
-        "E_theta^(R) (which F_phi never met: it trained against the pre-aggregation local encoder); 0 = export "
-        "the pair as trained; 20 took F_phi's held-out MSE from 567x to 1.65x the trivial z(s') ~ z(s) (median of 7 "
-        "clients, paper size), 50 gave no more (docs/experiments/validity-2026-12-15.md)", min=0, paper=0)
+        "E_theta^(R), because F_phi trained against the pre-aggregation local encoder and never met the exported "
+        "one; 0 = export the pair as trained (what 20 and 50 gave: docs/experiments/validity-2026-12-15.md)", min=0,
+        paper=0)
     weight_dynamics: float = param(1.0, "w_dyn in eq 8", min=0.0)
-    weight_wrong_action: float = param(1.0, "w_wa in eq 8; at T 0.1 it outweighs eq 6 and makes F worse than the "
-                                       "trivial z(s) (measured; 0.1 with the residual form)", min=0.0)
+    weight_wrong_action: float = param(1.0, "w_wa in eq 8; 0.1 with dynamics_form = residual, where at T 0.1 a "
+                                       "weight of 1 outweighs eq 6 (docs/experiments/settings.md)", min=0.0)
     contrastive_temperature: float = param(0.1, "temperature T of the wrong-action loss (eq 7)", min=1e-8)
     contrastive_eps: float = param(1e-6, "epsilon inside the log of eq 7 for numerical stability", min=0.0)
     observation_std_floor: float = param(
@@ -185,13 +185,13 @@ class RepresentationSection:
     fingerprint_batch_size: int = param(64, "size of each fingerprint batch", source="paper", min=1)
     compile: str = param(
         "auto", "training step: off = eager (bit-identical across stacks and engines); on = the whole step under "
-        "torch.compile (needs a C++ compiler; 20-80 s to compile, equal to eager only to float rounding, still "
-        "deterministic per seed; paper-sized round 1.39x faster than eager on a quiet box, 1.51x on a loaded one: "
-        "benchmarks/pretrain_speed.py); auto = on for embedded runs of >= compile_min_steps steps per stack "
+        "torch.compile (needs a C++ compiler and a compile before the first step; equal to eager only to float "
+        "rounding, still deterministic per seed; faster per step at the paper's size, docs/experiments/settings.md); "
+        "auto = on for embedded runs of >= compile_min_steps steps per stack "
         "(the paper's sizes: yes; smoke and demo: no) where a C++ compiler exists",
         choices=("off", "on", "auto"), effect="rounding")
-    compile_min_steps: int = param(20_000, "optimiser steps per stack from which compile = auto compiles (at ~3 ms "
-                                   "saved per step, 20k steps repay a slow compile)", min=1, effect="rounding")
+    compile_min_steps: int = param(20_000, "optimiser steps per stack from which compile = auto compiles (enough "
+                                   "steps for the per-step saving to repay the compile)", min=1, effect="rounding")
 
 
 @dataclass
@@ -202,9 +202,9 @@ class FederationSection:
     similarity_temperature: float = param(
         1.0, "T of eq 12's softmax over the similarity scores; with similarity_normalisation = zscore it counts in "
         "units of the round's std of sim_i (1: a client one std above the mean gets e times the weight of an average "
-        "one; chosen from paper-sized runs, 0.5 is sharper at twice the churn); with none it is eq 12's T on raw "
-        "cosines, where 0.01 kept weights selective at demo size only (raw cosines are 0.98-0.999; configs/paper.toml "
-        "uses 0.01); the paper gives no value", min=1e-8)
+        "one); with none it is eq 12's T on raw cosines, which lie close to 1, so only a small T (configs/paper.toml: "
+        "0.01) keeps the weights selective; the paper gives no value (the choice: "
+        "docs/experiments/validity-2026-12-15.md)", min=1e-8)
     uniform_mix: float = param(0.5, "alpha of eq 12: weight of the similarity softmax vs the uniform prior 1/N",
                                min=0.0, max=1.0)
     global_mix: float = param(1.0, "alpha of eq 14: 1 = overwrite local theta by the global one (FedAvg), "
@@ -215,8 +215,7 @@ class FederationSection:
     similarity_normalisation: str = param(
         "zscore", "scores fed to eq 12's softmax: none = sim_i as written (eq 12 exactly); zscore = sim_i "
         "standardised over the round's clients, (sim_i - mean) / std, so T counts in units of that round's spread "
-        "(scale-free: at the paper's size the spread of sim_i is ~0.004 and eq 12 with T 0.01 gave 6.92-7.00 effective "
-        "clients of 7, zscore with T 1 gave 5.5-6.7 with a stable order; docs/experiments/validity-2026-12-15.md)",
+        "and one T serves any spread of the cosines (docs/experiments/validity-2026-12-15.md)",
         choices=("none", "zscore"), paper="none")
     pretrain_per_seed: bool = param(
         True, "RL seed k of fdrl/fedavg/centralized uses representations pretrained with seed k (all seeds in one "
@@ -234,10 +233,11 @@ class FederationSection:
     embedded_workers: int = param(
         0, "processes the embedded engine splits the clients over (one batched stack and one torch thread each; "
         "results are bit-identical for any value); 0 = auto: one per usable CPU core, at most one per client, for "
-        "CPU runs of >= auto_workers_min_steps planned steps per stack, else 1 (paper-sized pretraining on this "
-        "2-core box: 2 workers 1.41x one, compiled; on a busy machine set 1)", min=0, effect="execution")
+        "CPU runs of >= auto_workers_min_steps planned steps per stack, else 1 (on a machine busy with other work "
+        "set 1: the workers would wait for cores; docs/experiments/settings.md)", min=0, effect="execution")
     auto_workers_min_steps: int = param(5_000, "planned optimiser steps per stack from which embedded_workers = 0 "
-                                        "starts worker processes (a worker's start costs ~5 s)", min=1,
+                                        "starts worker processes (below it a worker's start costs more than it "
+                                        "saves)", min=1,
                                         effect="execution")
     client_cpus: int = param(1, "CPUs per virtual client in the Flower simulation engine (Ray); more than the "
                              "machine has hangs Ray, so it is capped at the machine's count", min=1, effect="execution")
@@ -270,8 +270,8 @@ class RLSection:
                                  "1e-3)", source="literature", min=0.0)
     actor_preactivation_penalty: float = param(
         0.1, "lambda of lambda * mean(u^2) added to the actor loss, u = the actor's pre-tanh output (0 = TD3 as "
-        "written); keeps tanh from saturating: learning check to 100k, one seed, 0.1 vs 0: drawer-close 90-100% from "
-        "30k vs from 80k, window-open 40-80% from 70k vs 0-10%, reach and drawer-open alike (docs/rl.md)", min=0.0,
+        "written); keeps the actor's tanh from saturating, where that action dimension stops learning (docs/rl.md; "
+        "learning checks: docs/experiments/rl-learning-checks.md)", min=0.0,
         paper=0.0)
     learning_starts: int = param(5_000, "uniform-random warm-up steps before the policy acts and updates", min=0)
     buffer_size: int = param(1_000_000, "replay buffer capacity (Fujimoto et al. 2018)", source="literature", min=1)
@@ -281,14 +281,14 @@ class RLSection:
         "value (each method is its own trainer)", min=0, effect="execution")
     env_workers: int = param(
         0, "processes that step the agents' training and evaluation environments (shared-memory actions and "
-        "observations, fdrl.rl.vecenv); 1 = in the trainer's own process; 0 = auto: 1 on the CPU (rl.parallel_methods "
-        "already gives each core a trainer; 2 workers measured 0.81-1.12x of in-process on this 2-core box, "
-        "docs/scaling.md), one per usable core but the trainer's on a GPU; results are identical for any value",
+        "observations, fdrl.rl.vecenv); 1 = in the trainer's own process; 0 = auto: 1 on the CPU, where "
+        "rl.parallel_methods already gives each core a trainer (docs/scaling.md), one per usable core but the "
+        "trainer's on a GPU; results are identical for any value",
         min=0, effect="execution")
     reward_scale: float = param(
-        1.0, "multiplier on rewards stored in the replay buffer (1 = TD3 as written); 0.1 lowered tanh saturation of "
-        "the actor (window-open 100% -> 47% of |a|>0.99 at 20k steps) but not success within 25k steps (1 seed; "
-        "benchmarks/learning_check.py)", min=0.0, paper=1.0)
+        1.0, "multiplier on rewards stored in the replay buffer (1 = TD3 as written; Adam's steps do not scale "
+        "with the reward, so a smaller scale changes little: docs/experiments/rl-learning-checks.md)", min=0.0,
+        paper=1.0)
     eval_every: int = param(5_000, "steps between evaluations: the paper does not state it; Table 2's AUC Std = "
                             "28.0 x Mean Seed Std in every row means 28 checkpoints = 70% of 40, i.e. one every "
                             "5,000 of 200,000 steps", source="inferred", min=1)
@@ -296,9 +296,9 @@ class RLSection:
     checkpoint_every: int = param(20_000, "steps between checkpoints of agents, optimisers, buffers and RNGs", min=1,
                                   effect="execution")
     precision: str = param("fp32", "matmul precision of TD3 updates: fp32 or bf16 (autocast, weights cast once per "
-                           "step; acting and evaluation stay fp32); bf16 measured 2.1x less CPU per update at 21 "
-                           "agents on this 2-core AMX CPU (docs/rl.md); learning: a 20k->25k continuation (then with "
-                           "bf16 acting) matched fp32 on 6 of 8 agents (1 seed), not yet shown equivalent",
+                           "step; acting and evaluation stay fp32); bf16 is cheaper per update on CPUs with bf16 "
+                           "units and not yet shown to learn as fp32 does (docs/experiments/rl-throughput.md, "
+                           "rl-learning-checks.md)",
                            choices=("fp32", "bf16"))
     terminate_on_success: bool = param(False, "end a training episode at its first success and treat it as "
                                        "terminal in the TD target (MetaWorld's optional termination; the paper's "

@@ -114,7 +114,7 @@ def collect_episodes(task: str, cfg: CollectSection, seed: int, episode_steps: i
     The same ``(task, cfg, seed)`` gives identical arrays: the environment is seeded through
     ``gym.make(..., seed=)`` and actions and noise come from one ``numpy`` generator. ``env`` may be a
     fresh ``make_env(task, client_seed(seed, task), episode_steps)`` made by the caller (benchmarks do,
-    to time stepping apart from MetaWorld's ~2 s environment construction).
+    to time stepping apart from MetaWorld's slow environment construction).
     """
     env_seed = client_seed(seed, task)
     env = make_env(task, env_seed, episode_steps) if env is None else env

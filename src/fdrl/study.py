@@ -22,7 +22,7 @@ RESULTS/                     committed, laid out as a run directory (fdrl.evalua
 ```
 
 Data: a pretrain chunk collects the offline datasets into its own run directory (deterministic from
-``run.seed``: ~25 s for seven clients at paper size). A train chunk needs none (TD3 learns from the
+``run.seed``, and short next to a pretraining). A train chunk needs none (TD3 learns from the
 environment); its encoders are copied from RESULTS, not from another chunk's directory, so a train chunk
 runs on any machine that has the committed tree. Agent results do not depend on which other agents train
 beside them, so a study's numbers equal one run directory's.

@@ -9,7 +9,7 @@ parameters carry the names of ``representation.networks.mlp`` (``net.0.weight``,
 ``compute_dtype`` (``torch.bfloat16`` for ``rl.precision = bf16``): the module keeps a copy of its weights in
 that dtype, recast only after a parameter changed in place (its version counter: optimiser steps, Polyak);
 ``gradients`` differentiates through the copies and casts back. Under bf16 autocast every matmul would
-otherwise cast its fp32 weights again (measured: ~17% of a critic update).
+otherwise cast its fp32 weights again, a large share of a critic update (docs/experiments/settings.md).
 """
 
 from __future__ import annotations

@@ -10,10 +10,9 @@ of tensors: eagerly it is the reference (client i in a stack equals client i alo
 loops around the matmuls. Compiled results equal eager ones to float rounding, not bit for bit (inductor
 fuses and reorders the arithmetic; ``tests/test_representation_compile.py`` measures the deviation).
 
-Measured against the former hand-derived-gradient step in the same process (7 clients, batch 128, one
-thread, loaded 2-core box; ``benchmarks/representation_throughput.py`` docstring): compiled, this step takes
-1.05-1.07x its time, so the hand path was deleted (issue 15); eagerly ~1.45-1.6x its CPU time (autograd's
-graph and allocations), which the Flower engine and short runs pay.
+Compiled, this step costs about what the former hand-derived gradients did, so they were deleted (issue 15);
+eagerly it pays autograd's graph and allocations, as the Flower engine and short runs do (the measurements:
+docs/experiments/settings.md, ``benchmarks/representation_throughput.py``).
 """
 
 from __future__ import annotations

@@ -42,7 +42,7 @@ def env_workers(setting: int, agents: int, device: str | object) -> int:
     """Environment worker processes for ``agents`` agents; 1 = step them in this process.
 
     ``setting`` is ``rl.env_workers``; 0 (auto) = in this process on a CPU, where ``rl.parallel_methods`` already
-    gives every core a trainer and two workers measured no faster on this 2-core box (docs/scaling.md), and on a
+    gives every core a trainer, so workers would only compete for it (docs/scaling.md), and on a
     GPU one worker per usable core but the trainer's own (in this process when that leaves fewer than two).
     Never more workers than agents.
     """
