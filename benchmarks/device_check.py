@@ -175,7 +175,7 @@ def slice_(args) -> None:
             t, c = time.perf_counter(), time.process_time()
             trainer.env_step()
             if trainer.step > cfg.rl.learning_starts:
-                trainer.train_step()
+                trainer.gradient_step()
             sync()
             phase = "warmup" if trainer.step <= cfg.rl.learning_starts else "train"
             phases[phase] += time.perf_counter() - t

@@ -109,7 +109,7 @@ def our_trainer(agents: int, precision: str, env_workers: int = 1, size: str = "
     for _ in range(WARMUP + 20):
         trainer.env_step()
         if trainer.step > WARMUP:
-            trainer.train_step()
+            trainer.gradient_step()
     return trainer
 
 
@@ -137,7 +137,7 @@ def time_ours(trainer, steps: int) -> Sample:
         t0 = time.perf_counter()
         trainer.env_step()
         t, t1 = time.process_time(), time.perf_counter()
-        trainer.train_step()
+        trainer.gradient_step()
         update_cpu += time.process_time() - t
         if trainer.td3.device.type == "cuda":
             torch.cuda.synchronize()

@@ -9,7 +9,7 @@ Per update, z(s) and z(s') are computed once. The critic target uses z(s', a~) w
 action a~ (Algorithm 2 line 17); the actor loss uses z(s, pi(s)) (line 20), so the actor's gradient flows
 through the frozen F_phi into the action while F_phi's own parameters stay constant. The actor loss adds
 lambda mean(u^2) on its pre-tanh output u (``rl.actor_preactivation_penalty``, ours 0.1, 0 = TD3 as
-written), which keeps tanh from saturating (docs/rl.md, learning check).
+written), which keeps tanh from saturating (docs/rl.md; docs/experiments/rl-learning-checks.md).
 
 The ``local`` baseline trains its representation end to end (``fdrl.rl.local``): its own Adam at
 ``representation.learning_rate`` steps E_theta and F_phi with the gradient of the TD loss plus eq 1-8 on

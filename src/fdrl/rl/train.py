@@ -166,7 +166,7 @@ class BatchedTrainer:
         draws = [self.offline.draw(k, rng, self.buffer.size) for k, rng in enumerate(self.rngs)]
         return self.offline.gather(draws, self.buffer)
 
-    def train_step(self) -> None:
+    def gradient_step(self) -> None:
         """One batched TD3 update of every agent on its own minibatch (and, for ``local``, its offline rows)."""
         batch, noise = self.sample_minibatch()
         representation_batch = None if self.offline is None else self.sample_representation_batch()
@@ -236,7 +236,7 @@ class BatchedTrainer:
         while self.step < end:
             self.env_step()
             if self.step > cfg.learning_starts:
-                self.train_step()
+                self.gradient_step()
             if self.step % cfg.eval_every == 0:
                 self.record_evaluation()
             if self.checkpoint_path is not None and (self.step % cfg.checkpoint_every == 0
