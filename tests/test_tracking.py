@@ -12,9 +12,9 @@ import pytest
 
 from fdrl.config import load_config, to_dict
 
-TRAIN = ["train", "--preset", "smoke", "--method", "raw", "--set", "run.tasks=reach-v3",
+SMOKE = ["--preset", "smoke", "--set", "run.tasks=reach-v3", "--set", "run.methods=raw,local",
          "--set", "run.episode_steps=50", "--set", "rl.total_steps=200", "--set", "rl.learning_starts=50",
-         "--set", "rl.eval_every=100", "--set", "rl.checkpoint_every=200"]
+         "--set", "rl.eval_every=100", "--set", "rl.checkpoint_every=200", "--set", "rl.parallel_methods=2"]
 
 
 def _fdrl(args: list[str], env: dict[str, str], prelude: str = "") -> subprocess.CompletedProcess:
@@ -39,32 +39,34 @@ def _wandb_records(run_dir: Path) -> list[dict]:
 
 
 def test_offline_run_mirrors_every_tensorboard_scalar_and_the_config(tmp_path):
+    """``fdrl train --track`` of two methods in two worker processes (``rl.parallel_methods``): the workers'
+    scalars reach the main process's W&B run, each under its TensorBoard directory."""
     pytest.importorskip("wandb")
     out, wandb_dir = tmp_path / "run", tmp_path / "wandb-dir"
-    result = _fdrl([*TRAIN, "--out", str(out), "--track", "--wandb-project", "fdrl-test"],
-                   {"WANDB_MODE": "offline", "WANDB_DIR": str(wandb_dir), "WANDB_API_KEY": ""})
+    env = {"WANDB_MODE": "offline", "WANDB_DIR": str(wandb_dir), "WANDB_API_KEY": ""}
+    assert _fdrl(["collect", *SMOKE, "--out", str(out)], env).returncode == 0  # local's offline dataset
+    result = _fdrl(["train", *SMOKE, "--out", str(out), "--track", "--wandb-project", "fdrl-test"], env)
     assert result.returncode == 0, result.stderr
-    assert "tracking: W&B run run-train-raw (offline)" in result.stdout
+    assert "tracking: W&B run run-train (offline)" in result.stdout
     (run_dir,) = (wandb_dir / "wandb").glob("offline-run-*")
     records = _wandb_records(run_dir)
 
-    history: dict[tuple[str, int], float] = {}
-    prefix = "rl/raw/reach-v3/seed0/"
-    for record in records:
-        if record["type"] == "history":
-            item = record["history"]["item"]
-            step = item[prefix + "step"]
-            history.update({(key.removeprefix(prefix), step): value for key, value in item.items()
-                            if key.startswith(prefix) and key != prefix + "step"})
-    scalars = _tensorboard_scalars(out / "tensorboard" / "rl" / "raw" / "reach-v3" / "seed0")
-    assert {step for _, step in scalars} == {100, 200}  # two evaluations, so two logged windows
-    assert "loss/critic_loss" in {tag for tag, _ in scalars}
-    assert history.keys() == scalars.keys()
-    for key, value in scalars.items():  # TensorBoard stores float32
-        assert history[key] == pytest.approx(value, rel=1e-6, abs=1e-6), key
+    for method in ("raw", "local"):
+        prefix = f"rl/{method}/reach-v3/seed0/"
+        history: dict[tuple[str, int], float] = {}
+        for item in (r["history"]["item"] for r in records if r["type"] == "history"):
+            if prefix + "step" in item:
+                history.update({(key.removeprefix(prefix), item[prefix + "step"]): value for key, value in item.items()
+                                if key.startswith(prefix) and key != prefix + "step"})
+        scalars = _tensorboard_scalars(out / "tensorboard" / "rl" / method / "reach-v3" / "seed0")
+        assert {step for _, step in scalars} == {100, 200}  # two evaluations, so two logged windows
+        assert "loss/critic_loss" in {tag for tag, _ in scalars}
+        assert history.keys() == scalars.keys(), method
+        for key, value in scalars.items():  # TensorBoard stores float32
+            assert history[key] == pytest.approx(value, rel=1e-6, abs=1e-6), (method, key)
 
     (run,) = [r["run"] for r in records if r["type"] == "run"]
-    assert run["project"] == "fdrl-test" and run["display_name"] == "run-train-raw"
+    assert run["project"] == "fdrl-test" and run["display_name"] == "run-train"
     config = run["config"]["update"]
     expected = to_dict(load_config(None, [], file=out / "config.toml"))
     assert {section: config[section] for section in expected} == json.loads(json.dumps(expected))
@@ -73,7 +75,7 @@ def test_offline_run_mirrors_every_tensorboard_scalar_and_the_config(tmp_path):
 
 def test_track_without_wandb_is_one_line_error_naming_the_extra(tmp_path):
     out = tmp_path / "run"
-    result = _fdrl([*TRAIN, "--out", str(out), "--track"], {}, prelude="sys.modules['wandb'] = None; ")
+    result = _fdrl(["train", *SMOKE, "--out", str(out), "--track"], {}, prelude="sys.modules['wandb'] = None; ")
     assert result.returncode == 2
     assert "pip install 'fdrl[track]'" in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1 and "Traceback" not in result.stderr

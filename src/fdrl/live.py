@@ -4,7 +4,7 @@
 round, aggregation weights, and per RL agent its success and return, the mean of every loss term over each
 evaluation window, environment steps per second and the run's hyperparameters (the resolved config, as text).
 Writers are cached per directory; ``close_all`` flushes. A mirror (``add_mirror``, e.g. ``fdrl.tracking``'s
-Weights & Biases run) receives every ``log_scalars`` call as well, in the process that makes it.
+Weights & Biases run) receives every ``log_scalars`` call as well, a parallel method's worker's included.
 """
 
 from __future__ import annotations
@@ -37,8 +37,18 @@ def log_scalars(directory: Path, step: int, scalars: dict[str, float]) -> None:
     for tag, value in scalars.items():
         w.add_scalar(tag, float(value), global_step=int(step))
     w.flush()
+    mirror_scalars(directory, step, scalars)
+
+
+def mirror_scalars(directory: Path, step: int, scalars: dict[str, float]) -> None:
+    """Send one ``log_scalars`` call to every mirror of this process (``fdrl.rl.parallel`` relays a worker's)."""
     for mirror in _mirrors:
-        mirror(directory, int(step), {tag: float(value) for tag, value in scalars.items()})
+        mirror(Path(directory), int(step), {tag: float(value) for tag, value in scalars.items()})
+
+
+def mirrored() -> bool:
+    """Whether this process has a mirror (so worker processes should relay their scalars to it)."""
+    return bool(_mirrors)
 
 
 def add_mirror(mirror: Mirror) -> None:

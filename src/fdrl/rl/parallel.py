@@ -4,7 +4,8 @@ Each method is its own batched trainer with its own checkpoint, seeds and files,
 side by side changes no result; it only uses the cores that one trainer (one torch thread) leaves idle.
 ``rl.parallel_methods`` = 0 (auto) runs one worker per usable core, at most one per method, on the CPU;
 1 runs the methods one after another in this process. Workers report progress through a queue (the
-CLI still owns the output) and die with this process (``fdrl.workers.WorkerPool``).
+CLI still owns the output), and their TensorBoard scalars too where this process mirrors them
+(``fdrl.live.mirrored``, e.g. to W&B), and die with this process (``fdrl.workers.WorkerPool``).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_EXCEPTION, wait
 
+from fdrl import live
 from fdrl.config import Config
 from fdrl.layout import RunLayout
 from fdrl.progress import Progress
@@ -54,7 +56,8 @@ def train_methods(train: TrainStage, config: Config, layout: RunLayout, methods:
     relay.start()
     clean = False
     try:
-        with WorkerPool(workers, initializer=_init_worker, initargs=(config.run.torch_threads or 1, events)) as pool:
+        with WorkerPool(workers, initializer=_init_worker, initargs=(config.run.torch_threads or 1, events,
+                                                                         live.mirrored())) as pool:
             futures = [pool.submit(_train_one, train, config, layout, m) for m in methods]
             done, _ = wait(futures, return_when=FIRST_EXCEPTION)
             failed = [f for f in futures if f in done and f.exception() is not None]
@@ -102,12 +105,14 @@ _EVENTS = None
 """This worker's progress queue (set by ``_init_worker``)."""
 
 
-def _init_worker(threads: int, events) -> None:
+def _init_worker(threads: int, events, mirror: bool) -> None:
     global _EVENTS
     import torch
 
     torch.set_num_threads(threads)
     _EVENTS = events
+    if mirror:  # relay every TensorBoard scalar to the main process's mirrors
+        live.add_mirror(lambda directory, step, scalars: events.put(("scalars", str(directory), step, scalars)))
 
 
 def _train_one(train: TrainStage, config: Config, layout: RunLayout, method: str) -> tuple[bool, float]:
@@ -120,7 +125,7 @@ def _train_one(train: TrainStage, config: Config, layout: RunLayout, method: str
 
 
 def _relay(events, progress: Progress) -> None:
-    """Main process: replay the workers' progress calls until the ``None`` sentinel."""
+    """Main process: replay the workers' progress calls and mirrored scalars until the ``None`` sentinel."""
     while True:
         try:
             event = events.get(timeout=1.0)
@@ -129,4 +134,7 @@ def _relay(events, progress: Progress) -> None:
         if event is None:
             return
         kind, *args = event
-        getattr(progress, kind)(*args)
+        if kind == "scalars":
+            live.mirror_scalars(*args)
+        else:
+            getattr(progress, kind)(*args)
