@@ -44,8 +44,8 @@ def test_smoke_run_writes_every_report_file(smoke_run):
     with open(report / "tables" / "stability.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
     assert {(r["method"], r["task"]) for r in rows} == {(m, t) for m in config.run.methods for t in config.run.tasks}
-    for r in rows:
-        assert 0.0 <= float(r["final_success"]) <= 100.0
+    for r in rows:  # one seed of one evaluation episode (smoke): 0 or 100 percent
+        assert float(r["final_success"]) in (0.0, 100.0)
     summary = json.loads((report / "summary.json").read_text())
     assert {w["method"] for w in summary["aggregation"]} >= {"fdrl", "fedavg"}
     assert all(w["rounds"] == config.federation.rounds for w in summary["aggregation"])

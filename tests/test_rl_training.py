@@ -162,7 +162,8 @@ def test_train_stage_of_each_method_writes_its_results(encoder_run, method):
         rows = _rows(layout.rl(method, task, 0) / "results.csv")
         assert list(rows[0]) == ["method", "task", "seed", "step", "success", "return"]
         assert [(r["method"], r["task"], r["seed"], r["step"]) for r in rows] == [(method, task, "0", "100")]
-        assert 0.0 <= float(rows[0]["success"]) <= 100.0 and np.isfinite(float(rows[0]["return"]))
+        # one evaluation episode (TINY): success is 0 or 100 percent, not a fraction or a mean over steps
+        assert float(rows[0]["success"]) in (0.0, 100.0) and np.isfinite(float(rows[0]["return"]))
     assert (layout.tensorboard / "rl" / method / TASKS[0] / "seed0").is_dir()
     assert stage.train(cfg, layout, method) is False
 
