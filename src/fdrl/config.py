@@ -300,6 +300,19 @@ class RLSection:
                            "agents on this 2-core AMX CPU (docs/rl.md); learning: a 20k->25k continuation (then with "
                            "bf16 acting) matched fp32 on 6 of 8 agents (1 seed), not yet shown equivalent",
                            choices=("fp32", "bf16"))
+    update_graph: str = param(
+        "off", "how the TD3 update runs (fdrl.rl.graph): off = the networks' modules, eagerly; compile = the update as "
+        "one function of fixed tensors (static shapes, Adam and Polyak inside) under torch.compile (inductor; on a GPU "
+        "mode reduce-overhead, i.e. with CUDA graphs; needs a C++ compiler on the CPU; 40-100 s to compile here); "
+        "cudagraph = that function's eager kernels recorded once into CUDA graphs and replayed (GPU only); compile "
+        "equals off to float rounding (tests/test_update_graph.py), the function run eagerly equals off bit for bit; "
+        "local stays eager (its encoder trains on offline rows)", choices=("off", "compile", "cudagraph"),
+        effect="rounding")
+    device_sampling: bool = param(
+        False, "draw each agent's minibatch indices and target smoothing noise on the device, as a counter-based "
+        "function of its seed and update number (fdrl.rl.sampling: no generator state, no host-to-device copy, inside "
+        "the update's graph), instead of from its numpy generator; the same distributions, other numbers: changes "
+        "results (warm-up actions, exploration noise and local's offline rows stay on the host generator)")
     terminate_on_success: bool = param(False, "end a training episode at its first success and treat it as "
                                        "terminal in the TD target (MetaWorld's optional termination; the paper's "
                                        "episodes are \"capped at 500 environment steps\", section 4.1)", paper=False)

@@ -54,9 +54,9 @@ class StackedReplayBuffer:
         self.position = (self.position + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
 
-    def sample(self, indices: np.ndarray) -> Batch:
-        """The rows ``indices [K, B]`` (agent k's row indices in ``indices[k]``)."""
-        idx = torch.as_tensor(indices, device=self.device)
+    def sample(self, indices: np.ndarray | torch.Tensor) -> Batch:
+        """The rows ``indices [K, B]`` (agent k's row indices in ``indices[k]``; a host array or a device tensor)."""
+        idx = indices if isinstance(indices, torch.Tensor) else torch.as_tensor(indices, device=self.device)
         rows = self.table.index_select(0, (idx + self._offsets).reshape(-1)).view(*idx.shape, -1)
         return Batch(*(rows[..., self.columns[k]] for k in FIELDS))
 

@@ -29,14 +29,16 @@ class TwinCritic(nn.Module):
         self.net = StackedMLP.seeded([*generators_q1, *generators_q2], [in_features, *hidden, 1],
                                      compute_dtype=compute_dtype)
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``x [K, B, in] -> (q1 [K, B], q2 [K, B])``."""
-        q = self.net(x.repeat(2, 1, 1)).squeeze(-1)
+    def forward(self, x: torch.Tensor, params: Sequence[torch.Tensor] | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``x [K, B, in] -> (q1 [K, B], q2 [K, B])``; ``params`` in place of the weights (``StackedMLP.forward``)."""
+        q = self.net(x.repeat(2, 1, 1), params).squeeze(-1)
         return q[: self.agents], q[self.agents :]
 
-    def q1(self, x: torch.Tensor) -> torch.Tensor:
+    def q1(self, x: torch.Tensor, params: Sequence[torch.Tensor] | None = None) -> torch.Tensor:
         """The first critics only: ``x [K, B, in] -> q1 [K, B]``."""
-        return self.net(x, [p[: self.agents] for p in self.net.weights()]).squeeze(-1)
+        params = self.net.weights() if params is None else params
+        return self.net(x, [p[: self.agents] for p in params]).squeeze(-1)
 
 
 def agent_generators(seeds: Sequence[int], stream: int) -> list[torch.Generator]:

@@ -21,6 +21,7 @@ from __future__ import annotations
 import contextlib
 import copy
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import torch
 
@@ -58,6 +59,20 @@ def polyak_update(params: Sequence[torch.Tensor], target_params: Sequence[torch.
 def per_agent_mse(prediction: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Mean squared error over the minibatch of each agent: ``[K, B], [K, B] -> [K]``."""
     return (prediction - target).pow(2).mean(dim=1)
+
+
+class Weights(NamedTuple):
+    """The tensors an update computes with, in place of the modules' own (``fdrl.rl.graph``'s functional update):
+    each a list in ``parameters()`` order, already in the compute dtype."""
+
+    actor: list[torch.Tensor]
+    critic: list[torch.Tensor]
+    actor_target: list[torch.Tensor]
+    critic_target: list[torch.Tensor]
+
+
+NO_WEIGHTS = Weights(None, None, None, None)
+"""The modules' own weights (``StackedMLP.weights()``): the eager update."""
 
 
 class BatchedTD3:
@@ -165,11 +180,13 @@ class BatchedTD3:
             losses |= actor_terms
         return losses
 
-    def critic_loss(self, batch: Batch, target_noise: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def critic_loss(self, batch: Batch, target_noise: torch.Tensor, weights: Weights = NO_WEIGHTS
+                    ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """(critic loss [K], z(s)), lines 13-18.
 
         z(s) and z(s') are computed once per update; with a frozen representation no graph is built for them.
         For ``local`` z(s) keeps its graph (the TD loss reaches E_theta and F_phi); the target's z(s') does not.
+        ``weights``: tensors in place of the networks' own (``Weights``).
         """
         cfg = self.cfg
         s, a, r, s_next, done = batch
@@ -178,12 +195,13 @@ class BatchedTD3:
                 z = self.embed(s)
             with torch.no_grad():
                 z_next = self.embed(s_next)
-                a_next = smoothed_target_action(self.actor_target(self.actor_input(s_next, z_next)), target_noise,
-                                                cfg.target_noise_clip)
-                q1_next, q2_next = self.critic_target(self.critic_input(s_next, a_next, z_next))
+                a_next = smoothed_target_action(self.actor_target(self.actor_input(s_next, z_next),
+                                                                  weights.actor_target),
+                                                target_noise, cfg.target_noise_clip)
+                q1_next, q2_next = self.critic_target(self.critic_input(s_next, a_next, z_next), weights.critic_target)
                 y = td3_target(r, done, q1_next.float(), q2_next.float(), cfg.gamma)
 
-            q1, q2 = self.critic(self.critic_input(s, a, z))
+            q1, q2 = self.critic(self.critic_input(s, a, z), weights.critic)
             critic_loss = per_agent_mse(q1.float(), y) + per_agent_mse(q2.float(), y)
         return critic_loss, z
 
@@ -193,7 +211,8 @@ class BatchedTD3:
         n = len(self.critic_params)
         return grads[:n], grads[n:]
 
-    def actor_loss(self, s: torch.Tensor, z: torch.Tensor | None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    def actor_loss(self, s: torch.Tensor, z: torch.Tensor | None, weights: Weights = NO_WEIGHTS
+                   ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Per-agent actor loss [K] and its terms: -Q1(s, pi(s)) (line 20) + lambda mean(u^2).
 
         Q1 sees [s, pi(s), z(s), z(s, pi(s))] with z(s) detached. ``u`` is the actor's pre-tanh output
@@ -204,8 +223,8 @@ class BatchedTD3:
         """
         with self._autocast():
             z_actor = None if z is None else z.detach()
-            u = self.actor.pre_activation(self.actor_input(s, z_actor))
-            q_loss = -self.critic.q1(self.critic_input(s, torch.tanh(u), z_actor))
+            u = self.actor.pre_activation(self.actor_input(s, z_actor), weights.actor)
+            q_loss = -self.critic.q1(self.critic_input(s, torch.tanh(u), z_actor), weights.critic)
             q_loss = q_loss.float().mean(dim=1)
         preactivation = u.float().pow(2).mean(dim=(1, 2))
         penalty = self.cfg.actor_preactivation_penalty

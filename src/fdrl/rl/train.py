@@ -3,7 +3,9 @@
 Every agent owns its environments (training and evaluation), its replay rows and a numpy generator
 from which all of its randomness is drawn (warm-up actions, exploration noise, minibatch indices,
 target smoothing noise, and for ``local`` the offline rows, pairs and wrong actions of eq 1-8), so
-agent k behaves exactly as it would alone with the same seed.
+agent k behaves exactly as it would alone with the same seed. With ``rl.device_sampling`` the minibatch
+indices and target noise come instead from the agent's counter-based stream on the device (``fdrl.rl.sampling``),
+which keeps that property; with ``rl.update_graph`` the update runs compiled or as CUDA graphs (``fdrl.rl.graph``).
 
 The environments are stepped in this process or, with ``rl.env_workers`` >= 2, in worker processes
 (``fdrl.rl.vecenv``); either gives the same transitions and results. A trainer that made workers must be
@@ -32,7 +34,9 @@ from fdrl.io import atomic_path, write_text
 from fdrl.live import LossWindow, log_scalars
 from fdrl.progress import NULL_PROGRESS, Progress
 from fdrl.rl.buffer import Batch, StackedReplayBuffer
+from fdrl.rl.graph import GraphedUpdate
 from fdrl.rl.local import OfflineData, RepresentationBatch
+from fdrl.rl.sampling import agent_keys, draws
 from fdrl.rl.td3 import BatchedTD3
 from fdrl.rl.vecenv import env_workers, make_envs
 
@@ -94,6 +98,11 @@ class BatchedTrainer:
         self.reward_scale = np.full(K, cfg.reward_scale, np.float32)  # per agent (the learning check varies it)
         self.buffer = StackedReplayBuffer(K, min(cfg.buffer_size, cfg.total_steps), OBS_DIM, ACTION_DIM, td3.device)
         self.rngs = [np.random.default_rng(a.seed) for a in agents]
+        # rl.device_sampling: minibatch indices and target noise from counter-based streams on the device
+        self.keys = agent_keys([a.seed for a in agents], td3.device) if cfg.device_sampling else None
+        # rl.update_graph: the update as one function of fixed tensors, compiled or recorded (local stays eager)
+        self.graphed = (GraphedUpdate(td3, self.buffer, cfg.update_graph, cfg.device_sampling, [a.seed for a in agents])
+                        if cfg.update_graph != "off" and not td3.trains_representation else None)
         specs = {"train": [(a.task, a.env_seed) for a in agents], "eval": [(a.task, a.eval_seed) for a in agents]}
         self.envs = make_envs(specs, episode_steps, env_workers(cfg.env_workers, K, td3.device))
         self.step = 0
@@ -152,12 +161,21 @@ class BatchedTrainer:
         if len(ended):
             self.obs[ended] = self._reset(ended)
 
-    def sample_minibatch(self) -> tuple[Batch, torch.Tensor]:
-        """Each agent's minibatch and target smoothing noise [K, B, 4], drawn from its own generator."""
-        B = self.cfg.batch_size
+    def draw_minibatch(self) -> tuple[np.ndarray | torch.Tensor, torch.Tensor]:
+        """Each agent's minibatch indices [K, B] and target smoothing noise [K, B, 4]: from its own generator, or
+        (``rl.device_sampling``) from its counter-based stream at this update's number."""
+        B, device = self.cfg.batch_size, self.td3.device
+        if self.keys is not None:
+            counter = torch.tensor(self.td3.updates, dtype=torch.int64, device=device)
+            size = torch.tensor(self.buffer.size, dtype=torch.int64, device=device)
+            return draws(self.keys, counter, size, B, ACTION_DIM, self.cfg.target_noise)
         indices = np.stack([rng.integers(0, self.buffer.size, B) for rng in self.rngs])
         noise = np.stack([rng.standard_normal((B, ACTION_DIM), dtype=np.float32) for rng in self.rngs])
-        noise = torch.as_tensor(noise * np.float32(self.cfg.target_noise), device=self.td3.device)
+        return indices, torch.as_tensor(noise * np.float32(self.cfg.target_noise), device=device)
+
+    def sample_minibatch(self) -> tuple[Batch, torch.Tensor]:
+        """Each agent's minibatch and target smoothing noise [K, B, 4] (``draw_minibatch``)."""
+        indices, noise = self.draw_minibatch()
         return self.buffer.sample(indices), noise
 
     def sample_representation_batch(self) -> RepresentationBatch:
@@ -168,6 +186,11 @@ class BatchedTrainer:
 
     def train_step(self) -> None:
         """One batched TD3 update of every agent on its own minibatch (and, for ``local``, its offline rows)."""
+        if self.graphed is not None:  # rl.update_graph: device-side draws happen inside the graph
+            indices, noise = (None, None) if self.keys is not None else self.draw_minibatch()
+            self.last_losses = self.graphed(indices, noise)
+            self.loss_window.add(self.last_losses)
+            return
         batch, noise = self.sample_minibatch()
         representation_batch = None if self.offline is None else self.sample_representation_batch()
         self.last_losses = self.td3.update(batch, noise, representation_batch)
