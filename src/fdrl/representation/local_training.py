@@ -298,11 +298,11 @@ class ClientStack:
         return [torch.as_tensor(np.stack(x, axis=1), device=self.device) for x in (s_idx, a_idx, r_idx)], mask
 
     @torch.no_grad()
-    def _step(self, tables: tuple[torch.Tensor, ...], indices: list[torch.Tensor], step: int, active: np.ndarray
-              ) -> torch.Tensor:
-        """One training step of every client (rows where ``active`` is False skip it); the losses [N, K]."""
-        step_size, bc2_sqrt = self.adam.scalars(self.cfg.learning_rate, active, self.device)
-        keep = torch.as_tensor(active, device=self.device)
+    def _step(self, tables: tuple[torch.Tensor, ...], indices: list[torch.Tensor], step: int,
+              scalars: tuple[torch.Tensor, torch.Tensor, torch.Tensor]) -> torch.Tensor:
+        """One training step of every client; the losses [N, K]. ``scalars``: the epoch's Adam step sizes, bias
+        corrections and step mask [S, N] on the device (rows where the mask is False skip the step)."""
+        step_size, bc2_sqrt, keep = (x[step] for x in scalars)
         fn = compiled_train_step() if self.compiled else train_step
         return fn(self.params, self.adam.exp_avg, self.adam.exp_avg_sq, step_size, bc2_sqrt, keep, tables,
                   tuple(idx[step] for idx in indices), len(list(self.encoder.parameters())), self.cfg,
@@ -320,8 +320,9 @@ class ClientStack:
             plans = [epoch_plan(len(d), self.cfg.batch_size, rng, self.cfg.pair_sampling)
                      for d, rng in zip(data, rngs, strict=True)]
             indices, mask = self._epoch_indices(plans, offsets, len(actions))
-            step_losses = [self._step((states, actions, rewards), indices, step, mask[step])
-                           for step in range(len(mask))]
+            scalars = (*self.adam.scalars(self.cfg.learning_rate, mask, self.device),
+                       torch.as_tensor(mask, device=self.device))
+            step_losses = [self._step((states, actions, rewards), indices, step, scalars) for step in range(len(mask))]
             table = torch.stack(step_losses).cpu().numpy().astype(np.float64)  # [S, N, K]
             for i, plan in enumerate(plans):
                 means = table[:len(plan.first), i].mean(axis=0)

@@ -97,13 +97,16 @@ class AdamState:
                    np.zeros(params[0].shape[0], np.int64))
 
     def scalars(self, lr: float, active: np.ndarray, device: torch.device | str) -> tuple[torch.Tensor, torch.Tensor]:
-        """Count one step for the ``active`` rows; their lr / (1 - b1^t) and sqrt(1 - b2^t), [N] each.
+        """Count one step for the ``active`` rows of each of S steps (``active`` [S, N]); their lr / (1 - b1^t) and
+        sqrt(1 - b2^t), [S, N] each, in one transfer to ``device`` (an epoch's steps at once: no host-to-device
+        copy, and so no wait for the device, inside the epoch's loop).
 
         Computed in float64 on the host from the per-row step counts t, then rounded to float32.
         """
         b1, b2 = self.betas
-        self.steps = self.steps + np.asarray(active, bool)
-        t = np.maximum(self.steps, 1).astype(np.float64)
+        counts = self.steps + np.cumsum(np.asarray(active, bool), axis=0)
+        self.steps = counts[-1].copy() if len(counts) else self.steps
+        t = np.maximum(counts, 1).astype(np.float64)
         return (torch.tensor(lr / (1.0 - b1 ** t), dtype=torch.float32, device=device),
                 torch.tensor(np.sqrt(1.0 - b2 ** t), dtype=torch.float32, device=device))
 
