@@ -3,6 +3,7 @@ JSON-lines file (``--results``) and prints them; ``predict`` turns them into the
 
     python benchmarks/device_check.py info
     python benchmarks/device_check.py throughput --device cuda --agents 21,105 --env-workers 1,15
+    python benchmarks/device_check.py graphs --device cuda --agents 21,105 --paths today,device-sampling,cudagraph
     python benchmarks/device_check.py pretrain --device cuda --rounds 2
     python benchmarks/device_check.py slice --device cuda --agents 105 --steps 6000 --eval-every 3000
     python benchmarks/device_check.py predict
@@ -106,6 +107,24 @@ def throughput(args) -> None:
             "setup_and_warmup_s": round(made_s, 1), "steps": args.steps, "repeats": args.repeats})
 
 
+def graphs(args) -> None:
+    """The TD3 update alone (no environments) at paper sizes per K and path: today's eager update with host draws,
+    the eager update with device draws, CUDA graphs and torch.compile (``rl.update_graph``; compile only for K in
+    ``--compile-agents``: each shape compiles for ~1 min). One record per (K, path), written as soon as it is timed,
+    so a section cut short keeps what it measured."""
+    import td3_throughput as bench
+
+    if args.tiny:
+        bench.SIZES["tiny"] = (TINY_RL, 50)
+    size = "tiny" if args.tiny else "paper"
+    compile_agents = {int(x) for x in args.compile_agents.split(",") if x}
+    for k in (int(x) for x in args.agents.split(",")):
+        paths = [p for p in args.paths.split(",") if p != "compile" or k in compile_agents]
+        for row in bench.updates_only([k], paths, args.device, args.precision, size, args.steps, args.repeats):
+            record(args.results, "graphs", {"device": args.device, "precision": args.precision, "size": size,
+                                            **row})
+
+
 def pretrain(args) -> None:
     """Wall seconds per federated round of the embedded runner (fdrl, every pretraining seed batched) on ``device``,
     at the paper's sizes (collection included once, timed separately)."""
@@ -157,7 +176,9 @@ def slice_(args) -> None:
     cfg = load_config(None, [*(TINY_RL if args.tiny else []), f"rl.total_steps={total}",
                              f"rl.learning_starts={args.warmup}", f"rl.eval_every={args.eval_every}",
                              f"rl.eval_episodes={args.eval_episodes or (2 if args.tiny else PAPER['eval_episodes'])}",
-                             f"rl.env_workers={args.env_workers}", f"rl.precision={args.precision}"])
+                             f"rl.env_workers={args.env_workers}", f"rl.precision={args.precision}",
+                             f"rl.update_graph={args.update_graph}",
+                             f"rl.device_sampling={str(args.update_graph != 'off').lower()}"])
     agents = [AgentSpec("raw", TASKS[k % len(TASKS)], k // len(TASKS), 1000 + k, args.work / "slice" / str(k))
               for k in range(args.agents)]
     made = time.perf_counter()
@@ -191,7 +212,7 @@ def slice_(args) -> None:
     wall = time.perf_counter() - start
     record(args.results, "slice", {
         "device": args.device, "precision": args.precision, "agents": args.agents, "env_workers": trainer.envs.workers,
-        "threads": torch.get_num_threads(),
+        "update_graph": args.update_graph, "threads": torch.get_num_threads(),
         "warmup_steps": args.warmup, "train_steps": args.steps, "evaluations": evaluations,
         "eval_episodes": cfg.rl.eval_episodes, "episode_steps": episode, "setup_s": round(made, 1),
         "wall_s": round(wall, 1), "warmup_ms_per_step": round(1e3 * phases["warmup"] / max(args.warmup, 1), 3),
@@ -224,7 +245,8 @@ def predict(args) -> None:
                                           + (p["steps"] - p["learning_starts"]) * s["train_ms_per_step"] / 1e3
                                           + evaluations * eval_s)
         record(args.results, "predict", {
-            "from": f"slice K={s['agents']} W={s['env_workers']} {s['device']}", "batches": agents / s["agents"],
+            "from": f"slice K={s['agents']} W={s['env_workers']} {s['device']} update {s.get('update_graph', 'off')}",
+            "batches": agents / s["agents"],
             "collect_h": hours(collect_s), "pretrain_h": hours(pretrain_s), "train_h": hours(train_s),
             "protocol_h": hours(collect_s + pretrain_s + train_s)})
         for t in rows.get("throughput", []):
@@ -240,7 +262,7 @@ def predict(args) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("section", choices=("info", "throughput", "pretrain", "slice", "predict"))
+    parser.add_argument("section", choices=("info", "throughput", "graphs", "pretrain", "slice", "predict"))
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--results", type=Path, default=Path("runs/device-check/results.jsonl"))
     parser.add_argument("--work", type=Path, default=Path("runs/device-check"))
@@ -256,14 +278,18 @@ def main() -> None:
     parser.add_argument("--eval-every", type=int, default=3000)
     parser.add_argument("--eval-episodes", type=int, default=0, help="slice: 0 = the paper's 10 (2 with --tiny)")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--paths", default="today,device-sampling,cudagraph,compile",
+                        help="graphs: comma list of the update's paths (benchmarks/td3_throughput.py UPDATE_PATHS)")
+    parser.add_argument("--compile-agents", default="105", help="graphs: the K that compile (each ~1 min)")
+    parser.add_argument("--update-graph", default="off", help="slice: rl.update_graph (not off: device draws too)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     args.results.parent.mkdir(parents=True, exist_ok=True)
     args.work.mkdir(parents=True, exist_ok=True)
     if args.section == "slice":
         args.agents, args.env_workers = int(args.agents.split(",")[-1]), int(args.env_workers.split(",")[-1])
-    {"info": info, "throughput": throughput, "pretrain": pretrain, "slice": slice_, "predict": predict}[args.section](
-        args)
+    {"info": info, "throughput": throughput, "graphs": graphs, "pretrain": pretrain, "slice": slice_,
+     "predict": predict}[args.section](args)
 
 
 if __name__ == "__main__":

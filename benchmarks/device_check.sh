@@ -11,10 +11,15 @@
 #      would pull torch 2.13 over its own); MetaWorld & co. from .whl/ into .device-site/ only if not importable.
 #   2. tests: the `cuda`-marked tests (batched = single agents, resume bit-identical, bf16, env workers on the
 #      device) and tests/test_env_workers.py.
-#   3. throughput: agent-steps/s at K = 21 and 105, in-process and with W env workers (auto = cores - 1).
-#   4. pretrain: collection and fdrl pretraining rounds at the paper's sizes on the device.
-#   5. slice: all 105 agents (raw TD3, paper sizes) for 1k warm-up + 5k update steps, 2 evaluations of 10 episodes.
-#   6. predict: the paper protocol's time extrapolated from 3-5 (docs/scaling.md).
+#      The tests include the update as CUDA graphs / compiled (rl.update_graph) with device draws (rl.device_sampling):
+#      graphed = eager, batched = single, resume bit-identical, bf16; and a pretraining round on the device.
+#   3. graphs: the TD3 update alone at K = 21 and 105: today's path (host draws, eager), device draws, CUDA graphs,
+#      torch.compile (mode reduce-overhead; K = 105 only: a compile per shape costs ~1 min).
+#   4. throughput: agent-steps/s at K = 21 and 105, in-process and with W env workers (auto = cores - 1).
+#   5. pretrain: collection and fdrl pretraining rounds at the paper's sizes on the device.
+#   6. slice: all 105 agents (raw TD3, paper sizes) for 1k warm-up + 3k update steps, 1 evaluation of 10 episodes,
+#      with the update as CUDA graphs if section 3 timed them (else eager).
+#   7. predict: the paper protocol's time extrapolated from 4-6 (docs/scaling.md).
 # Results: runs/device-check/results.jsonl (one JSON object per line; copied to $OUT when set, with the log).
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -104,6 +109,8 @@ if [ $DRY = 1 ]; then
   DEVICE=cpu
   section tests 120 "$PY" -m pytest -q -p no:cacheprovider -m "cuda or not slow" tests/test_cuda.py \
     tests/test_env_workers.py -k "cuda or auto"
+  section graphs 200 "${CHECK[@]}" graphs --tiny --device $DEVICE --agents 3 --paths today,device-sampling,compile \
+    --compile-agents 3 --steps 10 --repeats 1
   section throughput 120 "${CHECK[@]}" throughput --tiny --device $DEVICE --agents 3 --env-workers 1,2 --steps 20 \
     --warmup 40 --repeats 1
   section pretrain 150 "${CHECK[@]}" pretrain --tiny --device $DEVICE --rounds 2
@@ -112,12 +119,16 @@ if [ $DRY = 1 ]; then
 else
   DEVICE=cuda
   "$PY" -c "import torch; assert torch.cuda.is_available()" || { echo "device_check: torch sees no CUDA device"; exit 2; }
-  section tests 130 "$PY" -m pytest -q -p no:cacheprovider -m "cuda or not slow" tests/test_cuda.py tests/test_env_workers.py
-  section throughput 90 "${CHECK[@]}" throughput --device $DEVICE --agents 21,105 --env-workers 1,0 --steps 300 \
+  section tests 140 "$PY" -m pytest -q -p no:cacheprovider -m "cuda or not slow" tests/test_cuda.py tests/test_env_workers.py
+  section graphs 80 "${CHECK[@]}" graphs --device $DEVICE --agents 21,105 --paths today,device-sampling,cudagraph,compile \
+    --compile-agents 105 --steps 200 --repeats 2
+  section throughput 70 "${CHECK[@]}" throughput --device $DEVICE --agents 21,105 --env-workers 1,0 --steps 200 \
     --warmup 300 --repeats 2
-  section pretrain 110 "${CHECK[@]}" pretrain --device $DEVICE --rounds 3
-  section slice 110 "${CHECK[@]}" slice --device $DEVICE --agents 105 --env-workers 0 --warmup 1000 --steps 5000 \
-    --eval-every 3000
+  section pretrain 90 "${CHECK[@]}" pretrain --device $DEVICE --rounds 2
+  GRAPH=off  # the slice's update: CUDA graphs where section 3 timed them at K = 105
+  grep -q '"section": "graphs".*"agents": 105, "path": "cudagraph"' "$RESULTS" 2>/dev/null && GRAPH=cudagraph
+  section slice 90 "${CHECK[@]}" slice --device $DEVICE --agents 105 --env-workers 0 --warmup 1000 --steps 3000 \
+    --eval-every 3500 --update-graph $GRAPH
 fi
 banner "predict"
 "${CHECK[@]}" predict $([ $DRY = 1 ] && echo --tiny) || echo "FAILED predict"

@@ -16,6 +16,14 @@ ratios to one SB3 process measured in the same run.
 stepping, buffer add) and of the update. ``--size demo`` uses the demo preset's networks, batch and episodes
 (2x128, batch 128, 200-step episodes) instead of the paper's (2x256, batch 256, 500 steps).
 
+``--updates-only`` times the TD3 update alone (no environments: a replay table of random rows) along each of the
+``--update-paths``: ``today`` (each agent's numpy generator draws its indices and noise on the host, then
+``BatchedTD3.update``), ``device-sampling`` (the draws on the device, ``rl.device_sampling``, then the same update),
+``compile`` and ``cudagraph`` (``rl.update_graph``, with device draws inside the graph). Compiling or recording
+happens in the untimed first calls and is reported as setup seconds.
+
+    python benchmarks/td3_throughput.py --updates-only --agents 21 --update-paths today,device-sampling,compile
+
 ``--breakdown`` splits one step's CPU time (``time.process_time``, so other processes on a shared machine
 do not count) into the environment step, the minibatch draw and the phases of ``BatchedTD3.update``, and
 compares the update with the matmul floor: the same matmul shapes run alone in the same process.
@@ -146,6 +154,75 @@ def time_ours(trainer, steps: int) -> Sample:
     agents = len(trainer.agents)
     return Sample(agents * steps / wall, agents * steps / cpu, 1e3 * update_cpu / (steps * agents),
                   1e3 * env_wall / steps, 1e3 * update_wall / steps)
+
+
+# ---------------------------------------------------------------------- --updates-only: the update's paths
+
+UPDATE_PATHS = ("today", "device-sampling", "compile", "cudagraph")
+
+
+def updater(agents: int, path: str, device: str = "cpu", precision: str = "fp32", size: str = "paper",
+            rows: int = 5000):
+    """A callable doing one TD3 update of ``agents`` raw agents along ``path`` (``UPDATE_PATHS``) on a replay table
+    of ``rows`` random transitions per agent."""
+    from fdrl.config import load_config
+    from fdrl.rl.buffer import StackedReplayBuffer
+    from fdrl.rl.graph import GraphedUpdate
+    from fdrl.rl.sampling import agent_keys, draws
+    from fdrl.rl.td3 import BatchedTD3
+
+    cfg = load_config(None, [f"rl.precision={precision}", *SIZES[size][0]]).rl
+    seeds, B = list(range(agents)), cfg.batch_size
+    td3 = BatchedTD3(seeds, cfg, None, device)
+    buffer = StackedReplayBuffer(agents, rows, 39, 4, device)
+    buffer.table.normal_()
+    buffer.size = buffer.position = rows
+    if path == "today":
+        rngs = [np.random.default_rng(s) for s in seeds]
+
+        def step():
+            indices = np.stack([rng.integers(0, buffer.size, B) for rng in rngs])
+            noise = np.stack([rng.standard_normal((B, 4), dtype=np.float32) for rng in rngs])
+            td3.update(buffer.sample(indices), torch.as_tensor(noise * np.float32(cfg.target_noise), device=device))
+    elif path == "device-sampling":
+        keys, size_t = agent_keys(seeds, device), torch.tensor(rows, device=device)
+
+        def step():
+            indices, noise = draws(keys, torch.tensor(td3.updates, device=device), size_t, B, 4, cfg.target_noise)
+            td3.update(buffer.sample(indices), noise)
+    else:
+        step = GraphedUpdate(td3, buffer, path, True, seeds)
+    return step
+
+
+def time_updates(step, updates: int, device: str) -> float:
+    """Wall ms per update of ``updates`` calls of ``step`` (an even number: critic-only and actor updates alike)."""
+    sync = torch.cuda.synchronize if str(device).startswith("cuda") else (lambda: None)
+    sync()
+    start = time.perf_counter()
+    for _ in range(updates):
+        step()
+    sync()
+    return 1e3 * (time.perf_counter() - start) / updates
+
+
+def updates_only(agents: list[int], paths: list[str], device: str, precision: str, size: str, updates: int,
+                 repeats: int) -> list[dict]:
+    """Per (K, path): median wall ms per update over ``repeats`` interleaved windows, agent-updates/s, and the
+    seconds of the first 4 calls (compiling or recording the graphs)."""
+    runs = []
+    for k in agents:
+        for path in paths:
+            start = time.perf_counter()
+            step = updater(k, path, device, precision, size)
+            time_updates(step, 4, device)  # both variants compiled / recorded, caches warm
+            runs.append((k, path, step, time.perf_counter() - start, []))
+    for _ in range(repeats):
+        for _k, _path, step, _, samples in runs:
+            samples.append(time_updates(step, updates, device))
+    return [{"agents": k, "path": path, "ms_per_update": round(statistics.median(ms), 3),
+             "agent_updates_per_s": round(k * 1e3 / statistics.median(ms), 1), "setup_s": round(setup, 1),
+             "windows_ms": [round(x, 3) for x in ms]} for k, path, _, setup, ms in runs]
 
 
 # ---------------------------------------------------------------------- --breakdown: where one step's time goes
@@ -295,6 +372,9 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
     parser.add_argument("--precision", default="fp32", help="comma list of fp32, bf16")
+    parser.add_argument("--updates-only", action="store_true", help="instead: the update alone along --update-paths")
+    parser.add_argument("--update-paths", default="today,device-sampling,compile",
+                        help=f"comma list of {', '.join(UPDATE_PATHS)}")
     parser.add_argument("--breakdown", action="store_true",
                         help="instead: CPU time per phase of one step, and the matmul floor of the same shapes")
     parser.add_argument("--no-sb3", action="store_true")
@@ -306,6 +386,19 @@ def main() -> None:
     args = parser.parse_args()
 
     torch.set_num_threads(args.threads)
+    if args.updates_only:
+        rows = updates_only([int(x) for x in args.agents.split(",")], args.update_paths.split(","), args.device,
+                            args.precision.split(",")[0], args.size, args.steps, args.repeats)
+        print(f"device={args.device}, threads={args.threads}, {args.size} sizes, {args.steps} timed updates, median of "
+              f"{args.repeats} interleaved windows, load average {os.getloadavg()[0]:.2f} at the end")
+        base = {r["agents"]: r["ms_per_update"] for r in rows if r["path"] == rows[0]["path"]}
+        print(f"{'K':>4s} {'path':16s} {'ms/update':>10s} {'x ' + rows[0]['path']:>16s} {'agent-updates/s':>16s} "
+              f"{'setup s':>8s}  windows (ms)")
+        for r in rows:
+            print(f"{r['agents']:4d} {r['path']:16s} {r['ms_per_update']:10.2f} "
+                  f"{base[r['agents']] / r['ms_per_update']:16.2f} {r['agent_updates_per_s']:16.1f} "
+                  f"{r['setup_s']:8.1f}  {r['windows_ms']}")
+        return
     if args.breakdown:
         for k in (int(x) for x in args.agents.split(",")):
             trainer = our_trainer(k, "fp32")

@@ -1,5 +1,7 @@
 """The training loop on a CUDA device (skipped without one; benchmarks/device_check.sh runs these on a GPU machine):
-batched == single agents, resume bit-identical, bf16 updates, env workers equal in-process stepping."""
+batched == single agents, resume bit-identical, bf16 updates, env workers equal in-process stepping; the update as
+CUDA graphs (rl.update_graph = cudagraph: the eager kernels replayed, bit for bit) and compiled (compile: inductor with
+CUDA graphs, to float rounding) with device-side draws (rl.device_sampling); pretraining on the device."""
 
 from __future__ import annotations
 
@@ -10,6 +12,7 @@ import torch
 from fdrl.config import load_config
 from fdrl.rl.td3 import BatchedTD3
 from fdrl.rl.train import AgentSpec, BatchedTrainer
+from tests import test_update_graph as graph_tests
 
 pytestmark = pytest.mark.cuda
 
@@ -81,3 +84,69 @@ def test_env_workers_with_a_cuda_trainer_equal_in_process(tmp_path):
             runs[workers] = trainer.results, _state(trainer)
     assert runs[1][0] == runs[2][0]
     assert [k for k in runs[1][1] if not torch.equal(runs[1][1][k], runs[2][1][k])] == []
+
+
+# ---------------------------------------------------------------------- rl.update_graph, rl.device_sampling
+
+
+@pytest.mark.parametrize(("mode", "precision"), [("cudagraph", "fp32"), ("cudagraph", "bf16"), ("compile", "fp32")])
+@pytest.mark.parametrize("representation", [False, True])
+def test_graphed_update_equals_the_eager_update_on_cuda(mode, precision, representation):
+    """cudagraph replays the eager kernels: bit for bit; compile (inductor) to float rounding."""
+    if mode == "compile" and representation:
+        pytest.skip("one compiled shape is enough (device time)")
+    td3, buffer, other, graphed = graph_tests.updaters([3, 4], precision, "cuda", representation, mode)
+    graph_tests.run_updates(td3, buffer, graphed, 6, (1e-4, 1e-5) if mode == "compile" else (0.0, 0.0))
+    want, got = _cpu(td3.state_dict()), _cpu(other.state_dict())
+    if mode == "cudagraph":
+        assert [k for k in want if not torch.equal(want[k], got[k])] == []
+    else:
+        assert [k for k in want if not torch.allclose(want[k], got[k], rtol=1e-4, atol=1e-5)] == []
+
+
+def _cpu(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    return {k: v.detach().cpu() for k, v in state.items()}
+
+
+@pytest.mark.parametrize("mode", ["cudagraph", "compile"])
+def test_graphed_device_sampled_batched_agents_equal_single_runs_on_cuda(tmp_path, mode):
+    extra = (f"rl.update_graph={mode}", "rl.device_sampling=true")
+    with graph_tests._trainer(tmp_path / "batched", None, None, *extra, device="cuda") as batched:
+        batched.run()
+        assert batched.graphed is not None and batched.td3.device.type == "cuda"
+    graph_tests.assert_batched_equals_single(tmp_path, batched, *extra, device="cuda", tolerance=(1e-4, 1e-5))
+
+
+@pytest.mark.parametrize(("mode", "precision"), [("cudagraph", "fp32"), ("cudagraph", "bf16"), ("compile", "fp32")])
+def test_graphed_resume_is_bit_identical_on_cuda(tmp_path, mode, precision):
+    graph_tests.assert_resume_is_bit_identical(tmp_path, f"rl.update_graph={mode}", "rl.device_sampling=true",
+                                               f"rl.precision={precision}", device="cuda")
+
+
+def test_device_draws_on_cuda_equal_the_cpus():
+    """Integer hashing is exact: the same indices on every device; the noise to float rounding (log, cos)."""
+    from fdrl.rl.sampling import agent_keys, draws
+
+    out = {d: draws(agent_keys([1, 2], d), torch.tensor(9, device=d), torch.tensor(777, device=d), 256, 4, 0.2)
+           for d in ("cpu", "cuda")}
+    assert torch.equal(out["cpu"][0], out["cuda"][0].cpu())
+    assert torch.allclose(out["cpu"][1], out["cuda"][1].cpu(), rtol=1e-5, atol=1e-6)
+
+
+def test_pretraining_round_on_cuda_equals_the_cpus_to_rounding():
+    from fdrl.config import CollectSection, RepresentationSection
+    from fdrl.data import collect_episodes, episodes_to_transitions
+    from fdrl.representation.local_training import ClientStack
+
+    episodes = collect_episodes("reach-v3", CollectSection(random_episodes=2, expert_episodes=2), 0, episode_steps=60)
+    train = episodes_to_transitions(episodes, [0, 1, 2])
+    data = [train, train.take(np.arange(100))]  # unequal clients: masked steps on the device too
+    states = {}
+    for device in ("cpu", "cuda"):
+        stack = ClientStack.create(RepresentationSection(batch_size=32), [1, 2], device)
+        history = stack.train_round(data, 2, [5, 6])
+        assert all(np.isfinite(r["state_total"]) for h in history for r in h)
+        states[device] = [stack.state_arrays(i) for i in range(2)]
+    for cpu, cuda in zip(states["cpu"], states["cuda"], strict=True):
+        for name in cpu:
+            assert np.allclose(cpu[name], cuda[name], rtol=1e-3, atol=1e-4), name

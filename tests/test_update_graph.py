@@ -87,7 +87,7 @@ def updaters(seeds, precision: str, device, representation: bool, mode: str):
     return td3, buffer, other, GraphedUpdate(other, other_buffer, mode, False, seeds)
 
 
-def run_updates(td3, buffer, graphed, updates: int) -> None:
+def run_updates(td3, buffer, graphed, updates: int, tolerance: tuple[float, float] = (1e-4, 1e-6)) -> None:
     """``updates`` updates of both from the same host draws; the losses of each update must agree."""
     rng = np.random.default_rng(1)
     K, B = td3.agents, td3.cfg.batch_size
@@ -97,7 +97,7 @@ def run_updates(td3, buffer, graphed, updates: int) -> None:
         want, got = td3.update(buffer.sample(indices), noise), graphed(indices, noise)
         assert want.keys() == got.keys()
         for name in want:
-            assert torch.allclose(want[name], got[name], rtol=1e-4, atol=1e-6), name
+            assert torch.allclose(want[name], got[name], *tolerance), name
 
 
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])

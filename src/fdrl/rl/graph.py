@@ -187,6 +187,13 @@ class GraphedUpdate:
     def optimizer_tensors(self) -> tuple[AdamTensors, AdamTensors]:
         return AdamTensors.of(self.td3.critic_optimizer), AdamTensors.of(self.td3.actor_optimizer)
 
+    def _mark_static(self) -> None:
+        """compile on a GPU (CUDA graphs of inductor): the tensors the graphs read and write stay where they are,
+        so the graph replays on them instead of copying them in (the replay table would be GBs per step)."""
+        if self.mode == "compile" and self.td3.device.type == "cuda":
+            for t in (*self._mutable(), self.buffer.table, self.buffer._offsets, *self.draws):
+                torch._dynamo.mark_static_address(t)
+
     def _function(self) -> Callable[..., torch.Tensor]:
         if self.mode == "compile":
             return compiled_update_step("reduce-overhead" if self.td3.device.type == "cuda" else "default")
@@ -238,6 +245,7 @@ class GraphedUpdate:
         if self.mode == "cudagraph":
             out = self._replay(with_actor)
         else:
+            self._mark_static()
             out = self._function()(td3, *self.optimizer_tensors(), self.buffer, self.draws, self.device_sampling,
                                    with_actor)
         td3.updates += 1
