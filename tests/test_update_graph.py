@@ -177,7 +177,9 @@ def test_device_sampling_draws_other_minibatches_than_the_host_generators(tmp_pa
 
 # ---------------------------------------------------------------------- compiled (one compile, shared)
 
-COMPILED = ("rl.update_graph=compile", "rl.device_sampling=true")
+COMPILED = ("rl.update_graph=compile", "rl.device_sampling=true", "rl.policy_delay=1")
+"""policy_delay 1: every update is the critic + actor + target variant, so one graph compiles (the critic-only one
+is that graph's first half; tests/test_cuda.py compiles both on a GPU)."""
 
 
 @pytest.fixture(scope="module")
@@ -193,19 +195,26 @@ def compiled_run(tmp_path_factory):
 @pytest.mark.slow
 @pytest.mark.compile
 def test_compiled_update_equals_the_eager_one_to_float_rounding(tmp_path, compiled_run):
-    with _trainer(tmp_path, None, None, "rl.device_sampling=true") as eager:
+    """Inductor fuses and reorders the arithmetic (and writes Adam elementwise): equal to rounding, not bit for bit.
+    Adam normalises each step to ~lr, so an element whose gradient is near zero can move by up to lr (3e-4) on
+    rounding alone, and such flips add up over the 100 updates: each weight within 10 lr, each tensor within 1e-3
+    of its norm (measured: 2e-4 and 3e-4 at most). The Adam moments (gradient statistics) are not compared."""
+    with _trainer(tmp_path, None, None, *COMPILED[1:]) as eager:
         eager.run()
     want, got = _state(eager), _state(compiled_run)
-    # inductor fuses and reorders the arithmetic (and writes Adam elementwise): equal to rounding, not bit for bit
-    assert [k for k in want if not torch.allclose(want[k], got[k], rtol=1e-4, atol=1e-5)] == []
-    assert not all(torch.equal(want[k], got[k]) for k in want)  # it did run compiled code
+    networks = [k for k in want if "optimizer" not in k and k != "updates"]
+    assert len(networks) == 24 and torch.equal(want["updates"], got["updates"])
+    for k in networks:
+        assert (want[k] - got[k]).abs().max() <= 3e-3, k
+        assert (want[k] - got[k]).norm() <= 1e-3 * want[k].norm(), k
+    assert not all(torch.equal(want[k], got[k]) for k in networks)  # it did run compiled code
     assert np.allclose(np.array(eager.results), np.array(compiled_run.results), atol=1e-3)
 
 
 @pytest.mark.slow
 @pytest.mark.compile
 def test_compiled_batched_agents_equal_single_eager_runs(tmp_path, compiled_run):
-    assert_batched_equals_single(tmp_path, compiled_run, "rl.device_sampling=true", tolerance=(1e-4, 1e-5))
+    assert_batched_equals_single(tmp_path, compiled_run, *COMPILED[1:], tolerance=(1e-3, 1e-4))
 
 
 @pytest.mark.slow

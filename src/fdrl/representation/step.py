@@ -97,16 +97,17 @@ class AdamState:
                    np.zeros(params[0].shape[0], np.int64))
 
     def scalars(self, lr: float, active: np.ndarray, device: torch.device | str) -> tuple[torch.Tensor, torch.Tensor]:
-        """Count one step for the ``active`` rows of each of S steps (``active`` [S, N]); their lr / (1 - b1^t) and
-        sqrt(1 - b2^t), [S, N] each, in one transfer to ``device`` (an epoch's steps at once: no host-to-device
+        """Count one step for the ``active`` rows of each of S steps (``active`` [S, N], or [N] for one step); their
+        lr / (1 - b1^t) and sqrt(1 - b2^t), shaped as ``active``, in one transfer to ``device`` (an epoch's steps at once: no host-to-device
         copy, and so no wait for the device, inside the epoch's loop).
 
         Computed in float64 on the host from the per-row step counts t, then rounded to float32.
         """
         b1, b2 = self.betas
-        counts = self.steps + np.cumsum(np.asarray(active, bool), axis=0)
+        active = np.asarray(active, bool)
+        counts = self.steps + np.cumsum(active.reshape(-1, active.shape[-1]), axis=0)
         self.steps = counts[-1].copy() if len(counts) else self.steps
-        t = np.maximum(counts, 1).astype(np.float64)
+        t = np.maximum(counts, 1).astype(np.float64).reshape(active.shape)
         return (torch.tensor(lr / (1.0 - b1 ** t), dtype=torch.float32, device=device),
                 torch.tensor(np.sqrt(1.0 - b2 ** t), dtype=torch.float32, device=device))
 
