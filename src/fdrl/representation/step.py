@@ -98,8 +98,8 @@ class AdamState:
 
     def scalars(self, lr: float, active: np.ndarray, device: torch.device | str) -> tuple[torch.Tensor, torch.Tensor]:
         """Count one step for the ``active`` rows of each of S steps (``active`` [S, N], or [N] for one step); their
-        lr / (1 - b1^t) and sqrt(1 - b2^t), shaped as ``active``, in one transfer to ``device`` (an epoch's steps at once: no host-to-device
-        copy, and so no wait for the device, inside the epoch's loop).
+        lr / (1 - b1^t) and sqrt(1 - b2^t), shaped as ``active``, in one transfer to ``device`` (an epoch's steps
+        at once: no host-to-device copy, and so no wait for the device, inside the epoch's loop).
 
         Computed in float64 on the host from the per-row step counts t, then rounded to float32.
         """

@@ -5,8 +5,9 @@ Polyak inside the graph.
 ``update_step`` is Algorithm 2 lines 12-22 for every agent, written with ``BatchedTD3``'s own losses (its
 ``critic_loss`` and ``actor_loss`` given the parameters as ``Weights``), the fused Adam kernel that
 ``fdrl.rl.optim.Adam`` steps (``torch._fused_adam_``, same arguments, same moments and step counters; under compile
-the same formula elementwise, which inductor fuses) and ``polyak_update``. Every write is in place into the trainer's own tensors (networks, targets, Adam state), so
-checkpoints, acting and evaluation see them as after an eager update. The minibatch is gathered from the replay
+the same formula elementwise, which inductor fuses) and ``polyak_update``. Every write is in place into the
+trainer's own tensors (networks, targets, Adam state), so checkpoints, acting and evaluation see them as after an
+eager update. The minibatch is gathered from the replay
 table inside the step, from indices drawn on the host (copied into a preallocated tensor) or, with
 ``rl.device_sampling``, drawn in the step from the agents' counter-based streams (``fdrl.rl.sampling``).
 Two variants exist per shape: the critic update, and the critic + actor + target update of every
