@@ -119,10 +119,14 @@ def graphs(args) -> None:
     size = "tiny" if args.tiny else "paper"
     compile_agents = {int(x) for x in args.compile_agents.split(",") if x}
     for k in (int(x) for x in args.agents.split(",")):
-        paths = [p for p in args.paths.split(",") if p != "compile" or k in compile_agents]
-        for row in bench.updates_only([k], paths, args.device, args.precision, size, args.steps, args.repeats):
-            record(args.results, "graphs", {"device": args.device, "precision": args.precision, "size": size,
-                                            **row})
+        paths = args.paths.split(",")
+        # the quick paths interleaved, then compile on its own (a compile cut short by the section's limit loses
+        # only its own row)
+        for group in ([p for p in paths if p != "compile"], ["compile"] if "compile" in paths and k in compile_agents
+                      else []):
+            for row in bench.updates_only([k], group, args.device, args.precision, size, args.steps, args.repeats):
+                record(args.results, "graphs", {"device": args.device, "precision": args.precision, "size": size,
+                                                **row})
 
 
 def pretrain(args) -> None:
