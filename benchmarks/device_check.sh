@@ -109,8 +109,9 @@ if [ $DRY = 1 ]; then
   DEVICE=cpu
   section tests 120 "$PY" -m pytest -q -p no:cacheprovider -m "cuda or not slow" tests/test_cuda.py \
     tests/test_env_workers.py -k "cuda or auto"
-  section graphs 200 "${CHECK[@]}" graphs --tiny --device $DEVICE --agents 3 --paths today,device-sampling,compile \
-    --compile-agents 3 --steps 10 --repeats 1
+  # no compile here: minutes of g++ on a loaded 2-core box (tests/test_update_graph.py compiles the same function)
+  section graphs 60 "${CHECK[@]}" graphs --tiny --device $DEVICE --agents 3 --paths today,device-sampling --steps 10 \
+    --repeats 1
   section throughput 120 "${CHECK[@]}" throughput --tiny --device $DEVICE --agents 3 --env-workers 1,2 --steps 20 \
     --warmup 40 --repeats 1
   section pretrain 150 "${CHECK[@]}" pretrain --tiny --device $DEVICE --rounds 2

@@ -188,7 +188,8 @@ def updater(agents: int, path: str, device: str = "cpu", precision: str = "fp32"
         keys, size_t = agent_keys(seeds, device), torch.tensor(rows, device=device)
 
         def step():
-            indices, noise = draws(keys, torch.tensor(td3.updates, device=device), size_t, B, 4, cfg.target_noise)
+            counter = torch.full((), td3.updates, dtype=torch.int64, device=device)
+            indices, noise = draws(keys, counter, size_t, B, 4, cfg.target_noise)
             td3.update(buffer.sample(indices), noise)
     else:
         step = GraphedUpdate(td3, buffer, path, True, seeds)

@@ -166,8 +166,9 @@ class BatchedTrainer:
         (``rl.device_sampling``) from its counter-based stream at this update's number."""
         B, device = self.cfg.batch_size, self.td3.device
         if self.keys is not None:
-            counter = torch.tensor(self.td3.updates, dtype=torch.int64, device=device)
-            size = torch.tensor(self.buffer.size, dtype=torch.int64, device=device)
+            # filled on the device (no host copy, so no wait for it)
+            counter = torch.full((), self.td3.updates, dtype=torch.int64, device=device)
+            size = torch.full((), self.buffer.size, dtype=torch.int64, device=device)
             return draws(self.keys, counter, size, B, ACTION_DIM, self.cfg.target_noise)
         indices = np.stack([rng.integers(0, self.buffer.size, B) for rng in self.rngs])
         noise = np.stack([rng.standard_normal((B, ACTION_DIM), dtype=np.float32) for rng in self.rngs])
