@@ -228,8 +228,12 @@ class GraphedUpdate:
             with torch.no_grad():
                 torch._foreach_copy_(state, saved)
             recorded = torch.cuda.CUDAGraph()
-            with torch.cuda.graph(recorded):
-                out = run()
+            self.td3.recording = True
+            try:
+                with torch.cuda.graph(recorded):
+                    out = run()
+            finally:
+                self.td3.recording = False
             graph = self._graphs[with_actor] = (recorded, out, state)
         graph[0].replay()
         return graph[1]

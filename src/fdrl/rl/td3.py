@@ -110,12 +110,14 @@ class BatchedTD3:
             self.representation_optimizer = Adam(self.trained_representation,
                                                  lr=self.representation_cfg.learning_rate)
         self.updates = 0
+        self.recording = False  # fdrl.rl.graph: a CUDA graph of the update is being recorded
 
     # ------------------------------------------------------------------ inputs of the networks
 
     def _autocast(self):
         if self.cfg.precision == "bf16":
-            return torch.autocast(self.device.type, dtype=torch.bfloat16)
+            # no cast cache while a CUDA graph records (torch.cuda.graph's rule for autocast; results are the same)
+            return torch.autocast(self.device.type, dtype=torch.bfloat16, cache_enabled=not self.recording)
         return contextlib.nullcontext()
 
     def actor_input(self, s: torch.Tensor, z: torch.Tensor | None) -> torch.Tensor:
