@@ -55,6 +55,13 @@ def _add_config_options(parser: argparse.ArgumentParser, with_out: bool = True) 
         parser.add_argument("--out", type=Path, default=None, help=f"run directory (default {DEFAULT_OUT})")
 
 
+def _add_executor_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--executor", choices=("local", "ray"), default=None,
+                        help="local (this machine, default) or ray (one Ray task per method's stage; run.executor)")
+    parser.add_argument("--address", default=None, metavar="auto|HOST:PORT",
+                        help="the Ray cluster for --executor ray (default: a local Ray for this run; run.address)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fdrl", description="F-DRL: federated dynamics-aware representation "
                                      "learning for robust multi-task RL on MetaWorld")
@@ -70,11 +77,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--engine", choices=("embedded", "flower"), default=None,
                    help="embedded (in-process, default) or flower (Flower simulation engine)")
     p.add_argument("--device", default=None, help="cpu, cuda or auto")
+    _add_executor_options(p)
 
     p = sub.add_parser("train", help="downstream TD3 with frozen embeddings (Algorithm 2)")
     _add_config_options(p)
     p.add_argument("--method", default=None, help="one method (default: every method in run.methods)")
     p.add_argument("--device", default=None, help="cpu, cuda or auto")
+    _add_executor_options(p)
 
     p = sub.add_parser("report", help="Table 2, Fig. 4 and Fig. 5 from a run directory")
     p.add_argument("run_dir", type=Path, nargs="?", default=None)
@@ -99,6 +108,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="every stage for every method, skipping what is complete")
     _add_config_options(p)
     p.add_argument("--device", default=None, help="cpu, cuda or auto")
+    _add_executor_options(p)
     return parser
 
 
@@ -107,7 +117,6 @@ def _resolve(args: argparse.Namespace, warn) -> tuple:
     ``config.toml`` unless ``--preset``/``--config`` is given. A command that trains checks ``run.device`` before
     anything is written (``cuda`` without a GPU stops here, before any collection); ``collect`` uses no device."""
     from fdrl.config import load_config
-    from fdrl.devices import resolve_device
     from fdrl.pipeline import open_run_dir, prepare_run_dir
     from fdrl.progress import RecordingProgress
 
@@ -117,24 +126,40 @@ def _resolve(args: argparse.Namespace, warn) -> tuple:
         extra.append(f"federation.engine={args.engine}")
     if getattr(args, "device", None):
         extra.append(f"run.device={args.device}")
+    if getattr(args, "executor", None):
+        extra.append(f"run.executor={args.executor}")
+    if getattr(args, "address", None) is not None:
+        extra.append(f'run.address="{args.address}"')  # a TOML string: HOST:PORT is no TOML literal either way
     existing = (out / "config.toml").is_file()
     if args.preset is None and args.config is None and not extra and existing:
         config, layout = open_run_dir(out)
-        if args.command != "collect":
-            resolve_device(config.run.device)
+        _check_execution(config, args.command)
         return config, layout
     if args.command == "train" and args.preset is None and args.config is None and not existing:
         raise DataError(f"{out} is not a run directory (no config.toml); check --out, or create it with "
                         f"`fdrl pretrain` / `fdrl run` (or pass --preset to train raw/local from scratch)")
     on_stored = args.preset is None and args.config is None and existing
     config = load_config(args.preset, extra, file=out / "config.toml" if on_stored else args.config)
-    if args.command != "collect":
-        resolve_device(config.run.device)
+    _check_execution(config, args.command)
     recorder = RecordingProgress()
     layout = prepare_run_dir(config, out, recorder)
     for message in recorder.messages:
         warn(message)
     return config, layout
+
+
+def _check_execution(config, command: str) -> None:
+    """Before anything is written or collected: ``run.device`` for a command that trains, and for the Ray
+    executor whether ``run.address`` is well formed and answers."""
+    from fdrl.devices import resolve_device
+
+    if command == "collect":
+        return
+    resolve_device(config.run.device)
+    if config.run.executor == "ray":
+        from fdrl.ray_executor import check_address
+
+        check_address(config.run.address)
 
 
 def _main(args: argparse.Namespace, console, error_console=None) -> int:
