@@ -196,7 +196,7 @@ def test_help_texts_hold_no_measurements_and_name_only_existing_docs():
     """Help texts give meaning and reason; numbers measured on one machine live in docs/ (with date and commit)."""
     import re
 
-    measured = re.compile(r"measured|2-core|this box|quiet box|loaded box|\d(\.\d+)?x\b|\d+ ?ms\b|~\d+ ?s\b")
+    measured = re.compile(r"measured|2-core|this box|quiet box|loaded box|\d(\.\d+)?x\b|\d+ ?ms\b|~?\d+(-\d+)? ?s\b")
     for s in settings(Config()):
         assert not measured.search(s.help), (s.key, measured.search(s.help).group())
         for path in re.findall(r"\b((?:docs|benchmarks|configs)/[\w./-]*\w)", s.help):
