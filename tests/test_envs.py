@@ -33,3 +33,43 @@ def test_evaluate_success_expert_vs_random():
     random_rate, random_return = evaluate_success(env, lambda o: rng.uniform(-1, 1, ACTION_DIM), 3, max_steps=150)
     assert expert_rate == 100.0
     assert random_rate < expert_rate and expert_return > random_return
+
+
+def _to_handle(obs: np.ndarray, offset=(0.0, 0.0, 0.0), pull: bool = False) -> np.ndarray:
+    """P-control of the hand (obs[0:3]) to the drawer handle (obs[4:7]) + ``offset``, gripper open."""
+    action = np.zeros(ACTION_DIM, np.float32)
+    action[:3] = np.clip(10.0 * (obs[4:7] + np.asarray(offset) - obs[:3]), -1.0, 1.0)
+    action[1] = -1.0 if pull else action[1]
+    action[3] = -1.0
+    return action
+
+
+def test_drawer_open_reward_pays_reaching_the_handle_without_opening():
+    """drawer-open-v3's reward is 5 * (caging + opening) (metaworld, as v2): parking the open gripper in front
+    of the handle and pulling from there never opens the drawer, yet earns over half the expert's reward
+    per step; approached from above the same pull opens it (docs/experiments/drawer-open-2026-12-15.md)."""
+    env = make_env("drawer-open-v3", seed=0, max_episode_steps=150)
+
+    def run(policy):
+        obs, _ = env.reset()
+        start, rewards, success = obs[4:7].copy(), [], False
+        for _ in range(150):
+            obs, reward, _, _, info = env.step(policy(obs))
+            rewards.append(reward)
+            success = success or bool(info["success"])
+        return float(np.mean(rewards[-50:])), float(np.abs(obs[5] - start[1])), success
+
+    def front(obs):  # straight at the handle, then full -y within 3 cm
+        return _to_handle(obs, pull=bool(np.linalg.norm(obs[:3] - obs[4:7]) < 0.03))
+
+    def above(obs):  # the expert's order: over the handle, down around it, then pull
+        if np.linalg.norm(obs[:2] - obs[4:6]) > 0.02:
+            return _to_handle(obs, (0.0, 0.0, 0.08))
+        return _to_handle(obs, (0.0, 0.0, -0.02), pull=abs(obs[2] - obs[6] + 0.02) <= 0.02)
+
+    hold_reward, hold_moved, hold_success = run(lambda obs: _to_handle(obs))
+    front_reward, front_moved, front_success = run(front)
+    above_reward, above_moved, above_success = run(above)
+    assert hold_moved < 0.01 and front_moved < 0.01 and not hold_success and not front_success
+    assert above_moved > 0.15 and above_success
+    assert hold_reward > 0.5 * above_reward and hold_reward > 5.0  # caging alone: 5 * (~0.95 + 0.13)
