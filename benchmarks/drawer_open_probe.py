@@ -199,7 +199,7 @@ def cmd_expert(args) -> None:
     print(table(["task", "expert success %", "first success step median (min-max)", "r(step 1)", "r at success",
                  "mean r after success", "expert return (500 steps)", "object moved (m)", "hold: mean r last 100",
                  "hold return", "hold: object moved (m)", "hold success %"], rows))
-    header = ["step", "reward", "grasp_reward (caging)", "in_place_reward (opening)", "|hand-handle| (m)",
+    header = ["step", "reward", "grasp_reward (caging)", "in_place_reward (opening)", "dist(hand, handle) (m)",
               "handle moved (m)", "obj_to_target (m)", "contact", "success"]
     print("\n## drawer-open-v3: one expert episode, step by step\n")
     print(table(header, phases))
@@ -262,7 +262,7 @@ def cmd_explore(args) -> None:
                          fmt(np.mean([t.array('rewards').sum() for t in traces]), 0)])
         env.close()
     print(f"## Exploration: {args.episodes} episodes of 500 steps per scheme and task (seed {args.seed})\n")
-    print(table(["task", "actions", "min |hand-obj| median (m)", "10th pct (m)",
+    print(table(["task", "actions", "min dist(hand, object) median (m)", "10th pct (m)",
                  *[f"% episodes < {d:g} m" for d in NEAR], "% episodes with object contact", "% steps in contact",
                  "object moved median (m)", "max (m)", "% episodes moved > 2 cm", "success %", "mean return"], rows))
 
@@ -339,7 +339,7 @@ def cmd_embed(args) -> None:
     print(f"## Linear probes on {len(states)} drawer-open states ({4 * args.episodes} episodes: random, reach-and-hold "
           f"+ N(0,0.2), from-above-and-hold + N(0,0.2), expert + N(0,0.3); {100 * near.mean():.1f}% near the handle "
           f"< {NEAR[0]} m; every third episode held out)\n")
-    print(table(["features", "dim", "near-handle balanced acc.", "R^2 of |hand-handle|", "R^2 of drawer opening",
+    print(table(["features", "dim", "near-handle balanced acc.", "R^2 of dist(hand, handle)", "R^2 of drawer opening",
                  "hooked vs blocked balanced acc."], rows))
 
 
