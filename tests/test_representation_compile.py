@@ -90,16 +90,23 @@ def test_compiled_step_equals_eager_to_float_rounding_and_keeps_clients_apart(tr
         assert_same_state(swapped.state_arrays(1 - i), compiled.state_arrays(i))
 
 
-def _first_step(stack: ClientStack, data, plans):
-    """``ClientStack._step``'s arguments for the first step of ``plans`` over ``data``."""
+def _first_batches(stack: ClientStack, data, plans):
+    """The tables, the epoch's row indices and its step mask [S, N] of ``plans`` over ``data``."""
     tables = stack._client_tables(data)
     indices, mask = stack._epoch_indices(plans, tables[3], len(tables[1]))
-    return tables[:3], indices, 0, mask[0]
+    return tables[:3], indices, mask
+
+
+def _first_step(stack: ClientStack, data, plans):
+    """``ClientStack._step``'s arguments for the first step of ``plans`` over ``data`` (counts one Adam step)."""
+    tables, indices, mask = _first_batches(stack, data, plans)
+    scalars = (*stack.adam.scalars(CFG.learning_rate, mask[:1], stack.device), torch.as_tensor(mask[:1]))
+    return tables, indices, 0, scalars
 
 
 def _first_gradients(stack: ClientStack, data, plans) -> list[torch.Tensor]:
     """d loss / d params of every client at the first step of ``plans`` (eager autograd)."""
-    tables, indices, _, _ = _first_step(stack, data, plans)
+    tables, indices, _ = _first_batches(stack, data, plans)
     n = len(stack)
     batch = [t[i[0].reshape(-1)].view(n, i.shape[2], *t.shape[1:]) for t, i in zip(tables, indices, strict=True)]
     return step_gradients(stack.params, len(list(stack.encoder.parameters())), *batch, CFG)[0]

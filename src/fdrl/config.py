@@ -317,7 +317,8 @@ class RLSection:
     update_graph: str = param(
         "off", "how the TD3 update runs (fdrl.rl.graph): off = the networks' modules, eagerly; compile = the update as "
         "one function of fixed tensors (static shapes, Adam and Polyak inside) under torch.compile (inductor; on a GPU "
-        "mode reduce-overhead, i.e. with CUDA graphs; needs a C++ compiler on the CPU, where compiling takes about a minute or more, docs/scaling.md); "
+        "mode reduce-overhead, i.e. with CUDA graphs; needs a C++ compiler on the CPU, where compiling takes "
+        "minutes, docs/scaling.md); "
         "cudagraph = that function's eager kernels recorded once into CUDA graphs and replayed (GPU only); compile "
         "equals off to float rounding (tests/test_update_graph.py), the function run eagerly equals off bit for bit; "
         "local stays eager (its encoder trains on offline rows)", choices=("off", "compile", "cudagraph"),

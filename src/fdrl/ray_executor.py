@@ -29,6 +29,7 @@ from typing import Any
 
 from fdrl.config import Config
 from fdrl.errors import ConfigError, FdrlError, TrainingError
+from fdrl.io import write_text
 from fdrl.layout import RunLayout
 from fdrl.progress import NULL_PROGRESS, Progress
 from fdrl.rl.parallel import QueueProgress, _relay
@@ -143,7 +144,7 @@ def check_shared_run_dir(layout: RunLayout) -> None:
     token = uuid.uuid4().hex
     probe_file = layout.root / f".ray-probe-{token}"
     layout.root.mkdir(parents=True, exist_ok=True)
-    probe_file.write_text(token)
+    write_text(probe_file, token)
     try:
         nodes = [n for n in ray.nodes() if n["Alive"] and n["Resources"].get("CPU", 0) > 0]
         probe = ray.remote(num_cpus=0, max_retries=0)(_reads)
