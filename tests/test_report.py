@@ -266,3 +266,48 @@ def test_write_round_logs_diagnostics_to_tensorboard(tmp_path, monkeypatch):
     assert seen["diagnostic_val_mse_ratio/reach-v3"] == pytest.approx(0.7)
     assert seen["diagnostic_val_wrong_action_accuracy/reach-v3"] == pytest.approx(0.6)
     assert seen["loss_total/reach-v3"] == 2.0
+
+
+def test_run_report_puts_table2_beside_the_papers_values(tmp_path):
+    """Hand-computed cells against results/paper/table2.csv (drawer-open: fedavg 99.79 / 20.11 / 562.94, fdrl
+    98.65 / 7.72 / 216.12); reach is not in the paper; 10 checkpoints -> a window of 7, population std."""
+    config = load_config("smoke", ["run.tasks=drawer-open-v3,reach-v3", "run.methods=fdrl,fedavg", "rl.seeds=2"])
+    layout = RunLayout(tmp_path)
+    curves = {("fedavg", 0): [0.0] * 9 + [100.0], ("fedavg", 1): [40.0] * 9 + [100.0],
+              ("fdrl", 0): [50.0] * 10, ("fdrl", 1): [50.0] * 10}
+    for (method, seed), success in curves.items():
+        for task in ("drawer-open-v3", "reach-v3"):
+            write_results(layout, method, task, seed, success)
+    write_report(config, layout)
+    md = (layout.report / "index.md").read_text()
+    section = md.split("## Table 2: ours beside the paper's")[1].split("\n## ")[0]
+    # fedavg: final (100 + 100) / 2; seed std |0 - 40| / 2 = 20 at each of the 7 window checkpoints, AUC std 7 x 20;
+    # each seed's area 0 and 280 -> std of AUC 140
+    assert "| drawer-open-v3 | FedAvg | 2 | 100.00 / 99.79 | 20.00 / 20.11 | 140.00 / 562.94 | 140.00 | 7 of 10 |" \
+        in section
+    assert "|  | F-DRL (ours) | 2 | 50.00 / 98.65 | 0.00 / 7.72 | 0.00 / 216.12 | 0.00 | 7 of 10 |" in section
+    assert "| reach-v3 | FedAvg | 2 | 100.00 / not in paper |" in section
+    assert "2 seed(s) x 300 steps, 100-step episodes" in section
+    differing = {line.split("|")[1].strip() for line in section.splitlines() if line.startswith("| drawer-open-v3/")}
+    # within the band: fedavg's final success (|0.21| <= 10) and mean seed std (|0.11| <= max(2.5, 10.06));
+    # F-DRL's std (0) is below FedAvg's (20) as in the paper (7.72 < 20.11): no ordering difference
+    assert differing == {"drawer-open-v3/fedavg/auc_std", "drawer-open-v3/fdrl/final_success",
+                         "drawer-open-v3/fdrl/mean_seed_std", "drawer-open-v3/fdrl/auc_std"}
+
+
+def test_run_report_without_a_paper_task_and_its_cost_section(tmp_path):
+    config = load_config("smoke", ["run.tasks=reach-v3", "run.methods=raw", "rl.seeds=2"])
+    layout = RunLayout(tmp_path)
+    for seed in range(2):
+        write_results(layout, "raw", "reach-v3", seed, [0.0, 100.0])
+    write_json(tmp_path / "stages" / "timing.json", {"collect": 2.0, "train/raw": 10.0})
+    write_json(tmp_path / "stages" / "cost.json", {"train/raw": {"cpu_s": 18.5, "load_1min": 3.25,
+                                                                 "machine": "2/2 cores, Test CPU"}})
+    write_report(config, layout)
+    md = (layout.report / "index.md").read_text()
+    assert "None of this run's downstream tasks (reach-v3) is in the paper's Table 2 (drawer-open-v3, " \
+           "window-open-v3)" in md
+    cost = md.split("## Cost")[1].split("\n## ")[0]
+    assert "| collect | 2.0 | – | – | – |" in cost  # a stage recorded before cost.json existed: wall time only
+    assert "| train/raw | 10.0 | 18.5 | 3.2 | 2/2 cores, Test CPU |" in cost
+    assert "| total | 12.0 | 18.5 |" in cost

@@ -6,6 +6,7 @@ already complete and resumes what was interrupted. The CLI calls these functions
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -29,6 +30,7 @@ from fdrl.errors import ConfigError, DataError
 from fdrl.io import exclusive_lock, read_json, write_json, write_text
 from fdrl.layout import RunLayout
 from fdrl.progress import NULL_PROGRESS, Progress
+from fdrl.workers import cpu_seconds, machine
 
 
 def prepare_run_dir(config: Config, out: Path, progress: Progress = NULL_PROGRESS) -> RunLayout:
@@ -75,19 +77,45 @@ def open_run_dir(out: Path) -> tuple[Config, RunLayout]:
     return load_config(file=layout.config), layout
 
 
-def record_stage_time(layout: RunLayout, stage: str, seconds: float, accumulate: bool = True) -> None:
-    """Accumulate (or, ``accumulate=False``, replace) the wall time of a stage in ``stages/timing.json``."""
-    path = layout.root / "stages" / "timing.json"
-    with exclusive_lock(path.with_name(".timing.lock")):  # train stages of several methods run at once
+def record_stage_time(layout: RunLayout, stage: str, seconds: float, accumulate: bool = True,
+                      cpu_s: float | None = None) -> None:
+    """Accumulate (or, ``accumulate=False``, replace) the wall time of a stage in ``stages/timing.json``; with
+    ``cpu_s`` (``fdrl.workers.cpu_seconds`` over the stage) also its CPU time in ``stages/cost.json``, beside the
+    1-minute load average and the machine at its end (on a shared machine wall time alone says little)."""
+    stages = layout.root / "stages"
+    with exclusive_lock(stages / ".timing.lock"):  # train stages of several methods run at once
+        path = stages / "timing.json"
         timing = read_json(path) if path.is_file() else {}
         timing[stage] = (timing.get(stage, 0.0) if accumulate else 0.0) + seconds
         write_json(path, timing)
+        if cpu_s is None:
+            return
+        path = stages / "cost.json"
+        cost = read_json(path) if path.is_file() else {}
+        before = cost.get(stage, {}).get("cpu_s", 0.0) if accumulate else 0.0
+        m = machine()
+        cost[stage] = {"cpu_s": before + cpu_s, "load_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+                       "machine": f"{m['usable_cores']}/{m['cpu_count']} cores, {m['cpu']}"}
+        write_json(path, cost)
+
+
+class StageClock:
+    """Wall and CPU time since it was made: ``record`` adds them to a stage's entries (``record_stage_time``)."""
+
+    def __init__(self) -> None:
+        self.wall0, self.cpu0 = time.perf_counter(), cpu_seconds()
+
+    def record(self, layout: RunLayout, stage: str, accumulate: bool = True) -> float:
+        """Record the stage's wall and CPU time so far; returns the wall seconds."""
+        wall = time.perf_counter() - self.wall0
+        record_stage_time(layout, stage, wall, accumulate, cpu_seconds() - self.cpu0)
+        return wall
 
 
 def collect(config: Config, layout: RunLayout, progress: Progress = NULL_PROGRESS) -> list[str]:
     """Collect every task's dataset that is not complete yet; returns the tasks collected now."""
     done_now = []
-    start = time.perf_counter()
+    clock = StageClock()
     for task in config.run.tasks:
         directory = layout.dataset(task)
         if dataset_complete(directory):
@@ -95,16 +123,16 @@ def collect(config: Config, layout: RunLayout, progress: Progress = NULL_PROGRES
         collect_client(task, config.collect, config.run.seed, directory, config.run.episode_steps, progress)
         done_now.append(task)
     if done_now:
-        record_stage_time(layout, "collect", time.perf_counter() - start)
+        clock.record(layout, "collect")
     return done_now
 
 
 def _timed(layout: RunLayout, stage: str, run) -> bool:
-    """Run one stage step; when it did work, add its wall time to ``stages/timing.json`` under ``stage``."""
-    start = time.perf_counter()
+    """Run one stage step; when it did work, add its wall and CPU time under ``stage`` (``record_stage_time``)."""
+    clock = StageClock()
     did = run()
     if did:
-        record_stage_time(layout, stage, time.perf_counter() - start)
+        clock.record(layout, stage)
     return did
 
 
@@ -139,9 +167,9 @@ def report(config: Config, layout: RunLayout, progress: Progress = NULL_PROGRESS
     """Write ``report/index.md`` and ``report/index.html`` from whatever the run directory holds."""
     from fdrl.evaluation import report as report_module
 
-    start = time.perf_counter()
+    clock = StageClock()
     path = report_module.write_report(config, layout, progress)
-    record_stage_time(layout, "report", time.perf_counter() - start, accumulate=False)  # the latest report's time
+    clock.record(layout, "report", accumulate=False)  # the latest report's time
     return path
 
 

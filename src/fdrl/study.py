@@ -40,9 +40,6 @@ import datetime
 import difflib
 import fnmatch
 import hashlib
-import os
-import platform
-import resource
 import shutil
 import subprocess
 import time
@@ -57,6 +54,7 @@ from fdrl.federation.seeds import pretrain_seeds
 from fdrl.io import atomic_path, exclusive_lock, read_json, write_json
 from fdrl.layout import RunLayout
 from fdrl.progress import NULL_PROGRESS, Progress
+from fdrl.workers import cpu_seconds, machine
 
 REPO = Path(__file__).resolve().parents[2]
 """The source checkout this package runs from (its git commit goes into every manifest)."""
@@ -166,28 +164,6 @@ def git_state(repo: Path = REPO) -> dict:
         return {"commit": None, "dirty": None}
     status = git("status", "--porcelain", "--", "src", "configs", "pyproject.toml")
     return {"commit": commit.strip(), "dirty": bool(status and status.strip())}
-
-
-def machine() -> dict:
-    """Where a chunk ran: cores, CPU model, platform."""
-    model = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    from fdrl.workers import usable_cores
-
-    return {"cpu_count": os.cpu_count(), "usable_cores": usable_cores(), "cpu": model,
-            "platform": platform.platform(), "python": platform.python_version()}
-
-
-def _cpu_seconds() -> float:
-    """CPU time of this process (all threads) plus its finished children (worker processes)."""
-    children = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return time.process_time() + children.ru_utime + children.ru_stime
 
 
 def _utc_now() -> str:
@@ -348,9 +324,9 @@ def _run_one(config, out, results_layout, chunk, study_sha, progress, write_read
         write_json(layout.root / "study_attempts.json", attempts)
         progress.info(f"chunk {chunk.id}: " + ("starting" if len(attempts) == 1
                                                  else f"resuming (attempt {len(attempts)})") + f" in {directory}")
-        wall0, cpu0 = time.perf_counter(), _cpu_seconds()
+        wall0, cpu0 = time.perf_counter(), cpu_seconds()
         run_chunk(cfg, layout, chunk, results_layout, progress)
-        wall, cpu = time.perf_counter() - wall0, _cpu_seconds() - cpu0
+        wall, cpu = time.perf_counter() - wall0, cpu_seconds() - cpu0
         from fdrl.evaluation.report import package_versions  # (matplotlib: imported only when a chunk is done)
 
         provenance = {

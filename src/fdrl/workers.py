@@ -1,21 +1,45 @@
-"""Worker processes: how many cores this process may use, and worker pools that die with their parent."""
+"""Worker processes: how many cores this process may use, and worker pools that die with their parent; what a
+stage costs (CPU time of a process and its finished workers) and where it ran."""
 
 from __future__ import annotations
 
 import ctypes
 import multiprocessing
 import os
+import platform
+import resource
 import signal
 import sys
 import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
 
 
 def usable_cores() -> int:
     """CPU cores this process may run on (its affinity mask where the OS has one)."""
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def cpu_seconds() -> float:
+    """CPU time of this process (all threads) plus its finished children (worker processes)."""
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.process_time() + children.ru_utime + children.ru_stime
+
+
+def machine() -> dict:
+    """Where this process runs: cores (all, and usable by it), CPU model, platform."""
+    model = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu_count": os.cpu_count(), "usable_cores": usable_cores(), "cpu": model,
+            "platform": platform.platform(), "python": platform.python_version()}
 
 
 PR_SET_PDEATHSIG = 1

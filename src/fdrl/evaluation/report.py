@@ -17,7 +17,9 @@ from importlib import metadata
 from pathlib import Path
 
 from fdrl.config import PRETRAIN_METHODS, Config, deviations, downstream_tasks, to_toml
+from fdrl.errors import DataError
 from fdrl.evaluation import plots, tables
+from fdrl.evaluation.paper import CELL_NOTE, HEADER, PAPER_TABLE, comparison, read_paper_table, tolerance_text
 from fdrl.evaluation.results import FinalFit, Rounds, load_curves, load_final_fit, load_rounds
 from fdrl.federation.seeds import pretrain_seeds
 from fdrl.io import read_json, write_json, write_text
@@ -65,13 +67,15 @@ def package_versions() -> dict[str, str]:
     return versions
 
 
-def stage_status(layout: RunLayout) -> tuple[list[str], dict[str, float]]:
-    """Completed stage markers and the wall time per stage (``stages/timing.json``)."""
+def stage_status(layout: RunLayout) -> tuple[list[str], dict[str, float], dict[str, dict]]:
+    """Completed stage markers, the wall time per stage (``stages/timing.json``) and its CPU time, load and
+    machine (``stages/cost.json``, ``fdrl.pipeline.record_stage_time``; absent for stages run before it existed)."""
     stages = layout.root / "stages"
     done = sorted(p.stem for p in stages.glob("*.done") if p.stem != "report") if stages.is_dir() else []
-    timing_path = stages / "timing.json"
+    timing_path, cost_path = stages / "timing.json", stages / "cost.json"
     timing = read_json(timing_path) if timing_path.is_file() else {}
-    return done, {str(k): float(v) for k, v in timing.items()}
+    cost = read_json(cost_path) if cost_path.is_file() else {}
+    return done, {str(k): float(v) for k, v in timing.items()}, {str(k): dict(v) for k, v in cost.items()}
 
 
 def inputs_fingerprint(layout: RunLayout) -> str:
@@ -167,9 +171,9 @@ def write_report(config: Config, layout: RunLayout, progress: Progress = NULL_PR
     _write_table(table_dir, "final_fit", fit_rows, tables.final_fit_cells(fit_rows))
     progress.advance("report")
 
-    done, timing = stage_status(layout)
+    done, timing, cost = stage_status(layout)
     data = ReportData(curves, stability_rows, aggregate_rows, weight_rows, pre, loss_figures, diagnostic_figures,
-                      diagnostic_rows, fit_rows, done, timing)
+                      diagnostic_rows, fit_rows, done, timing, cost)
     sections = _sections(config, layout, data)
     write_text(out / "index.md", render_markdown(sections, out))
     write_text(out / "index.html", render_html(sections))
@@ -177,7 +181,7 @@ def write_report(config: Config, layout: RunLayout, progress: Progress = NULL_PR
     write_json(out / "summary.json", {"stability": stability_rows, "aggregate": aggregate_rows,
                                       "aggregation": weight_rows, "diagnostics": diagnostic_rows,
                                       "final_fit": fit_rows, "deviations": [s.key for s in d.differs],
-                                      "stages_done": done, "timing_s": timing,
+                                      "stages_done": done, "timing_s": timing, "cost": cost,
                                       "report_s": time.perf_counter() - start})
     write_text(layout.stage_marker("report"), fingerprint + "\n")
     progress.advance("report")
@@ -200,6 +204,7 @@ class ReportData:
     fit_rows: list[dict]
     done: list[str]
     timing: dict[str, float]
+    cost: dict[str, dict]
 
 
 def _sections(config: Config, layout: RunLayout, data: ReportData) -> list[Section]:
@@ -211,17 +216,35 @@ def _sections(config: Config, layout: RunLayout, data: ReportData) -> list[Secti
         f"epochs, {len(pretrain_seeds(config))} pretraining seed(s) per method. RL results for {len(data.curves)} of "
         f"{len(config.run.methods) * len(tasks)} (method, task) pairs.")
     overview.text("Completed stages: " + (", ".join(f"`{d}`" for d in data.done) if data.done else "none yet") + ".")
-    if data.timing:
-        timing = data.timing
-        order = sorted(timing, key=lambda k: (_STAGE_ORDER.index(k.split("/")[0]) if k.split("/")[0] in _STAGE_ORDER
-                                              else len(_STAGE_ORDER), k))
-        overview.table((["Stage", "Wall time (s)"],
-                        [[k, f"{timing[k]:.1f}"] for k in order] + [["total", f"{sum(timing.values()):.1f}"]]))
-        overview.text("Wall time accumulates over every invocation that did work (a resumed stage adds its parts); "
-                      "`report` is the last report's own time.")
-    return [overview, _deviations_section(config), _table2_section(config, data), _aggregate_section(config, data),
-            _fig4_section(config, layout), _fig5_section(layout, data), _representation_section(config, data),
-            _losses_section(data), *_closing_sections(config, layout)]
+    return [overview, _deviations_section(config), _table2_section(config, data), _paper_section(config, data),
+            _aggregate_section(config, data), _fig4_section(config, layout), _fig5_section(layout, data),
+            _representation_section(config, data), _losses_section(data), _cost_section(data),
+            *_closing_sections(config, layout)]
+
+
+def _cost_section(data: ReportData) -> Section:
+    """Wall and CPU time per stage, the load average at its end and the machine (``stages/*.json``)."""
+    section = Section("Cost")
+    if not data.timing:
+        return section.text("No stage has recorded its time yet.")
+    timing, cost = data.timing, data.cost
+    order = sorted(timing, key=lambda k: (_STAGE_ORDER.index(k.split("/")[0]) if k.split("/")[0] in _STAGE_ORDER
+                                          else len(_STAGE_ORDER), k))
+    rows = []
+    for k in order:
+        c = cost.get(k, {})
+        cpu, load = c.get("cpu_s"), c.get("load_1min")
+        rows.append([k, f"{timing[k]:.1f}", "–" if cpu is None else f"{cpu:.1f}",
+                     "–" if load is None else f"{load:.1f}", str(c.get("machine", "–"))])
+    cpus = [cost[k]["cpu_s"] for k in order if "cpu_s" in cost.get(k, {})]
+    rows.append(["total", f"{sum(timing.values()):.1f}", f"{sum(cpus):.1f}" if cpus else "–", "", ""])
+    section.table((["Stage", "Wall (s)", "CPU (s)", "Load (1 min, at its end)", "Machine"], rows))
+    return section.text(
+        "Wall time accumulates over every invocation that did work (a resumed stage adds its parts); `report` is "
+        "the last report's own time. Methods that train side by side (`rl.parallel_methods`) overlap, so the total "
+        "wall time is more than the run took. CPU time: the stage's process (all threads) and its finished worker "
+        "processes; on a shared machine it is the better measure of the work, and a load above the number of "
+        "cores means other processes competed for them.")
 
 
 def _deviations_section(config: Config) -> Section:
@@ -271,6 +294,33 @@ def _table2_section(config: Config, data: ReportData) -> Section:
     table2.table(noise if noise[1] else (["Status"], [["no task has both F-DRL and FedAvg results yet"]]))
     table2.text("CSV: `tables/stability.csv` (intervals in the `*_low`/`*_high` columns of the F-DRL rows).")
     return table2
+
+
+def _paper_section(config: Config, data: ReportData, paper_table: Path = PAPER_TABLE) -> Section:
+    """Table 2 ours beside the paper's (``fdrl.evaluation.paper``), as the study's README has it, with this run's
+    budget beside the paper's (a smaller run is not expected to match) and the cells that differ."""
+    section = Section("Table 2: ours beside the paper's")
+    try:
+        paper = read_paper_table(paper_table)
+    except DataError as exc:
+        return section.text(f"No comparison: {exc}.")
+    rl, tasks = config.rl, downstream_tasks(config)
+    in_paper = sorted({t for t, _ in paper})
+    section.text(
+        f"The paper's numbers (`results/paper/table2.csv`) come from 3 seeds x 200000 TD3 steps, 500-step episodes, "
+        f"one evaluation of 10 episodes every 5000 steps; this run has {rl.seeds} seed(s) x {rl.total_steps} steps, "
+        f"{config.run.episode_steps}-step episodes, {rl.eval_episodes} episode(s) every {rl.eval_every} steps. "
+        "Where it is smaller (see the deviations above) its numbers are not expected to match. " + CELL_NOTE)
+    if not any(t in in_paper for t in tasks):
+        return section.text(f"None of this run's downstream tasks ({', '.join(tasks)}) is in the paper's Table 2 "
+                            f"({', '.join(in_paper)}): add one to `rl.tasks` to compare.")
+    body, differences = comparison(config.run.methods, tasks, data.stability_rows, paper)
+    section.table((HEADER, body))
+    section.text(tolerance_text() + (" Cells that differ here:" if differences else " No cell differs."))
+    if differences:
+        section.table((["Cell", "Difference"], [[cell, text] for cell, text in differences]))
+    return section.text("The study (`fdrl study --preset table2`, `results/table2/README.md`) runs the paper's "
+                        "protocol and explains each of its differences.")
 
 
 def _aggregate_section(config: Config, data: ReportData) -> Section:

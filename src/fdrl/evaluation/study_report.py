@@ -10,63 +10,30 @@ files give the same bytes (a test regenerates it exactly).
 
 from __future__ import annotations
 
-import csv
 import hashlib
-import math
 import re
 from pathlib import Path
 
 from fdrl.config import PRETRAIN_METHODS, deviations, downstream_tasks
-from fdrl.errors import DataError
 from fdrl.evaluation import plots, tables
+from fdrl.evaluation.paper import (
+    CELL_NOTE,
+    HEADER,
+    PAPER_TABLE,
+    comparison,
+    number,
+    read_paper_table,
+    tolerance_text,
+)
 from fdrl.evaluation.report import WEIGHT_METHODS
 from fdrl.evaluation.results import load_curves, load_final_fit, load_rounds
 from fdrl.federation.seeds import pretrain_seeds
 from fdrl.io import read_json, write_text
 
-PAPER_TABLE = Path(__file__).resolve().parents[3] / "results" / "paper" / "table2.csv"
-"""The paper's Table 2 as data: task, method, final_success, mean_seed_std, auc_std."""
-
-PAPER_COLUMNS = ("task", "method", "final_success", "mean_seed_std", "auc_std")
-
-TOLERANCE = {"final_success": (10.0, 0.0), "mean_seed_std": (2.5, 0.5), "auc_std": (70.0, 0.5)}
-"""A cell differs from the paper when |ours - paper| > max(absolute, relative x paper): 10 points of final
-success; for the stds half the paper's value, at least 2.5 points (70 = 28 x 2.5 for the AUC). A rough band
-for "worth a sentence", not a statistical test: with 3 seeds a seed std moves by several points."""
-
-_METRICS = (("final_success", "Final success (%)", "final_success"),
-            ("mean_seed_std", "Mean seed std", "mean_seed_std"),
-            ("auc_std", "AUC std", "auc_of_std"))
-"""(paper column, label, our stability-table key)."""
-
-
-def read_paper_table(path: Path = PAPER_TABLE) -> dict[tuple[str, str], dict[str, float]]:
-    """``(task, method) -> {final_success, mean_seed_std, auc_std}`` from the paper's Table 2 file."""
-    try:
-        with open(path, newline="") as fh:
-            reader = csv.DictReader(fh)
-            missing = [c for c in PAPER_COLUMNS if c not in (reader.fieldnames or [])]
-            if missing:
-                raise DataError(f"{path} lacks column(s) {', '.join(missing)}")
-            return {(r["task"], r["method"]): {k: float(r[k]) for k in PAPER_COLUMNS[2:]} for r in reader}
-    except FileNotFoundError:
-        raise DataError(f"the paper's Table 2 file {path} does not exist") from None
-    except ValueError as exc:
-        raise DataError(f"{path} has a malformed number ({exc})") from None
-
 
 def explained_ids(text: str) -> set[str]:
     """Cell ids that ``explanations.md`` explains: every ``- `<id>`...`` list item."""
     return set(re.findall(r"^\s*[-*]\s+`([^`]+)`", text, flags=re.MULTILINE))
-
-
-def _n(value: float | None, digits: int = 2) -> str:
-    return "–" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.{digits}f}"
-
-
-def differs(metric: str, ours: float, paper: float) -> bool:
-    absolute, relative = TOLERANCE[metric]
-    return abs(ours - paper) > max(absolute, relative * abs(paper))
 
 
 def _chunk_rows(chunks, manifests, study_sha256: str) -> tuple[list[list[str]], float, float]:
@@ -88,7 +55,8 @@ def _chunk_rows(chunks, manifests, study_sha256: str) -> tuple[list[list[str]], 
         commit = (git.get("commit") or "no git")[:10] + (" (dirty)" if git.get("dirty") else "")
         attempts = int(m.get("attempts", 1))
         body.append([f"`{chunk.id}`", status + (f" ({attempts} attempts)" if attempts > 1 else ""),
-                     ", ".join(chunk.depends) or "–", _n(m.get("wall_s", 0.0) / 3600), _n(m.get("cpu_s", 0.0) / 3600),
+                     ", ".join(chunk.depends) or "–", number(m.get("wall_s", 0.0) / 3600),
+                     number(m.get("cpu_s", 0.0) / 3600),
                      machine, f"`{commit}`", str(m.get("finished_utc", ""))])
     return body, wall, cpu
 
@@ -99,58 +67,6 @@ def _versions(manifests: dict[str, dict]) -> list[list[str]]:
         for name, version in (m.get("versions") or {}).items():
             values.setdefault(name, set()).add(str(version))
     return [[name, " / ".join(sorted(v))] for name, v in sorted(values.items())]
-
-
-def _comparison(config, rows, paper) -> tuple[list[list[str]], list[tuple[str, str]]]:
-    """Table 2 ours beside the paper's, and the differing cells ``(id, sentence)``."""
-    ours = {(r["task"], r["method"]): r for r in rows}
-    methods = [m for m in ("centralized", "fedavg", "local", "fdrl") if m in config.run.methods]
-    methods += [m for m in config.run.methods if m not in methods]
-    body, differences = [], []
-    for task in downstream_tasks(config):
-        first = True
-        for method in methods:
-            mine, theirs = ours.get((task, method)), paper.get((task, method))
-            if mine is None and theirs is None:
-                continue
-            cells = [task if first else "", tables.label(method), str(mine["seeds"]) if mine else "–"]
-            first = False
-            for column, _, key in _METRICS:
-                value = mine[key] if mine else None
-                reference = theirs[column] if theirs else None
-                std_with_one_seed = mine is not None and column != "final_success" and mine["seeds"] < 2
-                cells.append(("n/a (1 seed)" if std_with_one_seed else _n(value)) + " / "
-                             + (_n(reference) if theirs else "not in paper"))
-                if value is not None and reference is not None and not std_with_one_seed and \
-                        differs(column, value, reference):
-                    differences.append((f"{task}/{method}/{column}",
-                                        f"{tables.label(method)} on {task}, {column}: ours {_n(value)}, "
-                                        f"paper {_n(reference)}"))
-            cells.append(_n(mine["std_of_auc"]) if mine and mine["seeds"] > 1 else "–")
-            cells.append(f"{mine['window']} of {mine['checkpoints']}" if mine else "not run yet")
-            body.append(cells)
-        differences += _orderings(task, ours, paper)
-    return body, differences
-
-
-def _orderings(task, ours, paper) -> list[tuple[str, str]]:
-    """The paper's claim per task: is F-DRL's mean seed std below each other method's? Where ours orders a pair
-    the other way, that is a difference too."""
-    out = []
-    for other in ("fedavg", "centralized", "local"):
-        keys = [(task, "fdrl"), (task, other)]
-        if not all(k in ours and k in paper for k in keys) or any(ours[k]["seeds"] < 2 for k in keys):
-            continue
-        theirs = paper[keys[0]]["mean_seed_std"] < paper[keys[1]]["mean_seed_std"]
-        mine = ours[keys[0]]["mean_seed_std"] < ours[keys[1]]["mean_seed_std"]
-        if theirs != mine:
-            word = {True: "below", False: "not below"}
-            out.append((f"{task}/fdrl-vs-{other}/mean_seed_std",
-                        f"on {task} F-DRL's mean seed std is {word[mine]} {tables.label(other)}'s "
-                        f"({_n(ours[keys[0]]['mean_seed_std'])} vs {_n(ours[keys[1]]['mean_seed_std'])}); "
-                        f"in the paper it is {word[theirs]} "
-                        f"({_n(paper[keys[0]]['mean_seed_std'])} vs {_n(paper[keys[1]]['mean_seed_std'])})"))
-    return out
 
 
 def study_readme(results: Path, paper_table: Path = PAPER_TABLE) -> str:
@@ -166,7 +82,7 @@ def study_readme(results: Path, paper_table: Path = PAPER_TABLE) -> str:
     curves = load_curves(layout, methods, tasks)
     rows = tables.stability_table(curves, methods, tasks, rcfg)
     paper = read_paper_table(paper_table)
-    comparison, differences = _comparison(config, rows, paper)
+    comparison_body, differences = comparison(methods, tasks, rows, paper)
     study_sha256 = hashlib.sha256(layout.config.read_bytes()).hexdigest()  # the committed bytes, not re-rendered
     chunk_body, wall, cpu = _chunk_rows(chunks, manifests, study_sha256)
     explanations_path = root / "explanations.md"
@@ -188,20 +104,13 @@ def study_readme(results: Path, paper_table: Path = PAPER_TABLE) -> str:
         f"{config.rl.total_steps} steps, {config.rl.eval_episodes} evaluation episodes every "
         f"{config.rl.eval_every} steps; window {rcfg.stability_window:.0%} of the checkpoints, std ddof "
         f"{rcfg.std_ddof}.", "",
-        "## Table 2: ours / the paper's", "",
-        "Each cell: ours / paper. AUC std is the paper's \"AUC Std\" (the sum of the per-checkpoint seed std over "
-        "the window, 28 x the mean seed std at 40 checkpoints); std of AUC is the text's definition (the std "
-        "across seeds of each seed's area), which the paper does not print.", "",
+        "## Table 2: ours / the paper's", "", CELL_NOTE, "",
     ]
-    header = ["Task", "Method", "Seeds", "Final success (%)", "Mean seed std ↓", "AUC std ↓", "Std of AUC (ours)",
-              "Window"]
-    lines += [tables.markdown_table((header, comparison)) if comparison else "No results yet.", ""]
+    lines += [tables.markdown_table((HEADER, comparison_body)) if comparison_body else "No results yet.", ""]
 
     lines += ["## What differs from the paper and why", ""]
-    absolute = ", ".join(f"{k} {a:g} / {r:.0%}" for k, (a, r) in TOLERANCE.items())
-    lines += [f"A cell differs when |ours - paper| > max(absolute, relative x paper) ({absolute}), or when ours "
-              "orders F-DRL's mean seed std against another method the other way round from the paper. Each "
-              "difference is *unexplained* until `explanations.md` has a line ``- `<id>`: why``.", ""]
+    lines += [tolerance_text() + " Each difference is *unexplained* until `explanations.md` has a line "
+              "``- `<id>`: why``.", ""]
     if differences:
         lines += [f"- `{cell}`: {text} — " + ("explained below" if cell in explained else "**unexplained**")
                   for cell, text in differences]
