@@ -51,6 +51,14 @@ def test_smoke_run_writes_every_report_file(smoke_run):
     assert all(w["rounds"] == config.federation.rounds for w in summary["aggregation"])
     timing = json.loads((smoke_run / "stages" / "timing.json").read_text())
     assert {"collect", "pretrain/fdrl", "train/raw", "report"} <= set(timing)
+    # CPU time per stage, also for the train stages that ran in worker processes (rl.parallel_methods)
+    cost = json.loads((smoke_run / "stages" / "cost.json").read_text())
+    assert set(cost) == set(timing)
+    assert all(c["cpu_s"] > 0 and "cores" in c["machine"] for c in cost.values())
+    md = (report / "index.md").read_text()
+    assert "| train/raw | " in md.split("## Cost")[1]
+    # the smoke run trains window-open-v3, one of the paper's Table 2 tasks: ours beside its values
+    assert "| window-open-v3 | Centralized | 1 | " in md and "/ 100.00 | n/a (1 seed) / 10.11 |" in md
     html = (report / "index.html").read_text()
     assert html.count("data:image/png;base64,") == len(list((report / "figures").glob("*.png")))
     assert "## Deviations from the paper" in (report / "index.md").read_text()
