@@ -40,3 +40,22 @@ def test_tests_do_not_import_stable_baselines3():
     module = "stable_" + "baselines3"  # (spelled in two parts so that this file passes its own check)
     for path in sorted((REPO / "tests").glob("*.py")):
         assert f"import {module}" not in path.read_text() and f"from {module}" not in path.read_text(), path.name
+
+
+def test_the_wheel_ships_every_preset_and_the_papers_table(tmp_path):
+    """`pip install fdrl` (not editable) must still find `--preset NAME` and the paper's Table 2: both are package
+    data; in the repository `configs/` and `results/paper/table2.csv` are links to them."""
+    import subprocess
+    import sys
+    import zipfile
+
+    built = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
+                            "-w", str(tmp_path), str(REPO)], capture_output=True, text=True, timeout=600)
+    assert built.returncode == 0, built.stderr[-2000:]
+    (wheel,) = tmp_path.glob("fdrl-*.whl")
+    names = set(zipfile.ZipFile(wheel).namelist())
+    presets = sorted(p.name for p in (REPO / "configs").glob("*.toml"))
+    assert {"demo.toml", "paper.toml", "smoke.toml", "table2.toml"} <= set(presets)
+    assert {f"fdrl/presets/{name}" for name in presets} <= names
+    assert "fdrl/evaluation/paper_table2.csv" in names
+    assert (REPO / "results" / "paper" / "table2.csv").read_text().startswith("task,method,final_success")

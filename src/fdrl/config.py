@@ -44,7 +44,7 @@ PRETRAIN_METHODS: tuple[str, ...] = ("fdrl", "fedavg", "centralized")
 METHODS: tuple[str, ...] = (*PRETRAIN_METHODS, "local", "raw")
 """All five compared methods: three pretrained encoders, local end-to-end, raw states."""
 
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
+CONFIG_DIR = Path(__file__).resolve().parent / "presets"  # package data; `configs/` in the repository links here
 
 
 class _NotInPaper:

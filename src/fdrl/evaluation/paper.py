@@ -16,7 +16,7 @@ from pathlib import Path
 from fdrl.errors import DataError
 from fdrl.evaluation import tables
 
-PAPER_TABLE = Path(__file__).resolve().parents[3] / "results" / "paper" / "table2.csv"
+PAPER_TABLE = Path(__file__).resolve().parent / "paper_table2.csv"  # package data; results/paper/table2.csv links here
 """The paper's Table 2 as data: task, method, final_success, mean_seed_std, auc_std."""
 
 PAPER_COLUMNS = ("task", "method", "final_success", "mean_seed_std", "auc_std")
