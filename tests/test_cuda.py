@@ -49,19 +49,7 @@ def test_batched_agents_equal_single_runs_on_cuda(tmp_path, precision):
 
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_resume_on_cuda_is_bit_identical(tmp_path, precision):
-    extra = (f"rl.precision={precision}", "rl.checkpoint_every=80")
-    with _trainer(tmp_path / "a", None, None, *extra) as uninterrupted:
-        uninterrupted.run()
-    checkpoint = tmp_path / "b" / "checkpoint.safetensors"
-    with _trainer(tmp_path / "b", None, checkpoint, *extra) as killed:
-        killed.run(stop_at=130)
-    with _trainer(tmp_path / "b", None, checkpoint, *extra) as resumed:
-        resumed.load_checkpoint(checkpoint)
-        assert resumed.step == 80
-        resumed.run()
-    assert resumed.results == uninterrupted.results
-    want, got = _state(uninterrupted), _state(resumed)
-    assert want.keys() == got.keys() and [k for k in want if not torch.equal(want[k], got[k])] == []
+    graph_tests.assert_resume_is_bit_identical(tmp_path, f"rl.precision={precision}", device="cuda")
 
 
 def test_bf16_updates_on_cuda_track_fp32_and_stay_finite(tmp_path):
