@@ -5,6 +5,7 @@ Nothing is ever unpickled: tensors go through safetensors, numpy arrays through 
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import tempfile
@@ -129,6 +130,17 @@ def read_json(path: Path | str) -> Any:
         raise DataError(f"{path} does not exist; run the stage that writes it first") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise DataError(f"{path} is corrupt ({exc}); delete it and rerun the stage that writes it") from None
+
+
+def read_csv(path: Path | str, columns: tuple[str, ...], fix: str = "") -> list[dict[str, str]]:
+    """The rows of a CSV file whose header holds ``columns``; a one-line ``DataError`` (ending in ``fix``) if
+    it does not. Raises ``FileNotFoundError`` for a missing file (the caller knows what it should have been)."""
+    with open(path, newline="") as fh:
+        reader = csv.DictReader(fh)
+        missing = [c for c in columns if c not in (reader.fieldnames or [])]
+        if missing:
+            raise DataError(f"{path} lacks column(s) {', '.join(missing)}{fix}")
+        return list(reader)
 
 
 def save_arrays(path: Path | str, arrays: dict[str, np.ndarray]) -> None:

@@ -9,12 +9,12 @@ orders the other way round from the paper (its claim: F-DRL's mean seed std is b
 
 from __future__ import annotations
 
-import csv
 import math
 from pathlib import Path
 
 from fdrl.errors import DataError
 from fdrl.evaluation import tables
+from fdrl.io import read_csv
 
 PAPER_TABLE = Path(__file__).resolve().parent / "paper_table2.csv"  # package data; results/paper/table2.csv links here
 """The paper's Table 2 as data: task, method, final_success, mean_seed_std, auc_std."""
@@ -43,12 +43,8 @@ CELL_NOTE = ("Each cell: ours / paper. AUC std is the paper's \"AUC Std\" (the s
 def read_paper_table(path: Path = PAPER_TABLE) -> dict[tuple[str, str], dict[str, float]]:
     """``(task, method) -> {final_success, mean_seed_std, auc_std}`` from the paper's Table 2 file."""
     try:
-        with open(path, newline="") as fh:
-            reader = csv.DictReader(fh)
-            missing = [c for c in PAPER_COLUMNS if c not in (reader.fieldnames or [])]
-            if missing:
-                raise DataError(f"{path} lacks column(s) {', '.join(missing)}")
-            return {(r["task"], r["method"]): {k: float(r[k]) for k in PAPER_COLUMNS[2:]} for r in reader}
+        rows = read_csv(path, PAPER_COLUMNS)
+        return {(r["task"], r["method"]): {k: float(r[k]) for k in PAPER_COLUMNS[2:]} for r in rows}
     except FileNotFoundError:
         raise DataError(f"the paper's Table 2 file {path} does not exist") from None
     except ValueError as exc:

@@ -6,14 +6,13 @@ empty results, never errors; corrupt files are one-line ``DataError``s naming th
 
 from __future__ import annotations
 
-import csv
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from fdrl.errors import DataError
-from fdrl.io import read_json
+from fdrl.io import read_csv, read_json
 from fdrl.layout import RunLayout
 
 RESULT_COLUMNS = ("method", "task", "seed", "step", "success", "return")
@@ -34,13 +33,9 @@ class Curves:
 def read_results_csv(path: Path) -> list[dict]:
     """Rows of one ``results.csv`` (method, task, seed, step, success, return) with typed values."""
     try:
-        with open(path, newline="") as fh:
-            reader = csv.DictReader(fh)
-            missing = [c for c in RESULT_COLUMNS if c not in (reader.fieldnames or [])]
-            if missing:
-                raise DataError(f"{path} lacks column(s) {', '.join(missing)}; delete it and rerun `fdrl train`")
-            return [{"method": r["method"], "task": r["task"], "seed": int(r["seed"]), "step": int(r["step"]),
-                     "success": float(r["success"]), "return": float(r["return"])} for r in reader]
+        rows = read_csv(path, RESULT_COLUMNS, "; delete it and rerun `fdrl train`")
+        return [{"method": r["method"], "task": r["task"], "seed": int(r["seed"]), "step": int(r["step"]),
+                 "success": float(r["success"]), "return": float(r["return"])} for r in rows]
     except (ValueError, TypeError, KeyError) as exc:
         raise DataError(f"{path} has a malformed row ({exc}); delete it and rerun `fdrl train`") from None
 
