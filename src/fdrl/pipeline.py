@@ -262,22 +262,22 @@ def run_all(config: Config, layout: RunLayout, progress: Progress = NULL_PROGRES
                       + (f"done in {seconds:.1f} s" if did else "already complete"))
         progress.advance("run: all stages")
 
+    def run_step(name: str, step: Callable[[], bool]) -> None:
+        start = time.perf_counter()
+        finished(name, step(), time.perf_counter() - start)
+
     if config.run.executor == "ray":  # collect here, then every pretraining and training as Ray tasks
         from fdrl.ray_executor import ray_session, run_stages
 
         with ray_session(config):  # a bad address stops the run before anything is collected
-            name, step = steps[0]
-            start = time.perf_counter()
-            finished(name, step(), time.perf_counter() - start)
+            run_step(*steps[0])
             pretrain_methods = [m for m in methods if m in PRETRAIN_METHODS]
             for stage, did, seconds in run_stages(config, layout, pretrain_methods, methods, progress):
                 finished(stage, did, seconds)  # in the order the tasks finish
     else:
         for name, step in steps:
-            start = time.perf_counter()
-            finished(name, step(), time.perf_counter() - start)
+            run_step(name, step)
         for method, did, seconds in train_all(config, layout, methods, progress):  # several methods at once
             finished(f"train/{method}", did, seconds)
-    start = time.perf_counter()
-    finished("report", write_report_if_stale(), time.perf_counter() - start)
+    run_step("report", write_report_if_stale)
     return summary

@@ -10,7 +10,7 @@ pyarrow-URI storage is not supported, docs/scaling.md). A task whose worker or n
 the stage raises is not retried (it would repeat) and stops the run with its one-line message. Results equal
 the local executor's byte for byte: each task is the same deterministic stage on the same files.
 
-Progress calls of the tasks reach the caller's ``Progress`` through a Ray queue (``fdrl.rl.parallel.QueueProgress``).
+Progress calls of the tasks reach the caller's ``Progress`` through a Ray queue (``fdrl.rl.parallel.run_reporting``).
 """
 
 from __future__ import annotations
@@ -20,9 +20,8 @@ import os
 import socket
 import tempfile
 import threading
-import time
 import uuid
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -32,11 +31,9 @@ from fdrl.errors import ConfigError, FdrlError, TrainingError
 from fdrl.io import write_text
 from fdrl.layout import RunLayout
 from fdrl.progress import NULL_PROGRESS, Progress
-from fdrl.rl.parallel import QueueProgress, _relay
+from fdrl.rl.parallel import TrainStage as StageFn
+from fdrl.rl.parallel import relay_events, run_reporting
 from fdrl.workers import usable_cores
-
-StageFn = Callable[[Config, RunLayout, str, Progress], bool]
-"""``fdrl.pipeline.pretrain_local`` / ``train_local``: one method's stage on this machine; whether it did work."""
 
 RAY_MISSING = "run.executor = ray needs Ray: pip install 'fdrl[ray]' (or use --executor local)"
 
@@ -170,12 +167,7 @@ def _stage_task(stage: StageFn, config: Config, layout: RunLayout, method: str, 
     import torch
 
     torch.set_num_threads(threads)
-    progress = QueueProgress(events)
-    start = time.perf_counter()
-    try:
-        return stage(config, layout, method, progress), time.perf_counter() - start
-    finally:
-        progress.flush()
+    return run_reporting(stage, config, layout, method, events)
 
 
 def _local_stages() -> dict[str, StageFn]:
@@ -209,7 +201,7 @@ def run_stages(config: Config, layout: RunLayout, pretrain: Sequence[str], train
     resources = task_resources(config)
     threads = config.run.torch_threads or int(resources["num_cpus"])
     events = Queue(actor_options={"num_cpus": 0})
-    relay = threading.Thread(target=_relay, args=(events, progress), daemon=True, name="fdrl-ray-progress-relay")
+    relay = threading.Thread(target=relay_events, args=(events, progress), daemon=True, name="fdrl-ray-progress-relay")
     relay.start()
 
     task = ray.remote(max_retries=config.run.task_retries, retry_exceptions=False, **resources)(_stage_task)

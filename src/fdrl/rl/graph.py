@@ -33,7 +33,7 @@ from fdrl.envs import ACTION_DIM
 from fdrl.errors import ConfigError
 from fdrl.rl import sampling
 from fdrl.rl.buffer import StackedReplayBuffer
-from fdrl.rl.optim import Adam
+from fdrl.rl.optim import Adam, in_param_strides
 from fdrl.rl.td3 import BatchedTD3, Weights, polyak_update
 
 MODES = ("off", "compile", "cudagraph")
@@ -86,10 +86,9 @@ def adam_step(opt: AdamTensors, grads: Sequence[torch.Tensor]) -> None:
             denom = v.sqrt() / torch.sqrt(1.0 - b2**t) + eps
             p.sub_(m / denom * (lr / (1.0 - b1**t)))
         return
-    grads = [g if g.stride() == p.stride() else torch.empty_like(p).copy_(g)
-             for p, g in zip(opt.params, grads, strict=True)]
-    torch._fused_adam_(opt.params, grads, opt.exp_avgs, opt.exp_avg_sqs, [], opt.steps, amsgrad=False, lr=lr,
-                       beta1=b1, beta2=b2, weight_decay=0.0, eps=eps, maximize=False, grad_scale=None, found_inf=None)
+    torch._fused_adam_(opt.params, in_param_strides(opt.params, grads), opt.exp_avgs, opt.exp_avg_sqs, [], opt.steps,
+                       amsgrad=False, lr=lr, beta1=b1, beta2=b2, weight_decay=0.0, eps=eps, maximize=False,
+                       grad_scale=None, found_inf=None)
 
 
 def _grad(objective: Callable, params: list[torch.Tensor]) -> tuple[list[torch.Tensor], tuple]:

@@ -16,6 +16,13 @@ from torch.autograd.graph import increment_version
 KEYS = ("exp_avg", "exp_avg_sq", "step")
 
 
+def in_param_strides(params: Sequence[torch.Tensor], grads: Sequence[torch.Tensor]) -> list[torch.Tensor]:
+    """``grads`` laid out as their parameters: the fused kernel pairs parameter and gradient elements by memory
+    position, so a gradient laid out otherwise (``fdrl.nn.stacked`` keeps weights as transposed views) is copied
+    into its parameter's strides."""
+    return [g if g.stride() == p.stride() else torch.empty_like(p).copy_(g) for p, g in zip(params, grads, strict=True)]
+
+
 class Adam:
     """Adam with bias correction, no weight decay; ``step(grads)`` updates ``params`` in place."""
 
@@ -57,11 +64,8 @@ class Adam:
     @torch.no_grad()
     def step(self, grads: Sequence[torch.Tensor]) -> None:
         """theta <- theta - lr m_hat / (sqrt(v_hat) + eps) with this step's ``grads`` (one per parameter)."""
-        for p, g in zip(self.params, grads, strict=True):
-            # the fused kernel pairs parameter and gradient elements by memory position: a gradient laid out
-            # otherwise than its parameter (fdrl.nn.stacked keeps weights as transposed views) is copied into
-            # the parameter's strides first
-            p.grad = g if g.stride() == p.stride() else torch.empty_like(p).copy_(g)
+        for p, g in zip(self.params, in_param_strides(self.params, grads), strict=True):
+            p.grad = g
         self.optimizer.step()
         self.optimizer.zero_grad(set_to_none=True)
         # the fused kernel does not mark its in-place writes; fdrl.nn.stacked's bf16 cache tells a change by them

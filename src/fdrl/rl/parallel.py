@@ -24,7 +24,7 @@ from fdrl.progress import Progress
 from fdrl.workers import WorkerPool, usable_cores
 
 TrainStage = Callable[[Config, RunLayout, str, Progress], bool]
-"""``pipeline.train_local``: one method's train stage; returns whether it did work."""
+"""``pipeline.train_local`` (or ``pretrain_local``): one method's stage here; returns whether it did work."""
 
 
 def parallel_methods(config: Config, methods: int, device: str) -> int:
@@ -52,7 +52,7 @@ def train_methods(train: TrainStage, config: Config, layout: RunLayout, methods:
         return results
     context = multiprocessing.get_context("spawn")
     events = context.Queue()
-    relay = threading.Thread(target=_relay, args=(events, progress), daemon=True, name="fdrl-progress-relay")
+    relay = threading.Thread(target=relay_events, args=(events, progress), daemon=True, name="fdrl-progress-relay")
     relay.start()
     clean = False
     try:
@@ -116,15 +116,21 @@ def _init_worker(threads: int, events, mirror: bool) -> None:
 
 
 def _train_one(train: TrainStage, config: Config, layout: RunLayout, method: str) -> tuple[bool, float]:
-    progress = QueueProgress(_EVENTS)
+    return run_reporting(train, config, layout, method, _EVENTS)
+
+
+def run_reporting(stage: TrainStage, config: Config, layout: RunLayout, method: str, events) -> tuple[bool, float]:
+    """In a worker (a process of this pool or a Ray task): one method's stage with its progress calls sent
+    through ``events``; ``(did work, wall seconds)``."""
+    progress = QueueProgress(events)
     start = time.perf_counter()
     try:
-        return train(config, layout, method, progress), time.perf_counter() - start
+        return stage(config, layout, method, progress), time.perf_counter() - start
     finally:
         progress.flush()
 
 
-def _relay(events, progress: Progress) -> None:
+def relay_events(events, progress: Progress) -> None:
     """Main process: replay the workers' progress calls and mirrored scalars until the ``None`` sentinel."""
     while True:
         try:

@@ -190,11 +190,10 @@ class BatchedTrainer:
         if self.graphed is not None:  # rl.update_graph: device-side draws happen inside the graph
             indices, noise = (None, None) if self.keys is not None else self.draw_minibatch()
             self.last_losses = self.graphed(indices, noise)
-            self.loss_window.add(self.last_losses)
-            return
-        batch, noise = self.sample_minibatch()
-        representation_batch = None if self.offline is None else self.sample_representation_batch()
-        self.last_losses = self.td3.update(batch, noise, representation_batch)
+        else:
+            batch, noise = self.sample_minibatch()
+            representation_batch = None if self.offline is None else self.sample_representation_batch()
+            self.last_losses = self.td3.update(batch, noise, representation_batch)
         self.loss_window.add(self.last_losses)
 
     # ------------------------------------------------------------------ evaluation
