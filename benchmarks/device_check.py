@@ -181,7 +181,7 @@ def slice_(args) -> None:
                              f"rl.learning_starts={args.warmup}", f"rl.eval_every={args.eval_every}",
                              f"rl.eval_episodes={args.eval_episodes or (2 if args.tiny else PAPER['eval_episodes'])}",
                              f"rl.env_workers={args.env_workers}", f"rl.precision={args.precision}",
-                             f"rl.update_graph={args.update_graph}",
+                             f"rl.update_graph={args.update_graph}", f"rl.overlap_env_update={args.overlap}",
                              f"rl.device_sampling={str(args.update_graph != 'off').lower()}"])
     agents = [AgentSpec("raw", TASKS[k % len(TASKS)], k // len(TASKS), 1000 + k, args.work / "slice" / str(k))
               for k in range(args.agents)]
@@ -198,9 +198,7 @@ def slice_(args) -> None:
     try:
         while trainer.step < total:
             t, c = time.perf_counter(), time.process_time()
-            trainer.env_step()
-            if trainer.step > cfg.rl.learning_starts:
-                trainer.gradient_step()
+            trainer.train_step(total)  # (rl.overlap_env_update: the next env step may start before this update)
             sync()
             phase = "warmup" if trainer.step <= cfg.rl.learning_starts else "train"
             phases[phase] += time.perf_counter() - t
@@ -216,7 +214,8 @@ def slice_(args) -> None:
     wall = time.perf_counter() - start
     record(args.results, "slice", {
         "device": args.device, "precision": args.precision, "agents": args.agents, "env_workers": trainer.envs.workers,
-        "update_graph": args.update_graph, "threads": torch.get_num_threads(),
+        "update_graph": args.update_graph, "overlap_env_update": args.overlap,
+        "overlapped_steps": trainer.overlapped_steps, "threads": torch.get_num_threads(),
         "warmup_steps": args.warmup, "train_steps": args.steps, "evaluations": evaluations,
         "eval_episodes": cfg.rl.eval_episodes, "episode_steps": episode, "setup_s": round(made, 1),
         "wall_s": round(wall, 1), "warmup_ms_per_step": round(1e3 * phases["warmup"] / max(args.warmup, 1), 3),
@@ -286,6 +285,8 @@ def main() -> None:
                         help="graphs: comma list of the update's paths (benchmarks/td3_throughput.py UPDATE_PATHS)")
     parser.add_argument("--compile-agents", default="105", help="graphs: the K that compile (each ~1 min)")
     parser.add_argument("--update-graph", default="off", help="slice: rl.update_graph (not off: device draws too)")
+    parser.add_argument("--overlap", default="true", choices=["true", "false"],
+                        help="slice: rl.overlap_env_update (the next env step during critic-only updates)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     args.results.parent.mkdir(parents=True, exist_ok=True)

@@ -16,6 +16,12 @@ ratios to one SB3 process measured in the same run.
 stepping, buffer add) and of the update. ``--size demo`` uses the demo preset's networks, batch and episodes
 (2x128, batch 128, 200-step episodes) instead of the paper's (2x256, batch 256, 500 steps).
 
+``--overlap off,on`` times the trainer's own loop (``BatchedTrainer.train_step``) instead, with
+``rl.overlap_env_update`` off and on, interleaved (the next step's acting and environment step start before the
+updates that leave the actor alone, so env workers step while this process updates):
+
+    python benchmarks/td3_throughput.py --no-sb3 --agents 21 --env-workers 1,2 --overlap off,on --threads 1
+
 ``--updates-only`` times the TD3 update alone (no environments: a replay table of random rows) along each of the
 ``--update-paths``: ``today`` (each agent's numpy generator draws its indices and noise on the host, then
 ``BatchedTD3.update``), ``device-sampling`` (the draws on the device, ``rl.device_sampling``, then the same update),
@@ -32,6 +38,7 @@ compares the update with the matmul floor: the same matmul shapes run alone in t
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import multiprocessing as mp
 import os
 import statistics
@@ -154,6 +161,19 @@ def time_ours(trainer, steps: int) -> Sample:
     agents = len(trainer.agents)
     return Sample(agents * steps / wall, agents * steps / cpu, 1e3 * update_cpu / (steps * agents),
                   1e3 * env_wall / steps, 1e3 * update_wall / steps)
+
+
+def time_loop(trainer, steps: int, overlap: bool) -> Sample:
+    """``steps`` steps of the trainer's own loop (``BatchedTrainer.train_step``) with ``rl.overlap_env_update`` =
+    ``overlap``; CPU time is this process's (env workers' not counted), the env/update split is not measured."""
+    trainer.cfg = dataclasses.replace(trainer.cfg, overlap_env_update=overlap)
+    start, cpu = time.perf_counter(), time.process_time()
+    end = trainer.step + steps
+    while trainer.step < end:
+        trainer.train_step(end)
+    wall, cpu = time.perf_counter() - start, time.process_time() - cpu
+    agents, nan = len(trainer.agents), float("nan")
+    return Sample(agents * steps / wall, agents * steps / cpu, nan, nan, nan)
 
 
 # ---------------------------------------------------------------------- --updates-only: the update's paths
@@ -380,6 +400,8 @@ def main() -> None:
                         help="instead: CPU time per phase of one step, and the matmul floor of the same shapes")
     parser.add_argument("--no-sb3", action="store_true")
     parser.add_argument("--env-workers", default="1", help="comma list of rl.env_workers per K (1 = in process)")
+    parser.add_argument("--overlap", default="", help="comma list of off, on: time the trainer's own loop with "
+                        "rl.overlap_env_update off/on (no env/update split); empty = the split loop")
     parser.add_argument("--size", default="paper", choices=sorted(SIZES), help="networks, batch and episode length")
     parser.add_argument("--device", default="cpu", help="torch device of our trainers (cpu or cuda)")
     parser.add_argument("--parallel", default="", help="comma list of K: also two of our K-agent trainers side by "
@@ -419,10 +441,12 @@ def main() -> None:
             opened.append(trainer)
             where = "" if args.env_workers == "1" else (" in-process" if w <= 1 else f" W={trainer.envs.workers}")
             for precision in args.precision.split(","):  # one trainer per (K, W); precision switched per window
-                def window(t=trainer, p=precision):
-                    set_precision(t.td3, p)
-                    return time_ours(t, args.steps)
-                configs.append((f"ours K={k} {precision}{where}", window))
+                for overlap in args.overlap.split(",") if args.overlap else [""]:
+                    def window(t=trainer, p=precision, o=overlap):
+                        set_precision(t.td3, p)
+                        return time_loop(t, args.steps, o == "on") if o else time_ours(t, args.steps)
+                    label = f" overlap {overlap}" if overlap else ""
+                    configs.append((f"ours K={k} {precision}{where}{label}", window))
     for k in (int(x) for x in args.parallel.split(",") if x):
         for precision in args.precision.split(","):
             configs.append((f"ours 2 x K={k} {precision}",

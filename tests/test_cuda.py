@@ -1,7 +1,8 @@
 """The training loop on a CUDA device (skipped without one; benchmarks/device_check.sh runs these on a GPU machine):
-batched == single agents, resume bit-identical, bf16 updates, env workers equal in-process stepping; the update as
-CUDA graphs (rl.update_graph = cudagraph: the eager kernels replayed, bit for bit) and compiled (compile: inductor with
-CUDA graphs, to float rounding) with device-side draws (rl.device_sampling); pretraining on the device."""
+batched == single agents, resume bit-identical, bf16 updates, env workers equal in-process stepping (and overlapped with
+the update, rl.overlap_env_update); the update as CUDA graphs (rl.update_graph = cudagraph: the eager kernels replayed,
+bit for bit) and compiled (compile: inductor with CUDA graphs, to float rounding) with device-side draws
+(rl.device_sampling); pretraining on the device."""
 
 from __future__ import annotations
 
@@ -72,6 +73,21 @@ def test_env_workers_with_a_cuda_trainer_equal_in_process(tmp_path):
             runs[workers] = trainer.results, _state(trainer)
     assert runs[1][0] == runs[2][0]
     assert [k for k in runs[1][1] if not torch.equal(runs[1][1][k], runs[2][1][k])] == []
+
+
+@pytest.mark.parametrize("graph", ["off", "cudagraph"])
+def test_overlapping_env_steps_with_cuda_updates_changes_nothing(tmp_path, graph):
+    """rl.overlap_env_update on the device (the update's kernels queued, then the workers step): bit for bit the
+    results and networks of the plain loop, eager and as CUDA graphs with device draws."""
+    runs = {}
+    for overlap in ("false", "true"):
+        with _trainer(tmp_path / overlap, None, None, "rl.env_workers=2", f"rl.overlap_env_update={overlap}",
+                      f"rl.update_graph={graph}", f"rl.device_sampling={str(graph != 'off').lower()}") as trainer:
+            trainer.run()
+            runs[overlap] = trainer.results, _state(trainer), trainer.overlapped_steps
+    assert runs["false"][2] == 0 and runs["true"][2] == 70
+    assert runs["false"][0] == runs["true"][0]
+    assert [k for k in runs["false"][1] if not torch.equal(runs["false"][1][k], runs["true"][1][k])] == []
 
 
 # ---------------------------------------------------------------------- rl.update_graph, rl.device_sampling

@@ -1,6 +1,7 @@
 """rl.env_workers: environments stepped in worker processes give the same transitions and results as in-process
 stepping, bit for bit; a killed worker stops the run with one line and a rerun resumes to the same results; workers
-are always reaped."""
+are always reaped. rl.overlap_env_update (on by default) changes none of it: the reference steps in process with
+it off."""
 
 from __future__ import annotations
 
@@ -51,14 +52,15 @@ def trainers():
 
 @pytest.fixture(scope="module")
 def in_process(tmp_path_factory):
-    """The reference: every environment stepped in this process."""
-    cfg = _config(1)
+    """The reference: every environment stepped in this process, each step after the previous update."""
+    cfg = _config(1, "rl.overlap_env_update=false")
     directory = tmp_path_factory.mktemp("in_process")
     agents = [AgentSpec("raw", t, 0, 11 + i, directory / t) for i, t in enumerate(TASKS)]
     with BatchedTrainer(agents, cfg.rl, BatchedTD3([a.seed for a in agents], cfg.rl, None, "cpu"),
                         cfg.run.episode_steps, None) as trainer:
         assert isinstance(trainer.envs, InProcessEnvs)
         trainer.run()
+        assert trainer.overlapped_steps == 0
     return trainer.results, trainer.td3.state_dict(), {k: v.clone() for k, v in trainer.buffer.data.items()}
 
 
@@ -77,6 +79,21 @@ def test_env_workers_give_the_same_transitions_and_results_as_in_process(tmp_pat
     trainer.run()
     _assert_same(trainer, in_process)
     assert [r[0] for r in trainer.results[0]] == [100, 200]
+    # updates at steps 61-200; the odd ones leave the actor alone (policy_delay 2) and none is an evaluation step
+    assert trainer.overlapped_steps == len(range(61, 200, 2)) == 70
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_overlapping_the_next_env_step_with_the_update_changes_nothing(tmp_path, trainers, in_process, workers):
+    """rl.overlap_env_update with in-process stepping (where step_wait does the work) and with workers; a reorder
+    of the generators' draws (acting before the update's minibatch) would change every result."""
+    trainer = trainers(tmp_path, workers, None, "rl.overlap_env_update=true")
+    trainer.run()
+    assert trainer.overlapped_steps == 70
+    _assert_same(trainer, in_process)
+    trainer = trainers(tmp_path, workers, None, "rl.policy_delay=1")  # every update moves the actor: no overlap
+    trainer.run(stop_at=120)
+    assert trainer.overlapped_steps == 0
 
 
 def test_a_killed_env_worker_stops_with_one_line_and_the_rerun_resumes_to_the_same_results(tmp_path, trainers,

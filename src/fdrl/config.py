@@ -299,6 +299,11 @@ class RLSection:
         "rl.parallel_methods already gives each core a trainer (docs/scaling.md), one per usable core but the "
         "trainer's on a GPU; results are identical for any value",
         min=0, effect="execution")
+    overlap_env_update: bool = param(
+        True, "on the updates that leave the actor unchanged (policy_delay - 1 of every policy_delay), act and "
+        "start the next environment step before computing the update, so that env workers (or, on a GPU, this "
+        "process) step MuJoCo while the update runs; every random draw keeps its order and the stored "
+        "transitions and results are identical to off (docs/scaling.md)", effect="execution")
     reward_scale: float = param(
         1.0, "multiplier on rewards stored in the replay buffer (1 = TD3 as written; Adam's steps do not scale "
         "with the reward, so a smaller scale changes little: docs/experiments/rl-learning-checks.md)", min=0.0,

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -106,6 +107,8 @@ class BatchedTrainer:
         specs = {"train": [(a.task, a.env_seed) for a in agents], "eval": [(a.task, a.eval_seed) for a in agents]}
         self.envs = make_envs(specs, episode_steps, env_workers(cfg.env_workers, K, td3.device))
         self.step = 0
+        self._stepping: np.ndarray | None = None  # the actions of a step handed to the environments, not yet done
+        self.overlapped_steps = 0  # steps started before the previous update ran (rl.overlap_env_update)
         self.resets = [0] * K
         self.evaluations = 0
         self.episode_start = [0] * K
@@ -149,8 +152,18 @@ class BatchedTrainer:
 
     def env_step(self) -> None:
         """Act, step every environment, store the transitions (line 10), reset finished episodes."""
-        actions = self._actions()
-        step = self.envs.step("train", actions)
+        self.start_env_step()
+        self.finish_env_step()
+
+    def start_env_step(self) -> None:
+        """Act (lines 7-8) and hand the actions to the environments, without waiting for them."""
+        self._stepping = self._actions()
+        self.envs.step_async("train", self._stepping)
+
+    def finish_env_step(self) -> None:
+        """Wait for the step ``start_env_step`` began, store the transitions (line 10), reset finished episodes."""
+        actions, self._stepping = self._stepping, None
+        step = self.envs.step_wait()
         terminal = step.terminated | (self.terminate_on_success & step.success)
         dones = terminal.astype(np.float32)  # a truncation is not terminal: the TD target bootstraps from s'
         rewards = step.reward.astype(np.float32)
@@ -185,16 +198,32 @@ class BatchedTrainer:
         draws = [self.offline.draw(k, rng, self.buffer.size) for k, rng in enumerate(self.rngs)]
         return self.offline.gather(draws, self.buffer)
 
-    def gradient_step(self) -> None:
-        """One batched TD3 update of every agent on its own minibatch (and, for ``local``, its offline rows)."""
+    def gradient_step(self, meanwhile: Callable[[], None] | None = None) -> None:
+        """One batched TD3 update of every agent on its own minibatch (and, for ``local``, its offline rows).
+
+        ``meanwhile`` runs after the update's random draws and before its computation (``rl.overlap_env_update``:
+        the next step's acting, so the generators are drawn from in the order of the plain loop)."""
         if self.graphed is not None:  # rl.update_graph: device-side draws happen inside the graph
             indices, noise = (None, None) if self.keys is not None else self.draw_minibatch()
+            if meanwhile is not None:
+                meanwhile()
             self.last_losses = self.graphed(indices, noise)
         else:
             batch, noise = self.sample_minibatch()
             representation_batch = None if self.offline is None else self.sample_representation_batch()
+            if meanwhile is not None:
+                meanwhile()
             self.last_losses = self.td3.update(batch, noise, representation_batch)
         self.loss_window.add(self.last_losses)
+
+    def overlaps_next_step(self, end: int) -> bool:
+        """Whether the next environment step may start before this step's update (``rl.overlap_env_update``): the
+        update leaves the actor alone (not a ``policy_delay``-th update; ``local`` trains its encoder every
+        update), and no evaluation, checkpoint or end of the run comes between the two."""
+        cfg = self.cfg
+        return (cfg.overlap_env_update and not self.td3.trains_representation
+                and (self.td3.updates + 1) % cfg.policy_delay != 0 and self.step < end
+                and self.step % cfg.eval_every != 0 and self.step % cfg.checkpoint_every != 0)
 
     # ------------------------------------------------------------------ evaluation
 
@@ -249,6 +278,17 @@ class BatchedTrainer:
 
     # ------------------------------------------------------------------ the loop
 
+    def train_step(self, end: int) -> None:
+        """One step of every agent: the environment step (lines 7-10), then, after the warm-up, the update
+        (lines 11-22), which starts the next environment step first where ``overlaps_next_step(end)``."""
+        if self._stepping is None:  # (else the previous update started this step: rl.overlap_env_update)
+            self.start_env_step()
+        self.finish_env_step()
+        if self.step > self.cfg.learning_starts:
+            overlap = self.overlaps_next_step(end)
+            self.overlapped_steps += overlap
+            self.gradient_step(meanwhile=self.start_env_step if overlap else None)
+
     def run(self, progress: Progress = NULL_PROGRESS, name: str = "train", stop_at: int | None = None) -> None:
         """Steps until ``cfg.total_steps``, evaluating and checkpointing; ``stop_at`` stops early without a
         checkpoint, as a killed run would (for tests of resumption)."""
@@ -257,9 +297,7 @@ class BatchedTrainer:
         progress.start(name, cfg.total_steps)
         progress.advance(name, self.step)
         while self.step < end:
-            self.env_step()
-            if self.step > cfg.learning_starts:
-                self.gradient_step()
+            self.train_step(end)
             if self.step % cfg.eval_every == 0:
                 self.record_evaluation()
             if self.checkpoint_path is not None and (self.step % cfg.checkpoint_every == 0

@@ -68,6 +68,18 @@ def _obs(x) -> np.ndarray:
     return np.asarray(x, dtype=np.float32)
 
 
+class _Stepping:
+    """``step`` as ``step_async`` then ``step_wait``: between the two the caller may compute (the trainer's update,
+    ``rl.overlap_env_update``) while worker processes step; no other command may come between them."""
+
+    _pending = None
+
+    def step(self, group: str, actions: np.ndarray, active: np.ndarray | None = None) -> Step:
+        """Step the ``active`` environments of ``group`` (all if None) with ``actions`` [K, ACTION_DIM] float32."""
+        self.step_async(group, actions, active)
+        return self.step_wait()
+
+
 class _Envs:
     """Environments of K agents, two groups each; ``_step_one`` and friends are shared by both implementations."""
 
@@ -97,7 +109,7 @@ class _Envs:
             out[:] = _obs(env.step(action)[0])
 
 
-class InProcessEnvs(_Envs):
+class InProcessEnvs(_Stepping, _Envs):
     """The environments stepped one after another in this process."""
 
     def __init__(self, specs: dict[str, list[tuple[str, int]]], episode_steps: int) -> None:
@@ -120,8 +132,15 @@ class InProcessEnvs(_Envs):
             self._reset_one(group, int(k), out[i])
         return out
 
-    def step(self, group: str, actions: np.ndarray, active: np.ndarray | None = None) -> Step:
-        """Step the ``active`` environments of ``group`` (all if None) with ``actions`` [K, ACTION_DIM] float32."""
+    def step_async(self, group: str, actions: np.ndarray, active: np.ndarray | None = None) -> None:
+        """Start a step of the ``active`` environments of ``group`` (all if None) with ``actions`` [K, ACTION_DIM]
+        float32; ``step_wait`` does it here (this process has no one to hand it to)."""
+        self._pending = (group, actions.copy(), None if active is None else active.copy())
+
+    def step_wait(self) -> Step:
+        """The step ``step_async`` started."""
+        group, actions, active = self._pending
+        self._pending = None
         self._group(group, range(self.K))
         step = _empty_step(self.K)
         for k in range(self.K) if active is None else np.flatnonzero(active):
@@ -208,7 +227,7 @@ def _worker(conn, raw, K: int, indices: list[int], specs: dict, episode_steps: i
             conn.send(("error", f"{type(error).__name__}: {error}", traceback.format_exc()))
 
 
-class WorkerEnvs:
+class WorkerEnvs(_Stepping):
     """The environments of K agents in ``workers`` spawned processes, agents split into contiguous slices."""
 
     def __init__(self, specs: dict[str, list[tuple[str, int]]], episode_steps: int, workers: int) -> None:
@@ -302,14 +321,21 @@ class WorkerEnvs:
         self._gather(list(by_worker), f"a reset of the {group} environments")
         return self.shared["obs"][np.asarray(indices, dtype=np.int64)].copy()
 
-    def step(self, group: str, actions: np.ndarray, active: np.ndarray | None = None) -> Step:
+    def step_async(self, group: str, actions: np.ndarray, active: np.ndarray | None = None) -> None:
+        """Hand the step to the workers and return at once (``step_wait`` collects it)."""
         shared = self.shared
         shared["actions"][:] = actions
         shared["active"][:] = True if active is None else active
         busy = list(self._workers_of(np.flatnonzero(shared["active"])))
         for i in busy:
             self._send(i, ("step", group))
+        self._pending = (group, busy)
+
+    def step_wait(self) -> Step:
+        group, busy = self._pending
+        self._pending = None
         self._gather(busy, f"a step of the {group} environments")
+        shared = self.shared
         return Step(shared["obs"].copy(), shared["reward"].copy(), shared["terminated"].copy(),
                     shared["truncated"].copy(), shared["success"].copy())
 
