@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -61,6 +62,9 @@ def _add_executor_options(parser: argparse.ArgumentParser) -> None:
                         help="local (this machine, default) or ray (one Ray task per method's stage; run.executor)")
     parser.add_argument("--address", default=None, metavar="auto|HOST:PORT",
                         help="the Ray cluster for --executor ray (default: a local Ray for this run; run.address)")
+    parser.add_argument("--storage", default=None, metavar="URI",
+                        help="where the Ray tasks keep the run's files, e.g. s3://bucket/runs/demo (default: the run "
+                        "directory, on a filesystem every node shares; run.storage)")
 
 
 def _add_track_options(parser: argparse.ArgumentParser) -> None:
@@ -145,6 +149,8 @@ def _resolve(args: argparse.Namespace, warn) -> tuple:
         extra.append(f"run.executor={args.executor}")
     if getattr(args, "address", None) is not None:
         extra.append(f'run.address="{args.address}"')  # a TOML string: HOST:PORT is no TOML literal either way
+    if getattr(args, "storage", None) is not None:
+        extra.append(f"run.storage={json.dumps(args.storage)}")  # (a TOML basic string)
     existing = (out / "config.toml").is_file()
     if args.preset is None and args.config is None and not extra and existing:
         config, layout = open_run_dir(out)
@@ -165,7 +171,7 @@ def _resolve(args: argparse.Namespace, warn) -> tuple:
 
 def _check_execution(config, command: str) -> None:
     """Before anything is written or collected: ``run.device`` for a command that trains, and for the Ray
-    executor whether ``run.address`` is well formed and answers."""
+    executor whether ``run.address`` is well formed and answers and ``run.storage`` can be written."""
     from fdrl.devices import resolve_device
 
     if command == "collect":
@@ -173,8 +179,11 @@ def _check_execution(config, command: str) -> None:
     resolve_device(config.run.device)
     if config.run.executor == "ray":
         from fdrl.ray_executor import check_address
+        from fdrl.storage import open_storage
 
         check_address(config.run.address)
+        if config.run.storage:
+            open_storage(config.run.storage)
 
 
 def _main(args: argparse.Namespace, console, error_console=None) -> int:

@@ -122,7 +122,14 @@ class RunSection:
     address: str = param(
         "", "the Ray cluster of run.executor = ray: empty = a local Ray started for this invocation (one CPU per "
         "usable core); auto = the cluster `ray start` runs on this machine; HOST:PORT = its head node's GCS address "
-        "(`ray start --head` prints it). Every node must see the run directory at the same path (shared filesystem)",
+        "(`ray start --head` prints it). Every node must see the run directory at the same path (a shared "
+        "filesystem) unless run.storage is set", effect="execution")
+    storage: str = param(
+        "", "where the Ray tasks of run.executor = ray find and keep the run's files: empty = the run directory "
+        "itself (every node mounts it at the same path); else a pyarrow filesystem URI (s3://bucket/prefix, "
+        "gs://bucket/prefix, hdfs://host/path, file:///abs/path): the driver uploads the run directory there, each "
+        "task works in a node-local scratch copy and uploads every file as soon as it is written, and the driver "
+        "downloads each finished stage's files back (fdrl.storage, docs/scaling.md); unused by run.executor = local",
         effect="execution")
     task_retries: int = param(
         3, "times a Ray task whose worker process or node died is started again (it resumes from the stage's last "

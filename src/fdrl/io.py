@@ -1,6 +1,7 @@
 """Crash-safe file I/O: every artifact is written to a temporary file and renamed into place.
 
 Nothing is ever unpickled: tensors go through safetensors, numpy arrays through ``allow_pickle=False``.
+``on_written`` lets a caller see each file as it is put in place (``fdrl.storage`` uploads it at once).
 """
 
 from __future__ import annotations
@@ -9,7 +10,7 @@ import csv
 import json
 import os
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -27,10 +28,25 @@ def normal_permissions(path: Path | str, directory: bool = False) -> None:
     os.chmod(path, (0o777 if directory else 0o666) & ~_UMASK)
 
 
+_observers: list[Callable[[Path], None]] = []
+
+
+@contextmanager
+def on_written(callback: Callable[[Path], None]) -> Iterator[None]:
+    """While the block runs, call ``callback(path)`` in this process (any thread) with the final path of every file
+    ``atomic_path`` puts in place, right after its rename is durable, in write order; removed on leaving the block
+    (also on an error). An error of the callback is the writer's error (the file itself is in place)."""
+    _observers.append(callback)
+    try:
+        yield
+    finally:
+        _observers.remove(callback)
+
+
 @contextmanager
 def atomic_path(path: Path | str) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; on success it is fsynced, renamed onto ``path``, and the
-    directory fsynced (the rename is durable)."""
+    directory fsynced (the rename is durable); then every ``on_written`` callback sees ``path``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -45,6 +61,8 @@ def atomic_path(path: Path | str) -> Iterator[Path]:
             os.fsync(fh.fileno())
         os.replace(tmp_path, path)
         fsync_directory(path.parent)
+        for callback in tuple(_observers):
+            callback(path)
     finally:
         if tmp_path.exists():
             tmp_path.unlink()

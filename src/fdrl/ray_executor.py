@@ -4,11 +4,14 @@ Each method's pretraining (all its seeds: one batched job, ``federation.pretrain
 training (all its agents: one batched trainer) is one Ray task with a CPU/GPU request; a method's train task takes
 its pretrain task's result as an argument, so Ray starts it when that pretraining is done and the other methods'
 tasks run meanwhile. The tasks run the local stages themselves (``fdrl.pipeline.pretrain_local`` and
-``train_local``) on the run directory, which every node must see at the same path (a shared filesystem; a
-pyarrow-URI storage is not supported, docs/scaling.md). A task whose worker or node dies is retried by Ray
-(``max_retries = run.task_retries``) and resumes from the stage's last checkpoint in the run directory; an error
-the stage raises is not retried (it would repeat) and stops the run with its one-line message. Results equal
-the local executor's byte for byte: each task is the same deterministic stage on the same files.
+``train_local``): on the run directory, which every node must then see at the same path (a shared filesystem,
+checked by ``check_shared_run_dir``), or, with ``run.storage`` set to a pyarrow filesystem URI (``s3://...``), each
+in a node-local scratch copy of the run directory's copy on that storage (``fdrl.storage``: the driver uploads the
+run directory first, a task uploads every file as it is written, the driver downloads each finished stage's files
+back). A task whose worker or node dies is retried by Ray (``max_retries = run.task_retries``) and resumes from
+the stage's last checkpoint in the run directory (or the storage); an error the stage raises is not retried (it
+would repeat) and stops the run with its one-line message. Results equal the local executor's byte for byte: each
+task is the same deterministic stage on the same files.
 
 Progress calls of the tasks reach the caller's ``Progress`` through a Ray queue (``fdrl.rl.parallel.run_reporting``).
 """
@@ -33,6 +36,7 @@ from fdrl.layout import RunLayout
 from fdrl.progress import NULL_PROGRESS, Progress
 from fdrl.rl.parallel import TrainStage as StageFn
 from fdrl.rl.parallel import relay_events, run_reporting
+from fdrl.storage import ScratchStage, open_storage, pull_run, pull_stage, push
 from fdrl.workers import usable_cores
 
 RAY_MISSING = "run.executor = ray needs Ray: pip install 'fdrl[ray]' (or use --executor local)"
@@ -76,9 +80,12 @@ def check_address(address: str, timeout_s: float = 5.0) -> None:
 def ray_session(config: Config) -> Iterator[None]:
     """Ray connected for the stages: the caller's connection if ``ray.init`` already ran, else the cluster at
     ``run.address`` (disconnected afterwards) or, for an empty address, a local Ray of one CPU per usable core
-    and this machine's GPUs, in a temporary directory, shut down afterwards."""
+    and this machine's GPUs, in a temporary directory, shut down afterwards. A bad ``run.address`` or
+    ``run.storage`` is a one-line ``ConfigError`` first."""
     ray = _import_ray()
     check_address(config.run.address)
+    if config.run.storage:
+        open_storage(config.run.storage)
     if ray.is_initialized():
         yield
         return
@@ -185,8 +192,10 @@ def run_stages(config: Config, layout: RunLayout, pretrain: Sequence[str], train
 
     ``train/<m>`` waits for ``pretrain/<m>`` where both are asked for. The first failing task's error is raised
     (an ``FdrlError`` as itself, a worker that died more than ``run.task_retries`` times as a ``TrainingError``)
-    after the other tasks are cancelled; a rerun resumes each stage from its own checkpoints. ``stages`` replaces
-    the local stage functions (tests wrap them to inject faults).
+    after the other tasks are cancelled; a rerun resumes each stage from its own checkpoints. With ``run.storage``
+    the run directory is pushed there first, and each finished task's files (at the end, also after a failure,
+    everything the tasks wrote) are pulled back before its stage is yielded. ``stages`` replaces the local stage
+    functions (tests wrap them to inject faults).
     """
     ray = _import_ray()
     from ray.util.queue import Queue
@@ -196,7 +205,12 @@ def run_stages(config: Config, layout: RunLayout, pretrain: Sequence[str], train
                           "start a Ray of its own inside it: use --engine embedded with --executor ray")
     stages = dict(stages or _local_stages())
     layout = RunLayout(layout.root.resolve())  # a worker's working directory is not ours
-    if config.run.address or sum(node["Alive"] for node in ray.nodes()) > 1:  # (a local Ray is this machine)
+    store = open_storage(config.run.storage) if config.run.storage else None
+    if store is not None:  # the tasks work in scratch copies of the storage's run directory (fdrl.storage)
+        push(layout, store)
+        token = uuid.uuid4().hex[:12]
+        stages = {kind: ScratchStage(stage, kind, store.uri, token) for kind, stage in stages.items()}
+    elif config.run.address or sum(node["Alive"] for node in ray.nodes()) > 1:  # (a local Ray is this machine)
         check_shared_run_dir(layout)
     resources = task_resources(config)
     threads = config.run.torch_threads or int(resources["num_cpus"])
@@ -222,11 +236,15 @@ def run_stages(config: Config, layout: RunLayout, pretrain: Sequence[str], train
         while pending:
             (ref,), pending = ray.wait(pending, num_returns=1)
             did, seconds = _result(ray, ref, names[ref], config.run.task_retries)
+            if store is not None:
+                pull_stage(layout, store, names[ref])
             yield names[ref], did, seconds
         clean = True
     finally:
         for ref in pending:  # after a failure (or a caller that stopped early): stop the rest
             ray.cancel(ref, force=True)
+        if store is not None:  # also what failed or stopped tasks checkpointed, for a rerun with either executor
+            pull_run(layout, store, names.values())
         events.put(None)
         # every task returned after its last put: wait for the relay to replay them all; after a failure a
         # worker may have died mid-put, so do not wait long
