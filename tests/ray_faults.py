@@ -4,7 +4,8 @@
 ``train_local``). In the Ray worker it logs each attempt (``fresh`` or ``resumed``: whether the stage's checkpoint
 existed when the attempt began) to ``markers/attempts.log``; the first attempt ``os._exit``s at the first progress
 call after the checkpoint appears, as a worker killed mid-run would, leaving ``markers/<kind>-<method>.died``.
-Only tests use it: the test registers this module to be pickled by value (Ray workers cannot import ``tests``).
+``LogsWhere`` records where a stage ran (a ``run.storage`` task: its scratch directory, not the run directory).
+Only tests use them: the test registers this module to be pickled by value (Ray workers cannot import ``tests``).
 """
 
 from __future__ import annotations
@@ -60,3 +61,23 @@ class DiesOnce:
             log.write(f"{self.kind}/{method} {'resumed' if checkpoint.is_file() else 'fresh'}\n")
         marker = self.markers / f"{self.kind}-{method}.died"
         return self.stage(config, layout, method, _ExitAfterCheckpoint(progress, checkpoint, marker))
+
+
+@dataclass
+class LogsWhere:
+    """A stage function that, once its stage returns, logs to ``markers/where.log`` the directory it ran in and how
+    many of its own output files (``fdrl.storage.stage_outputs``) the run directory ``run_dir`` held then."""
+
+    stage: Callable
+    kind: str
+    markers: Path
+    run_dir: Path
+
+    def __call__(self, config, layout: RunLayout, method: str, progress) -> bool:
+        from fdrl.storage import local_files, stage_outputs
+
+        did = self.stage(config, layout, method, progress)
+        held = len(local_files(self.run_dir, stage_outputs(self.kind, method)))
+        with open(self.markers / "where.log", "a") as log:
+            log.write(f"{self.kind}/{method} {layout.root} {held}\n")
+        return did

@@ -1,5 +1,6 @@
 """The Ray executor (``run.executor = ray``) on a real local Ray: the same bytes as the local executor, a task
-whose worker dies is retried from its checkpoint, bad addresses and failing stages are one line.
+whose worker dies is retried from its checkpoint (in the run directory, or in a ``run.storage`` copy), bad
+addresses and failing stages are one line.
 
 One Ray cluster (two nodes of 1 CPU on loopback, started by the ``ray_cluster`` fixture, shut down after the
 module) serves every test; the sweep is the smoke preset cut to two clients, one downstream task and two methods
@@ -23,6 +24,7 @@ from fdrl import pipeline  # noqa: E402
 from fdrl.cli import main  # noqa: E402
 from fdrl.config import load_config  # noqa: E402
 from fdrl.errors import ConfigError, DataError, TrainingError  # noqa: E402
+from fdrl.io import read_json  # noqa: E402
 from fdrl.layout import RunLayout  # noqa: E402
 from fdrl.progress import RecordingProgress  # noqa: E402
 
@@ -99,20 +101,43 @@ def test_ray_run_equals_the_local_executor(ray_cluster, reference, small_dataset
 
 
 @pytest.mark.slow
-def test_a_task_whose_worker_dies_is_retried_from_its_checkpoint(ray_cluster, reference, small_datasets, tmp_path):
+def test_a_ray_run_on_a_storage_uri_equals_the_local_executor(ray_cluster, reference, small_datasets, tmp_path,
+                                                              capsys):
+    out = run_dir(tmp_path / "ray", small_datasets).root
+    store = tmp_path / "store"
+    args = ["run", "--preset", "smoke", *(a for s in SWEEP for a in ("--set", s)), "--out", str(out)]
+    assert main([*args, "--executor", "ray", "--address", ray_cluster, "--storage", f"file://{store}"]) == 0
+    printed = capsys.readouterr().out
+    for stage in ("pretrain/fedavg", "train/fedavg", "train/raw"):
+        assert f"{stage}: done in" in printed
+    for root in (out, store):  # the run directory (downloaded back) and the storage copy the tasks wrote
+        got = files(root)
+        assert got.keys() == reference.keys() and [k for k in reference if got[k] != reference[k]] == []
+    assert {"pretrain/fedavg", "train/fedavg", "train/raw"} <= set(read_json(out / "stages" / "timing.json"))
+    assert (out / "report" / "index.html").is_file() and not (store / "report").exists()  # the driver's own
+    assert load_config(file=out / "config.toml").run.storage == f"file://{store}"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("storage", [False, True], ids=["shared-run-dir", "storage-uri"])
+def test_a_task_whose_worker_dies_is_retried_from_its_checkpoint(ray_cluster, reference, small_datasets, tmp_path,
+                                                                 storage):
+    """With ``run.storage`` the retried task resumes from the storage copy of its checkpoint (its scratch
+    directory on the node is new) and no task wrote into the run directory."""
     import cloudpickle
 
     from fdrl.ray_executor import run_stages
     from tests import ray_faults
 
     cloudpickle.register_pickle_by_value(ray_faults)  # Ray workers cannot import the tests package
-    config = load_config("smoke", [*SWEEP, "run.executor=ray", "rl.checkpoint_every=100"])  # execution keys
+    storage_keys = [f'run.storage="file://{tmp_path}/store"'] if storage else []
+    config = load_config("smoke", [*SWEEP, "run.executor=ray", "rl.checkpoint_every=100", *storage_keys])
     layout = run_dir(tmp_path / "ray", small_datasets)
     pipeline.prepare_run_dir(config, layout.root)
     markers = tmp_path / "markers"
     markers.mkdir()
-    stages = {kind: ray_faults.DiesOnce(stage, kind, markers) for kind, stage in
-              (("pretrain", pipeline.pretrain_local), ("train", pipeline.train_local))}
+    stages = {kind: ray_faults.LogsWhere(ray_faults.DiesOnce(stage, kind, markers), kind, markers, layout.root)
+              for kind, stage in (("pretrain", pipeline.pretrain_local), ("train", pipeline.train_local))}
     done = list(run_stages(config, layout, ["fedavg"], ["fedavg", "raw"], RecordingProgress(), stages))
     assert sorted((stage, did) for stage, did, _ in done) == [("pretrain/fedavg", True), ("train/fedavg", True),
                                                              ("train/raw", True)]
@@ -124,6 +149,15 @@ def test_a_task_whose_worker_dies_is_retried_from_its_checkpoint(ray_cluster, re
     got = files(layout.root)
     assert got.keys() == reference.keys()
     assert [k for k in reference if got[k] != reference[k]] == []
+    where = sorted(line.split() for line in (markers / "where.log").read_text().splitlines())
+    assert [stage for stage, _, _ in where] == ["pretrain/fedavg", "train/fedavg", "train/raw"]
+    if not storage:
+        assert all(Path(root) == layout.root for _, root, _ in where)
+        return
+    for stage, root, held in where:  # each finished in a scratch directory, the run directory lacking its outputs
+        assert Path(root).name == stage.replace("/", "-") and Path(root).parent.name.startswith("fdrl-scratch-")
+        assert not Path(root).is_relative_to(layout.root) and held == "0" and not Path(root).exists()
+    assert files(tmp_path / "store") == got
 
 
 def test_a_worker_dying_on_every_try_stops_with_one_line_and_keeps_the_checkpoint(ray_cluster, tmp_path):
