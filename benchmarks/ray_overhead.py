@@ -8,7 +8,9 @@ measurement is ``fdrl.pipeline.run_all`` (pretrain, train, report; collection is
 - local: ``run.executor = local`` (method workers, ``rl.parallel_methods``; the baseline);
 - ray, started for the run: ``run.executor = ray`` with an empty ``run.address``, so the run starts and stops a
   local Ray of one CPU per usable core (what `fdrl run --executor ray` does);
-- ray, already running: the same, on a Ray this process started before the clock (a cluster that is up).
+- ray, already running: the same, on a Ray this process started before the clock (a cluster that is up);
+- ray + storage, already running: the same with ``run.storage = file://...`` (``fdrl.storage``: the run directory
+  uploaded to the storage, each task in a scratch copy uploading every file as it is written, downloaded back).
 
 Each row says whether its pretrained encoders, round states, checkpoints and results.csv files equal the first
 run's byte for byte. Repeats alternate the order of the rows (the box is
@@ -49,13 +51,18 @@ def timed_run(config, data: Path, root: Path) -> tuple[float, dict[str, bytes]]:
 
 
 def measure(name: str, local, on_ray, data: Path, root: Path, tmp: Path) -> tuple[float, dict[str, bytes]]:
-    """One row's run: the local executor, the Ray executor starting its own Ray, or on a Ray already up."""
+    """One row's run: the local executor, the Ray executor starting its own Ray, or on a Ray already up (with a
+    storage URI of its own for the storage row)."""
+    import dataclasses
+
     import ray
 
     if name.startswith("local"):
         return timed_run(local, data, root)
     if name == "ray, started for the run":
         return timed_run(on_ray, data, root)
+    if "storage" in name:
+        on_ray = dataclasses.replace(on_ray, run=dataclasses.replace(on_ray.run, storage=f"file://{root}-store"))
     os.environ.setdefault("RAY_ACCEL_ENV_VAR_OVERRIDE_ON_ZERO", "0")
     ray.init(num_cpus=usable_cores(), num_gpus=0, include_dashboard=False, logging_level=logging.ERROR,
              log_to_driver=False, _temp_dir=str(tmp / "ray"))
@@ -76,7 +83,8 @@ def main() -> None:
     torch.set_num_threads(1)
     local = load_config(args.preset, [*args.overrides, "run.executor=local"])
     on_ray = load_config(args.preset, [*args.overrides, "run.executor=ray"])
-    rows = {"local (baseline)": [], "ray, started for the run": [], "ray, already running": []}
+    rows = {"local (baseline)": [], "ray, started for the run": [], "ray, already running": [],
+            "ray + storage, already running": []}
     same: dict[str, bool] = {}
     load = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="fdrl-ray-bench-", dir="/tmp") as tmp:
@@ -99,10 +107,10 @@ def main() -> None:
           f"{local.federation.rounds} rounds; {usable_cores()} usable cores, {args.repeats} repeat(s), "
           f"{len(reference)} output files compared with the first run's; load average before/after "
           f"{load[0]:.1f}/{os.getloadavg()[0]:.1f}")
-    print(f"{'executor':<28} {'wall s (median)':>16} {'runs':>24} {'/ local':>8} {'same files':>11}")
+    print(f"{'executor':<31} {'wall s (median)':>16} {'runs':>24} {'/ local':>8} {'same files':>11}")
     for name, times in rows.items():
         runs = ", ".join(f"{t:.1f}" for t in times)
-        print(f"{name:<28} {statistics.median(times):>16.1f} {runs:>24} {statistics.median(times) / base:>7.2f}x "
+        print(f"{name:<31} {statistics.median(times):>16.1f} {runs:>24} {statistics.median(times) / base:>7.2f}x "
               f"{'yes' if same[name] else 'NO':>11}")
 
 

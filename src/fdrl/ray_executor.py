@@ -160,7 +160,8 @@ def check_shared_run_dir(layout: RunLayout) -> None:
     for node, text in zip(nodes, seen, strict=True):
         if text != token:
             raise ConfigError(f"Ray node {node['NodeManagerAddress']} does not see the run directory {layout.root}; "
-                              f"put it on a filesystem every node mounts at the same path")
+                              f"put it on a filesystem every node mounts at the same path, or give --storage URI "
+                              f"(s3://bucket/prefix; run.storage)")
 
 
 def _reads(path: str) -> str | None:
