@@ -36,7 +36,7 @@ from fdrl.layout import RunLayout
 from fdrl.progress import NULL_PROGRESS, Progress
 from fdrl.rl.parallel import TrainStage as StageFn
 from fdrl.rl.parallel import relay_events, run_reporting
-from fdrl.storage import ScratchStage, open_storage, pull_run, pull_stage, push
+from fdrl.storage import ScratchStage, Storage, open_storage, pull_run, pull_stage, push
 from fdrl.workers import usable_cores
 
 RAY_MISSING = "run.executor = ray needs Ray: pip install 'fdrl[ray]' (or use --executor local)"
@@ -139,33 +139,65 @@ def task_resources(config: Config) -> dict[str, float]:
     return {"num_cpus": max(1, min(max(1, config.run.torch_threads), most_cpus)), "num_gpus": 1 if wants_gpu else 0}
 
 
-def check_shared_run_dir(layout: RunLayout) -> None:
-    """A one-line ``ConfigError`` if a Ray node with CPUs does not see this run directory at the same path: a tiny
-    task on every such node reads a token file that this process writes there (and removes afterwards)."""
+def _on_every_node(fn, *args) -> list[tuple[dict, Any]]:
+    """``(node, fn(*args))`` for every live Ray node with CPUs: a tiny task pinned to each."""
     ray = _import_ray()
     from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
+    nodes = [n for n in ray.nodes() if n["Alive"] and n["Resources"].get("CPU", 0) > 0]
+    probe = ray.remote(num_cpus=0, max_retries=0)(fn)
+    refs = [probe.options(scheduling_strategy=NodeAffinitySchedulingStrategy(n["NodeID"], soft=False)).remote(*args)
+            for n in nodes]
+    return list(zip(nodes, ray.get(refs), strict=True))
+
+
+def check_shared_run_dir(layout: RunLayout) -> None:
+    """A one-line ``ConfigError`` if a Ray node with CPUs does not see this run directory at the same path: a tiny
+    task on every such node reads a token file that this process writes there (and removes afterwards)."""
     token = uuid.uuid4().hex
     probe_file = layout.root / f".ray-probe-{token}"
     layout.root.mkdir(parents=True, exist_ok=True)
     write_text(probe_file, token)
     try:
-        nodes = [n for n in ray.nodes() if n["Alive"] and n["Resources"].get("CPU", 0) > 0]
-        probe = ray.remote(num_cpus=0, max_retries=0)(_reads)
-        refs = [probe.options(scheduling_strategy=NodeAffinitySchedulingStrategy(n["NodeID"], soft=False))
-                .remote(str(probe_file)) for n in nodes]
-        seen = ray.get(refs)
+        seen = _on_every_node(_reads, str(probe_file))
     finally:
         probe_file.unlink()
-    for node, text in zip(nodes, seen, strict=True):
+    for node, text in seen:
         if text != token:
             raise ConfigError(f"Ray node {node['NodeManagerAddress']} does not see the run directory {layout.root}; "
                               f"put it on a filesystem every node mounts at the same path, or give --storage URI "
                               f"(s3://bucket/prefix; run.storage)")
 
 
+def check_storage_on_nodes(store: Storage) -> None:
+    """A one-line ``ConfigError`` if a Ray node with CPUs cannot read ``run.storage`` (no credentials there, or a
+    ``file://`` path that is not the same disk): a tiny task on every such node reads a token this process writes."""
+    token = uuid.uuid4().hex
+    rel = f".ray-probe-{token}"
+    store.write_text(rel, token)
+    try:
+        seen = _on_every_node(_reads_storage, store.uri, rel)
+    finally:
+        store.delete(rel)
+    for node, text in seen:
+        if text != token:
+            raise ConfigError(f"Ray node {node['NodeManagerAddress']} cannot read run.storage {store.uri} ({text}); "
+                              f"set the storage's credentials on every node, or use a storage every node reaches "
+                              f"(a file:// path only where every node mounts it), then fix --storage")
+
+
 def _reads(path: str) -> str | None:
     return Path(path).read_text() if Path(path).is_file() else None
+
+
+def _reads_storage(uri: str, rel: str) -> str:
+    """The token file ``rel`` of the storage ``uri`` as this node reads it, else why not."""
+    try:
+        return Storage(uri).read_text(rel)
+    except FileNotFoundError:
+        return "the probe file written by the driver is not there"
+    except (OSError, ValueError, FdrlError) as exc:
+        return str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
 
 
 def _stage_task(stage: StageFn, config: Config, layout: RunLayout, method: str, events, threads: int,
@@ -207,11 +239,14 @@ def run_stages(config: Config, layout: RunLayout, pretrain: Sequence[str], train
     stages = dict(stages or _local_stages())
     layout = RunLayout(layout.root.resolve())  # a worker's working directory is not ours
     store = open_storage(config.run.storage) if config.run.storage else None
+    several_nodes = config.run.address or sum(node["Alive"] for node in ray.nodes()) > 1  # (a local Ray: here)
     if store is not None:  # the tasks work in scratch copies of the storage's run directory (fdrl.storage)
+        if several_nodes:
+            check_storage_on_nodes(store)
         push(layout, store)
         token = uuid.uuid4().hex[:12]
         stages = {kind: ScratchStage(stage, kind, store.uri, token) for kind, stage in stages.items()}
-    elif config.run.address or sum(node["Alive"] for node in ray.nodes()) > 1:  # (a local Ray is this machine)
+    elif several_nodes:
         check_shared_run_dir(layout)
     resources = task_resources(config)
     threads = config.run.torch_threads or int(resources["num_cpus"])

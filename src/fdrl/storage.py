@@ -154,15 +154,18 @@ class Storage:
         if mtime_ns is not None:
             os.utime(local, ns=(mtime_ns, mtime_ns))
 
-    def read_json(self, rel: str) -> Any:
+    def read_text(self, rel: str) -> str:
         with self.fs.open_input_stream(self.path(rel)) as src:
-            return json.loads(src.read().decode())
+            return src.read().decode()
 
-    def write_json(self, rel: str, obj: Any) -> None:
+    def write_text(self, rel: str, text: str) -> None:
         with tempfile.TemporaryDirectory(prefix="fdrl-storage-") as tmp:
-            local = Path(tmp) / "entry.json"
-            write_json(local, obj)
+            local = Path(tmp) / "file"
+            local.write_text(text)
             self.upload(local, rel)
+
+    def delete(self, rel: str) -> None:
+        self.fs.delete_file(self.path(rel))
 
 
 def open_storage(uri: str) -> Storage:
@@ -264,7 +267,7 @@ def _times_rel(stage: str) -> str:
 def merge_times(layout: RunLayout, storage: Storage, stages: Iterable[str]) -> None:
     """Put each task's entries of ``stages/timing.json`` and ``stages/cost.json`` (uploaded by ``ScratchStage``)
     into the run directory's files."""
-    entries = {s: storage.read_json(rel) for s in stages if (rel := _times_rel(s)) in storage.files([rel])}
+    entries = {s: json.loads(storage.read_text(rel)) for s in stages if (rel := _times_rel(s)) in storage.files([rel])}
     if not entries:
         return
     directory = layout.root / "stages"
@@ -324,7 +327,7 @@ class ScratchStage:
                 live.close_all()  # this worker's TensorBoard writers (their folders are about to go)
             events.sync()
             stage = f"{self.kind}/{method}"
-            storage.write_json(_times_rel(stage), _own_times(scratch, stage))
+            storage.write_text(_times_rel(stage), json.dumps(_own_times(scratch, stage), sort_keys=True))
         finally:
             shutil.rmtree(scratch.root, ignore_errors=True)
             with contextlib.suppress(OSError):  # (other tasks on this node may still use it)
