@@ -4,11 +4,14 @@ Each method's pretraining (all its seeds: one batched job, ``federation.pretrain
 training (all its agents: one batched trainer) is one Ray task with a CPU/GPU request; a method's train task takes
 its pretrain task's result as an argument, so Ray starts it when that pretraining is done and the other methods'
 tasks run meanwhile. The tasks run the local stages themselves (``fdrl.pipeline.pretrain_local`` and
-``train_local``) on the run directory, which every node must see at the same path (a shared filesystem; a
-pyarrow-URI storage is not supported, docs/scaling.md). A task whose worker or node dies is retried by Ray
-(``max_retries = run.task_retries``) and resumes from the stage's last checkpoint in the run directory; an error
-the stage raises is not retried (it would repeat) and stops the run with its one-line message. Results equal
-the local executor's byte for byte: each task is the same deterministic stage on the same files.
+``train_local``): on the run directory, which every node must then see at the same path (a shared filesystem,
+checked by ``check_shared_run_dir``), or, with ``run.storage`` set to a pyarrow filesystem URI (``s3://...``), each
+in a node-local scratch copy of the run directory's copy on that storage (``fdrl.storage``: the driver uploads the
+run directory first, a task uploads every file as it is written, the driver downloads each finished stage's files
+back). A task whose worker or node dies is retried by Ray (``max_retries = run.task_retries``) and resumes from
+the stage's last checkpoint in the run directory (or the storage); an error the stage raises is not retried (it
+would repeat) and stops the run with its one-line message. Results equal the local executor's byte for byte: each
+task is the same deterministic stage on the same files.
 
 Progress calls of the tasks reach the caller's ``Progress`` through a Ray queue (``fdrl.rl.parallel.run_reporting``).
 """
@@ -33,6 +36,7 @@ from fdrl.layout import RunLayout
 from fdrl.progress import NULL_PROGRESS, Progress
 from fdrl.rl.parallel import TrainStage as StageFn
 from fdrl.rl.parallel import relay_events, run_reporting
+from fdrl.storage import ScratchStage, Storage, open_storage, pull_run, pull_stage, push
 from fdrl.workers import usable_cores
 
 RAY_MISSING = "run.executor = ray needs Ray: pip install 'fdrl[ray]' (or use --executor local)"
@@ -76,9 +80,12 @@ def check_address(address: str, timeout_s: float = 5.0) -> None:
 def ray_session(config: Config) -> Iterator[None]:
     """Ray connected for the stages: the caller's connection if ``ray.init`` already ran, else the cluster at
     ``run.address`` (disconnected afterwards) or, for an empty address, a local Ray of one CPU per usable core
-    and this machine's GPUs, in a temporary directory, shut down afterwards."""
+    and this machine's GPUs, in a temporary directory, shut down afterwards. A bad ``run.address`` or
+    ``run.storage`` is a one-line ``ConfigError`` first."""
     ray = _import_ray()
     check_address(config.run.address)
+    if config.run.storage:
+        open_storage(config.run.storage)
     if ray.is_initialized():
         yield
         return
@@ -132,32 +139,65 @@ def task_resources(config: Config) -> dict[str, float]:
     return {"num_cpus": max(1, min(max(1, config.run.torch_threads), most_cpus)), "num_gpus": 1 if wants_gpu else 0}
 
 
-def check_shared_run_dir(layout: RunLayout) -> None:
-    """A one-line ``ConfigError`` if a Ray node with CPUs does not see this run directory at the same path: a tiny
-    task on every such node reads a token file that this process writes there (and removes afterwards)."""
+def _on_every_node(fn, *args) -> list[tuple[dict, Any]]:
+    """``(node, fn(*args))`` for every live Ray node with CPUs: a tiny task pinned to each."""
     ray = _import_ray()
     from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
+    nodes = [n for n in ray.nodes() if n["Alive"] and n["Resources"].get("CPU", 0) > 0]
+    probe = ray.remote(num_cpus=0, max_retries=0)(fn)
+    refs = [probe.options(scheduling_strategy=NodeAffinitySchedulingStrategy(n["NodeID"], soft=False)).remote(*args)
+            for n in nodes]
+    return list(zip(nodes, ray.get(refs), strict=True))
+
+
+def check_shared_run_dir(layout: RunLayout) -> None:
+    """A one-line ``ConfigError`` if a Ray node with CPUs does not see this run directory at the same path: a tiny
+    task on every such node reads a token file that this process writes there (and removes afterwards)."""
     token = uuid.uuid4().hex
     probe_file = layout.root / f".ray-probe-{token}"
     layout.root.mkdir(parents=True, exist_ok=True)
     write_text(probe_file, token)
     try:
-        nodes = [n for n in ray.nodes() if n["Alive"] and n["Resources"].get("CPU", 0) > 0]
-        probe = ray.remote(num_cpus=0, max_retries=0)(_reads)
-        refs = [probe.options(scheduling_strategy=NodeAffinitySchedulingStrategy(n["NodeID"], soft=False))
-                .remote(str(probe_file)) for n in nodes]
-        seen = ray.get(refs)
+        seen = _on_every_node(_reads, str(probe_file))
     finally:
         probe_file.unlink()
-    for node, text in zip(nodes, seen, strict=True):
+    for node, text in seen:
         if text != token:
             raise ConfigError(f"Ray node {node['NodeManagerAddress']} does not see the run directory {layout.root}; "
-                              f"put it on a filesystem every node mounts at the same path")
+                              f"put it on a filesystem every node mounts at the same path, or give --storage URI "
+                              f"(s3://bucket/prefix; run.storage)")
+
+
+def check_storage_on_nodes(store: Storage) -> None:
+    """A one-line ``ConfigError`` if a Ray node with CPUs cannot read ``run.storage`` (no credentials there, or a
+    ``file://`` path that is not the same disk): a tiny task on every such node reads a token this process writes."""
+    token = uuid.uuid4().hex
+    rel = f".ray-probe-{token}"
+    store.write_text(rel, token)
+    try:
+        seen = _on_every_node(_reads_storage, store.uri, rel)
+    finally:
+        store.delete(rel)
+    for node, text in seen:
+        if text != token:
+            raise ConfigError(f"Ray node {node['NodeManagerAddress']} cannot read run.storage {store.uri} ({text}); "
+                              f"set the storage's credentials on every node, or use a storage every node reaches "
+                              f"(a file:// path only where every node mounts it), then fix --storage")
 
 
 def _reads(path: str) -> str | None:
     return Path(path).read_text() if Path(path).is_file() else None
+
+
+def _reads_storage(uri: str, rel: str) -> str:
+    """The token file ``rel`` of the storage ``uri`` as this node reads it, else why not."""
+    try:
+        return Storage(uri).read_text(rel)
+    except FileNotFoundError:
+        return "the probe file written by the driver is not there"
+    except (OSError, ValueError, FdrlError) as exc:
+        return str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
 
 
 def _stage_task(stage: StageFn, config: Config, layout: RunLayout, method: str, events, threads: int,
@@ -185,8 +225,10 @@ def run_stages(config: Config, layout: RunLayout, pretrain: Sequence[str], train
 
     ``train/<m>`` waits for ``pretrain/<m>`` where both are asked for. The first failing task's error is raised
     (an ``FdrlError`` as itself, a worker that died more than ``run.task_retries`` times as a ``TrainingError``)
-    after the other tasks are cancelled; a rerun resumes each stage from its own checkpoints. ``stages`` replaces
-    the local stage functions (tests wrap them to inject faults).
+    after the other tasks are cancelled; a rerun resumes each stage from its own checkpoints. With ``run.storage``
+    the run directory is pushed there first, and each finished task's files (at the end, also after a failure,
+    everything the tasks wrote) are pulled back before its stage is yielded. ``stages`` replaces the local stage
+    functions (tests wrap them to inject faults).
     """
     ray = _import_ray()
     from ray.util.queue import Queue
@@ -196,7 +238,15 @@ def run_stages(config: Config, layout: RunLayout, pretrain: Sequence[str], train
                           "start a Ray of its own inside it: use --engine embedded with --executor ray")
     stages = dict(stages or _local_stages())
     layout = RunLayout(layout.root.resolve())  # a worker's working directory is not ours
-    if config.run.address or sum(node["Alive"] for node in ray.nodes()) > 1:  # (a local Ray is this machine)
+    store = open_storage(config.run.storage) if config.run.storage else None
+    several_nodes = config.run.address or sum(node["Alive"] for node in ray.nodes()) > 1  # (a local Ray: here)
+    if store is not None:  # the tasks work in scratch copies of the storage's run directory (fdrl.storage)
+        if several_nodes:
+            check_storage_on_nodes(store)
+        push(layout, store)
+        token = uuid.uuid4().hex[:12]
+        stages = {kind: ScratchStage(stage, kind, store.uri, token) for kind, stage in stages.items()}
+    elif several_nodes:
         check_shared_run_dir(layout)
     resources = task_resources(config)
     threads = config.run.torch_threads or int(resources["num_cpus"])
@@ -222,11 +272,15 @@ def run_stages(config: Config, layout: RunLayout, pretrain: Sequence[str], train
         while pending:
             (ref,), pending = ray.wait(pending, num_returns=1)
             did, seconds = _result(ray, ref, names[ref], config.run.task_retries)
+            if store is not None:
+                pull_stage(layout, store, names[ref])
             yield names[ref], did, seconds
         clean = True
     finally:
         for ref in pending:  # after a failure (or a caller that stopped early): stop the rest
             ray.cancel(ref, force=True)
+        if store is not None:  # also what failed or stopped tasks checkpointed, for a rerun with either executor
+            pull_run(layout, store, names.values())
         events.put(None)
         # every task returned after its last put: wait for the relay to replay them all; after a failure a
         # worker may have died mid-put, so do not wait long
