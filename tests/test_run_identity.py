@@ -210,6 +210,7 @@ def test_cli_options_on_an_existing_run_apply_on_top_of_its_config(tmp_path, cap
     ["pretrain", "--preset", "smoke", "--device", "cuda"],
     ["pretrain", "--preset", "smoke", "--set", "run.device=cuda", "--method", "fedavg"],
     ["train", "--preset", "smoke", "--device", "cuda", "--method", "raw"],
+    ["pretrain", "--preset", "smoke", "--engine", "flower", "--device", "cuda"],
 ])
 def test_cuda_without_a_gpu_is_one_line_before_anything_is_written(no_cuda, tmp_path, capsys, args):
     out = tmp_path / "run"
@@ -299,3 +300,74 @@ def test_networks_are_on_the_configured_cpu(no_cuda, tmp_path):
     tensors = [t for t in vars(td3).values() if isinstance(t, torch.Tensor)]
     tensors += [p for m in vars(td3).values() if isinstance(m, torch.nn.Module) for p in m.parameters()]
     assert tensors and all(t.device.type == "cpu" for t in tensors)
+
+
+# ----------------------------------------------------------------------------- the Flower engine's device
+
+
+def _flower_message(config: Config, handler: str):
+    from flwr.app import ConfigRecord, Message, Metadata, RecordDict
+
+    from fdrl.federation.flower.messages import EXPORT
+
+    metadata = Metadata(run_id=1, message_id="m1", src_node_id=0, dst_node_id=1, reply_to_message_id="", group_id="1",
+                        created_at=0.0, ttl=60.0, message_type=EXPORT if handler == "export" else "train")
+    record = ConfigRecord({"config-toml": to_toml(config), "method": "fdrl", "fdrl-round": 1})
+    return Message(RecordDict({"config": record}), metadata=metadata)
+
+
+def _flower_node(run_dir: Path):
+    from flwr.app import Context, RecordDict
+
+    return Context(run_id=1, node_id=1, node_config={"partition-id": 0, "num-partitions": 3, "run-dir": str(run_dir)},
+                   state=RecordDict(), run_config={})
+
+
+@pytest.mark.parametrize("handler", ["train", "export"])
+def test_flower_clients_build_their_stack_on_the_resolved_device(no_cuda, monkeypatch, tmp_path, handler):
+    """A Flower client's round and its export run on ``run.device`` resolved on its node (auto = cuda where the node
+    has a GPU); cuda on a node without one is the one-line error before the client reads anything."""
+    from fdrl.federation.flower import client_app
+
+    seen = []
+
+    def spy(config, seeds, device, compiled=False):
+        seen.append(str(device))
+        raise _StopError
+
+    monkeypatch.setattr(client_app, "create_stack", spy)
+    call = getattr(client_app, handler)
+    with pytest.raises(ConfigError) as info:
+        call(_flower_message(smoke("run.device=cuda"), handler), _flower_node(tmp_path))
+    assert str(info.value) == CUDA_ERROR and seen == []
+    for device in ("cpu", "auto"):
+        with pytest.raises(_StopError):
+            call(_flower_message(smoke(f"run.device={device}"), handler), _flower_node(tmp_path))
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)  # a node with a GPU: auto and cuda take it
+    for device in ("auto", "cuda", "cpu"):
+        with pytest.raises(_StopError):
+            call(_flower_message(smoke(f"run.device={device}"), handler), _flower_node(tmp_path))
+    assert seen == ["cpu", "cpu", "cuda", "cuda", "cpu"]
+
+
+def test_flower_simulation_requests_a_gpu_share_per_client_on_cuda():
+    """``federation.client_gpus`` = 0 (auto) puts every client of a round on the machine's GPUs at once; the CPU
+    requests none; Ray's init holds the machine's GPUs."""
+    import math
+
+    from fdrl.federation.flower.simulation import backend_config, client_gpu_share
+
+    assert [client_gpu_share(n, g) for n, g in [(7, 1), (7, 2), (3, 1), (1, 1), (2, 4), (21, 2)]] == [
+        0.1428, 0.25, 0.3333, 1.0, 1.0, 0.0909]
+    for n in range(1, 30):
+        for g in range(1, 5):
+            share = client_gpu_share(n, g)  # n clients fit on g GPUs (Flower's pool: int(g / share) actors)
+            assert int(g / share) >= n and share >= 1 / math.ceil(n / g) - 1e-4, (n, g)
+    on_gpu = backend_config(smoke(), 7, "cuda", 1, 16)
+    assert on_gpu["client_resources"] == {"num_cpus": 1, "num_gpus": 0.1428}
+    assert (on_gpu["init_args"]["num_cpus"], on_gpu["init_args"]["num_gpus"]) == (16, 1)
+    assert backend_config(smoke(), 7, "cuda:0", 2, 16)["client_resources"]["num_gpus"] == 0.25
+    assert backend_config(smoke("federation.client_gpus=0.5"), 7, "cuda", 1, 16)["client_resources"]["num_gpus"] == 0.5
+    on_cpu = backend_config(smoke("federation.client_gpus=0.5", "federation.client_cpus=4"), 7, "cpu", 1, 2)
+    assert on_cpu["client_resources"] == {"num_cpus": 2, "num_gpus": 0.0}  # (capped at the machine's cores)
+    assert on_cpu["init_args"]["num_gpus"] == 1

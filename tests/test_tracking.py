@@ -15,6 +15,8 @@ from fdrl.config import load_config, to_dict
 SMOKE = ["--preset", "smoke", "--set", "run.tasks=reach-v3", "--set", "run.methods=raw,local",
          "--set", "run.episode_steps=50", "--set", "rl.total_steps=200", "--set", "rl.learning_starts=50",
          "--set", "rl.eval_every=100", "--set", "rl.checkpoint_every=200", "--set", "rl.parallel_methods=2"]
+EXECUTORS = {"method-workers": [],  # rl.parallel_methods = 2: two worker processes of this machine
+             "ray": ["--executor", "ray"]}  # one Ray task per method, on a local Ray started for the command
 
 
 def _fdrl(args: list[str], env: dict[str, str], prelude: str = "") -> subprocess.CompletedProcess:
@@ -38,14 +40,19 @@ def _wandb_records(run_dir: Path) -> list[dict]:
     return [json.loads(line) for line in out.splitlines() if line.startswith("{")]
 
 
-def test_offline_run_mirrors_every_tensorboard_scalar_and_the_config(tmp_path):
-    """``fdrl train --track`` of two methods in two worker processes (``rl.parallel_methods``): the workers'
-    scalars reach the main process's W&B run, each under its TensorBoard directory."""
+@pytest.mark.parametrize("executor", sorted(EXECUTORS))
+def test_offline_run_mirrors_every_tensorboard_scalar_and_the_config(tmp_path, executor):
+    """``fdrl train --track`` of two methods in two worker processes (``rl.parallel_methods``) or as two Ray tasks
+    (``--executor ray``): the workers' scalars reach the main process's W&B run, each under its TensorBoard
+    directory (``fdrl.rl.parallel.run_reporting`` relays them through the progress queue, a Ray queue for Ray)."""
     pytest.importorskip("wandb")
+    if executor == "ray":
+        pytest.importorskip("ray")
     out, wandb_dir = tmp_path / "run", tmp_path / "wandb-dir"
     env = {"WANDB_MODE": "offline", "WANDB_DIR": str(wandb_dir), "WANDB_API_KEY": ""}
     assert _fdrl(["collect", *SMOKE, "--out", str(out)], env).returncode == 0  # local's offline dataset
-    result = _fdrl(["train", *SMOKE, "--out", str(out), "--track", "--wandb-project", "fdrl-test"], env)
+    result = _fdrl(["train", *SMOKE, *EXECUTORS[executor], "--out", str(out), "--track",
+                    "--wandb-project", "fdrl-test"], env)
     assert result.returncode == 0, result.stderr
     assert "tracking: W&B run run-train (offline)" in result.stdout
     (run_dir,) = (wandb_dir / "wandb").glob("offline-run-*")

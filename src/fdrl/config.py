@@ -255,6 +255,11 @@ class FederationSection:
                                         effect="execution")
     client_cpus: int = param(1, "CPUs per virtual client in the Flower simulation engine (Ray); more than the "
                              "machine has hangs Ray, so it is capped at the machine's count", min=1, effect="execution")
+    client_gpus: float = param(
+        0.0, "GPU share per virtual client in the Flower simulation engine where the clients train on cuda "
+        "(run.device = cuda, or auto on a machine with a GPU; ignored on the CPU); 0 = auto: 1 / ceil(clients / GPUs) "
+        "rounded down to Ray's 0.0001, so that all clients of a round fit on the machine's GPUs at once (7 clients on "
+        "one GPU: 0.1428 each)", min=0.0, max=1.0, effect="execution")
 
 
 @dataclass

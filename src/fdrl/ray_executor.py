@@ -10,7 +10,8 @@ pyarrow-URI storage is not supported, docs/scaling.md). A task whose worker or n
 the stage raises is not retried (it would repeat) and stops the run with its one-line message. Results equal
 the local executor's byte for byte: each task is the same deterministic stage on the same files.
 
-Progress calls of the tasks reach the caller's ``Progress`` through a Ray queue (``fdrl.rl.parallel.run_reporting``).
+Progress calls of the tasks reach the caller's ``Progress`` through a Ray queue (``fdrl.rl.parallel.run_reporting``),
+and so do their TensorBoard scalars where the caller mirrors them (``--track``: W&B).
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from fdrl import live
 from fdrl.config import Config
 from fdrl.errors import ConfigError, FdrlError, TrainingError
 from fdrl.io import write_text
@@ -161,13 +163,14 @@ def _reads(path: str) -> str | None:
 
 
 def _stage_task(stage: StageFn, config: Config, layout: RunLayout, method: str, events, threads: int,
-                _after: Any = None) -> tuple[bool, float]:
-    """In a Ray worker: one method's stage with ``threads`` torch threads, progress through ``events``;
-    ``_after`` is the result of the task this one waits for (Ray resolves it before the call)."""
+                mirror: bool, _after: Any = None) -> tuple[bool, float]:
+    """In a Ray worker: one method's stage with ``threads`` torch threads, progress (and with ``mirror`` every
+    TensorBoard scalar) through ``events``; ``_after`` is the result of the task this one waits for (Ray resolves
+    it before the call)."""
     import torch
 
     torch.set_num_threads(threads)
-    return run_reporting(stage, config, layout, method, events)
+    return run_reporting(stage, config, layout, method, events, mirror)
 
 
 def _local_stages() -> dict[str, StageFn]:
@@ -200,6 +203,7 @@ def run_stages(config: Config, layout: RunLayout, pretrain: Sequence[str], train
         check_shared_run_dir(layout)
     resources = task_resources(config)
     threads = config.run.torch_threads or int(resources["num_cpus"])
+    mirror = live.mirrored()  # (--track: the tasks relay their TensorBoard scalars to this process's W&B run)
     events = Queue(actor_options={"num_cpus": 0})
     relay = threading.Thread(target=relay_events, args=(events, progress), daemon=True, name="fdrl-ray-progress-relay")
     relay.start()
@@ -208,7 +212,7 @@ def run_stages(config: Config, layout: RunLayout, pretrain: Sequence[str], train
 
     def submit(kind: str, method: str, after: Any = None):
         return task.options(name=f"fdrl {kind}/{method}").remote(stages[kind], config, layout, method, events,
-                                                                threads, after)
+                                                                threads, mirror, after)
 
     names: dict[Any, str] = {}
     pretrained = {}

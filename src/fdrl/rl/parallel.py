@@ -5,7 +5,8 @@ side by side changes no result; it only uses the cores that one trainer (one tor
 ``rl.parallel_methods`` = 0 (auto) runs one worker per usable core, at most one per method, on the CPU;
 1 runs the methods one after another in this process. Workers report progress through a queue (the
 CLI still owns the output), and their TensorBoard scalars too where this process mirrors them
-(``fdrl.live.mirrored``, e.g. to W&B), and die with this process (``fdrl.workers.WorkerPool``).
+(``fdrl.live.mirrored``, e.g. to W&B; ``run_reporting``, which the Ray executor's tasks use too), and die with
+this process (``fdrl.workers.WorkerPool``).
 """
 
 from __future__ import annotations
@@ -101,33 +102,47 @@ class QueueProgress:
         self.pending, self.last = {}, time.monotonic()
 
 
-_EVENTS = None
-"""This worker's progress queue (set by ``_init_worker``)."""
+_EVENTS, _MIRROR = None, False
+"""This worker's progress queue and whether to relay its scalars (set by ``_init_worker``)."""
 
 
 def _init_worker(threads: int, events, mirror: bool) -> None:
-    global _EVENTS
+    global _EVENTS, _MIRROR
     import torch
 
     torch.set_num_threads(threads)
-    _EVENTS = events
-    if mirror:  # relay every TensorBoard scalar to the main process's mirrors
-        live.add_mirror(lambda directory, step, scalars: events.put(("scalars", str(directory), step, scalars)))
+    _EVENTS, _MIRROR = events, mirror
 
 
 def _train_one(train: TrainStage, config: Config, layout: RunLayout, method: str) -> tuple[bool, float]:
-    return run_reporting(train, config, layout, method, _EVENTS)
+    return run_reporting(train, config, layout, method, _EVENTS, _MIRROR)
 
 
-def run_reporting(stage: TrainStage, config: Config, layout: RunLayout, method: str, events) -> tuple[bool, float]:
+def run_reporting(stage: TrainStage, config: Config, layout: RunLayout, method: str, events,
+                  mirror: bool = False) -> tuple[bool, float]:
     """In a worker (a process of this pool or a Ray task): one method's stage with its progress calls sent
-    through ``events``; ``(did work, wall seconds)``."""
+    through ``events``, and with ``mirror`` (the caller's ``live.mirrored()``) every TensorBoard scalar it logs
+    too, for the caller's mirrors (e.g. W&B); ``(did work, wall seconds)``. The relay ends with the stage (a Ray
+    worker process serves later tasks)."""
     progress = QueueProgress(events)
+    relay = _queue_mirror(events) if mirror else None
+    if relay is not None:
+        live.add_mirror(relay)
     start = time.perf_counter()
     try:
         return stage(config, layout, method, progress), time.perf_counter() - start
     finally:
         progress.flush()
+        if relay is not None:
+            live.remove_mirror(relay)
+
+
+def _queue_mirror(events) -> live.Mirror:
+    """A ``fdrl.live`` mirror that sends each ``log_scalars`` call through ``events`` (``relay_events`` replays it
+    to the main process's mirrors)."""
+    def send(directory, step: int, scalars: dict[str, float]) -> None:
+        events.put(("scalars", str(directory), step, scalars))
+    return send
 
 
 def relay_events(events, progress: Progress) -> None:

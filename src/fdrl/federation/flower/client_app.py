@@ -4,9 +4,11 @@ A train message: the client reads the server's config from the message and its o
 its node config (``run-dir``, required in deployment: a client never reads or writes where the server
 tells it; only the simulation engine's ``simulation_app``, one trusted process tree, falls back to the
 server's), restores its local state, runs ``client.client_round`` on a stack of one and replies with the
-shared arrays, the summary and the losses. It keeps its local state per pretraining seed in
-``context.state`` and on its own disk (for resume). An ``EXPORT`` query after the last round makes it
-write its encoder file (eq 14 applied). Node config: ``partition-id``, ``num-partitions``, ``run-dir``.
+shared arrays, the summary and the losses. It trains on this node's device for ``run.device`` (``auto`` = cuda
+where this node has a GPU; ``client_device``); the arrays it exchanges are numpy whatever the device. It keeps its
+local state per pretraining seed in ``context.state`` and on its own disk (for resume). An ``EXPORT`` query after
+the last round makes it write its encoder file (eq 14 applied). Node config: ``partition-id``, ``num-partitions``,
+``run-dir``.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from flwr.clientapp import ClientApp
 
 from fdrl.config import Config, load_config
 from fdrl.data import ClientData
+from fdrl.devices import resolve_device
 from fdrl.errors import FederationError, NonFiniteError
 from fdrl.federation.client import client_round, create_stack, finish_clients, to_numpy
 from fdrl.federation.flower.messages import (
@@ -121,8 +124,9 @@ def _save_local_state(context: Context, layout: RunLayout, method: str, member: 
 def train(message: Message, context: Context, server_paths: bool = False) -> Message:
     """One round of local training of this client (``client.client_round`` on a stack of one)."""
     config, layout, method, member, round_number = client_context(message, context, server_paths)
+    device = client_device(config)  # (cuda on a node without a GPU: one ConfigError before any data is read)
     _set_threads(config)
-    stack = create_stack(config, [member.seed], "cpu", use_compiled_step(config, "flower"))
+    stack = create_stack(config, [member.seed], device, use_compiled_step(config, "flower"))
     state = _load_local_state(context, layout, method, member, round_number)
     if state is not None:
         stack.load_state_arrays(0, state)
@@ -139,7 +143,7 @@ def train(message: Message, context: Context, server_paths: bool = False) -> Mes
 def export(message: Message, context: Context, server_paths: bool = False) -> Message:
     """After the last round: eq 14 with the received global encoder, the final F_phi fit, the encoder file."""
     config, layout, method, member, round_number = client_context(message, context, server_paths)
-    stack = create_stack(config, [member.seed], "cpu")
+    stack = create_stack(config, [member.seed], client_device(config))
     state = _load_local_state(context, layout, method, member, round_number)
     if state is None:
         raise FederationError(f"client {member.client} has no local state to export; no round ran")
@@ -150,6 +154,12 @@ def export(message: Message, context: Context, server_paths: bool = False) -> Me
                             config)
     publish_encoders(config, layout, method, member.seed)
     return Message(export_reply(member.client, str(path), fit), reply_to=message)
+
+
+def client_device(config: Config) -> str:
+    """The torch device this node trains on: ``run.device`` resolved here (``auto`` = cuda if this node, or the GPU
+    share Ray gave this simulation actor, has one); ``cuda`` on a node without a GPU is the one-line ``ConfigError``."""
+    return str(resolve_device(config.run.device))
 
 
 def _set_threads(config: Config) -> None:

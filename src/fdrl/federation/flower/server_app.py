@@ -120,6 +120,8 @@ def serve_seed(grid: Grid, config: Config, layout: RunLayout, method: str, seed:
     """Pretraining seed ``seed``: its resume point, the remaining rounds, then the clients' encoder export
     and ``final_fit.json``."""
     state = load_state(layout, method, seed)
+    # theta^0 on the CPU whatever run.device: ClientStack.create draws it there on any device, so the server (which
+    # trains nothing) needs no GPU and sends what the embedded engine's theta^0 on any device holds
     start_round, global_params = ((0, initial_global(config, "cpu", seed)) if state is None
                                   else (state.round, state.global_params))
     rounds = config.federation.rounds
