@@ -13,6 +13,8 @@
 #      device) and tests/test_env_workers.py.
 #      The tests include the update as CUDA graphs / compiled (rl.update_graph) with device draws (rl.device_sampling):
 #      graphed = eager, batched = single, resume bit-identical, bf16; and a pretraining round on the device.
+#      tests/test_cuda.py also holds a Flower pretraining on cuda against the embedded engine's; it skips there unless
+#      flwr and ray are importable (the image has neither, and Ray's wheel is more than a carry holds).
 #   3. graphs: the TD3 update alone at K = 21 and 105: today's path (host draws, eager), device draws, CUDA graphs,
 #      torch.compile (mode reduce-overhead; K = 105 only: a compile per shape costs ~1 min).
 #   4. throughput: agent-steps/s at K = 21 and 105, in-process and with W env workers (auto = cores - 1).

@@ -1,7 +1,8 @@
 """The training loop on a CUDA device (skipped without one; benchmarks/device_check.sh runs these on a GPU machine):
 batched == single agents, resume bit-identical, bf16 updates, env workers equal in-process stepping; the update as
 CUDA graphs (rl.update_graph = cudagraph: the eager kernels replayed, bit for bit) and compiled (compile: inductor with
-CUDA graphs, to float rounding) with device-side draws (rl.device_sampling); pretraining on the device."""
+CUDA graphs, to float rounding) with device-side draws (rl.device_sampling); pretraining on the device, also through
+the Flower engine (its clients on run.device = cuda equal the embedded engine's on cuda)."""
 
 from __future__ import annotations
 
@@ -139,3 +140,32 @@ def test_pretraining_round_on_cuda_equals_the_cpus_to_rounding():
     for cpu, cuda in zip(states["cpu"], states["cuda"], strict=True):
         for name in cpu:
             assert np.allclose(cpu[name], cuda[name], rtol=1e-3, atol=1e-4), name
+
+
+def test_flower_pretraining_on_cuda_equals_the_embedded_engine_on_cuda(small_datasets, tmp_path):
+    """Two clients, one pretraining seed, two rounds on the device through each engine: the Flower simulation's
+    clients (a GPU share each) train one stack each, the embedded engine both in one batched stack, so the two agree to
+    float rounding (on the CPU bit for bit: tests/test_federation_engines.py)."""
+    pytest.importorskip("flwr")  # (not in the device's image: carry its wheels to run this there)
+    pytest.importorskip("ray")
+    from fdrl.federation.stage import pretrain
+    from fdrl.io import read_json
+    from tests.test_federation_engines import encoder_files, global_params, make_run, round_files
+
+    data, _ = small_datasets
+    runs = {}
+    for engine in ("embedded", "flower"):
+        config, layout = make_run(data.data, tmp_path / engine, f"federation.engine={engine}", "run.device=cuda",
+                                  "rl.seeds=1", tasks=TASKS)
+        assert pretrain(config, layout, "fdrl") is True
+        runs[engine] = layout
+    flower, embedded = runs["flower"], runs["embedded"]
+    assert sorted(round_files(flower, "fdrl")) == sorted(round_files(embedded, "fdrl")) != []
+    assert sorted(encoder_files(flower, "fdrl")) == sorted(encoder_files(embedded, "fdrl"))
+    got, want = global_params(flower, "fdrl"), global_params(embedded, "fdrl")
+    assert sorted(got) == sorted(want)
+    assert [k for k in want if not np.allclose(got[k], want[k], rtol=1e-3, atol=1e-4)] == []
+    for r in (1, 2):
+        logs = [read_json(layout.rounds("fdrl") / f"round_{r:04d}.json") for layout in (flower, embedded)]
+        assert logs[0]["participants"] == logs[1]["participants"] == TASKS
+        assert np.allclose(logs[0]["weights"], logs[1]["weights"], rtol=1e-3, atol=1e-4)

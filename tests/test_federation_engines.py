@@ -327,7 +327,9 @@ def test_a_round_without_valid_replies_stops_with_one_clear_error(data_dir, tmp_
 
 @pytest.mark.slow
 def test_flower_simulation_matches_the_embedded_runner_bit_for_bit(embedded_fdrl, data_dir, tmp_path):
-    config, layout = make_run(data_dir, tmp_path / "run", "federation.engine=flower")
+    """Also: the Flower clients' ``run.device = cpu`` equals the reference's ``auto`` (this CPU machine)."""
+    config, layout = make_run(data_dir, tmp_path / "run", "federation.engine=flower", "run.device=cpu")
+    assert embedded_fdrl[0].run.device == "auto"
     assert pretrain(config, layout, "fdrl") is True
     _, reference = embedded_fdrl
     assert round_files(layout, "fdrl") == round_files(reference, "fdrl")

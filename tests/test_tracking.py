@@ -40,7 +40,8 @@ def _wandb_records(run_dir: Path) -> list[dict]:
     return [json.loads(line) for line in out.splitlines() if line.startswith("{")]
 
 
-@pytest.mark.parametrize("executor", sorted(EXECUTORS))
+@pytest.mark.parametrize("executor", ["method-workers",
+                                      pytest.param("ray", marks=[pytest.mark.ray, pytest.mark.slow])])
 def test_offline_run_mirrors_every_tensorboard_scalar_and_the_config(tmp_path, executor):
     """``fdrl train --track`` of two methods in two worker processes (``rl.parallel_methods``) or as two Ray tasks
     (``--executor ray``): the workers' scalars reach the main process's W&B run, each under its TensorBoard
