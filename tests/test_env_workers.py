@@ -83,16 +83,16 @@ def test_env_workers_give_the_same_transitions_and_results_as_in_process(tmp_pat
     assert trainer.overlapped_steps == len(range(61, 200, 2)) == 70
 
 
-@pytest.mark.parametrize("workers", [1, 2])
-def test_overlapping_the_next_env_step_with_the_update_changes_nothing(tmp_path, trainers, in_process, workers):
-    """rl.overlap_env_update with in-process stepping (where step_wait does the work) and with workers; a reorder
-    of the generators' draws (acting before the update's minibatch) would change every result."""
-    trainer = trainers(tmp_path, workers, None, "rl.overlap_env_update=true")
+def test_overlapping_the_next_env_step_with_the_update_changes_nothing_in_process(tmp_path, trainers, in_process):
+    """rl.overlap_env_update with in-process stepping (step_wait does the work; the workers' case is the first
+    test, overlap being on by default); a reorder of the generators' draws (acting before the update's minibatch)
+    would change every result."""
+    trainer = trainers(tmp_path, 1, None, "rl.overlap_env_update=true")
     trainer.run()
     assert trainer.overlapped_steps == 70
     _assert_same(trainer, in_process)
-    trainer = trainers(tmp_path, workers, None, "rl.policy_delay=1")  # every update moves the actor: no overlap
-    trainer.run(stop_at=120)
+    trainer = trainers(tmp_path, 1, None, "rl.policy_delay=1")  # every update moves the actor: no overlap
+    trainer.run(stop_at=80)
     assert trainer.overlapped_steps == 0
 
 

@@ -176,7 +176,7 @@ def check_storage_on_nodes(store: Storage) -> None:
     ``file://`` path that is not the same disk): a tiny task on every such node reads a token this process writes."""
     token = uuid.uuid4().hex
     rel = f".ray-probe-{token}"
-    store.write_text(rel, token)
+    store.put_text(rel, token)
     try:
         seen = _on_every_node(_reads_storage, store.uri, rel)
     finally:

@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from fdrl.errors import ConfigError, DataError
-from fdrl.io import atomic_path, exclusive_lock, on_written, read_json, write_json
+from fdrl.io import atomic_path, exclusive_lock, on_written, read_json, write_json, write_text
 from fdrl.layout import RunLayout
 
 OBJECT_STORES = frozenset({"s3", "gcs", "abfs"})
@@ -158,10 +158,11 @@ class Storage:
         with self.fs.open_input_stream(self.path(rel)) as src:
             return src.read().decode()
 
-    def write_text(self, rel: str, text: str) -> None:
+    def put_text(self, rel: str, text: str) -> None:
+        """Upload ``text`` as the storage's file ``rel`` (through a local temporary file)."""
         with tempfile.TemporaryDirectory(prefix="fdrl-storage-") as tmp:
             local = Path(tmp) / "file"
-            local.write_text(text)
+            write_text(local, text)
             self.upload(local, rel)
 
     def delete(self, rel: str) -> None:
@@ -327,7 +328,7 @@ class ScratchStage:
                 live.close_all()  # this worker's TensorBoard writers (their folders are about to go)
             events.sync()
             stage = f"{self.kind}/{method}"
-            storage.write_text(_times_rel(stage), json.dumps(_own_times(scratch, stage), sort_keys=True))
+            storage.put_text(_times_rel(stage), json.dumps(_own_times(scratch, stage), sort_keys=True))
         finally:
             shutil.rmtree(scratch.root, ignore_errors=True)
             with contextlib.suppress(OSError):  # (other tasks on this node may still use it)
