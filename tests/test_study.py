@@ -13,12 +13,22 @@ import subprocess
 import pytest
 
 from fdrl.cli import main
-from fdrl.config import load_config
+from fdrl.config import load_config, set_value, to_toml
 from fdrl.errors import ConfigError
 from fdrl.evaluation.study_report import explained_ids, study_readme, write_study_readme
 from fdrl.io import read_json, write_json
 from fdrl.pipeline import collect, prepare_run_dir
-from fdrl.study import Chunk, chunk_config, chunk_dir, chunk_status, manifest_path, plan, run_study, select
+from fdrl.study import (
+    Chunk,
+    chunk_config,
+    chunk_config_path,
+    chunk_dir,
+    chunk_status,
+    manifest_path,
+    plan,
+    run_study,
+    select,
+)
 
 from .conftest import REPO
 
@@ -79,6 +89,30 @@ def test_mini_study_readme_regenerates_exactly(tmp_path, capsys):
     assert not [n for n in names if n.endswith((".npz", "checkpoint.safetensors")) or "/clients/" in n
                 or n.startswith("data/")]
     assert sum(p.stat().st_size for p in files) < 100_000
+
+
+def test_a_chunk_run_with_other_execution_keys_is_the_study_and_one_with_other_result_keys_is_not(tmp_path):
+    """A chunk's manifest names the config bytes of the version that ran it; a later version adds keys (e.g.
+    rl.env_workers), so the report compares the chunk's committed config.toml on the keys that change results."""
+    results = tmp_path / "mini_study"
+    shutil.copytree(MINI, results, ignore=shutil.ignore_patterns("figures"))
+    chunk = Chunk("fdrl", "drawer-open-v3")
+    manifest = read_json(manifest_path(results, chunk))
+    write_json(manifest_path(results, chunk), {**manifest, "study_config_sha256": "0" * 64})  # another version's
+    row = f"| `{chunk.id}` |"
+    assert f"{row} committed, **other study config** (rerun it) |" in study_readme(results)  # nothing to compare
+
+    study = load_config(file=results / "config.toml")
+    ran_with = chunk_config_path(results, chunk)
+    ran_with.write_text(to_toml(chunk_config(study, chunk)))
+    assert f"{row} committed |" in study_readme(results)
+    for key, value, same in [("rl.env_workers", 3, True), ("run.torch_threads", 2, True),
+                             ("rl.exploration_noise", 0.3, False), ("federation.rounds", 3, False)]:
+        changed = chunk_config(study, chunk)
+        set_value(changed, key, value)
+        ran_with.write_text(to_toml(changed))
+        expected = "committed" if same else f"committed, **other study config**: {key} (rerun it)"
+        assert f"{row} {expected} |" in study_readme(results), key
 
 
 def test_continuing_runs_only_the_chunks_not_committed(tmp_path, capsys):

@@ -48,7 +48,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from fdrl import pipeline
-from fdrl.config import PRETRAIN_METHODS, Config, downstream_tasks, set_value, to_toml
+from fdrl.config import PRETRAIN_METHODS, Config, config_changes, downstream_tasks, set_value, to_toml
 from fdrl.errors import ConfigError, DataError
 from fdrl.federation.seeds import pretrain_seeds
 from fdrl.io import atomic_path, exclusive_lock, read_json, write_json
@@ -112,6 +112,18 @@ def chunk_config(config: Config, chunk: Chunk) -> Config:
 def config_sha256(config: Config) -> str:
     """The hash of a resolved config (of its ``config.toml`` text)."""
     return hashlib.sha256(to_toml(config).encode()).hexdigest()
+
+
+def chunk_config_path(results: Path, chunk: Chunk) -> Path:
+    """The resolved config a committed chunk ran with (its run directory's ``config.toml``)."""
+    return Path(results) / "chunks" / f"{chunk.id}.toml"
+
+
+def protocol_differences(study: Config, chunk: Chunk, ran_with: Config) -> list[str]:
+    """The ``effect = result`` keys on which ``ran_with`` (a chunk's resolved config) differs from the study config
+    with the chunk's overrides: empty when the chunk ran the study's protocol, whatever execution, rounding or
+    report keys it had (e.g. keys that a later version added with their defaults). Both are read by this version."""
+    return [c.key for c in config_changes(chunk_config(study, chunk), ran_with) if c.effect == "result"]
 
 
 def select(chunks: Sequence[Chunk], patterns: Sequence[str] | None) -> list[Chunk]:
@@ -259,6 +271,7 @@ def export_chunk(config: Config, layout: RunLayout, chunk: Chunk, results: RunLa
     files = _exports(config, layout, chunk)
     for rel in files:
         _copy(layout.root / rel, results.root / rel)
+    _copy(layout.config, chunk_config_path(results.root, chunk))  # what it ran with (the report compares it)
     timing_path = layout.root / "stages" / "timing.json"
     manifest = {
         "chunk": chunk.id, "kind": chunk.kind, "method": chunk.method, "task": chunk.task,

@@ -14,7 +14,7 @@ import hashlib
 import re
 from pathlib import Path
 
-from fdrl.config import PRETRAIN_METHODS, deviations, downstream_tasks
+from fdrl.config import PRETRAIN_METHODS, Config, deviations, downstream_tasks, load_config
 from fdrl.evaluation import plots, tables
 from fdrl.evaluation.paper import (
     CELL_NOTE,
@@ -36,16 +36,31 @@ def explained_ids(text: str) -> set[str]:
     return set(re.findall(r"^\s*[-*]\s+`([^`]+)`", text, flags=re.MULTILINE))
 
 
-def _chunk_rows(chunks, manifests, study_sha256: str) -> tuple[list[list[str]], float, float]:
+def committed_status(config: Config, root: Path, chunk, manifest: dict, study_sha256: str) -> str:
+    """``committed`` when the chunk ran the committed study config: the same bytes, or (its resolved config
+    committed beside its manifest) the same ``effect = result`` keys; else which keys differ."""
+    if manifest.get("study_config_sha256") == study_sha256:
+        return "committed"
+    from fdrl.study import chunk_config_path, protocol_differences
+
+    ran_with = chunk_config_path(root, chunk)
+    if not ran_with.is_file():
+        return "committed, **other study config** (rerun it)"
+    differing = protocol_differences(config, chunk, load_config(file=ran_with))
+    if differing:
+        return f"committed, **other study config**: {', '.join(differing)} (rerun it)"
+    return "committed"
+
+
+def _chunk_rows(config: Config, root: Path, chunks, manifests, study_sha256: str
+                ) -> tuple[list[list[str]], float, float]:
     body, wall, cpu = [], 0.0, 0.0
     for chunk in chunks:
         m = manifests.get(chunk.id)
         if m is None:
             body.append([f"`{chunk.id}`", "to run", ", ".join(chunk.depends) or "–", "", "", "", "", ""])
             continue
-        status = "committed"
-        if m.get("study_config_sha256") != study_sha256:
-            status = "committed, **other study config** (rerun it)"
+        status = committed_status(config, root, chunk, m, study_sha256)
         wall += float(m.get("wall_s", 0.0))
         cpu += float(m.get("cpu_s", 0.0))
         mach = m.get("machine") or {}
@@ -84,7 +99,7 @@ def study_readme(results: Path, paper_table: Path = PAPER_TABLE) -> str:
     paper = read_paper_table(paper_table)
     comparison_body, differences = comparison(methods, tasks, rows, paper)
     study_sha256 = hashlib.sha256(layout.config.read_bytes()).hexdigest()  # the committed bytes, not re-rendered
-    chunk_body, wall, cpu = _chunk_rows(chunks, manifests, study_sha256)
+    chunk_body, wall, cpu = _chunk_rows(config, root, chunks, manifests, study_sha256)
     explanations_path = root / "explanations.md"
     explanations = explanations_path.read_text() if explanations_path.is_file() else ""
     explained = explained_ids(explanations)
