@@ -283,6 +283,8 @@ def export_chunk(config: Config, layout: RunLayout, chunk: Chunk, results: RunLa
     files = _exports(config, layout, chunk)
     for rel in files:
         _copy(layout.root / rel, results.root / rel)
+    # what it ran with: the report (main's) compares it with the study config on the keys that change results
+    _copy(layout.config, manifest_path(results.root, chunk).with_suffix(".toml"))
     timing_path = layout.root / "stages" / "timing.json"
     manifest = {
         "chunk": chunk.id, "kind": chunk.kind, "method": chunk.method, "task": chunk.task,
