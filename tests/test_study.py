@@ -72,6 +72,7 @@ def test_mini_study_readme_regenerates_exactly(tmp_path, capsys):
     assert (results / "figures" / "learning_curves.png").stat().st_size > 0
     assert (results / "figures" / "aggregation_weights.png").stat().st_size > 0
     assert "| `train/fdrl/drawer-open-v3` | committed |" in committed and "**unexplained**" in committed
+    assert "### F-DRL against FedAvg: beyond seed noise?" in committed and "| window-open-v3 | 2 / 2 |" in committed
 
     # an explanation written by a person: included verbatim, its cell no longer unexplained, never overwritten
     cell = "drawer-open-v3/fdrl/final_success"

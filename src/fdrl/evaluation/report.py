@@ -284,13 +284,7 @@ def _table2_section(config: Config, data: ReportData) -> Section:
         f"so is it where no method succeeded at any checkpoint (marked no success, {n_none} here).")
     table2.table(tables.stability_cells(rows) if rows else (["Status"], [["no RL results yet"]]))
     noise = tables.noise_cells(rows)
-    table2.text(
-        "Is F-DRL's change against FedAvg more than noise? 95% percentile-bootstrap interval over seeds of the "
-        f"relative change: {rcfg.bootstrap_samples} resamples (`report.bootstrap_samples`, seeded from `run.seed` "
-        f"= {config.run.seed}), each drawing seeds with replacement independently within each method and computing "
-        "the metric of both; resamples where FedAvg's metric is 0 are left out (the change is undefined). "
-        "'beyond noise' = the interval excludes 0. With 3 seeds a method has only 10 distinct resamples: the "
-        "interval is coarse and a 'within noise' verdict is the expected one unless the difference is large.")
+    table2.text(tables.noise_note(rcfg.bootstrap_samples, config.run.seed))
     table2.table(noise if noise[1] else (["Status"], [["no task has both F-DRL and FedAvg results yet"]]))
     table2.text("CSV: `tables/stability.csv` (intervals in the `*_low`/`*_high` columns of the F-DRL rows).")
     return table2

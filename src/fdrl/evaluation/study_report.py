@@ -95,7 +95,7 @@ def study_readme(results: Path, paper_table: Path = PAPER_TABLE) -> str:
     manifests = {c.id: read_json(p) for c in chunks if (p := root / "chunks" / f"{c.id}.json").is_file()}
     tasks, methods, rcfg = downstream_tasks(config), config.run.methods, config.report
     curves = load_curves(layout, methods, tasks)
-    rows = tables.stability_table(curves, methods, tasks, rcfg)
+    rows = tables.stability_table(curves, methods, tasks, rcfg, seed=config.run.seed)
     paper = read_paper_table(paper_table)
     comparison_body, differences = comparison(methods, tasks, rows, paper)
     study_sha256 = hashlib.sha256(layout.config.read_bytes()).hexdigest()  # the committed bytes, not re-rendered
@@ -122,6 +122,10 @@ def study_readme(results: Path, paper_table: Path = PAPER_TABLE) -> str:
         "## Table 2: ours / the paper's", "", CELL_NOTE, "",
     ]
     lines += [tables.markdown_table((HEADER, comparison_body)) if comparison_body else "No results yet.", ""]
+    noise = tables.noise_cells(rows)
+    lines += ["### F-DRL against FedAvg: beyond seed noise?", "", tables.noise_note(rcfg.bootstrap_samples,
+                                                                                  config.run.seed), ""]
+    lines += [tables.markdown_table(noise) if noise[1] else "No task has both F-DRL and FedAvg results yet.", ""]
 
     lines += ["## What differs from the paper and why", ""]
     lines += [tolerance_text() + " Each difference is *unexplained* until `explanations.md` has a line "

@@ -77,6 +77,16 @@ def _change_intervals(ours: Curves, fedavg: Curves, cfg: ReportSection, seed: in
     return out
 
 
+def noise_note(bootstrap_samples: int, seed: int) -> str:
+    """What ``noise_cells``' intervals are (the run report and the study's README)."""
+    return ("Is F-DRL's change against FedAvg more than noise? 95% percentile-bootstrap interval over seeds of the "
+            f"relative change: {bootstrap_samples} resamples (`report.bootstrap_samples`, seeded from `run.seed` "
+            f"= {seed}), each drawing seeds with replacement independently within each method and computing "
+            "the metric of both; resamples where FedAvg's metric is 0 are left out (the change is undefined). "
+            "'beyond noise' = the interval excludes 0. With 3 seeds a method has only 10 distinct resamples: the "
+            "interval is coarse and a 'within noise' verdict is the expected one unless the difference is large.")
+
+
 def noise_cells(rows: list[dict]) -> Cells:
     """Per task, F-DRL's change against FedAvg in mean seed std and std of AUC with its 95% bootstrap interval,
     and whether the interval excludes 0 (more than noise)."""
