@@ -1,6 +1,6 @@
 """Wall time of one sweep with the local executor against the Ray executor, same run, same data.
 
-    python benchmarks/ray_overhead.py [--preset smoke|demo] [--set KEY=VALUE ...] [--repeats 1]
+    python benchmarks/ray_overhead.py [--preset smoke|demo] [--set KEY=VALUE ...] [--repeats 1] [--rows local,started]
 
 The datasets are collected once (not timed) and copied into a fresh run directory per measurement; each
 measurement is ``fdrl.pipeline.run_all`` (pretrain, train, report; collection is then skipped). Rows:
@@ -77,14 +77,17 @@ def main() -> None:
     parser.add_argument("--preset", default="smoke")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--rows", default="local,started,running,storage",
+                        help="comma list of the rows to time: local (always first), started, running, storage")
     args = parser.parse_args()
     import torch
 
     torch.set_num_threads(1)
     local = load_config(args.preset, [*args.overrides, "run.executor=local"])
     on_ray = load_config(args.preset, [*args.overrides, "run.executor=ray"])
-    rows = {"local (baseline)": [], "ray, started for the run": [], "ray, already running": [],
-            "ray + storage, already running": []}
+    names = {"local": "local (baseline)", "started": "ray, started for the run", "running": "ray, already running",
+             "storage": "ray + storage, already running"}
+    rows = {names[k]: [] for k in ("local", *[k for k in names if k != "local" and k in args.rows.split(",")])}
     same: dict[str, bool] = {}
     load = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="fdrl-ray-bench-", dir="/tmp") as tmp:
