@@ -13,7 +13,7 @@ import torch
 
 from fdrl.config import METHODS, PRETRAIN_METHODS, load_config
 from fdrl.data import load_client_data
-from fdrl.errors import DataError
+from fdrl.errors import ConfigError, DataError
 from fdrl.federation.seeds import encoder_seed
 from fdrl.io import load_tensors
 from fdrl.layout import RunLayout
@@ -36,13 +36,14 @@ def _config(steps: int, *extra: str):
                               f"rl.checkpoint_every={steps}", *TINY, *extra])
 
 
-def _trainer(cfg, agents, checkpoint=None, offline: OfflineData | None = None) -> BatchedTrainer:
-    """A raw trainer, or with ``offline`` (the agents' offline tables) a local one."""
+def _trainer(cfg, agents, checkpoint=None, offline: OfflineData | None = None, prefill=None) -> BatchedTrainer:
+    """A raw trainer, or with ``offline`` (the agents' offline tables) a local one; ``prefill``: rl.replay_offline's
+    tables, one per agent."""
     if offline is None:
         td3 = BatchedTD3([a.seed for a in agents], cfg.rl, None, "cpu")
     else:
         td3 = stage.build_td3(cfg, None, "local", agents, torch.device("cpu"), offline)
-    return BatchedTrainer(agents, cfg.rl, td3, cfg.run.episode_steps, checkpoint, offline=offline)
+    return BatchedTrainer(agents, cfg.rl, td3, cfg.run.episode_steps, checkpoint, offline=offline, prefill=prefill)
 
 
 @pytest.fixture(scope="module")
@@ -100,13 +101,17 @@ def test_two_batched_agents_equal_two_single_runs(tmp_path, offline_tables, meth
         assert np.allclose(np.array(batched.results[k]), np.array(single.results[0]), atol=1e-3)
 
 
-@pytest.mark.parametrize("method", ["raw", "local"])
+@pytest.mark.parametrize("method", ["raw", "local", "raw-replay-offline"])
 def test_resume_after_interruption_gives_the_same_results(tmp_path, offline_tables, method):
+    """raw-replay-offline: the buffer starts with 170 offline rows (rl.replay_offline), so step t is row 170 + t
+    and the environments are rebuilt from rows shifted by 170."""
     cfg = _config(200, "rl.checkpoint_every=80")
+    prefill = [offline_tables[TASKS[1]]] if method == "raw-replay-offline" else None
 
     def trainer(directory, checkpoint=None):
         agents = _agents(directory, TASKS[1:])
-        return _trainer(cfg, agents, checkpoint, _offline(cfg, offline_tables, agents) if method == "local" else None)
+        return _trainer(cfg, agents, checkpoint, _offline(cfg, offline_tables, agents) if method == "local" else None,
+                        prefill)
 
     uninterrupted = trainer(tmp_path / "a")
     uninterrupted.run()
@@ -123,6 +128,10 @@ def test_resume_after_interruption_gives_the_same_results(tmp_path, offline_tabl
         assert float(saved["representation_optimizer.0.step"]) == 80 - 60
         moments = resumed.td3.representation_optimizer.exp_avgs[0]
         assert moments.abs().sum() > 0 and torch.equal(moments, saved["representation_optimizer.0.exp_avg"])
+    if prefill is not None:  # the checkpoint names its offline rows: a trainer without them refuses it
+        assert resumed.buffer.size == 170 + 80
+        with pytest.raises(DataError, match="rl.replay_offline differs"):
+            _trainer(cfg, _agents(tmp_path / "c", TASKS[1:]), checkpoint).load_checkpoint(checkpoint)
     resumed.run()
     assert resumed.results == uninterrupted.results
     want, got = _state(uninterrupted), _state(resumed)  # bit-identical: every network and Adam state
@@ -375,26 +384,84 @@ def test_the_replay_buffer_wraps_in_storage_order_and_round_trips():
     assert torch.equal(restored.table, buffer.table) and restored.data["observations"][:, 2, 0].tolist() == [5, 15]
 
 
-def test_resume_across_the_replay_buffers_wrap_gives_the_same_results(tmp_path):
-    """rl.buffer_size 70 < 200 steps: the buffer has wrapped before the checkpoint at step 80 and again after."""
+@pytest.mark.parametrize("prefilled", [0, 40])
+def test_resume_across_the_replay_buffers_wrap_gives_the_same_results(tmp_path, offline_tables, prefilled):
+    """rl.buffer_size 70 < 200 steps: the buffer has wrapped before the checkpoint at step 80 and again after
+    (with rl.replay_offline's 40 offline rows first, step t is row (40 + t) mod 70)."""
     cfg = _config(200, "rl.checkpoint_every=80", "rl.buffer_size=70")
+    prefill = [offline_tables[TASKS[1]].take(np.arange(prefilled))] if prefilled else None
 
     def trainer(directory, checkpoint=None):
-        return _trainer(cfg, _agents(directory, TASKS[1:]), checkpoint)
+        return _trainer(cfg, _agents(directory, TASKS[1:]), checkpoint, prefill=prefill)
 
     uninterrupted = trainer(tmp_path / "a")
     uninterrupted.run()
-    assert (uninterrupted.buffer.capacity, uninterrupted.buffer.size, uninterrupted.buffer.position) == (70, 70, 60)
+    assert (uninterrupted.buffer.capacity, uninterrupted.buffer.size, uninterrupted.buffer.position) == (
+        70, 70, (prefilled + 200) % 70)
     checkpoint = tmp_path / "b" / "checkpoint.safetensors"
     trainer(tmp_path / "b", checkpoint).run(stop_at=130)
     resumed = trainer(tmp_path / "b", checkpoint)
     resumed.load_checkpoint(checkpoint)
-    assert resumed.step == 80 and (resumed.buffer.size, resumed.buffer.position) == (70, 10)
+    assert resumed.step == 80 and (resumed.buffer.size, resumed.buffer.position) == (70, (prefilled + 80) % 70)
     resumed.run()
     assert resumed.results == uninterrupted.results
     assert torch.equal(resumed.buffer.table, uninterrupted.buffer.table)
     want, got = _state(uninterrupted), _state(resumed)
     assert [k for k in want if not torch.equal(want[k], got[k])] == []
+
+
+def test_replay_offline_writes_the_offline_rows_first_and_the_steps_after_them(tmp_path, offline_tables):
+    """rl.replay_offline: rows [0, n) are the agent's offline table (rewards times rl.reward_scale, terminations as
+    dones); the warm-up's transitions (uniform actions from the agent's own generator, so the same with or without
+    the prefill) follow at rows n + t, and minibatches draw from all n + t rows."""
+    cfg = _config(200, "rl.reward_scale=0.5")
+    agents = _agents(tmp_path)
+    tables = [offline_tables[TASKS[0]].take(np.arange(170)), offline_tables[TASKS[1]]]
+    prefilled = _trainer(cfg, agents, prefill=tables)
+    buffer = prefilled.buffer
+    assert (prefilled.prefilled, buffer.size, buffer.position, buffer.capacity) == (170, 170, 170, 200 + 170)
+    for k, table in enumerate(tables):
+        np.testing.assert_array_equal(buffer.data["observations"][k, :170].numpy(), table.observations)
+        np.testing.assert_array_equal(buffer.data["next_observations"][k, :170].numpy(), table.next_observations)
+        np.testing.assert_array_equal(buffer.data["actions"][k, :170].numpy(), table.actions)
+        np.testing.assert_array_equal(buffer.data["rewards"][k, :170].numpy(), np.float32(0.5) * table.rewards)
+        np.testing.assert_array_equal(buffer.data["dones"][k, :170].numpy(), table.terminations.astype(np.float32))
+    plain = _trainer(cfg, _agents(tmp_path / "plain"))
+    for trainer in (prefilled, plain):
+        trainer.run(stop_at=60)  # the warm-up (rl.learning_starts = 60): no update yet
+    assert prefilled.buffer_row(0) == 170 and buffer.size == 230
+    for field in ("observations", "actions", "rewards", "next_observations", "dones"):
+        assert torch.equal(buffer.data[field][:, 170:230], plain.buffer.data[field][:, :60]), field
+    indices, _ = prefilled.draw_minibatch()
+    assert indices.min() >= 0 and indices.max() < 230 and (indices < 170).any()  # the offline rows are drawn
+
+
+def test_replay_offline_refuses_tables_of_other_lengths_and_a_buffer_too_small(tmp_path, offline_tables):
+    cfg = _config(200)
+    agents = _agents(tmp_path)
+    with pytest.raises(DataError, match=r"one length, but got 2 tables for 2 agents with lengths \[170, 3\d\d\]"):
+        _trainer(cfg, agents, prefill=[offline_tables[t] for t in TASKS])
+    small = _config(200, "rl.buffer_size=100")
+    with pytest.raises(ConfigError, match="170 offline rows per agent, more than rl.buffer_size = 100"):
+        _trainer(small, agents[1:], prefill=[offline_tables[TASKS[1]]])
+
+
+def test_train_stage_with_replay_offline_reads_each_agents_dataset(tmp_path, small_datasets):
+    """The stage writes each agent's own task's train split; without the dataset it names the collect command."""
+    cfg = _config(100, "rl.replay_offline=true")
+    assert stage.needs_offline_data(cfg, "raw") and not stage.needs_offline_data(_config(100), "raw")
+    layout = RunLayout(tmp_path / "run")
+    with pytest.raises(DataError, match=r"rl.replay_offline .*reach-v3.*fdrl collect"):
+        stage.train(cfg, layout, "raw")
+    _copy_datasets(small_datasets[0], layout, TASKS)
+    agents = stage.make_agents(cfg, layout, "raw")
+    tables = stage.replay_prefill(cfg, layout, agents)
+    assert [len(t) for t in tables] == [len(load_client_data(layout.dataset(a.task), a.task).train) for a in agents]
+    np.testing.assert_array_equal(tables[1].observations,
+                                  load_client_data(layout.dataset(TASKS[1]), TASKS[1]).train.observations)
+    assert stage.replay_prefill(_config(100), layout, agents) is None
+    assert stage.train(cfg, layout, "raw") is True
+    assert [r["step"] for r in _rows(layout.rl("raw", TASKS[0], 0) / "results.csv")] == ["100"]
 
 
 @pytest.mark.parametrize("terminate", [True, False])

@@ -348,6 +348,12 @@ class RLSection:
     terminate_on_success: bool = param(False, "end a training episode at its first success and treat it as "
                                        "terminal in the TD target (MetaWorld's optional termination; the paper's "
                                        "episodes are \"capped at 500 environment steps\", section 4.1)", paper=False)
+    replay_offline: bool = param(
+        False, "write each agent's task's offline training split (the `fdrl collect` dataset its encoders pretrained "
+        "on: random and noisy-expert episodes) into its replay buffer before the first step, rewards scaled by "
+        "rl.reward_scale like every row, for every method alike (raw too: the data is the client's own); the paper's "
+        "buffer starts empty (Algorithm 2); a protocol change for tasks whose exploration never reaches success, "
+        "e.g. drawer-open (docs/experiments/drawer-open-2026-12-15.md)", paper=False)
     local_replay_fraction: float = param(
         0.0, "local baseline only: fraction of its representation minibatch (representation.batch_size rows for eq "
         "1-8) drawn from the agent's replay buffer instead of its task's offline dataset; 0 = every row offline, as "

@@ -8,10 +8,14 @@ terminations only: a time-limit truncation is not terminal in the TD target (the
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 import torch
+
+if TYPE_CHECKING:
+    from fdrl.data import Transitions
 
 FIELDS = ("observations", "actions", "rewards", "next_observations", "dones")
 
@@ -53,6 +57,26 @@ class StackedReplayBuffer:
         self.table[self.position :: self.capacity] = torch.from_numpy(row).to(self.device)
         self.position = (self.position + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
+
+    def write(self, k: int, table: Transitions, reward_scale: float = 1.0) -> None:
+        """Agent k's rows ``[0, len(table))`` from an offline table (its terminations as dones, its rewards times
+        ``reward_scale``, as ``add`` stores the environment's); the fill level and position are the caller's."""
+        n = len(table)
+        for field, values in (("observations", table.observations), ("actions", table.actions),
+                              ("rewards", np.asarray(table.rewards, np.float32) * np.float32(reward_scale)),
+                              ("next_observations", table.next_observations), ("dones", table.terminations)):
+            self.data[field][k, :n] = torch.as_tensor(np.asarray(values, np.float32), device=self.device)
+
+    def prefill(self, tables: Sequence[Transitions], reward_scales: Sequence[float]) -> None:
+        """Every agent's first rows from its offline table (``rl.replay_offline``); then ``add`` goes on after
+        them. All tables have the same length (agents share the write position), at most the capacity."""
+        lengths = {len(t) for t in tables}
+        if len(tables) != self.agents or len(lengths) != 1 or max(lengths) > self.capacity:
+            raise ValueError(f"prefill needs {self.agents} tables of one length <= {self.capacity}, got {lengths}")
+        for k, (table, scale) in enumerate(zip(tables, reward_scales, strict=True)):
+            self.write(k, table, scale)
+        self.size = lengths.pop()
+        self.position = self.size % self.capacity
 
     def sample(self, indices: np.ndarray | torch.Tensor) -> Batch:
         """The rows ``indices [K, B]`` (agent k's row indices in ``indices[k]``; a host array or a device tensor)."""

@@ -74,11 +74,7 @@ class OfflineData:
         self.lengths = np.array([len(t) for t in tables], np.int64)
         self.buffer = StackedReplayBuffer(len(tables), int(self.lengths.max()), OBS_DIM, ACTION_DIM, device)
         for k, t in enumerate(tables):
-            n = len(t)
-            for field, values in (("observations", t.observations), ("actions", t.actions),
-                                  ("rewards", t.rewards), ("next_observations", t.next_observations),
-                                  ("dones", t.terminations)):
-                self.buffer.data[field][k, :n] = torch.as_tensor(np.asarray(values, np.float32))
+            self.buffer.write(k, t)
         self.buffer.size = self.buffer.capacity
         self.batch_size = batch_size
         self.replay_rows = int(round(replay_fraction * batch_size))
@@ -108,19 +104,26 @@ class OfflineData:
         return RepresentationBatch(first, second, wrong)
 
 
-def load_offline_data(layout, tasks: Sequence[str], representation: RepresentationSection, replay_fraction: float,
-                      device: torch.device | str = "cpu") -> OfflineData:
-    """The train splits of ``tasks`` (one per agent) from ``layout.dataset(task)``; a missing one is a ``DataError``."""
+def load_train_splits(layout, tasks: Sequence[str], needed_by: str) -> list[Transitions]:
+    """The train split of each of ``tasks`` (one per agent) from ``layout.dataset(task)``; a missing one is a
+    ``DataError`` naming ``needed_by`` (what reads it) and the collect command."""
     from fdrl.data import dataset_complete, load_client_data
 
     cache: dict[str, Transitions] = {}
     for task in tasks:
         if task not in cache:
             if not dataset_complete(layout.dataset(task)):
-                raise DataError(f"the local baseline trains its representation on {task}'s offline dataset, but "
-                                f"{layout.dataset(task)} holds none; run `fdrl collect` first")
+                raise DataError(f"{needed_by} reads {task}'s offline dataset, but {layout.dataset(task)} holds none; "
+                                f"run `fdrl collect` first")
             cache[task] = load_client_data(layout.dataset(task), task).train
-    return OfflineData([cache[t] for t in tasks], representation.batch_size, replay_fraction, device,
+    return [cache[t] for t in tasks]
+
+
+def load_offline_data(layout, tasks: Sequence[str], representation: RepresentationSection, replay_fraction: float,
+                      device: torch.device | str = "cpu") -> OfflineData:
+    """The train splits of ``tasks`` (one per agent) from ``layout.dataset(task)``; a missing one is a ``DataError``."""
+    tables = load_train_splits(layout, tasks, "the local baseline (its representation trains on it)")
+    return OfflineData(tables, representation.batch_size, replay_fraction, device,
                        representation.observation_std_floor)
 
 

@@ -9,6 +9,7 @@ it), TensorBoard scalars under ``tensorboard/rl/<method>/<task>/seed<k>`` and th
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 
@@ -21,10 +22,13 @@ from fdrl.layout import RunLayout
 from fdrl.live import log_hyperparameters
 from fdrl.progress import NULL_PROGRESS, Progress
 from fdrl.rl.embeddings import StackedRepresentation, load_frozen
-from fdrl.rl.local import OfflineData, load_offline_data
+from fdrl.rl.local import OfflineData, load_offline_data, load_train_splits
 from fdrl.rl.networks import agent_generators
 from fdrl.rl.td3 import BatchedTD3
 from fdrl.rl.train import AgentSpec, BatchedTrainer, agent_seed
+
+if TYPE_CHECKING:
+    from fdrl.data import Transitions
 
 
 def make_agents(config: Config, layout: RunLayout, method: str) -> list[AgentSpec]:
@@ -37,8 +41,16 @@ def make_agents(config: Config, layout: RunLayout, method: str) -> list[AgentSpe
 
 def needs_offline_data(config: Config, method: str) -> bool:
     """Whether ``method``'s train stage reads its tasks' offline datasets: ``local`` trains its representation on
-    them (section 4.2)."""
-    return method == "local"
+    them (section 4.2); with ``rl.replay_offline`` every method's replay buffers start with them."""
+    return method == "local" or config.rl.replay_offline
+
+
+def replay_prefill(config: Config, layout: RunLayout, agents: list[AgentSpec]) -> list[Transitions] | None:
+    """``rl.replay_offline``: each agent's task's offline train split (the rows the encoders pretrained on), to
+    write into its replay buffer before the first step; None when off."""
+    if not config.rl.replay_offline:
+        return None
+    return load_train_splits(layout, [a.task for a in agents], "rl.replay_offline (the replay buffers start with it)")
 
 
 def offline_data(config: Config, layout: RunLayout, agents: list[AgentSpec], device: torch.device) -> OfflineData:
@@ -84,11 +96,12 @@ def train(config: Config, layout: RunLayout, method: str, progress: Progress = N
     if marker.is_file() and all((a.directory / "results.csv").is_file() for a in agents):
         return False  # (a deleted results.csv is rewritten from the final checkpoint, nothing retrained)
     device = resolve_device(config.run.device)
-    offline = offline_data(config, layout, agents, device) if needs_offline_data(config, method) else None
+    offline = offline_data(config, layout, agents, device) if method == "local" else None
     td3 = build_td3(config, layout, method, agents, device, offline)
     checkpoint = checkpoint_path(layout, method)
     with BatchedTrainer(agents, config.rl, td3, config.run.episode_steps, checkpoint,
-                        config.rl.terminate_on_success, offline) as trainer:  # closing reaps any env workers
+                        config.rl.terminate_on_success, offline,
+                        replay_prefill(config, layout, agents)) as trainer:  # closing reaps any env workers
         if checkpoint.is_file():
             trainer.load_checkpoint(checkpoint)
             progress.info(f"train {method}: resuming {len(agents)} agents at step {trainer.step}")

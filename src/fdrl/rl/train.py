@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,8 +29,9 @@ import numpy as np
 import torch
 
 from fdrl.config import RLSection
+from fdrl.data import Transitions
 from fdrl.envs import ACTION_DIM, OBS_DIM
-from fdrl.errors import DataError, check_finite
+from fdrl.errors import ConfigError, DataError, check_finite
 from fdrl.io import atomic_path, write_text
 from fdrl.live import LossWindow, log_scalars
 from fdrl.progress import NULL_PROGRESS, Progress
@@ -70,6 +71,22 @@ def agent_seed(run_seed: int, task: str, seed_index: int) -> int:
     return int(np.random.SeedSequence([run_seed, seed_index, *task.encode()]).generate_state(1)[0])
 
 
+def prefilled_rows(prefill: Sequence[Transitions] | None, agents: int, buffer_size: int) -> int:
+    """The length of every agent's prefill table (0 without); a ``DataError`` unless one table per agent, all of
+    one length (the agents share the buffer's write position), that fits in ``rl.buffer_size``."""
+    if prefill is None:
+        return 0
+    lengths = sorted({len(t) for t in prefill})
+    if len(prefill) != agents or len(lengths) != 1:
+        raise DataError(f"rl.replay_offline writes one offline table per agent, all of one length, but got "
+                        f"{len(prefill)} tables for {agents} agents with lengths {lengths}; collect every task "
+                        f"with the same collect settings (fdrl collect)")
+    if lengths[0] > buffer_size:
+        raise ConfigError(f"rl.replay_offline writes {lengths[0]} offline rows per agent, more than rl.buffer_size "
+                          f"= {buffer_size}; raise rl.buffer_size")
+    return lengths[0]
+
+
 def write_results(agent: AgentSpec, rows: list[tuple[int, float, float]]) -> None:
     """Rewrite ``results.csv`` (method, task, seed, step, success, return), one row per evaluation."""
     lines = [",".join(RESULT_COLUMNS)]
@@ -82,13 +99,14 @@ class BatchedTrainer:
     """Trains ``agents`` with one ``BatchedTD3``; ``run`` steps to ``cfg.total_steps``.
 
     ``offline``: the agents' offline datasets, needed (and only used) when ``td3`` trains its representation
-    (``local``, ``fdrl.rl.local``). The environments run in ``env_workers(cfg.env_workers, K, td3.device)``
-    processes (1 = this one).
+    (``local``, ``fdrl.rl.local``). ``prefill`` (``rl.replay_offline``): one offline table per agent, all of one
+    length n, written into the replay buffers before the first step; environment step t is then row n + t.
+    The environments run in ``env_workers(cfg.env_workers, K, td3.device)`` processes (1 = this one).
     """
 
     def __init__(self, agents: list[AgentSpec], cfg: RLSection, td3: BatchedTD3, episode_steps: int,
                  checkpoint: Path | None, terminate_on_success: bool = False,
-                 offline: OfflineData | None = None) -> None:
+                 offline: OfflineData | None = None, prefill: Sequence[Transitions] | None = None) -> None:
         if td3.trains_representation and offline is None:
             raise ValueError("a trainer of a BatchedTD3 that trains its representation needs its offline data")
         self.agents, self.cfg, self.td3 = agents, cfg, td3
@@ -97,7 +115,11 @@ class BatchedTrainer:
         self.terminate_on_success = terminate_on_success
         K = len(agents)
         self.reward_scale = np.full(K, cfg.reward_scale, np.float32)  # per agent (the learning check varies it)
-        self.buffer = StackedReplayBuffer(K, min(cfg.buffer_size, cfg.total_steps), OBS_DIM, ACTION_DIM, td3.device)
+        self.prefilled = prefilled_rows(prefill, K, cfg.buffer_size)  # offline rows before step 0 (replay_offline)
+        self.buffer = StackedReplayBuffer(K, min(cfg.buffer_size, cfg.total_steps + self.prefilled), OBS_DIM,
+                                          ACTION_DIM, td3.device)
+        if prefill is not None:
+            self.buffer.prefill(prefill, self.reward_scale)
         self.rngs = [np.random.default_rng(a.seed) for a in agents]
         # rl.device_sampling: minibatch indices and target noise from counter-based streams on the device
         self.keys = agent_keys([a.seed for a in agents], td3.device) if cfg.device_sampling else None
@@ -315,8 +337,8 @@ class BatchedTrainer:
 
         tensors = {**self.td3.state_dict(), **(self.buffer.state_dict() if with_buffer else {})}
         tensors = {k: v.detach().cpu().contiguous() for k, v in tensors.items()}
-        state = {"step": self.step, "resets": self.resets, "episode_start": self.episode_start,
-                 "evaluations": self.evaluations,
+        state = {"step": self.step, "prefilled": self.prefilled, "resets": self.resets,
+                 "episode_start": self.episode_start, "evaluations": self.evaluations,
                  "rngs": [rng.bit_generator.state for rng in self.rngs], "results": self.results,
                  "agents": [[a.method, a.task, a.seed_index, a.seed] for a in self.agents]}
         with atomic_path(path) as tmp:
@@ -336,6 +358,10 @@ class BatchedTrainer:
         expected = [[a.method, a.task, a.seed_index, a.seed] for a in self.agents]
         if state["agents"] != expected:
             raise DataError(f"checkpoint {path} belongs to other agents ({state['agents']}); delete it to start over")
+        if state.get("prefilled", 0) != self.prefilled:
+            raise DataError(f"checkpoint {path} has {state.get('prefilled', 0)} offline rows before its first step, "
+                            f"this trainer {self.prefilled} (rl.replay_offline differs); use the checkpoint's "
+                            f"setting or delete it to start over")
         self.td3.load_state_dict(tensors)
         self.step, self.resets, self.episode_start = state["step"], state["resets"], state["episode_start"]
         if "buffer.position" not in tensors:
@@ -356,6 +382,10 @@ class BatchedTrainer:
         if self.evaluations:
             self.envs.replay("eval", [self.evaluations * self.cfg.eval_episodes] * K, [None] * K)
 
+    def buffer_row(self, step: int) -> int:
+        """The replay row that holds the transition of environment step ``step`` (counted from 0)."""
+        return (self.prefilled + step) % self.buffer.capacity
+
     def _replay_environments(self, path: Path) -> np.ndarray:
         """Rebuild every agent's training environment: the same number of resets, then this episode's actions."""
         capacity, K = self.buffer.capacity, len(self.agents)
@@ -364,13 +394,13 @@ class BatchedTrainer:
             if self.step - self.episode_start[k] > capacity:
                 raise DataError(f"checkpoint {path}: the current episode is longer than the replay buffer; "
                                 f"raise rl.buffer_size or start over")
-            rows = [t % capacity for t in range(self.episode_start[k], self.step)]
+            rows = [self.buffer_row(t) for t in range(self.episode_start[k], self.step)]
             episodes.append(self.buffer.data["actions"][k, rows].cpu().numpy() if rows else None)
         # the fresh trainer's environments have been reset once already
         replayed = self.envs.replay("train", [r - 1 for r in self.resets], episodes)
         obs = np.where(np.isnan(replayed).all(axis=1, keepdims=True), self.obs, replayed)
         for k in range(K):
-            saved = self.buffer.data["next_observations"][k, (self.step - 1) % capacity].cpu().numpy()
+            saved = self.buffer.data["next_observations"][k, self.buffer_row(self.step - 1)].cpu().numpy()
             if episodes[k] is not None and not np.allclose(obs[k], saved):
                 raise DataError(f"checkpoint {path}: replaying {self.agents[k].task}'s episode did not reproduce "
                                 f"its state; delete the checkpoint to start over")
