@@ -127,14 +127,26 @@ def _state(trainer: BatchedTrainer) -> dict[str, torch.Tensor]:
     return {k: v.detach().cpu() for k, v in trainer.td3.state_dict().items()}
 
 
+def assert_equal_to_rounding(want: torch.Tensor, got: torch.Tensor, name: str) -> None:
+    """A compiled run against an eager one: inductor fuses and reorders the arithmetic, so after ~100 updates a
+    tensor differs by rounding, elementwise up to ~1e-4 on this box's CPUs (more where a weight is small), not by
+    the difference another update would make: max |diff| <= 3e-3 and ||diff|| <= 1e-3 ||want||."""
+    assert (want - got).abs().max() <= 3e-3, name
+    assert (want - got).norm() <= 1e-3 * want.norm(), name
+
+
 def assert_batched_equals_single(tmp_path, batched: BatchedTrainer, *extra: str, device: str = "cpu",
-                                 tolerance: tuple[float, float] = (1e-5, 1e-6)) -> None:
-    """Agent k of ``batched`` (run) against agent k trained alone, eagerly with ``extra``: networks and results."""
+                                 tolerance: tuple[float, float] | None = (1e-5, 1e-6)) -> None:
+    """Agent k of ``batched`` (run) against agent k trained alone, eagerly with ``extra``: networks and results;
+    ``tolerance`` (rtol, atol) elementwise, or None: ``assert_equal_to_rounding`` (a compiled ``batched``)."""
     for k, agent in enumerate(batched.agents):
         with _trainer(tmp_path / f"single{k}", [agent], None, *extra, device=device) as single:
             single.run()
-        for pb, ps in zip(batched.td3.actor.parameters(), single.td3.actor.parameters(), strict=True):
-            assert torch.allclose(pb[k], ps[0], *tolerance)
+        for (name, pb), ps in zip(batched.td3.actor.named_parameters(), single.td3.actor.parameters(), strict=True):
+            if tolerance is None:
+                assert_equal_to_rounding(ps[0].detach(), pb[k].detach(), f"agent {k} actor {name}")
+            else:
+                assert torch.allclose(pb[k], ps[0], *tolerance), f"agent {k} actor {name}"
         assert np.allclose(np.array(batched.results[k]), np.array(single.results[0]), atol=1e-3)
 
 
@@ -205,8 +217,7 @@ def test_compiled_update_equals_the_eager_one_to_float_rounding(tmp_path, compil
     networks = [k for k in want if "optimizer" not in k and k != "updates"]
     assert len(networks) == 24 and torch.equal(want["updates"], got["updates"])
     for k in networks:
-        assert (want[k] - got[k]).abs().max() <= 3e-3, k
-        assert (want[k] - got[k]).norm() <= 1e-3 * want[k].norm(), k
+        assert_equal_to_rounding(want[k], got[k], k)
     assert not all(torch.equal(want[k], got[k]) for k in networks)  # it did run compiled code
     assert np.allclose(np.array(eager.results), np.array(compiled_run.results), atol=1e-3)
 
@@ -214,7 +225,7 @@ def test_compiled_update_equals_the_eager_one_to_float_rounding(tmp_path, compil
 @pytest.mark.slow
 @pytest.mark.compile
 def test_compiled_batched_agents_equal_single_eager_runs(tmp_path, compiled_run):
-    assert_batched_equals_single(tmp_path, compiled_run, *COMPILED[1:], tolerance=(1e-3, 1e-4))
+    assert_batched_equals_single(tmp_path, compiled_run, *COMPILED[1:], tolerance=None)
 
 
 @pytest.mark.slow
