@@ -1,0 +1,43 @@
+#!/usr/bin/env bash
+# Continue the Table 2 study on this machine (docs/study.md, "Where the study stands"): a worktree of the study's
+# code (branch `study`, made from STUDY_COMMIT if the worktree is missing), then one background loop per chunk
+# list (one per core), each running its chunks one after another with `nice fdrl study --preset table2 --commit
+# --only CHUNK` (a failed chunk is logged and the loop goes on). Each chunk resumes from its checkpoints in the
+# worktree's runs/table2 and commits its outputs on branch `study`; merge that branch into main afterwards.
+#
+#   scripts/study_continue.sh STUDY_COMMIT "CHUNK CHUNK ..." ["CHUNK ..."]
+#
+# Needs .venv (make venv). STUDY_WORKTREE (default ../study beside this checkout) and STUDY_BRANCH (default study)
+# override where and on which branch it runs.
+set -euo pipefail
+if [ $# -lt 2 ]; then
+  echo "usage: $0 STUDY_COMMIT \"CHUNK ...\" [\"CHUNK ...\"]  (docs/study.md gives the commit and the lists)" >&2
+  exit 2
+fi
+repo=$(git -C "$(dirname "$0")/.." rev-parse --show-toplevel)
+worktree=${STUDY_WORKTREE:-$(dirname "$repo")/study}
+branch=${STUDY_BRANCH:-study}
+commit=$1
+shift
+export FDRL="$repo/.venv/bin/fdrl"
+if [ ! -x "$FDRL" ]; then
+  echo "$FDRL is missing: run make venv first" >&2
+  exit 1
+fi
+if [ ! -d "$worktree" ]; then
+  git -C "$repo" worktree add -b "$branch" "$worktree" "$commit"
+fi
+mkdir -p "$worktree/runs"
+n=0
+for list in "$@"; do
+  n=$((n + 1))
+  log="$worktree/runs/table2-train-$(date -u +%Y%m%dT%H%M%S)-$n.log"
+  # shellcheck disable=SC2086  # each list is split into its chunk ids on purpose
+  (cd "$worktree" && setsid nohup bash -c '
+    for c in "$@"; do
+      echo "$(date -u +%FT%TZ) start $c"
+      PYTHONPATH="$PWD/src" nice -n 10 "$FDRL" study --preset table2 --commit --only "$c" || echo "chunk $c: exit $?"
+      echo "$(date -u +%FT%TZ) end $c"
+    done' _ $list > "$log" 2>&1 < /dev/null &)
+  echo "started in $worktree: $list (log $log)"
+done
