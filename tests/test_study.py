@@ -17,7 +17,7 @@ from fdrl.config import load_config
 from fdrl.errors import ConfigError
 from fdrl.evaluation.study_report import explained_ids, study_readme, write_study_readme
 from fdrl.io import read_json, write_json
-from fdrl.pipeline import collect, prepare_run_dir
+from fdrl.pipeline import collect, prepare_run_dir, train
 from fdrl.study import Chunk, chunk_config, chunk_dir, chunk_status, manifest_path, plan, run_study, select
 
 from .conftest import REPO
@@ -168,3 +168,24 @@ def test_pretrain_chunk_exports_every_pretraining_seed(tmp_path):
     run_study(config, tmp_path / "fresh-work", results, only=["train/fedavg/reach-v3"])  # only the committed files
     for seed in (0, 1):
         assert (results / "rl" / "fedavg" / "reach-v3" / f"seed{seed}" / "results.csv").is_file()
+
+
+def test_local_train_chunk_collects_its_task_dataset_and_equals_a_run_directory(tmp_path):
+    """``local`` trains its representation on its task's offline dataset: its train chunk collects that dataset
+    (and only it) in its own run directory, and its results equal those of one run directory with the same
+    config (the same deterministic dataset, the same agent)."""
+    config = tiny("local", "rl.tasks=drawer-close-v3")
+    results = tmp_path / "results"
+    outcomes = run_study(config, tmp_path / "work", results)
+    assert [(o.chunk.id, o.ran) for o in outcomes] == [("train/local/drawer-close-v3", True)]
+    chunk_layout = prepare_run_dir(chunk_config(config, outcomes[0].chunk), chunk_dir(tmp_path / "work",
+                                                                                       outcomes[0].chunk))
+    assert (chunk_layout.dataset("drawer-close-v3") / "manifest.json").is_file()
+    assert not chunk_layout.dataset("reach-v3").exists()  # the other clients' data is not needed
+
+    plain = prepare_run_dir(config, tmp_path / "plain")  # one run directory: every client's data, then train
+    collect(config, plain)
+    train(config, plain, "local")
+    exported = results / "rl" / "local" / "drawer-close-v3" / "seed0" / "results.csv"
+    assert exported.read_text() == (plain.rl("local", "drawer-close-v3", 0) / "results.csv").read_text()
+    assert len(exported.read_text().splitlines()) == 1 + 2  # header + the evaluations at 100 and 200 steps

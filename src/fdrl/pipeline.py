@@ -84,11 +84,14 @@ def record_stage_time(layout: RunLayout, stage: str, seconds: float, accumulate:
         write_json(path, timing)
 
 
-def collect(config: Config, layout: RunLayout, progress: Progress = NULL_PROGRESS) -> list[str]:
-    """Collect every task's dataset that is not complete yet; returns the tasks collected now."""
+def collect(config: Config, layout: RunLayout, progress: Progress = NULL_PROGRESS,
+            tasks: Sequence[str] | None = None) -> list[str]:
+    """Collect the dataset of every task of ``tasks`` (default ``run.tasks``) that is not complete yet; returns
+    the tasks collected now. A task's dataset depends only on ``run.seed`` and the task (``fdrl.data.client_seed``),
+    so a subset equals those tasks' datasets in a collection of all."""
     done_now = []
     start = time.perf_counter()
-    for task in config.run.tasks:
+    for task in config.run.tasks if tasks is None else tasks:
         directory = layout.dataset(task)
         if dataset_complete(directory):
             continue

@@ -23,8 +23,10 @@ RESULTS/                     committed, laid out as a run directory (fdrl.evalua
 
 Data: a pretrain chunk collects the offline datasets into its own run directory (deterministic from
 ``run.seed``: ~25 s for seven clients at paper size). A train chunk needs none (TD3 learns from the
-environment); its encoders are copied from RESULTS, not from another chunk's directory, so a train chunk
-runs on any machine that has the committed tree. Agent results do not depend on which other agents train
+environment) except ``local``'s, which collects its own task's dataset (the rows its representation trains
+on, equal to that task's rows in a pretrain chunk: a dataset depends only on ``run.seed`` and the task); its
+encoders are copied from RESULTS, not from another chunk's directory, so a train chunk runs on any machine
+that has the committed tree. Agent results do not depend on which other agents train
 beside them, so a study's numbers equal one run directory's.
 
 Two ``fdrl study`` processes may share OUT and RESULTS (one per core, e.g. ``--only 'train/*/window-open-v3'``):
@@ -267,7 +269,10 @@ def run_chunk(config: Config, layout: RunLayout, chunk: Chunk, results: RunLayou
         return
     if chunk.method in PRETRAIN_METHODS:
         copy_pretraining(results, layout, chunk.method)
-    from fdrl.rl.stage import make_agents
+    from fdrl.rl.stage import make_agents, needs_offline_data
+
+    if needs_offline_data(config, chunk.method):  # (local: its own task's dataset, the rows pretraining saw)
+        pipeline.collect(config, layout, progress, tasks=[chunk.task])
 
     trained = sorted({a.task for a in make_agents(config, layout, chunk.method)})
     if trained != [chunk.task]:  # a train stage that ignores rl.tasks: right results, more time than planned

@@ -35,6 +35,12 @@ def make_agents(config: Config, layout: RunLayout, method: str) -> list[AgentSpe
             for task in downstream_tasks(config) for k in range(config.rl.seeds)]
 
 
+def needs_offline_data(config: Config, method: str) -> bool:
+    """Whether ``method``'s train stage reads its tasks' offline datasets: ``local`` trains its representation on
+    them (section 4.2)."""
+    return method == "local"
+
+
 def offline_data(config: Config, layout: RunLayout, agents: list[AgentSpec], device: torch.device) -> OfflineData:
     """``local``'s offline datasets: the train split of each agent's task (``layout.dataset(task)``)."""
     return load_offline_data(layout, [a.task for a in agents], config.representation, config.rl.local_replay_fraction,
@@ -78,7 +84,7 @@ def train(config: Config, layout: RunLayout, method: str, progress: Progress = N
     if marker.is_file() and all((a.directory / "results.csv").is_file() for a in agents):
         return False  # (a deleted results.csv is rewritten from the final checkpoint, nothing retrained)
     device = resolve_device(config.run.device)
-    offline = offline_data(config, layout, agents, device) if method == "local" else None
+    offline = offline_data(config, layout, agents, device) if needs_offline_data(config, method) else None
     td3 = build_td3(config, layout, method, agents, device, offline)
     checkpoint = checkpoint_path(layout, method)
     with BatchedTrainer(agents, config.rl, td3, config.run.episode_steps, checkpoint,
