@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Continue the Table 2 study on this machine (docs/study.md, "Where the study stands"): a worktree of the study's
-# code (branch `study`, made from STUDY_COMMIT if the worktree is missing), then one background loop per chunk
+# code (branch `study`, made from STUDY_COMMIT if the worktree is missing, with this checkout's results/table2, i.e.
+# every chunk committed so far), then one background loop per chunk
 # list (one per core), each running its chunks one after another with `nice fdrl study --preset table2 --commit
 # --only CHUNK` (a failed chunk is logged and the loop goes on). Each chunk resumes from its checkpoints in the
 # worktree's runs/table2 and commits its outputs on branch `study`; merge that branch into main afterwards.
@@ -26,6 +27,11 @@ if [ ! -x "$FDRL" ]; then
 fi
 if [ ! -d "$worktree" ]; then
   git -C "$repo" worktree add -b "$branch" "$worktree" "$commit"
+  # the committed chunks are the ones in this checkout (merged from earlier study branches): without them the
+  # study would run those chunks again
+  git -C "$worktree" checkout "$(git -C "$repo" rev-parse HEAD)" -- results/table2
+  git -C "$worktree" commit -q -m "study: the chunks committed so far, from $(git -C "$repo" rev-parse --short HEAD)" \
+    -- results/table2 || true
 fi
 mkdir -p "$worktree/runs"
 n=0
