@@ -464,6 +464,32 @@ def test_train_stage_with_replay_offline_reads_each_agents_dataset(tmp_path, sma
     assert [r["step"] for r in _rows(layout.rl("raw", TASKS[0], 0) / "results.csv")] == ["100"]
 
 
+def test_train_stage_of_local_with_replay_offline_reads_each_dataset_once(tmp_path, small_datasets, monkeypatch):
+    """local's representation data and the replay prefill are the same tables, read from disk once per task."""
+    import fdrl.data
+
+    cfg = _config(100, "rl.replay_offline=true")
+    layout = RunLayout(tmp_path / "run")
+    _copy_datasets(small_datasets[0], layout, TASKS)
+    reads, read = [], fdrl.data.load_client_data
+    monkeypatch.setattr(fdrl.data, "load_client_data", lambda path, task: reads.append(task) or read(path, task))
+    seen = {}
+    init = BatchedTrainer.__init__
+
+    def spy(self, agents, rl, td3, episode_steps, checkpoint, terminate, offline, prefill):
+        seen.update(offline=offline, prefill=prefill)
+        init(self, agents, rl, td3, episode_steps, checkpoint, terminate, offline, prefill)
+
+    monkeypatch.setattr(BatchedTrainer, "__init__", spy)
+    assert stage.train(cfg, layout, "local") is True
+    assert sorted(reads) == sorted(TASKS)  # once each, not once for local and again for the prefill
+    for k, task in enumerate(TASKS):
+        prefill = seen["prefill"][k]
+        np.testing.assert_array_equal(prefill.observations, read(layout.dataset(task), task).train.observations)
+        offline_rows = seen["offline"].buffer.data["observations"][k, : len(prefill)].numpy()
+        np.testing.assert_array_equal(offline_rows, prefill.observations)
+
+
 @pytest.mark.parametrize("terminate", [True, False])
 def test_terminate_on_success_ends_the_episode_at_its_first_success_and_rewards_are_stored_scaled(tmp_path,
                                                                                                  terminate):

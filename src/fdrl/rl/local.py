@@ -119,14 +119,6 @@ def load_train_splits(layout, tasks: Sequence[str], needed_by: str) -> list[Tran
     return [cache[t] for t in tasks]
 
 
-def load_offline_data(layout, tasks: Sequence[str], representation: RepresentationSection, replay_fraction: float,
-                      device: torch.device | str = "cpu") -> OfflineData:
-    """The train splits of ``tasks`` (one per agent) from ``layout.dataset(task)``; a missing one is a ``DataError``."""
-    tables = load_train_splits(layout, tasks, "the local baseline (its representation trains on it)")
-    return OfflineData(tables, representation.batch_size, replay_fraction, device,
-                       representation.observation_std_floor)
-
-
 def representation_loss(representation, cfg: RepresentationSection, batch: RepresentationBatch
                         ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """L_state (eq 5: eq 1-4 + variance) + L_SA (eq 8: eq 6 + eq 7) of every agent ``[K]``, and each term (detached).

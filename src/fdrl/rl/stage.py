@@ -22,7 +22,7 @@ from fdrl.layout import RunLayout
 from fdrl.live import log_hyperparameters
 from fdrl.progress import NULL_PROGRESS, Progress
 from fdrl.rl.embeddings import StackedRepresentation, load_frozen
-from fdrl.rl.local import OfflineData, load_offline_data, load_train_splits
+from fdrl.rl.local import OfflineData, load_train_splits
 from fdrl.rl.networks import agent_generators
 from fdrl.rl.td3 import BatchedTD3
 from fdrl.rl.train import AgentSpec, BatchedTrainer, agent_seed
@@ -45,18 +45,36 @@ def needs_offline_data(config: Config, method: str) -> bool:
     return method == "local" or config.rl.replay_offline
 
 
-def replay_prefill(config: Config, layout: RunLayout, agents: list[AgentSpec]) -> list[Transitions] | None:
+LOCAL_READS = "the local baseline (its representation trains on it)"
+PREFILL_READS = "rl.replay_offline (the replay buffers start with it)"
+
+
+def offline_splits(config: Config, layout: RunLayout, method: str, agents: list[AgentSpec]
+                   ) -> list[Transitions] | None:
+    """The train split of each agent's task when ``method``'s train stage reads them (``needs_offline_data``),
+    else None: read once, for ``local``'s representation and ``rl.replay_offline``'s buffers alike."""
+    if not needs_offline_data(config, method):
+        return None
+    return load_train_splits(layout, [a.task for a in agents], LOCAL_READS if method == "local" else PREFILL_READS)
+
+
+def replay_prefill(config: Config, layout: RunLayout, agents: list[AgentSpec],
+                   tables: list[Transitions] | None = None) -> list[Transitions] | None:
     """``rl.replay_offline``: each agent's task's offline train split (the rows the encoders pretrained on), to
-    write into its replay buffer before the first step; None when off."""
+    write into its replay buffer before the first step (``tables`` if given, else read); None when off."""
     if not config.rl.replay_offline:
         return None
-    return load_train_splits(layout, [a.task for a in agents], "rl.replay_offline (the replay buffers start with it)")
+    return tables if tables is not None else load_train_splits(layout, [a.task for a in agents], PREFILL_READS)
 
 
-def offline_data(config: Config, layout: RunLayout, agents: list[AgentSpec], device: torch.device) -> OfflineData:
-    """``local``'s offline datasets: the train split of each agent's task (``layout.dataset(task)``)."""
-    return load_offline_data(layout, [a.task for a in agents], config.representation, config.rl.local_replay_fraction,
-                             device)
+def offline_data(config: Config, layout: RunLayout, agents: list[AgentSpec], device: torch.device,
+                 tables: list[Transitions] | None = None) -> OfflineData:
+    """``local``'s offline datasets: the train split of each agent's task (``tables`` if given, else read from
+    ``layout.dataset(task)``)."""
+    if tables is None:
+        tables = load_train_splits(layout, [a.task for a in agents], LOCAL_READS)
+    return OfflineData(tables, config.representation.batch_size, config.rl.local_replay_fraction, device,
+                       config.representation.observation_std_floor)
 
 
 def build_td3(config: Config, layout: RunLayout | None, method: str, agents: list[AgentSpec],
@@ -96,12 +114,13 @@ def train(config: Config, layout: RunLayout, method: str, progress: Progress = N
     if marker.is_file() and all((a.directory / "results.csv").is_file() for a in agents):
         return False  # (a deleted results.csv is rewritten from the final checkpoint, nothing retrained)
     device = resolve_device(config.run.device)
-    offline = offline_data(config, layout, agents, device) if method == "local" else None
+    tables = offline_splits(config, layout, method, agents)  # read once: local's data and the prefill share it
+    offline = offline_data(config, layout, agents, device, tables) if method == "local" else None
     td3 = build_td3(config, layout, method, agents, device, offline)
     checkpoint = checkpoint_path(layout, method)
     with BatchedTrainer(agents, config.rl, td3, config.run.episode_steps, checkpoint,
                         config.rl.terminate_on_success, offline,
-                        replay_prefill(config, layout, agents)) as trainer:  # closing reaps any env workers
+                        replay_prefill(config, layout, agents, tables)) as trainer:  # closing reaps any env workers
         if checkpoint.is_file():
             trainer.load_checkpoint(checkpoint)
             progress.info(f"train {method}: resuming {len(agents)} agents at step {trainer.step}")
