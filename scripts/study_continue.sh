@@ -8,6 +8,8 @@
 #
 #   scripts/study_continue.sh STUDY_COMMIT "CHUNK CHUNK ..." ["CHUNK ..."]
 #
+# A worktree kept from an earlier session on this machine is reused, with its partial chunks (they resume from
+# their checkpoints); if its code is not STUDY_COMMIT's, STUDY_COMMIT is merged into its branch first.
 # Needs .venv (make venv). STUDY_WORKTREE (default ../study beside this checkout) and STUDY_BRANCH (default study)
 # override where and on which branch it runs.
 set -euo pipefail
@@ -25,13 +27,29 @@ if [ ! -x "$FDRL" ]; then
   echo "$FDRL is missing: run make venv first" >&2
   exit 1
 fi
+code=(src configs pyproject.toml)
 if [ ! -d "$worktree" ]; then
-  git -C "$repo" worktree add -b "$branch" "$worktree" "$commit"
+  if git -C "$repo" rev-parse -q --verify "refs/heads/$branch" > /dev/null; then
+    # the branch outlived its worktree (this machine came back, the worktree was removed): keep its chunks
+    git -C "$repo" worktree add "$worktree" "$branch"
+  else
+    git -C "$repo" worktree add -b "$branch" "$worktree" "$commit"
+  fi
   # the committed chunks are the ones in this checkout (merged from earlier study branches): without them the
   # study would run those chunks again
   git -C "$worktree" checkout "$(git -C "$repo" rev-parse HEAD)" -- results/table2
   git -C "$worktree" commit -q -m "study: the chunks committed so far, from $(git -C "$repo" rev-parse --short HEAD)" \
-    -- results/table2 || true
+    -- results/table2 > /dev/null || true
+fi
+if ! git -C "$worktree" diff --quiet "$commit" HEAD -- "${code[@]}"; then
+  # a worktree kept from an earlier session, on older code: its branch holds only results beyond that code, so
+  # merging STUDY_COMMIT brings its code in; a chunk's partial run (checkpoints) resumes on it
+  git -C "$worktree" merge -q --no-edit "$commit"
+  if ! git -C "$worktree" diff --quiet "$commit" HEAD -- "${code[@]}"; then
+    echo "$worktree: its code (${code[*]}) differs from $commit after merging it; remove the worktree or merge by hand" >&2
+    exit 1
+  fi
+  echo "merged $commit into $worktree (its code was older)"
 fi
 mkdir -p "$worktree/runs"
 n=0
