@@ -27,6 +27,12 @@ if [ ! -x "$FDRL" ]; then
   echo "$FDRL is missing: run make venv first" >&2
   exit 1
 fi
+running=$(pgrep -f -- "fdrl study --preset table2 --commit --only" || true)
+if [ -n "$running" ]; then
+  # this machine came back with the loops still running: a second loop would race them for the chunks
+  echo "study chunks are still running here (pids $(echo $running)); merge what they commit, or stop them first" >&2
+  exit 1
+fi
 code=(src configs pyproject.toml)
 if [ ! -d "$worktree" ]; then
   if git -C "$repo" rev-parse -q --verify "refs/heads/$branch" > /dev/null; then
