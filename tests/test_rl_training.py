@@ -455,11 +455,11 @@ def test_train_stage_with_replay_offline_reads_each_agents_dataset(tmp_path, sma
         stage.train(cfg, layout, "raw")
     _copy_datasets(small_datasets[0], layout, TASKS)
     agents = stage.make_agents(cfg, layout, "raw")
-    tables = stage.replay_prefill(cfg, layout, agents)
+    tables = stage.replay_prefill(cfg, stage.offline_splits(cfg, layout, "raw", agents))
     assert [len(t) for t in tables] == [len(load_client_data(layout.dataset(a.task), a.task).train) for a in agents]
     np.testing.assert_array_equal(tables[1].observations,
                                   load_client_data(layout.dataset(TASKS[1]), TASKS[1]).train.observations)
-    assert stage.replay_prefill(_config(100), layout, agents) is None
+    assert stage.replay_prefill(_config(100), tables) is None
     assert stage.train(cfg, layout, "raw") is True
     assert [r["step"] for r in _rows(layout.rl("raw", TASKS[0], 0) / "results.csv")] == ["100"]
 

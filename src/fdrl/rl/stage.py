@@ -45,34 +45,29 @@ def needs_offline_data(config: Config, method: str) -> bool:
     return method == "local" or config.rl.replay_offline
 
 
-LOCAL_READS = "the local baseline (its representation trains on it)"
-PREFILL_READS = "rl.replay_offline (the replay buffers start with it)"
-
-
 def offline_splits(config: Config, layout: RunLayout, method: str, agents: list[AgentSpec]
                    ) -> list[Transitions] | None:
     """The train split of each agent's task when ``method``'s train stage reads them (``needs_offline_data``),
-    else None: read once, for ``local``'s representation and ``rl.replay_offline``'s buffers alike."""
+    else None: the one read, shared by ``local``'s representation and ``rl.replay_offline``'s buffers."""
     if not needs_offline_data(config, method):
         return None
-    return load_train_splits(layout, [a.task for a in agents], LOCAL_READS if method == "local" else PREFILL_READS)
+    reader = ("the local baseline (its representation trains on it)" if method == "local"
+              else "rl.replay_offline (the replay buffers start with it)")
+    return load_train_splits(layout, [a.task for a in agents], reader)
 
 
-def replay_prefill(config: Config, layout: RunLayout, agents: list[AgentSpec],
-                   tables: list[Transitions] | None = None) -> list[Transitions] | None:
-    """``rl.replay_offline``: each agent's task's offline train split (the rows the encoders pretrained on), to
-    write into its replay buffer before the first step (``tables`` if given, else read); None when off."""
-    if not config.rl.replay_offline:
-        return None
-    return tables if tables is not None else load_train_splits(layout, [a.task for a in agents], PREFILL_READS)
+def replay_prefill(config: Config, tables: list[Transitions] | None) -> list[Transitions] | None:
+    """``rl.replay_offline``: the agents' offline train splits (``offline_splits``, the rows the encoders
+    pretrained on), to write into their replay buffers before the first step; None when off."""
+    return tables if config.rl.replay_offline else None
 
 
 def offline_data(config: Config, layout: RunLayout, agents: list[AgentSpec], device: torch.device,
                  tables: list[Transitions] | None = None) -> OfflineData:
-    """``local``'s offline datasets: the train split of each agent's task (``tables`` if given, else read from
-    ``layout.dataset(task)``)."""
+    """``local``'s offline datasets: the train split of each agent's task (``tables`` if given, else
+    ``offline_splits``)."""
     if tables is None:
-        tables = load_train_splits(layout, [a.task for a in agents], LOCAL_READS)
+        tables = offline_splits(config, layout, "local", agents)
     return OfflineData(tables, config.representation.batch_size, config.rl.local_replay_fraction, device,
                        config.representation.observation_std_floor)
 
@@ -120,7 +115,7 @@ def train(config: Config, layout: RunLayout, method: str, progress: Progress = N
     checkpoint = checkpoint_path(layout, method)
     with BatchedTrainer(agents, config.rl, td3, config.run.episode_steps, checkpoint,
                         config.rl.terminate_on_success, offline,
-                        replay_prefill(config, layout, agents, tables)) as trainer:  # closing reaps any env workers
+                        replay_prefill(config, tables)) as trainer:  # closing reaps any env workers
         if checkpoint.is_file():
             trainer.load_checkpoint(checkpoint)
             progress.info(f"train {method}: resuming {len(agents)} agents at step {trainer.step}")
