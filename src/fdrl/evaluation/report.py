@@ -349,7 +349,8 @@ def _representation_section(config: Config, data: ReportData) -> Section:
     section.text("Per round and client, on the client's held-out episodes: the MSE of F_phi's prediction of "
                  "z(s') (eq 6) over that of the trivial predictor z(s') ~ z(s) (below 1 = F_phi predicts better "
                  "than not moving), and the wrong-action accuracy: how often the true action's prediction is closer "
-                 "(cosine) to z(s') than that of a permuted action (eq 7; 0.5 = chance). The paper reports neither.")
+                 "(cosine) to z(s') than that of a permuted action (eq 7; 0.5 = chance; a float32 tie of the two "
+                 "cosines counts as a miss, so large latents push it below 0.5). The paper reports neither.")
     for method, path in data.diagnostic_figures:
         section.image(path, f"{tables.label(method)}: held-out F_phi diagnostics per client over rounds, one row per "
                       "pretraining seed (dotted: trivial predictor, chance).")
