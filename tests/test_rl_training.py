@@ -571,3 +571,83 @@ def test_tensorboard_gets_each_windows_mean_losses_and_steps_per_second(tmp_path
             assert scalars["loss/critic_loss"] == pytest.approx(float(torch.stack(window).mean()), rel=1e-6)
             assert scalars["loss/critic_loss"] != pytest.approx(float(window[-1]), rel=1e-9)  # not the last one
             assert scalars["steps_per_second"] > 0 and "success" in scalars
+
+
+def _representation(cfg, seeds=(3, 4)) -> StackedRepresentation:
+    """A frozen stack of two random pairs whose z(s) sits far from the origin, ~100 of its within-task stds away
+    (the study's encoders: docs/experiments/embedding-scale-2026-12-21.md)."""
+    rep = StackedRepresentation(agent_generators(list(seeds), 4), cfg.representation).freeze()
+    with torch.no_grad():
+        rep.encoder.linears[-1].weight.mul_(1000.0)
+        rep.encoder.linears[-1].bias.add_(torch.tensor([[300.0], [-40.0]]))
+    return rep
+
+
+def test_standardise_embeddings_gives_mean_0_std_1_over_each_agents_table_and_is_an_affine_map(offline_tables):
+    """rl.standardise_embeddings: over agent k's own offline rows its z(s) and z(s, a) have mean 0 and std 1 per
+    dimension; elsewhere (the other agent's rows) they are exactly (x - m) / s of the unscaled networks' outputs,
+    with m, s from agent k's rows (F_phi still reads the unscaled z)."""
+    from fdrl.rl.embeddings import standardise_embeddings
+
+    cfg = _config(100, "representation.encoder_hidden=16,16", "representation.dynamics_hidden=16,16")
+    tables = [offline_tables[TASKS[0]], offline_tables[TASKS[1]]]  # 2 agents, tables of different lengths
+    scaled, raw = standardise_embeddings(_representation(cfg), tables), _representation(cfg)
+
+    def outputs(rep, table):
+        obs = torch.as_tensor(table.observations).expand(2, -1, -1)
+        z = rep.z(obs)
+        return z, rep.z_sa(z, torch.as_tensor(table.actions).expand(2, -1, -1))
+
+    with torch.no_grad():
+        for k, own in enumerate(tables):
+            z, z_sa = outputs(scaled, own)
+            raw_z, raw_z_sa = outputs(raw, own)
+            assert raw_z[k].mean(0).abs().mean() > 10 * raw_z[k].std(0).mean()  # the offset before, gone after
+            for x in (z[k], z_sa[k]):
+                np.testing.assert_allclose(x.mean(0).numpy(), 0.0, atol=2e-3)
+                np.testing.assert_allclose(x.std(0).numpy(), 1.0, rtol=2e-3)
+            mean, std = raw_z[k].mean(0), raw_z[k].std(0)
+            mean_sa, std_sa = raw_z_sa[k].mean(0), raw_z_sa[k].std(0)
+            other = tables[1 - k]
+            z, z_sa = outputs(scaled, other)
+            raw_z, raw_z_sa = outputs(raw, other)
+            np.testing.assert_allclose(z[k].numpy(), ((raw_z[k] - mean) / std).numpy(), atol=2e-3)
+            np.testing.assert_allclose(z_sa[k].numpy(), ((raw_z_sa[k] - mean_sa) / std_sa).numpy(), atol=2e-3)
+
+
+def test_standardise_embeddings_refuses_the_residual_form_and_a_wrong_number_of_tables(offline_tables):
+    from fdrl.rl.embeddings import standardise_embeddings
+
+    cfg = _config(100, "representation.dynamics_form=residual")
+    rep = StackedRepresentation(agent_generators([1, 2], 4), cfg.representation)
+    with pytest.raises(ConfigError, match="residual form .*rl.standardise_embeddings = false"):
+        standardise_embeddings(rep, [offline_tables[TASKS[0]]] * 2)
+    with pytest.raises(ValueError, match="one offline table per agent"):
+        standardise_embeddings(_representation(_config(100)), [offline_tables[TASKS[0]]])
+
+
+def test_train_stage_with_standardise_embeddings_scales_pretrained_methods_only(encoder_run, tmp_path):
+    """A pretrained method's frozen z(s) is standardised over its task's train split; raw and local read no
+    dataset for it; without the dataset a pretrained method names the option and the collect command."""
+    cfg, layout = encoder_run
+    on = load_config(None, [f"{k}={v}" for k, v in (("run.tasks", "reach-v3"), ("rl.seeds", 1),
+                                                     ("rl.total_steps", 100), ("rl.checkpoint_every", 100),
+                                                     ("representation.encoder_hidden", "16,16"),
+                                                     ("representation.dynamics_hidden", "16,16"),
+                                                     ("rl.standardise_embeddings", "true"))] + TINY)
+    assert [stage.needs_offline_data(on, m) for m in ("fdrl", "raw", "local")] == [True, False, True]
+    agents = stage.make_agents(on, layout, "fdrl")
+    plain = stage.build_td3(cfg, layout, "fdrl", agents, torch.device("cpu"))
+    scaled = stage.build_td3(on, layout, "fdrl", agents, torch.device("cpu"))
+    train = load_client_data(layout.dataset("reach-v3"), "reach-v3").train
+    with torch.no_grad():
+        z = scaled.representation.z(torch.as_tensor(train.observations)[None])[0]
+        z_plain = plain.representation.z(torch.as_tensor(train.observations)[None])[0]
+    np.testing.assert_allclose(z.mean(0).numpy(), 0.0, atol=2e-3)
+    np.testing.assert_allclose(z.std(0).numpy(), 1.0, rtol=2e-3)
+    assert not torch.allclose(z, z_plain)
+    assert stage.train(on, RunLayout(tmp_path / "raw-run"), "raw") is True  # raw needs no dataset for it
+    bare = RunLayout(tmp_path / "no-data")
+    shutil.copytree(layout.pretrain("fdrl", 0), bare.pretrain("fdrl", 0))
+    with pytest.raises(DataError, match=r"rl.standardise_embeddings .*reach-v3.*fdrl collect"):
+        stage.train(on, bare, "fdrl")

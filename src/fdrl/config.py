@@ -354,6 +354,13 @@ class RLSection:
         "rl.reward_scale like every row, for every method alike (raw too: the data is the client's own); the paper's "
         "buffer starts empty (Algorithm 2); a protocol change for tasks whose exploration never reaches success, "
         "e.g. drawer-open (docs/experiments/drawer-open-2026-12-15.md)", paper=False)
+    standardise_embeddings: bool = param(
+        False, "pretrained methods only: rescale each agent's frozen z(s) and z(s, a) to mean 0 and std 1 per "
+        "dimension over its task's offline training split (the `fdrl collect` rows, read with the frozen encoder once "
+        "before the first step and folded into E_theta's and F_phi's weights), so TD3's extra inputs are on the "
+        "state's scale; off = the embeddings as the encoder outputs them (Algorithm 2), which sit far from the origin "
+        "(docs/experiments/embedding-scale-2026-12-21.md); needs F_phi's paper form (representation.dynamics_form)",
+        paper=False)
     local_replay_fraction: float = param(
         0.0, "local baseline only: fraction of its representation minibatch (representation.batch_size rows for eq "
         "1-8) drawn from the agent's replay buffer instead of its task's offline dataset; 0 = every row offline, as "

@@ -11,14 +11,21 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 from torch import nn
 
 from fdrl.config import RepresentationSection
 from fdrl.envs import ACTION_DIM, OBS_DIM
-from fdrl.errors import DataError
+from fdrl.errors import ConfigError, DataError
 from fdrl.nn.stacked import StackedMLP
+
+if TYPE_CHECKING:
+    from fdrl.data import Transitions
+
+EMBEDDING_STD_FLOOR = 1e-3
+"""``standardise_embeddings`` divides by max(std, this): a dimension constant on the offline rows is not blown up."""
 
 
 class StackedRepresentation(nn.Module):
@@ -82,3 +89,43 @@ def load_frozen(paths: Sequence[Path], device: torch.device | str = "cpu") -> St
             rep.obs_mean[k, 0].copy_(encoder.obs_mean)
             rep.obs_std[k, 0].copy_(encoder.obs_std)
     return rep.freeze().to(device)
+
+
+@torch.no_grad()
+def standardise_embeddings(rep: StackedRepresentation, tables: Sequence[Transitions]) -> StackedRepresentation:
+    """``rl.standardise_embeddings``: z(s) and z(s, a) of agent k standardised over ``tables[k]``, in the weights.
+
+    With m, s the per-dimension mean and std (floored at ``EMBEDDING_STD_FLOOR``) of agent k's z(s) over its
+    task's offline rows ``tables[k]``, and m', s' those of its z(s, a): E_theta's last layer (W, b) becomes
+    (W / s, (b - m) / s), so it outputs (z - m) / s; F_phi's first layer, whose z columns W_z read that output,
+    becomes (W_z diag(s), b + W_z m), so F_phi still sees z; F_phi's last layer becomes (W / s', (b - m') / s').
+    Exact in real arithmetic; the forward pass, its cost and the checkpoint layout are those of the unscaled
+    networks. ``rep`` is modified in place and returned. F_phi's paper form only: the residual form adds z(s) to
+    its output outside any layer.
+    """
+    if rep.residual:
+        raise ConfigError("rl.standardise_embeddings folds the scaling into F_phi's layers, which the residual form "
+                          "z + MLP([z, a]) of these encoder files cannot hold: pretrain with "
+                          "representation.dynamics_form = paper, or set rl.standardise_embeddings = false")
+    K, D = rep.obs_mean.shape[0], rep.latent_dim
+    if len(tables) != K:
+        raise ValueError(f"standardise_embeddings needs one offline table per agent ({K}), got {len(tables)}")
+    device = rep.obs_mean.device
+    moments = []
+    for k, table in enumerate(tables):  # agent k's rows through every member; member k's outputs are agent k's
+        obs = torch.as_tensor(table.observations, dtype=torch.float32, device=device).expand(K, -1, -1)
+        actions = torch.as_tensor(table.actions, dtype=torch.float32, device=device).expand(K, -1, -1)
+        z = rep.z(obs)
+        z_sa = rep.z_sa(z, actions)
+        moments.append((z[k].mean(0), z[k].std(0), z_sa[k].mean(0), z_sa[k].std(0)))
+    mean, std, mean_sa, std_sa = (torch.stack(m) for m in zip(*moments, strict=True))  # each [K, D]
+    std, std_sa = std.clamp_min(EMBEDDING_STD_FLOOR), std_sa.clamp_min(EMBEDDING_STD_FLOOR)
+    encoder_out, dynamics_in, dynamics_out = rep.encoder.linears[-1], rep.dynamics.linears[0], rep.dynamics.linears[-1]
+    reads_z = dynamics_in.weight[:, :, :D]  # [K, hidden, D]: the z(s) columns of [z, a]
+    dynamics_in.bias.add_(torch.einsum("khd,kd->kh", reads_z, mean))
+    reads_z.mul_(std[:, None, :])
+    encoder_out.weight.div_(std[:, :, None])
+    encoder_out.bias.sub_(mean).div_(std)
+    dynamics_out.weight.div_(std_sa[:, :, None])
+    dynamics_out.bias.sub_(mean_sa).div_(std_sa)
+    return rep

@@ -21,7 +21,7 @@ from fdrl.io import write_text
 from fdrl.layout import RunLayout
 from fdrl.live import log_hyperparameters
 from fdrl.progress import NULL_PROGRESS, Progress
-from fdrl.rl.embeddings import StackedRepresentation, load_frozen
+from fdrl.rl.embeddings import StackedRepresentation, load_frozen, standardise_embeddings
 from fdrl.rl.local import OfflineData, load_train_splits
 from fdrl.rl.networks import agent_generators
 from fdrl.rl.td3 import BatchedTD3
@@ -39,21 +39,32 @@ def make_agents(config: Config, layout: RunLayout, method: str) -> list[AgentSpe
             for task in downstream_tasks(config) for k in range(config.rl.seeds)]
 
 
+def offline_readers(config: Config, method: str) -> list[str]:
+    """What in ``method``'s train stage reads its tasks' offline datasets (empty: nothing does)."""
+    readers = ["the local baseline (its representation trains on it)"] if method == "local" else []
+    if config.rl.replay_offline:
+        readers.append("rl.replay_offline (the replay buffers start with it)")
+    if config.rl.standardise_embeddings and method in PRETRAIN_METHODS:
+        readers.append("rl.standardise_embeddings (the embeddings' scale is measured on it)")
+    return readers
+
+
 def needs_offline_data(config: Config, method: str) -> bool:
     """Whether ``method``'s train stage reads its tasks' offline datasets: ``local`` trains its representation on
-    them (section 4.2); with ``rl.replay_offline`` every method's replay buffers start with them."""
-    return method == "local" or config.rl.replay_offline
+    them (section 4.2); with ``rl.replay_offline`` every method's replay buffers start with them; with
+    ``rl.standardise_embeddings`` a pretrained method's embeddings are standardised over them."""
+    return bool(offline_readers(config, method))
 
 
 def offline_splits(config: Config, layout: RunLayout, method: str, agents: list[AgentSpec]
                    ) -> list[Transitions] | None:
     """The train split of each agent's task when ``method``'s train stage reads them (``needs_offline_data``),
-    else None: the one read, shared by ``local``'s representation and ``rl.replay_offline``'s buffers."""
-    if not needs_offline_data(config, method):
+    else None: the one read, shared by ``local``'s representation, ``rl.replay_offline``'s buffers and
+    ``rl.standardise_embeddings``' statistics."""
+    readers = offline_readers(config, method)
+    if not readers:
         return None
-    reader = ("the local baseline (its representation trains on it)" if method == "local"
-              else "rl.replay_offline (the replay buffers start with it)")
-    return load_train_splits(layout, [a.task for a in agents], reader)
+    return load_train_splits(layout, [a.task for a in agents], " and ".join(readers))
 
 
 def replay_prefill(config: Config, tables: list[Transitions] | None) -> list[Transitions] | None:
@@ -73,12 +84,15 @@ def offline_data(config: Config, layout: RunLayout, agents: list[AgentSpec], dev
 
 
 def build_td3(config: Config, layout: RunLayout | None, method: str, agents: list[AgentSpec],
-              device: torch.device, offline: OfflineData | None = None) -> BatchedTD3:
+              device: torch.device, offline: OfflineData | None = None,
+              tables: list[Transitions] | None = None) -> BatchedTD3:
     """The batched TD3 of ``method``: frozen pretrained encoders, a trainable local one, or raw states.
 
-    RL seed k of a pretrained method loads ``layout.encoder(method, task, encoder_seed(config, k))``. ``local``
-    standardises observations with its offline data's statistics (``representation.observation_std_floor``,
-    as pretraining; identity at the default 0), loading ``offline`` if not given.
+    RL seed k of a pretrained method loads ``layout.encoder(method, task, encoder_seed(config, k))``; with
+    ``rl.standardise_embeddings`` its embeddings are standardised over its task's offline train split
+    (``tables``, read by ``offline_splits`` if not given). ``local`` standardises observations with its offline
+    data's statistics (``representation.observation_std_floor``, as pretraining; identity at the default 0),
+    loading ``offline`` if not given.
     """
     seeds = [a.seed for a in agents]
     if method == "raw":
@@ -94,7 +108,11 @@ def build_td3(config: Config, layout: RunLayout | None, method: str, agents: lis
         missing = [p for p in paths if not Path(p).is_file()]
         if missing:
             raise DataError(f"encoder file {missing[0]} does not exist; run `fdrl pretrain --method {method}` first")
-        return BatchedTD3(seeds, config.rl, load_frozen(paths, device), device)
+        representation = load_frozen(paths, device)
+        if config.rl.standardise_embeddings:
+            tables = offline_splits(config, layout, method, agents) if tables is None else tables
+            standardise_embeddings(representation, tables)
+        return BatchedTD3(seeds, config.rl, representation, device)
     raise ConfigError(f"unknown method {method!r}; valid methods: {', '.join(METHODS)}")
 
 
@@ -109,9 +127,9 @@ def train(config: Config, layout: RunLayout, method: str, progress: Progress = N
     if marker.is_file() and all((a.directory / "results.csv").is_file() for a in agents):
         return False  # (a deleted results.csv is rewritten from the final checkpoint, nothing retrained)
     device = resolve_device(config.run.device)
-    tables = offline_splits(config, layout, method, agents)  # read once: local's data and the prefill share it
+    tables = offline_splits(config, layout, method, agents)  # read once: every reader of the offline rows shares it
     offline = offline_data(config, layout, agents, device, tables) if method == "local" else None
-    td3 = build_td3(config, layout, method, agents, device, offline)
+    td3 = build_td3(config, layout, method, agents, device, offline, tables)
     checkpoint = checkpoint_path(layout, method)
     with BatchedTrainer(agents, config.rl, td3, config.run.episode_steps, checkpoint,
                         config.rl.terminate_on_success, offline,
