@@ -91,6 +91,14 @@ def load_frozen(paths: Sequence[Path], device: torch.device | str = "cpu") -> St
     return rep.freeze().to(device)
 
 
+def _masked_moments(x: torch.Tensor, rows: torch.Tensor, counts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-member mean and (unbiased) std over the rows ``rows [K, B]`` marks of ``x [K, B, D]``."""
+    weight = rows[..., None].to(x.dtype)
+    mean = (x * weight).sum(1) / counts[:, None]
+    var = ((x - mean[:, None]).square() * weight).sum(1) / (counts[:, None] - 1)
+    return mean, var.sqrt()
+
+
 @torch.no_grad()
 def standardise_embeddings(rep: StackedRepresentation, tables: Sequence[Transitions]) -> StackedRepresentation:
     """``rl.standardise_embeddings``: z(s) and z(s, a) of agent k standardised over ``tables[k]``, in the weights.
@@ -111,14 +119,16 @@ def standardise_embeddings(rep: StackedRepresentation, tables: Sequence[Transiti
     if len(tables) != K:
         raise ValueError(f"standardise_embeddings needs one offline table per agent ({K}), got {len(tables)}")
     device = rep.obs_mean.device
-    moments = []
-    for k, table in enumerate(tables):  # agent k's rows through every member; member k's outputs are agent k's
-        obs = torch.as_tensor(table.observations, dtype=torch.float32, device=device).expand(K, -1, -1)
-        actions = torch.as_tensor(table.actions, dtype=torch.float32, device=device).expand(K, -1, -1)
-        z = rep.z(obs)
-        z_sa = rep.z_sa(z, actions)
-        moments.append((z[k].mean(0), z[k].std(0), z_sa[k].mean(0), z_sa[k].std(0)))
-    mean, std, mean_sa, std_sa = (torch.stack(m) for m in zip(*moments, strict=True))  # each [K, D]
+    # one forward for all agents: member k reads agent k's rows, zero-padded to the longest table and masked out
+    counts = torch.tensor([len(t) for t in tables], dtype=torch.float32, device=device)
+    rows = torch.arange(int(counts.max()), device=device)[None, :] < counts[:, None]  # [K, B]
+    obs, actions = (torch.nn.utils.rnn.pad_sequence(
+        [torch.as_tensor(getattr(t, name), dtype=torch.float32, device=device) for t in tables], batch_first=True)
+        for name in ("observations", "actions"))
+    z = rep.z(obs)
+    z_sa = rep.z_sa(z, actions)
+    mean, std = _masked_moments(z, rows, counts)  # each [K, D]
+    mean_sa, std_sa = _masked_moments(z_sa, rows, counts)
     std, std_sa = std.clamp_min(EMBEDDING_STD_FLOOR), std_sa.clamp_min(EMBEDDING_STD_FLOOR)
     encoder_out, dynamics_in, dynamics_out = rep.encoder.linears[-1], rep.dynamics.linears[0], rep.dynamics.linears[-1]
     reads_z = dynamics_in.weight[:, :, :D]  # [K, hidden, D]: the z(s) columns of [z, a]
