@@ -201,11 +201,13 @@ def closed_port() -> int:
 
 
 @pytest.mark.parametrize(("address", "says"), [
-    (f"127.0.0.1:{closed_port()}", "no Ray cluster answers at run.address 127.0.0.1:"),
+    ("127.0.0.1:CLOSED", "no Ray cluster answers at run.address 127.0.0.1:"),  # a closed port, drawn in the test
     ("head-node", "is not auto or HOST:PORT"),
     ("10.0.0.5:99999", "is not auto or HOST:PORT"),
 ])
 def test_a_bad_address_is_one_line_before_anything_is_written(tmp_path, capsys, address, says):
+    # the port is drawn here, not in the parameter list: pytest-xdist's workers must collect the same test ids
+    address = address.replace("CLOSED", str(closed_port()))
     out = tmp_path / "run"
     rc = main(["run", "--preset", "smoke", "--set", "run.tasks=reach-v3", "--out", str(out), "--executor", "ray",
                "--address", address])
