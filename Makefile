@@ -22,8 +22,13 @@ demo: $(STAMP)
 	$(BIN)/fdrl run --preset demo --out runs/demo
 	@echo "Report: runs/demo/report/index.html (and index.md)"
 
+# The suite runs on every core (pytest-xdist, one worker per core; a test file stays on one worker, so its module
+# fixtures run once). On a quiet 2-core box six of the slowest files took 294 s in two workers against 514 s in one
+# (2026-12-21, same run). `make test TEST_WORKERS=0` runs it in this process, one test after another.
+TEST_WORKERS ?= auto
+
 test: $(STAMP)
-	$(BIN)/python -m pytest -q tests
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile tests
 
 bench: $(STAMP)
 	$(PIP_INSTALL) -e ".[dev,bench]"
