@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from fdrl.representation.dynamics import latent_dynamics_loss, wrong_action_loss
+from fdrl.config import RepresentationSection
+from fdrl.representation.dynamics import latent_dynamics_loss, state_action_losses, wrong_action_loss
 from fdrl.representation.fingerprint import client_summary, gram_fingerprint
 from fdrl.representation.networks import StateEncoder
 from fdrl.representation.priors import causality, proportionality, repeatability, temporal_coherence, variance
@@ -78,6 +79,35 @@ def test_wrong_action_by_hand():
     assert wrong_action_loss(z_pred, z_wrong, z_next, temperature, eps).item() == pytest.approx(expected, rel=1e-9)
 
 
+def test_wrong_action_displacement_by_hand():
+    # displacement: the cosines of z_hat - z(s) and z(s') - z(s); z(s) = (10, 10) for both samples
+    z = t([[10.0, 10.0], [10.0, 10.0]])
+    z_next = z + t([[1.0, 0.0], [0.0, 2.0]])
+    z_pred = z + t([[3.0, 0.0], [1.0, 1.0]])  # change cosines with z(s') - z(s): 1, 1/sqrt 2
+    z_wrong = z + t([[0.0, -1.0], [-1.0, 0.0]])  # cosines: 0, 0
+    temperature, eps = 0.5, 1e-6
+
+    def sigmoid(x):
+        return 1 / (1 + math.exp(-x))
+
+    expected = (-math.log(sigmoid(1 / 0.5) + eps) - math.log(sigmoid(2**-0.5 / 0.5) + eps)) / 2
+    loss = wrong_action_loss(z_pred, z_wrong, z_next, temperature, eps, origin=z)
+    assert loss.item() == pytest.approx(expected, rel=1e-9)
+
+
+def test_state_action_losses_pick_the_configured_cosines():
+    torch.manual_seed(0)
+    z, z_pred, z_wrong, z_next = (torch.randn(8, 4, dtype=torch.float64) for _ in range(4))
+    cfg = RepresentationSection(contrastive_temperature=0.3)
+    for choice, origin in (("absolute", None), ("displacement", z)):
+        cfg.wrong_action_cosine = choice
+        terms = state_action_losses(z, z_pred, z_wrong, z_next, cfg)
+        assert terms["wrong_action"].item() == wrong_action_loss(z_pred, z_wrong, z_next, 0.3, cfg.contrastive_eps,
+                                                                 origin).item()
+        assert terms["state_action_total"].item() == pytest.approx(
+            (terms["dynamics"] + terms["wrong_action"]).item(), rel=1e-12)
+
+
 def test_losses_over_a_stack_are_per_client_means():
     torch.manual_seed(0)
     z1, z2, dz1, dz2 = (torch.randn(3, 8, 4, dtype=torch.float64) for _ in range(4))
@@ -145,3 +175,23 @@ def test_client_summary_is_the_mean_over_batches():
     batches = rng.normal(size=(5, 64, 16))
     expected = np.mean([gram_fingerprint(b) for b in batches], axis=0)
     np.testing.assert_allclose(client_summary(batches), expected, rtol=1e-12)
+
+
+def test_displacement_cosines_ignore_an_offset_that_flattens_the_absolute_ones():
+    """A step of 1e-3 of ||z||: eq 7 as written is ln 2 to 1e-5 with a vanishing gradient; displacement is not."""
+    torch.manual_seed(0)
+    step = 1e-3 * torch.randn(64, 16, dtype=torch.float64)
+    z = 1000.0 * torch.ones(64, 16, dtype=torch.float64) / 4.0  # ||z|| = 1000
+    z_next, wrong_step = z + 1000.0 * step, 1000.0 * step[torch.randperm(64)]
+    predicted_step = 1000.0 * (step + 1e-3 * torch.randn(64, 16, dtype=torch.float64))  # roughly right
+    losses, gradients = {}, {}
+    for name, origin in (("absolute", None), ("displacement", z)):
+        z_pred = (z + predicted_step).requires_grad_()
+        loss = wrong_action_loss(z_pred, z + wrong_step, z_next, 0.1, 1e-6, origin)
+        loss.backward()
+        losses[name], gradients[name] = loss.item(), float(z_pred.grad.norm())
+    assert losses["absolute"] == pytest.approx(math.log(2), abs=1e-4)
+    assert losses["displacement"] < 0.5 * math.log(2)
+    shifted = wrong_action_loss(z + predicted_step + 7.0, z + wrong_step + 7.0, z_next + 7.0, 0.1, 1e-6, z + 7.0)
+    assert shifted.item() == pytest.approx(losses["displacement"], rel=1e-9)
+    assert gradients["displacement"] > 100 * gradients["absolute"]

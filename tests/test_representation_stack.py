@@ -44,7 +44,8 @@ def assert_same_state(a: dict[str, np.ndarray], b: dict[str, np.ndarray]):
 VARIANTS = {
     "paper": CFG,
     "options": dataclasses.replace(CFG, pair_sampling="permutation", causality_variant="reward_masked",
-                                   dynamics_form="residual", observation_std_floor=0.01),
+                                   dynamics_form="residual", observation_std_floor=0.01,
+                                   wrong_action_cosine="displacement"),
 }
 
 
@@ -79,10 +80,12 @@ def test_create_initialises_each_client_like_a_lone_seeded_client():
     assert names[0] == "encoder.net.0.weight" and names[-1] == "dynamics.net.4.bias" and len(names) == 12
 
 
-def test_stack_step_matches_the_plain_module_reference(reach):
+@pytest.mark.parametrize("wrong_action_cosine", ["absolute", "displacement"])
+def test_stack_step_matches_the_plain_module_reference(reach, wrong_action_cosine):
     """Batched losses and gradients (stacked layers) == nn.Module + autograd on the same batch (to float rounding)."""
     train, _ = reach
-    stack = ClientStack.create(CFG, [7])
+    cfg = dataclasses.replace(CFG, wrong_action_cosine=wrong_action_cosine)
+    stack = ClientStack.create(cfg, [7])
     torch.manual_seed(7)
     encoder, dynamics = build_networks(CFG)
     plan = epoch_plan(len(train), CFG.batch_size, np.random.default_rng(0), CFG.pair_sampling)
@@ -90,8 +93,8 @@ def test_stack_step_matches_the_plain_module_reference(reach):
     indices, _ = stack._epoch_indices([plan], offsets, len(actions))
     batch = [table[idx[0].reshape(-1)].view(1, idx.shape[2], *table.shape[1:])
              for table, idx in zip((states, actions, rewards), indices, strict=True)]
-    our_grads, ours = step_gradients(stack.params, 6, *batch, CFG)
-    theirs = module_losses(encoder, dynamics, train, plan.first[0], plan.second[0], plan.wrong[0], CFG)
+    our_grads, ours = step_gradients(stack.params, 6, *batch, cfg)
+    theirs = module_losses(encoder, dynamics, train, plan.first[0], plan.second[0], plan.wrong[0], cfg)
     for k, key in enumerate(LOSS_TERMS):
         assert ours[0, k].item() == pytest.approx(theirs[key].item(), rel=1e-5), key
     params = [*encoder.parameters(), *dynamics.parameters()]

@@ -197,6 +197,11 @@ class RepresentationSection:
                                        "weight of 1 outweighs eq 6 (docs/experiments/settings.md)", min=0.0)
     contrastive_temperature: float = param(0.1, "temperature T of the wrong-action loss (eq 7)", min=1e-8)
     contrastive_eps: float = param(1e-6, "epsilon inside the log of eq 7 for numerical stability", min=0.0)
+    wrong_action_cosine: str = param(
+        "absolute", "vectors whose cosines eq 7 compares: absolute = z_hat(s, a) and z(s') (eq 7 as written); "
+        "displacement = each minus z(s), the predicted change against the actual one, which does not vanish when a "
+        "step moves z by a small fraction of its norm (fdrl.representation.dynamics)", source="paper",
+        choices=("absolute", "displacement"))
     observation_std_floor: float = param(
         0.0, "if > 0, standardise observations per client with std floored at this value; 0 = raw "
         "observations as in the paper (section 4.1: E_theta maps \"the raw state\"; a floor avoids amplifying "

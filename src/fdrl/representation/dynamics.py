@@ -2,6 +2,12 @@
 
 Inputs are [..., B, D] tensors; each loss is the mean over the B samples (one value per leading index).
 The caller passes z(s) and z(s') detached (the stop-gradient of section 3.4.1), so eq 6-8 train F_phi only.
+
+``representation.wrong_action_cosine`` picks the vectors whose cosines eq 7 compares: ``absolute`` = the
+embeddings themselves, as eq 7 is written; ``displacement`` = each minus z(s), i.e. the predicted change
+z_hat(s, a) - z(s) against the actual one z(s') - z(s). When a step moves z by a small fraction of its norm, every
+absolute cosine is within rounding of 1, so eq 7 sits at ln 2 with no gradient; the displacement cosines do not
+depend on that offset (docs/experiments/embedding-scale-2026-12-21.md).
 """
 
 from __future__ import annotations
@@ -27,20 +33,29 @@ def latent_dynamics_loss(z_pred: torch.Tensor, z_next: torch.Tensor) -> torch.Te
     return (z_next - z_pred).square().sum(-1).mean(-1)
 
 
+def wrong_action_margin(z_pred: torch.Tensor, z_pred_wrong: torch.Tensor, z_next: torch.Tensor,
+                        origin: torch.Tensor | None = None) -> torch.Tensor:
+    """Eq 7's cos(z_hat(s,a), z(s')) - cos(z_hat(s,a~), z(s')) per sample, of each vector minus ``origin`` if given."""
+    if origin is not None:
+        z_pred, z_pred_wrong, z_next = z_pred - origin, z_pred_wrong - origin, z_next - origin
+    return cosine(z_pred, z_next) - cosine(z_pred_wrong, z_next)
+
+
 def wrong_action_loss(z_pred: torch.Tensor, z_pred_wrong: torch.Tensor, z_next: torch.Tensor, temperature: float,
-                      eps: float) -> torch.Tensor:
-    """Eq 7: E[-log(sigmoid((cos(z_hat(s,a), z(s')) - cos(z_hat(s,a~), z(s'))) / T) + eps)]."""
-    margin = cosine(z_pred, z_next) - cosine(z_pred_wrong, z_next)
+                      eps: float, origin: torch.Tensor | None = None) -> torch.Tensor:
+    """Eq 7: E[-log(sigmoid(margin / T) + eps)], margin = ``wrong_action_margin``; origin z(s) = displacement."""
+    margin = wrong_action_margin(z_pred, z_pred_wrong, z_next, origin)
     return -torch.log(torch.sigmoid(margin / temperature) + eps).mean(-1)
 
 
-def state_action_losses(z_pred: torch.Tensor, z_pred_wrong: torch.Tensor, z_next: torch.Tensor,
+def state_action_losses(z: torch.Tensor, z_pred: torch.Tensor, z_pred_wrong: torch.Tensor, z_next: torch.Tensor,
                         cfg: RepresentationSection) -> dict[str, torch.Tensor]:
-    """Eq 6, eq 7 and their weighted sum ``state_action_total`` (eq 8)."""
+    """Eq 6, eq 7 and their weighted sum ``state_action_total`` (eq 8); z = z(s), z_next = z(s'), both detached."""
+    origin = z if cfg.wrong_action_cosine == "displacement" else None
     terms = {
         "dynamics": latent_dynamics_loss(z_pred, z_next),
         "wrong_action": wrong_action_loss(z_pred, z_pred_wrong, z_next, cfg.contrastive_temperature,
-                                          cfg.contrastive_eps),
+                                          cfg.contrastive_eps, origin),
     }
     total = cfg.weight_dynamics * terms["dynamics"] + cfg.weight_wrong_action * terms["wrong_action"]
     return terms | {"state_action_total": total}

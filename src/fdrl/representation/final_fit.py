@@ -47,8 +47,9 @@ def fit_dynamics(encoder: StateEncoder, dynamics: DynamicsModule, train: Transit
             index = torch.as_tensor(rows, device=device)
             a = actions[index]
             wrong = a[torch.as_tensor(derangement(len(rows), rng), device=device)]
-            z_pred, z_pred_wrong = dynamics(z[index], a), dynamics(z[index], wrong)
-            loss = state_action_losses(z_pred, z_pred_wrong, z_next[index], cfg)["state_action_total"]
+            z_rows = z[index]
+            z_pred, z_pred_wrong = dynamics(z_rows, a), dynamics(z_rows, wrong)
+            loss = state_action_losses(z_rows, z_pred, z_pred_wrong, z_next[index], cfg)["state_action_total"]
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             optimiser.step()

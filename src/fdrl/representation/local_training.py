@@ -35,7 +35,7 @@ from fdrl.data import Transitions, minibatch_indices
 from fdrl.envs import OBS_DIM
 from fdrl.errors import DataError, check_finite
 from fdrl.nn.stacked import StackedMLP
-from fdrl.representation.dynamics import cosine
+from fdrl.representation.dynamics import wrong_action_margin
 from fdrl.representation.fingerprint import client_summary
 from fdrl.representation.networks import DynamicsModule, StateEncoder, build_networks, save_representation
 from fdrl.representation.step import LOSS_TERMS, AdamState, compiled_train_step, train_step
@@ -117,7 +117,7 @@ def validation_diagnostics(encoder: StateEncoder, dynamics: DynamicsModule, tran
     z_wrong = dynamics(z, act[torch.as_tensor(derangement(len(act), rng), device=device)])
     mse = (z_pred - z_next).square().sum(-1).mean()
     trivial = (z - z_next).square().sum(-1).mean()
-    accuracy = (cosine(z_pred, z_next) > cosine(z_wrong, z_next)).float().mean()
+    accuracy = (wrong_action_margin(z_pred, z_wrong, z_next) > 0).float().mean()
     return {
         "val_dynamics": float(mse),
         "val_trivial_dynamics": float(trivial),

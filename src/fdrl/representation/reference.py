@@ -34,7 +34,7 @@ def module_losses(encoder: StateEncoder, dynamics: DynamicsModule, data: Transit
     losses = state_losses(z1, z1_next, z2, z2_next, a1, a2, rows(data.rewards, first), rows(data.rewards, second),
                           cfg)
     z_s, z_target = z1.detach(), z1_next.detach()  # stop-gradient of section 3.4.1
-    return losses | state_action_losses(dynamics(z_s, a1), dynamics(z_s, a1[wrong]), z_target, cfg)
+    return losses | state_action_losses(z_s, dynamics(z_s, a1), dynamics(z_s, a1[wrong]), z_target, cfg)
 
 
 def train_modules_epoch(encoder: StateEncoder, dynamics: DynamicsModule, optimizer: torch.optim.Optimizer,

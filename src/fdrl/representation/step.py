@@ -53,7 +53,7 @@ def step_losses(encoder: Sequence[torch.Tensor], dynamics: Sequence[torch.Tensor
     z_pred, z_pred_wrong = mlp_forward(dynamics, inputs).split(batch, dim=1)
     if cfg.dynamics_form == "residual":
         z_pred, z_pred_wrong = z_pred + z_s, z_pred_wrong + z_s
-    losses |= state_action_losses(z_pred, z_pred_wrong, z_target, cfg)
+    losses |= state_action_losses(z_s, z_pred, z_pred_wrong, z_target, cfg)
     return torch.stack([losses[k] for k in LOSS_TERMS], dim=1)
 
 

@@ -136,7 +136,7 @@ def representation_loss(representation, cfg: RepresentationSection, batch: Repre
     wrong_actions = torch.gather(first.actions, 1, batch.wrong[..., None].expand(-1, -1, ACTION_DIM))
     z_pred = representation.z_sa(z_fixed, first.actions)
     z_pred_wrong = representation.z_sa(z_fixed, wrong_actions)
-    state_action = state_action_losses(z_pred, z_pred_wrong, z_next_fixed, cfg)
+    state_action = state_action_losses(z_fixed, z_pred, z_pred_wrong, z_next_fixed, cfg)
 
     total = state["state_total"] + state_action["state_action_total"]
     terms = {f"representation_{name}": value.detach() for name, value in (state | state_action).items()}
