@@ -306,15 +306,11 @@ def pretrained_run(collected_run, tmp_path_factory) -> Path:
 
 
 def _rewrite_encoder(path: Path, change) -> None:
-    from safetensors import safe_open
-
-    from fdrl.io import load_tensors, save_tensors
+    from fdrl.io import load_metadata, load_tensors, save_tensors
 
     tensors = load_tensors(path)
-    with safe_open(str(path), framework="pt") as fh:
-        metadata = fh.metadata()
     change(tensors)
-    save_tensors(path, tensors, metadata)
+    save_tensors(path, tensors, load_metadata(path))
 
 
 def _torch_pickle(path: Path) -> None:
@@ -391,12 +387,10 @@ def _rewrite_checkpoint_agents(path: Path) -> None:
     """The checkpoint of a run with another seed: valid file, wrong agents."""
     import json
 
-    from safetensors import safe_open
-
     from fdrl.io import load_tensors, save_tensors
+    from fdrl.rl.train import checkpoint_state
 
-    with safe_open(str(path), framework="pt") as fh:
-        state = json.loads(fh.metadata()["state"])
+    state = checkpoint_state(path)
     state["agents"][0][3] += 1
     save_tensors(path, load_tensors(path), {"state": json.dumps(state)})
 

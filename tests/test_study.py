@@ -23,6 +23,7 @@ from fdrl.study import (
     chunk_config,
     chunk_config_path,
     chunk_dir,
+    chunk_progress,
     chunk_status,
     manifest_path,
     plan,
@@ -146,8 +147,12 @@ def test_continuing_runs_only_the_chunks_not_committed(tmp_path, capsys):
     (results / "rl" / "raw" / "drawer-close-v3" / "seed0" / "results.csv").unlink()
     capsys.readouterr()
     assert main([*cli, "--list"]) == 0
-    assert "│ train/raw/drawer-close-v3 │ started " in capsys.readouterr().out  # its run dir is here, not committed
+    listed = capsys.readouterr().out
+    assert "│ train/raw/drawer-close-v3 │ started " in listed  # its run dir is here, not committed
+    assert "step 200 of 200" in listed
+    assert chunk_progress(out, config, second) == "step 200 of 200 (checkpoint 200)"  # the final checkpoint
     assert chunk_status(tmp_path / "other-machine", results, second) == "to run"
+    assert chunk_progress(tmp_path / "other-machine", config, second) == ""
     outcomes = run_study(config, tmp_path / "other-machine", results)
     assert [(o.chunk.id, o.ran) for o in outcomes] == [(first.id, False), (second.id, True)]
     assert outcomes[0].reason == "committed"
@@ -172,6 +177,7 @@ def test_train_chunk_uses_the_committed_pretraining(tmp_path):
     write_json(killed / "study_attempts.json", ["2026-01-01T00:00:00+00:00"])
     collected = (layout.dataset("reach-v3") / "manifest.json").stat().st_mtime_ns
     assert chunk_status(tmp_path / "a", results, Chunk("fdrl")) == "started"
+    assert chunk_progress(tmp_path / "a", config, Chunk("fdrl")) == "round 0 of 2"
     ran = run_study(config, tmp_path / "a", results, only=["pretrain/fdrl"])
     assert [o.ran for o in ran] == [True]
     assert (layout.dataset("reach-v3") / "manifest.json").stat().st_mtime_ns == collected  # not collected again

@@ -49,7 +49,7 @@ class RichProgress:
 
 
 def _add_config_options(parser: argparse.ArgumentParser, with_out: bool = True) -> None:
-    parser.add_argument("--preset", help="configs/<NAME>.toml: smoke, demo or paper")
+    parser.add_argument("--preset", help="configs/<NAME>.toml: smoke, demo, table2 or paper")
     parser.add_argument("--config", type=Path, help="a TOML config file instead of a preset")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override one config key, e.g. --set rl.total_steps=50000 (repeatable)")
@@ -119,7 +119,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--results", type=Path, default=None, help="the committed results tree (default results/<preset>)")
     p.add_argument("--only", nargs="+", default=None, metavar="CHUNK",
                    help="run only these chunks: ids or patterns, e.g. pretrain/fdrl 'train/*/drawer-open-v3'")
-    p.add_argument("--list", action="store_true", help="list the chunks and their status, run nothing")
+    p.add_argument("--list", action="store_true",
+                   help="list the chunks, their status and how far a started one got in --out, run nothing")
     p.add_argument("--commit", action="store_true", help="after each chunk: git add RESULTS && git commit -m "
                    "'study: chunk <id>' (only RESULTS is committed)")
 
@@ -269,10 +270,12 @@ def _study(args: argparse.Namespace, console) -> int:
     chunks = study.select(study.plan(config), args.only)
     if args.list:
         table = Table(title=f"study {name}: {results}", title_justify="left")
-        for column in ("chunk", "status", "needs"):
+        for column in ("chunk", "status", "progress here", "needs"):
             table.add_column(column)
         for chunk in chunks:
-            table.add_row(chunk.id, study.chunk_status(out, results, chunk), ", ".join(chunk.depends) or "-")
+            status = study.chunk_status(out, results, chunk)
+            progress = study.chunk_progress(out, config, chunk) if status == "started" else ""
+            table.add_row(chunk.id, status, progress or "-", ", ".join(chunk.depends) or "-")
         console.print(table)
         return 0
     _set_threads(config.run.torch_threads)

@@ -199,3 +199,17 @@ def load_tensors(path: Path | str, device: str = "cpu") -> dict[str, Any]:
         return load_file(str(path), device=device)
     except Exception as exc:
         raise DataError(f"{path} is truncated or corrupt ({type(exc).__name__}); delete it and rerun") from None
+
+
+def load_metadata(path: Path | str) -> dict[str, str]:
+    """The string metadata of a safetensors file's header (no tensors read); corrupt = one-line ``DataError``."""
+    from safetensors import safe_open
+
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{path} does not exist; run the stage that writes it first")
+    try:
+        with safe_open(str(path), framework="pt") as fh:
+            return dict(fh.metadata() or {})
+    except Exception as exc:
+        raise DataError(f"{path} is truncated or corrupt ({type(exc).__name__}); delete it and rerun") from None

@@ -160,6 +160,32 @@ def chunk_status(out: Path, results: Path, chunk: Chunk) -> str:
     return "to run"
 
 
+def chunk_progress(out: Path, config: Config, chunk: Chunk) -> str:
+    """How far a started chunk's run directory got, for ``fdrl study --list``; "" if it has not started.
+
+    Pretrain: the federated rounds logged by its slowest seed. Train: the TD3 step its slowest agent was last
+    evaluated at, and the step of the checkpoint a rerun resumes from (the run's results, not a clock).
+    """
+    layout = RunLayout(chunk_dir(out, chunk))
+    if not layout.config.is_file():
+        return ""
+    if chunk.kind == "pretrain":
+        rounds = min(len(list(layout.rounds(chunk.method, k).glob("round_*.json"))) for k in pretrain_seeds(config))
+        return f"round {rounds} of {config.federation.rounds}"
+    from fdrl.evaluation.results import read_results_csv
+    from fdrl.rl.stage import checkpoint_path
+    from fdrl.rl.train import checkpoint_state
+
+    evaluated = []
+    for seed in range(config.rl.seeds):
+        path = layout.rl(chunk.method, chunk.task, seed) / "results.csv"
+        rows = read_results_csv(path) if path.is_file() else []
+        evaluated.append(rows[-1]["step"] if rows else 0)
+    checkpoint = checkpoint_path(layout, chunk.method)
+    resumes = f"checkpoint {checkpoint_state(checkpoint)['step']}" if checkpoint.is_file() else "no checkpoint"
+    return f"step {min(evaluated)} of {config.rl.total_steps} ({resumes})"
+
+
 # ----------------------------------------------------------------------------- provenance
 
 

@@ -23,7 +23,7 @@ from torch import nn
 from fdrl.config import RepresentationSection
 from fdrl.envs import ACTION_DIM, OBS_DIM
 from fdrl.errors import DataError
-from fdrl.io import load_tensors, save_tensors
+from fdrl.io import load_metadata, load_tensors, save_tensors
 
 DYNAMICS_FORMS = ("paper", "residual")
 
@@ -96,15 +96,12 @@ def _layer_sizes(tensors: dict[str, torch.Tensor], prefix: str, path: Path) -> l
 
 def load_representation(path: Path | str, device: str | torch.device = "cpu") -> tuple[StateEncoder, DynamicsModule]:
     """Read a file written by ``save_representation``: (E_theta, F_phi) in eval mode on ``device``."""
-    from safetensors import safe_open
-
     path = Path(path)
     tensors = load_tensors(path, "cpu")
     bad = sorted(k for k, v in tensors.items() if v.is_floating_point() and not bool(torch.isfinite(v).all()))
     if bad:
         raise DataError(f"{path} holds NaN or inf values (in {bad[0]}); delete it and rerun `fdrl pretrain`")
-    with safe_open(str(path), framework="pt") as fh:
-        form = (fh.metadata() or {}).get("dynamics_form", "paper")
+    form = load_metadata(path).get("dynamics_form", "paper")
     if form not in DYNAMICS_FORMS:
         raise DataError(f"{path} has dynamics_form {form!r}, expected one of {', '.join(DYNAMICS_FORMS)}; "
                         f"rerun `fdrl pretrain`")

@@ -32,7 +32,7 @@ from fdrl.config import RLSection
 from fdrl.data import Transitions
 from fdrl.envs import ACTION_DIM, OBS_DIM
 from fdrl.errors import ConfigError, DataError, check_finite
-from fdrl.io import atomic_path, write_text
+from fdrl.io import atomic_path, load_metadata, write_text
 from fdrl.live import LossWindow, log_scalars
 from fdrl.progress import NULL_PROGRESS, Progress
 from fdrl.rl.buffer import Batch, StackedReplayBuffer
@@ -93,6 +93,15 @@ def write_results(agent: AgentSpec, rows: list[tuple[int, float, float]]) -> Non
     lines += [f"{agent.method},{agent.task},{agent.seed_index},{step},{success:g},{ret:.6g}"
               for step, success, ret in rows]
     write_text(agent.directory / "results.csv", "\n".join(lines) + "\n")
+
+
+def checkpoint_state(path: Path) -> dict:
+    """The bookkeeping ``BatchedTrainer.save_checkpoint`` wrote into ``path``'s header (step, results, RNGs, ...)."""
+    metadata = load_metadata(path)
+    if "state" not in metadata:
+        raise DataError(f"checkpoint {path} has no trainer state in its header; it is not an fdrl TD3 checkpoint, "
+                        f"delete it to start over")
+    return json.loads(metadata["state"])
 
 
 class BatchedTrainer:
@@ -346,15 +355,12 @@ class BatchedTrainer:
 
     def load_checkpoint(self, path: Path) -> None:
         """Restore everything ``save_checkpoint`` wrote and bring each environment back to its exact state."""
-        from safetensors import safe_open
-
         from fdrl.io import load_tensors
 
         if self.step != 0 or self.evaluations != 0:
             raise RuntimeError("load_checkpoint restores a freshly constructed trainer only")
         tensors = load_tensors(path)
-        with safe_open(str(path), framework="pt") as fh:
-            state = json.loads((fh.metadata() or {})["state"])
+        state = checkpoint_state(path)
         expected = [[a.method, a.task, a.seed_index, a.seed] for a in self.agents]
         if state["agents"] != expected:
             raise DataError(f"checkpoint {path} belongs to other agents ({state['agents']}); delete it to start over")
