@@ -23,6 +23,7 @@ a few units) for many epochs; the exported F_phi has already fitted eq 6.
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import math
 import sys
@@ -76,18 +77,18 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     base = RepresentationSection(weight_wrong_action=args.weight_wrong_action)
+    datasets = {task: load_client_data(args.data / task, task) for task in args.tasks.split(",")}
     rows = []
     for method in args.methods.split(","):
         for seed in (int(k) for k in args.seeds.split(",")):
-            for task in args.tasks.split(","):
-                data = load_client_data(args.data / task, task)
+            for task, data in datasets.items():
                 path = args.pretrain / method / f"seed{seed}" / "encoders" / f"{task}.safetensors"
                 encoder, exported = load_representation(path)
                 rows.append([method, str(seed), task, "(exported, no fit)",
                              *held_out(encoder, exported, data.validation, base, seed), "0"])
                 for choice in CHOICES:
                     cfg = dataclasses.replace(base, wrong_action_cosine=choice)
-                    _, dynamics = load_representation(path)
+                    dynamics = copy.deepcopy(exported)
                     start = time.perf_counter()
                     fit_dynamics(encoder, dynamics, data.train, cfg, args.epochs, np.random.default_rng(100 + seed))
                     seconds = time.perf_counter() - start

@@ -188,17 +188,24 @@ def save_tensors(path: Path | str, tensors: dict[str, Any], metadata: dict[str, 
         save_file(contiguous, str(tmp), metadata=metadata)
 
 
+@contextmanager
+def _reading_safetensors(path: Path) -> Iterator[None]:
+    """A missing, truncated or corrupt safetensors file at ``path`` becomes a one-line ``DataError``."""
+    if not path.is_file():
+        raise DataError(f"{path} does not exist; run the stage that writes it first")
+    try:
+        yield
+    except Exception as exc:
+        raise DataError(f"{path} is truncated or corrupt ({type(exc).__name__}); delete it and rerun") from None
+
+
 def load_tensors(path: Path | str, device: str = "cpu") -> dict[str, Any]:
     """Read a safetensors file; a truncated or corrupt file is a one-line ``DataError``."""
     from safetensors.torch import load_file
 
     path = Path(path)
-    if not path.is_file():
-        raise DataError(f"{path} does not exist; run the stage that writes it first")
-    try:
+    with _reading_safetensors(path):
         return load_file(str(path), device=device)
-    except Exception as exc:
-        raise DataError(f"{path} is truncated or corrupt ({type(exc).__name__}); delete it and rerun") from None
 
 
 def load_metadata(path: Path | str) -> dict[str, str]:
@@ -206,10 +213,5 @@ def load_metadata(path: Path | str) -> dict[str, str]:
     from safetensors import safe_open
 
     path = Path(path)
-    if not path.is_file():
-        raise DataError(f"{path} does not exist; run the stage that writes it first")
-    try:
-        with safe_open(str(path), framework="pt") as fh:
-            return dict(fh.metadata() or {})
-    except Exception as exc:
-        raise DataError(f"{path} is truncated or corrupt ({type(exc).__name__}); delete it and rerun") from None
+    with _reading_safetensors(path), safe_open(str(path), framework="pt") as fh:
+        return dict(fh.metadata() or {})
