@@ -26,6 +26,7 @@ from fdrl.io import load_tensors
 
 HANDLE = slice(4, 7)
 THRESHOLDS_M = (0.005, 0.02, 0.10, 0.17)  # 17 cm: the success region (target 20 cm out, 3 cm tolerance)
+PER_BLOCK_THRESHOLD_M = 0.02  # the per-block column counts partial pulls of this size
 
 
 def largest_displacement(observations: torch.Tensor, next_observations: torch.Tensor) -> torch.Tensor:
@@ -47,11 +48,11 @@ def main(argv: list[str] | None = None) -> int:
     observations, next_observations = tensors["buffer.observations"], tensors["buffer.next_observations"]
     per_block = args.block // EPISODE_STEPS
     header = ["agent", "episodes", *(f">= {t * 100:g} cm" for t in THRESHOLDS_M), "largest (cm)",
-              f">= 2 cm per {args.block // 1000}k steps"]
+              f">= {PER_BLOCK_THRESHOLD_M * 100:g} cm per {args.block // 1000}k steps"]
     table = []
     for agent in range(observations.shape[0]):
         moved = largest_displacement(observations[agent], next_observations[agent])
-        blocks = [int((b >= 0.02).sum()) for b in moved.split(per_block)]
+        blocks = [int((b >= PER_BLOCK_THRESHOLD_M).sum()) for b in moved.split(per_block)]
         table.append([str(agent), str(len(moved)), *(str(int((moved >= t).sum())) for t in THRESHOLDS_M),
                       f"{moved.max() * 100:.1f}", " ".join(map(str, blocks))])
     print(f"{args.checkpoint}: {observations.shape[1]} steps per agent")
