@@ -1,4 +1,4 @@
-"""Typed configuration of every stage, in one place.
+"""Typed configuration of every stage, in one place: pydantic models, one per section.
 
 Each field is one documented meaning with its default beside it. ``source`` says where the default
 comes from: ``paper`` (a value the F-DRL paper states), ``inferred`` (a value the paper implies without
@@ -10,7 +10,8 @@ leaves open. ``docs/hyperparameters.md`` is generated from these fields (``pytho
 it) and a test keeps it in sync.
 
 Presets live in ``configs/<name>.toml`` and override the defaults; ``--set section.key=value``
-overrides a preset. Unknown keys, wrong types and out-of-range values are one-line ``ConfigError``s.
+overrides a preset. Types, ranges, choices and unknown keys are checked by the models (pydantic, also on
+assignment); every ``ValidationError`` becomes a one-line ``ConfigError`` naming the key and the fix.
 """
 
 from __future__ import annotations
@@ -18,12 +19,15 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import tomllib
-import types
-import typing
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+import tomli_w
+from pydantic import AfterValidator, BeforeValidator, ConfigDict, Field, TypeAdapter, ValidationError
+from pydantic.dataclasses import dataclass as model
+from pydantic_core import PydanticCustomError
 
 from fdrl.errors import ConfigError
 
@@ -59,6 +63,25 @@ EFFECTS = ("result", "rounding", "execution", "report")
 """What changing a config key does to a run (``param``'s ``effect``)."""
 SOURCES = ("paper", "inferred", "literature", "ours")
 """Where a config key's default comes from (``param``'s ``source``)."""
+INT64_MAX = 2**63 - 1
+
+
+@dataclass(frozen=True)
+class KeySpec:
+    """One config key as its field declares it (``param``'s arguments, kept in the pydantic ``FieldInfo``)."""
+
+    key: str
+    annotation: Any
+    """``int``, ``float``, ``str``, ``bool``, ``list[str]`` or ``list[int]``."""
+    default: Any
+    min: float | None
+    max: float | None
+    choices: tuple[Any, ...] | None
+    paper: Any
+    source: str
+    effect: str
+    help: str
+    details: str = ""
 
 
 def param(
@@ -71,8 +94,9 @@ def param(
     choices: tuple[Any, ...] | None = None,
     paper: Any = NOT_IN_PAPER,
     effect: str = "result",
+    details: str = "",
 ) -> Any:
-    """A config field: its default, a one-line meaning, where the default comes from, its range.
+    """A config field (a pydantic ``Field``): its default, a one-line meaning, where the default comes from, its range.
 
     ``paper``: the value the paper states or fixes by naming an algorithm (TD3 "as written", eq 4 as written,
     raw states), given wherever it differs from our default or is not the default's source; a
@@ -81,7 +105,12 @@ def param(
     to float rounding only (device, threads, compiled step); ``execution`` = bit-identical (how a run is spread
     over processes and machines, timeouts, when it checkpoints; ``EXECUTION_IF`` lists the few that are only under a
     condition); ``report`` = only what the report shows. ``fdrl.pipeline.prepare_run_dir`` lets every key but a
-    ``result`` one change between invocations of one run directory.
+    ``result`` one change between invocations of one run directory. ``help``: one line (<= 150 characters);
+    ``details``: the longer explanation, if needed, that only ``docs/hyperparameters.md`` shows.
+
+    Types are strict (no bool from 1, no int from "3"; a float takes an int); a list also takes ``a,b`` (``--set``)
+    and checks ``min``/``max``/``choices`` per item; a bool also takes the words true/false; a float with a range
+    refuses NaN and inf; an int without a maximum stops at 64 bits (numpy and torch).
     """
     if effect not in EFFECTS:
         raise ValueError(f"effect {effect!r} is not one of {EFFECTS}")
@@ -89,14 +118,54 @@ def param(
         raise ValueError(f"source {source!r} is not one of {SOURCES}")
     if source == "paper" and paper is NOT_IN_PAPER:
         paper = default
-    meta = {"help": help, "source": source, "min": min, "max": max, "choices": choices, "paper": paper,
-            "effect": effect}
-    if isinstance(default, (list, dict)):
-        return field(default_factory=lambda: type(default)(default), metadata=meta)
-    return field(default=default, metadata=meta)
+    meta = KeySpec("", None, default, min, max, choices, paper, source, effect, help, details)
+    if isinstance(default, list):
+        info = Field(default_factory=lambda: list(default))
+        info.metadata += [BeforeValidator(_as_list), AfterValidator(lambda v: [_check_item(meta, x) for x in v])]
+    else:
+        bounds: dict[str, Any] = {"ge": min, "le": max}
+        if isinstance(default, float):
+            bounds["allow_inf_nan"] = min is None and max is None
+        elif isinstance(default, int) and not isinstance(default, bool):
+            bounds = {"ge": -INT64_MAX - 1 if min is None else min, "le": INT64_MAX if max is None else max}
+        info = Field(default, strict=True, **bounds)
+        if isinstance(default, bool):
+            info.metadata.append(BeforeValidator(_bool_word))
+        if choices is not None:
+            info.metadata.append(AfterValidator(lambda v: _check_item(meta, v)))
+    info.metadata.append(meta)
+    return info
 
 
-@dataclass
+def _as_list(value: Any) -> Any:
+    """A list key given as ``a,b`` (``--set``) is a list; true/false is no list item (no 1 from true)."""
+    if isinstance(value, str):
+        value = [v.strip() for v in value.split(",") if v.strip()]
+    if isinstance(value, (list, tuple)) and any(isinstance(v, bool) for v in value):
+        raise PydanticCustomError("list_type", "a list item is true or false")
+    return value
+
+
+def _bool_word(value: Any) -> Any:
+    return {"true": True, "false": False}.get(value.lower(), value) if isinstance(value, str) else value
+
+
+def _check_item(meta: KeySpec, value: Any) -> Any:
+    """A list item, or a scalar with choices: in ``choices`` and (list items) within ``min``/``max``."""
+    if meta.choices is not None and value not in meta.choices:
+        raise PydanticCustomError("not_a_choice", "not one of the choices", {"value": value})
+    if meta.min is not None and value < meta.min:
+        raise PydanticCustomError("below_min", "below the minimum", {"value": value})
+    if (meta.max is not None and value > meta.max) or (isinstance(value, int) and abs(value) > INT64_MAX):
+        raise PydanticCustomError("above_max", "above the maximum", {"value": value})
+    return value
+
+
+section = model(config=ConfigDict(extra="forbid", validate_assignment=True))
+"""A config section: a pydantic dataclass that refuses unknown keys and validates every assignment."""
+
+
+@section
 class RunSection:
     """What to run: tasks, methods, seeds, device."""
 
@@ -110,59 +179,63 @@ class RunSection:
     episode_steps: int = param(500, "steps per episode in collection, RL and evaluation (section 4.1: \"capped at "
                                "500 environment steps\"; MetaWorld truncates at 500)", source="paper", min=1, max=500)
     torch_threads: int = param(
-        1, "torch intra-op threads (0 = all cores); 1 because our small batched matmuls gain little from more "
-        "and OpenMP threads waiting for a busy core slow every step on a shared machine; parallelism comes from "
-        "federation.embedded_workers and batched agents instead (docs/experiments/settings.md)", min=0,
-        effect="rounding")
+        1, "torch intra-op threads (0 = all cores); 1: our small batched matmuls gain little from more", min=0,
+        effect="rounding", details="OpenMP threads waiting for a busy core slow every step on a shared machine; "
+        "parallelism comes from federation.embedded_workers and batched agents instead "
+        "(docs/experiments/settings.md).")
     executor: str = param(
-        "local", "where the pretrain and train stages run: local = this machine (rl.parallel_methods worker "
-        "processes); ray = one Ray task per method's pretraining and per method's training, on the cluster at "
-        "run.address (fdrl.ray_executor; needs the ray extra); results are identical for either (docs/scaling.md)",
-        choices=("local", "ray"), effect="execution")
+        "local", "where the pretrain and train stages run: local = this machine, ray = Ray tasks on the cluster at "
+        "run.address", choices=("local", "ray"), effect="execution",
+        details="local runs rl.parallel_methods worker processes; ray runs one Ray task per method's pretraining "
+        "and per method's training (fdrl.ray_executor; needs the ray extra); results are identical for either "
+        "(docs/scaling.md).")
     address: str = param(
-        "", "the Ray cluster of run.executor = ray: empty = a local Ray started for this invocation (one CPU per "
-        "usable core); auto = the cluster `ray start` runs on this machine; HOST:PORT = its head node's GCS address "
-        "(`ray start --head` prints it). Every node must see the run directory at the same path (a shared "
-        "filesystem) unless run.storage is set", effect="execution")
+        "", "the Ray cluster of run.executor = ray: empty = a local Ray, auto = this machine's `ray start` cluster, "
+        "or HOST:PORT", effect="execution",
+        details="Empty starts a local Ray for this invocation (one CPU per usable core); HOST:PORT is the head "
+        "node's GCS address (`ray start --head` prints it). Every node must see the run directory at the same path "
+        "(a shared filesystem) unless run.storage is set.")
     storage: str = param(
-        "", "where the Ray tasks of run.executor = ray find and keep the run's files: empty = the run directory "
-        "itself (every node mounts it at the same path); else a pyarrow filesystem URI (s3://bucket/prefix, "
+        "", "where Ray tasks keep the run's files: empty = the run directory itself, else a pyarrow filesystem URI",
+        effect="execution",
+        details="Empty: every node mounts the run directory at the same path. A URI (s3://bucket/prefix, "
         "gs://bucket/prefix, hdfs://host/path, file:///abs/path): the driver uploads the run directory there, each "
         "task works in a node-local scratch copy and uploads every file as soon as it is written, and the driver "
-        "downloads each finished stage's files back (fdrl.storage, docs/scaling.md); unused by run.executor = local",
-        effect="execution")
+        "downloads each finished stage's files back (fdrl.storage, docs/scaling.md). Unused by run.executor = local.")
     task_retries: int = param(
-        3, "times a Ray task whose worker process or node died is started again (it resumes from the stage's last "
-        "checkpoint: rl.checkpoint_every steps, every pretraining round); errors raised by the stage are not "
-        "retried", min=0, effect="execution")
+        3, "times a Ray task whose worker process or node died is started again; errors raised by the stage are not "
+        "retried", min=0, effect="execution", details="A retried task resumes from the stage's last checkpoint "
+        "(rl.checkpoint_every steps, every pretraining round).")
 
 
-@dataclass
+@section
 class CollectSection:
     """Offline trajectories per client (section 3.4.1: a mixture of random and expert data)."""
 
     random_episodes: int = param(10, "uniform-random-action episodes per client (state-action coverage)", min=0)
     expert_episodes: int = param(10, "noisy scripted-expert episodes per client (metaworld.policies)", min=0)
     expert_action_noise: float = param(
-        0.3, "std of Gaussian noise added to the expert's actions (clipped to [-1, 1]) for coverage; "
-        "0.3 keeps the expert's success high while visiting off-path states", min=0.0)
+        0.3, "std of Gaussian noise added to the expert's actions (clipped to [-1, 1]) for coverage", min=0.0,
+        details="0.3 keeps the expert's success high while visiting off-path states.")
     validation_fraction: float = param(
         0.2, "fraction of each client's episodes (whole episodes) held out for validation and fingerprints",
         min=0.0, max=0.9)
 
 
-@dataclass
+@section
 class RepresentationSection:
     """Local representation learning (section 3.4.1, 4.1): E_theta, F_phi and their losses (eq 1-8)."""
 
     latent_dim: int = param(16, "dimension D of z(s) and z(s,a)", source="paper", min=1)
-    encoder_hidden: list[int] = param([64, 64], "hidden layers of the state encoder E_theta (ReLU)", source="paper")
+    encoder_hidden: list[int] = param([64, 64], "hidden layers of the state encoder E_theta (ReLU)", source="paper",
+                                      min=1)
     dynamics_hidden: list[int] = param([64, 64], "hidden layers of the action-conditioned module F_phi (section "
-                                       "4.1 gives the sizes, not the activation: ReLU as E_theta's)", source="paper")
+                                       "4.1 gives the sizes, not the activation: ReLU as E_theta's)", source="paper",
+                                       min=1)
     dynamics_form: str = param("paper", "F_phi output: paper = MLP([z, a]) (section 4.1); residual = z + MLP([z, a]) "
-                               "(use with weight_wrong_action 0.1); how each compares with the trivial z(s') ~ z(s): "
-                               "docs/experiments/validity-2026-12-15.md", source="paper",
-                               choices=("paper", "residual"))
+                               "(use with weight_wrong_action 0.1)", source="paper",
+                               choices=("paper", "residual"), details="How each compares with the trivial "
+                               "z(s') ~ z(s): docs/experiments/validity-2026-12-15.md.")
     learning_rate: float = param(1e-4, "Adam learning rate of E_theta and F_phi", source="paper", min=0.0)
     batch_size: int = param(128, "minibatch size of local representation learning", source="paper", min=2)
     local_epochs: int = param(20, "passes over the client's training split per federated round", source="paper", min=1)
@@ -181,17 +254,18 @@ class RepresentationSection:
     variance_eps: float = param(1e-4, "VICReg epsilon inside sqrt(var + eps) (Bardes et al. 2022)",
                                 source="literature", min=0.0)
     pair_sampling: str = param(
-        "independent", "how (t1, t2) pairs of eq 2-4 are drawn (the paper does not say): independent = a second "
-        "sampled batch (Botteghi et al. 2021, the continuous-action priors the paper cites as [22]); permutation = "
-        "a within-batch permutation", source="literature", choices=("independent", "permutation"))
+        "independent", "how (t1, t2) pairs of eq 2-4 are drawn: independent = a second sampled batch; permutation = "
+        "a within-batch permutation", source="literature", choices=("independent", "permutation"),
+        details="The paper does not say; independent follows Botteghi et al. 2021, the continuous-action priors "
+        "the paper cites as [22].")
     causality_variant: str = param(
         "paper", "eq 4 as written, over every pair (paper), or only over pairs with different rewards "
         "(reward_masked, Jonschkowski & Brock 2015)", source="paper", choices=("paper", "reward_masked"))
     final_dynamics_epochs: int = param(
         20, "after the last round, epochs of eq 6-8 fitting each client's F_phi to its frozen exported encoder "
-        "E_theta^(R), because F_phi trained against the pre-aggregation local encoder and never met the exported "
-        "one; 0 = export the pair as trained (what 20 and 50 gave: docs/experiments/validity-2026-12-15.md)", min=0,
-        paper=0)
+        "E_theta^(R); 0 = export as trained", min=0,
+        paper=0, details="F_phi trained against the pre-aggregation local encoder and never met the exported one "
+        "(what 20 and 50 gave: docs/experiments/validity-2026-12-15.md).")
     weight_dynamics: float = param(1.0, "w_dyn in eq 8", min=0.0)
     weight_wrong_action: float = param(1.0, "w_wa in eq 8; 0.1 with dynamics_form = residual, where at T 0.1 a "
                                        "weight of 1 outweighs eq 6 (docs/experiments/settings.md)", min=0.0)
@@ -199,68 +273,72 @@ class RepresentationSection:
     contrastive_eps: float = param(1e-6, "epsilon inside the log of eq 7 for numerical stability", min=0.0)
     wrong_action_cosine: str = param(
         "absolute", "vectors whose cosines eq 7 compares: absolute = z_hat(s, a) and z(s') (eq 7 as written); "
-        "displacement = each minus z(s), the predicted change against the actual one, which does not vanish when a "
-        "step moves z by a small fraction of its norm (fdrl.representation.dynamics)", source="paper",
-        choices=("absolute", "displacement"))
+        "displacement = each minus z(s)", source="paper",
+        choices=("absolute", "displacement"), details="displacement compares the predicted change with the actual "
+        "one, which does not vanish when a step moves z by a small fraction of its norm "
+        "(fdrl.representation.dynamics).")
     observation_std_floor: float = param(
         0.0, "if > 0, standardise observations per client with std floored at this value; 0 = raw "
-        "observations as in the paper (section 4.1: E_theta maps \"the raw state\"; a floor avoids amplifying "
-        "near-constant dims)", source="paper", min=0.0)
+        "observations as in the paper", source="paper", min=0.0,
+        details="Section 4.1: E_theta maps \"the raw state\"; a floor avoids amplifying near-constant dims.")
     fingerprint_batches: int = param(50, "validation batches averaged into summary e_i (section 4.1)", source="paper",
                                      min=1)
     fingerprint_batch_size: int = param(64, "size of each fingerprint batch", source="paper", min=1)
     compile: str = param(
-        "auto", "training step: off = eager (bit-identical across stacks and engines); on = the whole step under "
-        "torch.compile (needs a C++ compiler and a compile before the first step; equal to eager only to float "
-        "rounding, still deterministic per seed; faster per step at the paper's size, docs/experiments/settings.md); "
-        "auto = on for embedded runs of >= compile_min_steps steps per stack "
-        "(the paper's sizes: yes; smoke and demo: no) where a C++ compiler exists",
-        choices=("off", "on", "auto"), effect="rounding")
+        "auto", "training step: off = eager; on = the whole step under torch.compile; auto = on for embedded runs of "
+        ">= compile_min_steps steps per stack", choices=("off", "on", "auto"), effect="rounding",
+        details="off is bit-identical across stacks and engines. on needs a C++ compiler and a compile before the "
+        "first step; it equals eager only to float rounding, still deterministic per seed, and is faster per step "
+        "at the paper's size (docs/experiments/settings.md). auto compiles where a C++ compiler exists (the "
+        "paper's sizes: yes; smoke and demo: no).")
     compile_min_steps: int = param(20_000, "optimiser steps per stack from which compile = auto compiles (enough "
                                    "steps for the per-step saving to repay the compile)", min=1, effect="rounding")
 
 
-@dataclass
+@section
 class FederationSection:
     """Federated aggregation (section 3.4.2, eq 9-14) and the engines that run it."""
 
     rounds: int = param(100, "federated rounds R", source="paper", min=1)
     similarity_temperature: float = param(
-        1.0, "T of eq 12's softmax over the similarity scores; with similarity_normalisation = zscore it counts in "
-        "units of the round's std of sim_i (1: a client one std above the mean gets e times the weight of an average "
-        "one); with none it is eq 12's T on raw cosines, which lie close to 1, so only a small T (configs/paper.toml: "
-        "0.01) keeps the weights selective; the paper gives no value (the choice: "
-        "docs/experiments/validity-2026-12-15.md)", min=1e-8)
+        1.0, "T of eq 12's softmax over the similarity scores (in units of the round's std of sim_i under zscore); "
+        "the paper gives no value", min=1e-8,
+        details="With similarity_normalisation = zscore, 1 gives a client one std above the mean e times the "
+        "weight of an average one; with none it is eq 12's T on raw cosines, which lie close to 1, so only a small "
+        "T (configs/paper.toml: 0.01) keeps the weights selective (the choice: "
+        "docs/experiments/validity-2026-12-15.md).")
     uniform_mix: float = param(0.5, "alpha of eq 12: weight of the similarity softmax vs the uniform prior 1/N",
                                min=0.0, max=1.0)
     global_mix: float = param(1.0, "alpha of eq 14: 1 = overwrite local theta by the global one (FedAvg), "
                               "0 = keep local", min=0.0, max=1.0)
     share_dynamics: bool = param(False, "also aggregate F_phi; the paper aggregates theta of the state encoder "
-                                 "z(s; theta_i) (Algorithm 1, lines 4 and 10; FedAvg in section 4.2: \"client state "
-                                 "encoder parameters are aggregated\")", source="paper")
+                                 "z(s; theta_i) only (Algorithm 1, lines 4 and 10)", source="paper",
+                                 details="FedAvg in section 4.2: \"client state encoder parameters are "
+                                 "aggregated\".")
     similarity_normalisation: str = param(
-        "zscore", "scores fed to eq 12's softmax: none = sim_i as written (eq 12 exactly); zscore = sim_i "
-        "standardised over the round's clients, (sim_i - mean) / std, so T counts in units of that round's spread "
-        "and one T serves any spread of the cosines (docs/experiments/validity-2026-12-15.md)",
-        choices=("none", "zscore"), paper="none")
+        "zscore", "scores fed to eq 12's softmax: none = sim_i as written (eq 12 exactly); zscore = (sim_i - mean) / "
+        "std over the round's clients", choices=("none", "zscore"), paper="none",
+        details="With zscore T counts in units of that round's spread and one T serves any spread of the cosines "
+        "(docs/experiments/validity-2026-12-15.md).")
     pretrain_per_seed: bool = param(
-        True, "RL seed k of fdrl/fedavg/centralized uses representations pretrained with seed k (all seeds in one "
-        "batched job), so a seed's std covers the whole pipeline as local's does; false = one pretraining for all "
-        "RL seeds (the cheaper reading of the paper)")
+        True, "RL seed k of fdrl/fedavg/centralized uses representations pretrained with seed k; false = one "
+        "pretraining for all RL seeds", details="All seeds pretrain in one batched job, so a seed's std covers the "
+        "whole pipeline as local's does; false is the cheaper reading of the paper.")
     engine: str = param("embedded", "embedded (in-process, fast) or flower (Flower simulation engine)",
                         choices=("embedded", "flower"), effect="execution")
     client_timeout_s: float = param(600.0, "seconds the server waits for a client's reply in a round (a fault "
-                                    "limit, not a setting of the experiment: rounds whose clients reply in time are "
-                                    "bit-identical for any value; a client past it is left out of that round and its "
-                                    "round log says so)", min=1.0, effect="execution")
+                                    "limit, not a setting of the experiment)", min=1.0, effect="execution",
+                                    details="Rounds whose clients reply in time are bit-identical for any value; a "
+                                    "client past it is left out of that round and its round log says so.")
     update_norm_bound: float = param(0.0, "if > 0, reject a client update whose L2 distance from the last "
                                      "global encoder exceeds this bound; 0 = no bound (the paper has none)", min=0.0,
                                      paper=0.0)
     embedded_workers: int = param(
-        0, "processes the embedded engine splits the clients over (one batched stack and one torch thread each; "
-        "results are bit-identical for any value); 0 = auto: one per usable CPU core, at most one per client, for "
+        0, "processes the embedded engine splits the clients over (one batched stack and one torch thread each); "
+        "0 = auto", min=0, effect="execution",
+        details="Results are bit-identical for any value. auto: one per usable CPU core, at most one per client, for "
         "CPU runs of >= auto_workers_min_steps planned steps per stack, else 1 (on a machine busy with other work "
-        "set 1: the workers would wait for cores; docs/experiments/settings.md)", min=0, effect="execution")
+        "set 1: the workers would wait for cores; docs/experiments/settings.md).")
     auto_workers_min_steps: int = param(5_000, "planned optimiser steps per stack from which embedded_workers = 0 "
                                         "starts worker processes (below it a worker's start costs more than it "
                                         "saves)", min=1,
@@ -268,25 +346,26 @@ class FederationSection:
     client_cpus: int = param(1, "CPUs per virtual client in the Flower simulation engine (Ray); more than the "
                              "machine has hangs Ray, so it is capped at the machine's count", min=1, effect="execution")
     client_gpus: float = param(
-        0.0, "GPU share per virtual client in the Flower simulation engine where the clients train on cuda "
-        "(run.device = cuda, or auto on a machine with a GPU; ignored on the CPU); 0 = auto: 1 / ceil(clients / GPUs) "
-        "rounded down to Ray's 0.0001, so that all clients of a round fit on the machine's GPUs at once (7 clients on "
-        "one GPU: 0.1428 each)", min=0.0, max=1.0, effect="execution")
+        0.0, "GPU share per virtual client in the Flower simulation engine where the clients train on cuda; 0 = auto",
+        min=0.0, max=1.0, effect="execution",
+        details="Applies with run.device = cuda, or auto on a machine with a GPU; ignored on the CPU. auto: "
+        "1 / ceil(clients / GPUs) rounded down to Ray's 0.0001, so that all clients of a round fit on the machine's "
+        "GPUs at once (7 clients on one GPU: 0.1428 each).")
 
 
-@dataclass
+@section
 class RLSection:
     """Downstream TD3 with frozen embeddings (section 3.5, 4.1, Algorithm 2)."""
 
     tasks: list[str] = param([], "tasks that train TD3 downstream, each one of run.tasks (every client still "
-                             "pretrains); empty = all of run.tasks (the paper trains every client's task, section 4.3)",
-                             paper=[])
+                             "pretrains); empty = all of run.tasks", paper=[],
+                             details="The paper trains every client's task (section 4.3).")
     total_steps: int = param(200_000, "environment steps per (method, task, seed) (section 4.1)", source="paper", min=1)
     seeds: int = param(3, "independent RL seeds per (method, task) (section 4.1: \"three independent random seeds\")",
                        source="paper", min=1)
-    hidden: list[int] = param([256, 256], "hidden layers of the actor (section 4.1: two of 256) and of each critic "
-                              "(\"following the TD3 formulation\": 2x256 as in Fujimoto's reference implementation "
-                              "sfujim/TD3; the 2018 paper had 400-300)", source="paper")
+    hidden: list[int] = param([256, 256], "hidden layers of the actor (section 4.1: two of 256) and of each critic",
+                              source="paper", min=1, details="Critics \"following the TD3 formulation\": 2x256 as in "
+                              "Fujimoto's reference implementation sfujim/TD3; the 2018 paper had 400-300.")
     gamma: float = param(0.99, "discount factor", source="paper", min=0.0, max=1.0)
     tau: float = param(0.005, "Polyak coefficient of the target networks", source="paper", min=0.0, max=1.0)
     policy_delay: int = param(2, "critic updates per actor and target update", source="paper", min=1)
@@ -301,79 +380,85 @@ class RLSection:
                                  "1e-3)", source="literature", min=0.0)
     actor_preactivation_penalty: float = param(
         0.1, "lambda of lambda * mean(u^2) added to the actor loss, u = the actor's pre-tanh output (0 = TD3 as "
-        "written); keeps the actor's tanh from saturating, where that action dimension stops learning (docs/rl.md; "
-        "learning checks: docs/experiments/rl-learning-checks.md)", min=0.0,
-        paper=0.0)
+        "written)", min=0.0,
+        paper=0.0, details="Keeps the actor's tanh from saturating, where that action dimension stops learning "
+        "(docs/rl.md; learning checks: docs/experiments/rl-learning-checks.md).")
     learning_starts: int = param(5_000, "uniform-random warm-up steps before the policy acts and updates", min=0)
     buffer_size: int = param(1_000_000, "replay buffer capacity (Fujimoto et al. 2018)", source="literature", min=1)
     parallel_methods: int = param(
-        0, "methods whose train stages run at once (`fdrl train`, `fdrl run`), one worker process each; 0 = auto: "
-        "one per usable CPU core, at most one per method, on the CPU (1 on a GPU); results are identical for any "
-        "value (each method is its own trainer)", min=0, effect="execution")
+        0, "methods whose train stages run at once (`fdrl train`, `fdrl run`), one worker process each; 0 = auto",
+        min=0, effect="execution", details="auto: one per usable CPU core, at most one per method, on the CPU (1 on "
+        "a GPU). Results are identical for any value (each method is its own trainer).")
     env_workers: int = param(
-        0, "processes that step the agents' training and evaluation environments (shared-memory actions and "
-        "observations, fdrl.rl.vecenv); 1 = in the trainer's own process; 0 = auto: 1 on the CPU, where "
-        "rl.parallel_methods already gives each core a trainer (docs/scaling.md), one per usable core but the "
-        "trainer's on a GPU; results are identical for any value",
-        min=0, effect="execution")
+        0, "processes that step the agents' training and evaluation environments; 1 = in the trainer's own process; "
+        "0 = auto",
+        min=0, effect="execution", details="Shared-memory actions and observations (fdrl.rl.vecenv). auto: 1 on the "
+        "CPU, where rl.parallel_methods already gives each core a trainer (docs/scaling.md), one per usable core but "
+        "the trainer's on a GPU. Results are identical for any value.")
     overlap_env_update: bool = param(
-        True, "on the updates that leave the actor unchanged (policy_delay - 1 of every policy_delay), act and "
-        "start the next environment step before computing the update, so that env workers (or, on a GPU, this "
-        "process) step MuJoCo while the update runs; every random draw keeps its order and the stored "
-        "transitions and results are identical to off (docs/scaling.md)", effect="execution")
+        True, "step the environments while a TD3 update that leaves the actor unchanged runs; results identical to "
+        "off", effect="execution", details="On policy_delay - 1 of every policy_delay updates, act and start the "
+        "next environment step before computing the update, so that env workers (or, on a GPU, this process) step "
+        "MuJoCo while the update runs; every random draw keeps its order and the stored transitions are identical "
+        "to off (docs/scaling.md).")
     reward_scale: float = param(
-        1.0, "multiplier on rewards stored in the replay buffer (1 = TD3 as written; Adam's steps do not scale "
-        "with the reward, so a smaller scale changes little: docs/experiments/rl-learning-checks.md)", min=0.0,
-        paper=1.0)
-    eval_every: int = param(5_000, "steps between evaluations: the paper does not state it; Table 2's AUC Std = "
-                            "28.0 x Mean Seed Std in every row means 28 checkpoints = 70% of 40, i.e. one every "
-                            "5,000 of 200,000 steps", source="inferred", min=1)
+        1.0, "multiplier on rewards stored in the replay buffer (1 = TD3 as written)", min=0.0,
+        paper=1.0, details="Adam's steps do not scale with the reward, so a smaller scale changes little "
+        "(docs/experiments/rl-learning-checks.md).")
+    eval_every: int = param(5_000, "steps between evaluations: the paper does not state it; inferred from Table 2 "
+                            "(40 checkpoints in 200,000 steps)", source="inferred", min=1,
+                            details="Table 2's AUC Std = 28.0 x Mean Seed Std in every row means 28 checkpoints = "
+                            "70% of 40, i.e. one every 5,000 of 200,000 steps.")
     eval_episodes: int = param(10, "episodes of the deterministic policy per evaluation", min=1)
     checkpoint_every: int = param(20_000, "steps between checkpoints of agents, optimisers, buffers and RNGs", min=1,
                                   effect="execution")
-    precision: str = param("fp32", "matmul precision of TD3 updates: fp32 or bf16 (autocast, weights cast once per "
-                           "step; acting and evaluation stay fp32); bf16 is cheaper per update on CPUs with bf16 "
+    precision: str = param("fp32", "matmul precision of TD3 updates: fp32 or bf16 (acting and evaluation stay fp32)",
+                           details="bf16: autocast, weights cast once per step; cheaper per update on CPUs with bf16 "
                            "units and not yet shown to learn as fp32 does (docs/experiments/rl-throughput.md, "
-                           "rl-learning-checks.md)",
+                           "rl-learning-checks.md).",
                            choices=("fp32", "bf16"))
     update_graph: str = param(
-        "off", "how the TD3 update runs (fdrl.rl.graph): off = the networks' modules, eagerly; compile = the update as "
-        "one function of fixed tensors (static shapes, Adam and Polyak inside) under torch.compile (inductor; on a GPU "
-        "mode reduce-overhead, i.e. with CUDA graphs; needs a C++ compiler on the CPU, where compiling takes "
-        "minutes, docs/scaling.md); "
-        "cudagraph = that function's eager kernels recorded once into CUDA graphs and replayed (GPU only); compile "
-        "equals off to float rounding (tests/test_update_graph.py), the function run eagerly equals off bit for bit; "
-        "local stays eager (its encoder trains on offline rows)", choices=("off", "compile", "cudagraph"),
-        effect="rounding")
+        "off", "how the TD3 update runs (fdrl.rl.graph): off = eagerly; compile = under torch.compile; cudagraph = "
+        "replayed CUDA graphs (GPU only)", choices=("off", "compile", "cudagraph"),
+        effect="rounding", details="compile runs the update as one function of fixed tensors (static shapes, Adam "
+        "and Polyak inside) under torch.compile (inductor; on a GPU mode reduce-overhead, i.e. with CUDA graphs; "
+        "needs a C++ compiler on the CPU, where compiling takes minutes, docs/scaling.md); cudagraph records that "
+        "function's eager kernels once into CUDA graphs and replays them. compile equals off to float rounding "
+        "(tests/test_update_graph.py), the function run eagerly equals off bit for bit; local stays eager (its "
+        "encoder trains on offline rows).")
     device_sampling: bool = param(
-        False, "draw each agent's minibatch indices and target smoothing noise on the device, as a counter-based "
-        "function of its seed and update number (fdrl.rl.sampling: no generator state, no host-to-device copy, inside "
-        "the update's graph), instead of from its numpy generator; the same distributions, other numbers: changes "
-        "results (warm-up actions, exploration noise and local's offline rows stay on the host generator)")
+        False, "draw minibatch indices and target smoothing noise on the device (counter-based) instead of from the "
+        "numpy generator; changes results", details="A counter-based function of the agent's seed and update number "
+        "(fdrl.rl.sampling: no generator state, no host-to-device copy, inside the update's graph): the same "
+        "distributions, other numbers. Warm-up actions, exploration noise and local's offline rows stay on the "
+        "host generator.")
     terminate_on_success: bool = param(False, "end a training episode at its first success and treat it as "
-                                       "terminal in the TD target (MetaWorld's optional termination; the paper's "
-                                       "episodes are \"capped at 500 environment steps\", section 4.1)", paper=False)
+                                       "terminal in the TD target (MetaWorld's optional termination)", paper=False,
+                                       details="The paper's episodes are \"capped at 500 environment steps\" "
+                                       "(section 4.1).")
     replay_offline: bool = param(
-        False, "write each agent's task's offline training split (the `fdrl collect` dataset its encoders pretrained "
-        "on: random and noisy-expert episodes) into its replay buffer before the first step, rewards scaled by "
-        "rl.reward_scale like every row, for every method alike (raw too: the data is the client's own); the paper's "
-        "buffer starts empty (Algorithm 2); a protocol change for tasks whose exploration never reaches success, "
-        "e.g. drawer-open (docs/experiments/drawer-open-2026-12-15.md)", paper=False)
+        False, "write each agent's task's offline training split into its replay buffer before the first step (the "
+        "paper's buffer starts empty)", paper=False,
+        details="The `fdrl collect` dataset its encoders pretrained on (random and noisy-expert episodes), rewards "
+        "scaled by rl.reward_scale like every row, for every method alike (raw too: the data is the client's own); "
+        "Algorithm 2's buffer starts empty. A protocol change for tasks whose exploration never reaches success, "
+        "e.g. drawer-open (docs/experiments/drawer-open-2026-12-15.md).")
     standardise_embeddings: bool = param(
-        False, "pretrained methods only: rescale each agent's frozen z(s) and z(s, a) to mean 0 and std 1 per "
-        "dimension over its task's offline training split (the `fdrl collect` rows, read with the frozen encoder once "
-        "before the first step and folded into E_theta's and F_phi's weights), so TD3's extra inputs are on the "
-        "state's scale; off = the embeddings as the encoder outputs them (Algorithm 2), which sit far from the origin "
-        "(docs/experiments/embedding-scale-2026-12-21.md); needs F_phi's paper form (representation.dynamics_form)",
-        paper=False)
+        False, "pretrained methods only: rescale frozen z(s) and z(s, a) to mean 0 and std 1 per dimension over the "
+        "task's offline training split", paper=False,
+        details="The `fdrl collect` rows, read with the frozen encoder once before the first step and folded into "
+        "E_theta's and F_phi's weights, so TD3's extra inputs are on the state's scale; off = the embeddings as the "
+        "encoder outputs them (Algorithm 2), which sit far from the origin "
+        "(docs/experiments/embedding-scale-2026-12-21.md). Needs F_phi's paper form (representation.dynamics_form).")
     local_replay_fraction: float = param(
-        0.0, "local baseline only: fraction of its representation minibatch (representation.batch_size rows for eq "
-        "1-8) drawn from the agent's replay buffer instead of its task's offline dataset; 0 = every row offline, as "
-        "section 4.2's 'all baselines use the same offline datasets' (the pretrained encoders saw only those rows); "
-        "> 0 also fits the encoder to the states the agent's own policy visits", min=0.0, max=1.0)
+        0.0, "local baseline only: fraction of its representation minibatch drawn from the agent's replay buffer "
+        "instead of the offline dataset", min=0.0, max=1.0,
+        details="Of the representation.batch_size rows for eq 1-8. 0 = every row offline, as section 4.2's 'all "
+        "baselines use the same offline datasets' (the pretrained encoders saw only those rows); > 0 also fits the "
+        "encoder to the states the agent's own policy visits.")
 
 
-@dataclass
+@section
 class ReportSection:
     """Evaluation and report (section 4.3-4.5)."""
 
@@ -385,22 +470,22 @@ class ReportSection:
                            effect="report")
     saturation_threshold: float = param(95.0, "a task is saturated when every method reaches this success (%) "
                                         "within the first quarter of checkpoints", min=0.0, max=100.0, effect="report")
-    bootstrap_samples: int = param(2000, "bootstrap resamples for report.ci_method=bootstrap, for the intervals of "
-                                   "F-DRL's change against FedAvg (Table 2) and for rliable's stratified-bootstrap IQM "
-                                   "intervals (rliable defaults to 50000; fewer keeps the report fast)", min=100,
-                                   effect="report")
+    bootstrap_samples: int = param(2000, "bootstrap resamples for report.ci_method=bootstrap, Table 2's F-DRL vs "
+                                   "FedAvg intervals and rliable's IQM intervals", min=100,
+                                   effect="report", details="rliable defaults to 50000; fewer keeps the report "
+                                   "fast.")
 
 
-@dataclass
+@section
 class Config:
     """The whole configuration of one run."""
 
-    run: RunSection = field(default_factory=RunSection)
-    collect: CollectSection = field(default_factory=CollectSection)
-    representation: RepresentationSection = field(default_factory=RepresentationSection)
-    federation: FederationSection = field(default_factory=FederationSection)
-    rl: RLSection = field(default_factory=RLSection)
-    report: ReportSection = field(default_factory=ReportSection)
+    run: RunSection = Field(default_factory=RunSection)
+    collect: CollectSection = Field(default_factory=CollectSection)
+    representation: RepresentationSection = Field(default_factory=RepresentationSection)
+    federation: FederationSection = Field(default_factory=FederationSection)
+    rl: RLSection = Field(default_factory=RLSection)
+    report: ReportSection = Field(default_factory=ReportSection)
 
 
 def check_method(method: str, allowed: tuple[str, ...] = METHODS, stage: str = "training") -> str:
@@ -467,12 +552,10 @@ def _effective(config: Config, key: str, value: Any) -> Any:
 def settings(config: Config) -> list[Setting]:
     """Every ``section.key`` of ``config`` with its value, the paper's value, source and effect."""
     out = []
-    for section, cls in _sections().items():
-        body = getattr(config, section)
-        for f in dataclasses.fields(cls):
-            key, meta = f"{section}.{f.name}", f.metadata
-            out.append(Setting(key, _effective(config, key, getattr(body, f.name)), meta["paper"], meta["source"],
-                               meta["effect"], meta["help"]))
+    for key, spec in key_specs().items():
+        section_name, _, name = key.partition(".")
+        value = _effective(config, key, getattr(getattr(config, section_name), name))
+        out.append(Setting(key, value, spec.paper, spec.source, spec.effect, spec.help))
     return out
 
 
@@ -493,89 +576,32 @@ def format_value(value: Any) -> str:
     return repr(value) if value is NOT_IN_PAPER else _toml_value(value)
 
 
-# ----------------------------------------------------------------------------- validation
+
+# ----------------------------------------------------------------------------- the keys
 
 
 def _sections() -> dict[str, type]:
-    return {f.name: f.type if isinstance(f.type, type) else _resolve(f.type) for f in dataclasses.fields(Config)}
+    return {name: info.annotation for name, info in Config.__pydantic_fields__.items()}
 
 
-def _resolve(name: str) -> type:
-    return globals()[name]
-
-
-def _field_types(section_cls: type) -> dict[str, Any]:
-    return typing.get_type_hints(section_cls)
-
-
-def _coerce(value: Any, annotation: Any, key: str) -> Any:
-    origin = typing.get_origin(annotation)
-    if origin is list:
-        (item_type,) = typing.get_args(annotation)
-        if isinstance(value, str):
-            value = [v.strip() for v in value.split(",") if v.strip()]
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"config key {key} must be a list of {item_type.__name__}, got {value!r}; "
-                              f"write e.g. {key}=a,b")
-        return [_coerce(v, item_type, key) for v in value]
-    if origin in (typing.Union, types.UnionType):
-        raise ConfigError(f"internal: union type for {key}")
-    if annotation is bool:
-        if isinstance(value, bool):
-            return value
-        if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
-            return value.lower() in ("true", "1", "yes")
-        raise ConfigError(f"config key {key} must be true or false, got {value!r}")
-    if annotation is int:
-        if isinstance(value, bool):
-            raise ConfigError(f"config key {key} must be an integer, got {value!r}")
-        if isinstance(value, int):
-            return value
-        if isinstance(value, float) and value.is_integer():
-            return int(value)
-        if isinstance(value, str):
-            try:
-                return int(value.replace("_", ""))
-            except ValueError:
-                pass
-        raise ConfigError(f"config key {key} must be an integer, got {value!r}")
-    if annotation is float:
-        if isinstance(value, bool):
-            raise ConfigError(f"config key {key} must be a number, got {value!r}")
-        if isinstance(value, (int, float)):
-            return float(value)
-        if isinstance(value, str):
-            try:
-                return float(value)
-            except ValueError:
-                pass
-        raise ConfigError(f"config key {key} must be a number, got {value!r}")
-    if annotation is str:
-        if isinstance(value, str):
-            return value
-        raise ConfigError(f"config key {key} must be a string, got {value!r}")
-    raise ConfigError(f"internal: unsupported type {annotation} for {key}")
-
-
-def _check_range(value: Any, meta: dict[str, Any], key: str) -> None:
-    values = value if isinstance(value, list) else [value]
-    for v in values:
-        if meta["choices"] is not None and v not in meta["choices"]:
-            nearest = difflib.get_close_matches(str(v), [str(c) for c in meta["choices"]], n=1)
-            hint = f" (did you mean {nearest[0]}?)" if nearest else ""
-            raise ConfigError(f"config key {key} = {v!r} is not one of {', '.join(map(str, meta['choices']))}{hint}")
-        if meta["min"] is not None and v < meta["min"]:
-            raise ConfigError(f"config key {key} = {v!r} is below its minimum {meta['min']}")
-        if meta["max"] is not None and v > meta["max"]:
-            raise ConfigError(f"config key {key} = {v!r} is above its maximum {meta['max']}")
+def key_specs() -> dict[str, KeySpec]:
+    """Every ``section.key``, in config order, with what its field declares (``param``'s arguments)."""
+    specs = {}
+    for section_name, cls in _sections().items():
+        for name, info in cls.__pydantic_fields__.items():
+            spec = next(m for m in info.metadata if isinstance(m, KeySpec))
+            key = f"{section_name}.{name}"
+            specs[key] = dataclasses.replace(spec, key=key, annotation=info.annotation,
+                                             default=info.get_default(call_default_factory=True))
+    return specs
 
 
 def valid_keys() -> list[str]:
     """Every ``section.key`` a config accepts."""
-    keys = []
-    for section, cls in _sections().items():
-        keys += [f"{section}.{f.name}" for f in dataclasses.fields(cls)]
-    return keys
+    return list(key_specs())
+
+
+# ----------------------------------------------------------------------------- validation errors, loading
 
 
 def _unknown_key(key: str) -> ConfigError:
@@ -584,28 +610,61 @@ def _unknown_key(key: str) -> ConfigError:
     return ConfigError(f"unknown config key {key}{hint}")
 
 
+_KINDS = {int: "an integer", float: "a number", bool: "true or false", str: "a string"}
+
+
+def _config_error(exc: ValidationError, section_name: str = "") -> ConfigError:
+    """The first error of a pydantic ``ValidationError`` as one line naming the key and the fix."""
+    error = exc.errors(include_url=False)[0]
+    loc = (section_name,) * bool(section_name) + tuple(str(part) for part in error["loc"])
+    kind, value = error["type"], error.get("ctx", {}).get("value", error["input"])
+    if len(loc) == 1 and isinstance(value, Mapping) and value:
+        loc += (str(next(iter(value))),)  # an unknown section: name its first key
+    spec = key_specs().get(".".join(loc[:2]))
+    if spec is None:
+        return _unknown_key(".".join(loc))
+    is_list = isinstance(spec.default, list)
+    item = spec.annotation.__args__[0] if is_list else spec.annotation
+    what, key = _KINDS.get(item, "a value"), f"config key {spec.key}"
+    value = float(value) if item is float and type(value) is int else value
+    if kind in ("greater_than_equal", "below_min") and spec.min is not None:
+        return ConfigError(f"{key} = {value!r} is below its minimum {spec.min}; set {what} >= {spec.min}")
+    if kind in ("less_than_equal", "above_max") and spec.max is not None:
+        return ConfigError(f"{key} = {value!r} is above its maximum {spec.max}; set {what} <= {spec.max}")
+    if kind in ("greater_than_equal", "less_than_equal", "above_max"):
+        return ConfigError(f"{key} = {value!r} does not fit in 64 bits; set an integer of at most {INT64_MAX}")
+    if kind == "finite_number":
+        return ConfigError(f"{key} = {value!r} is not a finite number; set {what} in [{spec.min}, {spec.max}]")
+    if kind == "not_a_choice":
+        nearest = difflib.get_close_matches(str(value), list(map(str, spec.choices or ())), n=1)
+        hint = f" (did you mean {nearest[0]}?)" if nearest else ""
+        return ConfigError(f"{key} = {value!r} is not one of {', '.join(map(str, spec.choices or ()))}{hint}")
+    if is_list:
+        return ConfigError(f"{key} must be a list of {item.__name__}, got {error['input']!r}; write e.g. "
+                           f"--set {spec.key}=a,b or {spec.key} = [...] in TOML")
+    return ConfigError(f"{key} must be {what}, got {value!r}")
+
+
+_CONFIG = TypeAdapter(Config)
+
+
 def set_value(config: Config, key: str, value: Any) -> None:
-    """Set ``section.key`` to ``value`` (coerced to the field's type and range-checked)."""
+    """Set ``section.key`` to ``value`` (validated by the section's model on assignment)."""
+    if key not in key_specs():
+        raise _unknown_key(key)
     section_name, _, name = key.partition(".")
-    sections = _sections()
-    if section_name not in sections or not name:
-        raise _unknown_key(key)
-    section = getattr(config, section_name)
-    fields = {f.name: f for f in dataclasses.fields(section)}
-    if name not in fields:
-        raise _unknown_key(key)
-    coerced = _coerce(value, _field_types(type(section))[name], key)
-    _check_range(coerced, dict(fields[name].metadata), key)
-    setattr(section, name, coerced)
+    try:
+        setattr(getattr(config, section_name), name, value)
+    except ValidationError as exc:
+        raise _config_error(exc, section_name) from None
 
 
-def _apply_mapping(config: Config, mapping: dict[str, Any], origin: str) -> None:
+def _merge(data: dict[str, dict[str, Any]], mapping: dict[str, Any], origin: str) -> None:
     for section_name, body in mapping.items():
         if not isinstance(body, dict):
             raise ConfigError(f"{origin}: top-level key {section_name} must be a [section] table; "
                               f"valid sections: {', '.join(_sections())}")
-        for name, value in body.items():
-            set_value(config, f"{section_name}.{name}", value)
+        data.setdefault(section_name, {}).update(body)
 
 
 def _check_consistency(config: Config) -> None:
@@ -634,21 +693,24 @@ def _check_consistency(config: Config) -> None:
                           "(one training and one validation episode)")
 
 
+
+
 def available_presets() -> list[str]:
     return sorted(p.stem for p in CONFIG_DIR.glob("*.toml"))
 
 
 def load_config(
     preset: str | None = None,
-    overrides: list[str] | tuple[str, ...] = (),
+    overrides: Iterable[str] | Mapping[str, Any] = (),
     file: Path | None = None,
     text: str | None = None,
 ) -> Config:
     """Defaults, then a preset (``configs/<preset>.toml``), a config file or config ``text`` (TOML, e.g. what
-    ``to_toml`` wrote and a Flower message carries), then ``key=value`` overrides."""
+    ``to_toml`` wrote and a Flower message carries), then ``overrides``: ``key=value`` strings (``--set``) or a
+    mapping of ``section.key`` to value (the CLI's flags), validated by the model as one."""
     if sum(x is not None for x in (preset, file, text)) > 1:
         raise ValueError("load_config takes one of preset, file and text")
-    config = Config()
+    data: dict[str, dict[str, Any]] = {}
     if preset is not None:
         path = CONFIG_DIR / f"{preset}.toml"
         if not path.is_file():
@@ -658,16 +720,31 @@ def load_config(
             raise ConfigError(f"unknown preset {preset!r}{hint}; valid presets: {', '.join(presets)}")
         file = path
     if file is not None:
-        _apply_mapping(config, read_toml(file), str(file))
+        _merge(data, read_toml(file), str(file))
     if text is not None:
-        _apply_mapping(config, parse_toml(text, "the config text"), "the config text")
-    for item in overrides:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise ConfigError(f"override {item!r} is not key=value; write e.g. --set rl.total_steps=50000")
-        set_value(config, key.strip(), _parse_scalar(value.strip()))
+        _merge(data, parse_toml(text, "the config text"), "the config text")
+    for key, value in overrides.items() if isinstance(overrides, Mapping) else map(parse_override, overrides):
+        section_name, _, name = key.partition(".")
+        if not name:
+            raise _unknown_key(key)
+        data.setdefault(section_name, {})[name] = value
+    try:
+        config = _CONFIG.validate_python(data)
+    except ValidationError as exc:
+        raise _config_error(exc) from None
     _check_consistency(config)
     return config
+
+
+def parse_override(item: str) -> tuple[str, Any]:
+    """``section.key=value`` (``--set``) as (key, value): the value parsed as a TOML scalar or array, else a string."""
+    key, sep, value = item.partition("=")
+    if not sep:
+        raise ConfigError(f"override {item!r} is not key=value; write e.g. --set rl.total_steps=50000")
+    try:
+        return key.strip(), tomllib.loads(f"v = {value.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        return key.strip(), value.strip()
 
 
 def read_toml(path: Path) -> dict[str, Any]:
@@ -689,38 +766,20 @@ def parse_toml(text: str, origin: str) -> dict[str, Any]:
         raise ConfigError(f"{origin} is not valid TOML ({exc}); fix the syntax") from None
 
 
-def _parse_scalar(text: str) -> Any:
-    """Parse a command-line value as TOML when it is a TOML literal, else keep it as a string."""
-    try:
-        return tomllib.loads(f"v = {text}")["v"]
-    except tomllib.TOMLDecodeError:
-        return text
-
-
 def to_dict(config: Config) -> dict[str, dict[str, Any]]:
     return dataclasses.asdict(config)
 
 
-def _toml_value(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, (int, float)):
-        return repr(value)
-    if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(value, list):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    raise TypeError(value)
-
-
 def to_toml(config: Config) -> str:
     """The resolved config as TOML text (what ``config.toml`` in the run directory holds)."""
-    lines = []
-    for section, body in to_dict(config).items():
-        lines.append(f"[{section}]")
-        lines += [f"{key} = {_toml_value(value)}" for key, value in body.items()]
-        lines.append("")
-    return "\n".join(lines)
+    return tomli_w.dumps(to_dict(config))
+
+
+def _toml_value(value: Any) -> str:
+    """A value as inline TOML (a list on one line)."""
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    return tomli_w.dumps({"v": value})[len("v = "):-1]
 
 
 def _eager(config: Config) -> bool:
@@ -762,9 +821,7 @@ class Change:
 def key_effect(key: str, old: Config, new: Config) -> str:
     """What changing ``section.key`` from ``old`` to ``new`` does: ``param``'s ``effect``, except that an
     ``EXECUTION_IF`` key is ``rounding`` unless both configs meet its condition."""
-    section_name, _, name = key.partition(".")
-    fields = {f.name: f for f in dataclasses.fields(_sections()[section_name])}
-    effect = fields[name].metadata["effect"]
+    effect = key_specs()[key].effect
     if key in EXECUTION_IF and not (EXECUTION_IF[key][0](old) and EXECUTION_IF[key][0](new)):
         return "rounding"
     return effect
@@ -790,8 +847,9 @@ def hyperparameters_markdown() -> str:
         "",
         "Generated from `src/fdrl/config.py` by `python -m fdrl.config > docs/hyperparameters.md`;",
         "a test keeps the two in sync. Source: **paper** = a value the F-DRL paper states; **inferred** = a",
-        "value the paper implies without stating it (the reasoning is in the meaning column); **literature** =",
-        "from the cited work; **ours** = the paper leaves it open, the reason is in the meaning column.",
+        "value the paper implies without stating it (the reasoning is in the meaning column or the details",
+        "below each table); **literature** = from the cited work; **ours** = the paper leaves it open, the",
+        "reason is in the meaning column or the details.",
         "Paper: the paper's value where it differs from our default or is not its source (`=` = the default;",
         "empty = the paper leaves the key open). Effect: what changing the key does to a run: **result** =",
         "changes results; **rounding** = float rounding only; **execution** = bit-identical; **report** = only",
@@ -813,20 +871,21 @@ def hyperparameters_markdown() -> str:
         "in `stages/invocations.json`.",
         "",
     ]
-    for section, cls in _sections().items():
-        out += [f"## `{section}`", "", (cls.__doc__ or "").strip(), "",
+    specs = key_specs()
+    for section_name, cls in _sections().items():
+        out += [f"## `{section_name}`", "", (cls.__doc__ or "").strip(), "",
                 "| key | default | source | paper | effect | meaning |", "|---|---|---|---|---|---|"]
-        for f in dataclasses.fields(cls):
-            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
-            meta = f.metadata
-            paper = ("" if meta["paper"] is NOT_IN_PAPER else "=" if meta["paper"] == default and
-                     meta["source"] == "paper" else f"`{_toml_value(meta['paper'])}`")
-            meaning = meta["help"].replace("|", "\\|")
-            key = f"{section}.{f.name}"
-            effect = meta["effect"]
-            if key in EXECUTION_IF:
-                effect += f" if {EXECUTION_IF[key][1]}, else rounding"
-            out.append(f"| `{key}` | `{_toml_value(default)}` | {meta['source']} | {paper} | {effect} | {meaning} |")
+        keys = [spec for key, spec in specs.items() if key.startswith(f"{section_name}.")]
+        for spec in keys:
+            paper = ("" if spec.paper is NOT_IN_PAPER else "=" if spec.paper == spec.default and
+                     spec.source == "paper" else f"`{_toml_value(spec.paper)}`")
+            effect = spec.effect
+            if spec.key in EXECUTION_IF:
+                effect += f" if {EXECUTION_IF[spec.key][1]}, else rounding"
+            default, meaning = _toml_value(spec.default), spec.help.replace("|", "\\|")
+            out.append(f"| `{spec.key}` | `{default}` | {spec.source} | {paper} | {effect} | {meaning} |")
+        details = [f"- `{spec.key}`: {spec.details}" for spec in keys if spec.details]
+        out += ["", *details] if details else []
         out.append("")
     return "\n".join(out)
 
