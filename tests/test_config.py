@@ -10,6 +10,7 @@ from fdrl.config import (
     Config,
     deviations,
     hyperparameters_markdown,
+    key_specs,
     load_config,
     settings,
     to_toml,
@@ -197,7 +198,75 @@ def test_help_texts_hold_no_measurements_and_name_only_existing_docs():
     import re
 
     measured = re.compile(r"measured|2-core|this box|quiet box|loaded box|\d(\.\d+)?x\b|\d+ ?ms\b|~?\d+(-\d+)? ?s\b")
-    for s in settings(Config()):
-        assert not measured.search(s.help), (s.key, measured.search(s.help).group())
-        for path in re.findall(r"\b((?:docs|benchmarks|configs)/[\w./-]*\w)", s.help):
-            assert (REPO / path).exists(), (s.key, path)
+    for s in key_specs().values():
+        assert len(s.help) <= 150 and "\n" not in s.help, (s.key, "help is one line; the rest goes to details")
+        for text in (s.help, s.details):
+            assert not measured.search(text), (s.key, measured.search(text).group())
+            for path in re.findall(r"\b((?:docs|benchmarks|configs)/[\w./-]*\w)", text):
+                assert (REPO / path).exists(), (s.key, path)
+
+
+@pytest.mark.parametrize(("override", "needle"), [
+    ("rl.total_steps=-1", "config key rl.total_steps = -1 is below its minimum 1; set an integer >= 1"),
+    ("rl.total_steps=5.0", "rl.total_steps must be an integer, got 5.0"),
+    ("rl.total_steps=99999999999999999999", "does not fit in 64 bits"),
+    ("rl.gamma=nan", "rl.gamma = nan is not a finite number; set a number in [0.0, 1.0]"),
+    ("rl.exploration_noise=inf", "rl.exploration_noise = inf is not a finite number"),
+    ("rl.gamma=true", "rl.gamma must be a number, got True"),
+    ("federation.share_dynamics=1", "federation.share_dynamics must be true or false, got 1"),
+    ("federation.share_dynamics=yes", "federation.share_dynamics must be true or false, got 'yes'"),
+    ("run.seed=false", "run.seed must be an integer, got False"),
+    ("rl.hidden=[64,true]", "rl.hidden must be a list of int"),
+    ("rl.hidden=64,0", "config key rl.hidden = 0 is below its minimum 1"),
+    ("run.device=cudaa", "run.device = 'cudaa' is not one of auto, cpu, cuda (did you mean cuda?)"),
+    ("representation.compile=7", "representation.compile must be a string, got 7"),
+    ("nosection.key=1", "unknown config key nosection.key"),
+    ("rl=1", "unknown config key rl"),
+])
+def test_model_errors_are_one_line_naming_the_key_and_the_fix(override, needle):
+    assert needle in _message([override])
+
+
+def test_values_the_model_accepts():
+    c = load_config("smoke", ["federation.share_dynamics=True", "rl.gamma=1", "representation.encoder_hidden=32,16",
+                              "rl.tasks=[\"reach-v3\"]", "run.address=10.0.0.5:6379"])
+    assert c.federation.share_dynamics is True and c.rl.gamma == 1.0 and isinstance(c.rl.gamma, float)
+    assert c.representation.encoder_hidden == [32, 16] and c.rl.tasks == ["reach-v3"]
+    assert c.run.address == "10.0.0.5:6379"
+    flags = load_config("smoke", {"run.device": "cpu", "run.address": "auto", "rl.seeds": 2})  # the CLI's flags
+    assert (flags.run.device, flags.run.address, flags.rl.seeds) == ("cpu", "auto", 2)
+
+
+def test_assignment_is_validated():
+    from fdrl.config import set_value
+
+    c = Config()
+    with pytest.raises(ValueError):
+        c.rl.total_steps = -1
+    with pytest.raises(ValueError):
+        c.federation.share_dynamics = 1
+    with pytest.raises(ConfigError, match=r"^config key rl.gamma = 2.0 is above its maximum 1.0; set a number <= 1.0$"):
+        set_value(c, "rl.gamma", 2)
+    with pytest.raises(ConfigError, match="did you mean rl.gamma"):
+        set_value(c, "rl.gama", 0.5)
+    set_value(c, "run.tasks", "reach-v3,door-open-v3")
+    assert c.run.tasks == ["reach-v3", "door-open-v3"] and c.rl.gamma == 0.99
+
+
+def test_key_specs_describe_every_key():
+    specs = key_specs()
+    assert list(specs) == valid_keys() and len(specs) == len(settings(Config()))
+    assert {s.annotation for s in specs.values()} <= {int, float, str, bool, list[str], list[int]}
+    steps = specs["rl.total_steps"]
+    assert (steps.annotation, steps.default, steps.min, steps.max, steps.source) == (int, 200_000, 1, None, "paper")
+    assert specs["run.device"].choices == ("auto", "cpu", "cuda") and specs["rl.gamma"].max == 1.0
+    assert specs["rl.hidden"].annotation == list[int] and specs["rl.hidden"].default == [256, 256]
+    assert all(isinstance(s.default, s.annotation if s.annotation in (int, float, str, bool) else list)
+               for s in specs.values())
+    for spec in specs.values():  # every default is valid: a config of the defaults loads key by key
+        assert load_config(None, {spec.key: spec.default}) == Config()
+
+
+def test_toml_of_every_default_reads_back():
+    c = Config()
+    assert load_config(text=to_toml(c)) == c

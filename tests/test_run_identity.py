@@ -8,7 +8,6 @@ every command that trains with one line before anything is written (``fdrl.devic
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import subprocess
 import sys
@@ -18,7 +17,7 @@ import pytest
 import torch
 
 from fdrl.cli import main
-from fdrl.config import EFFECTS, Config, config_changes, load_config, to_toml, valid_keys
+from fdrl.config import EFFECTS, Config, config_changes, key_specs, load_config, to_toml, valid_keys
 from fdrl.devices import resolve_device
 from fdrl.errors import ConfigError
 from fdrl.io import read_json
@@ -171,11 +170,7 @@ def test_every_key_has_an_effect_and_the_known_ones_are_classified():
 
 
 def _effects() -> dict[str, str]:
-    out = {}
-    for section in dataclasses.fields(Config):
-        for f in dataclasses.fields(getattr(Config(), section.name)):
-            out[f"{section.name}.{f.name}"] = f.metadata["effect"]
-    return out
+    return {key: spec.effect for key, spec in key_specs().items()}
 
 
 # ----------------------------------------------------------------------------- through the command

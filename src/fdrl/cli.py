@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -136,22 +135,16 @@ def _resolve(args: argparse.Namespace, warn) -> tuple:
     """The command's config and run directory. On an existing run directory the options apply on top of its
     ``config.toml`` unless ``--preset``/``--config`` is given. A command that trains checks ``run.device`` before
     anything is written (``cuda`` without a GPU stops here, before any collection); ``collect`` uses no device."""
-    from fdrl.config import load_config
+    from fdrl.config import load_config, parse_override
     from fdrl.pipeline import open_run_dir, prepare_run_dir
     from fdrl.progress import RecordingProgress
 
     out = args.out or DEFAULT_OUT
-    extra = list(args.overrides)
-    if getattr(args, "engine", None):
-        extra.append(f"federation.engine={args.engine}")
-    if getattr(args, "device", None):
-        extra.append(f"run.device={args.device}")
-    if getattr(args, "executor", None):
-        extra.append(f"run.executor={args.executor}")
-    if getattr(args, "address", None) is not None:
-        extra.append(f'run.address="{args.address}"')  # a TOML string: HOST:PORT is no TOML literal either way
-    if getattr(args, "storage", None) is not None:
-        extra.append(f"run.storage={json.dumps(args.storage)}")  # (a TOML basic string)
+    extra = dict(parse_override(item) for item in args.overrides)  # then the flags, which win over --set
+    for key, flag in (("federation.engine", "engine"), ("run.device", "device"), ("run.executor", "executor"),
+                      ("run.address", "address"), ("run.storage", "storage")):
+        if getattr(args, flag, None) is not None:
+            extra[key] = getattr(args, flag)
     existing = (out / "config.toml").is_file()
     if args.preset is None and args.config is None and not extra and existing:
         config, layout = open_run_dir(out)
