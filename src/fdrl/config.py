@@ -1,17 +1,6 @@
-"""Typed configuration of every stage, in one place: pydantic models, one per section.
+"""Typed configuration of every stage, in one place: one pydantic model per section, one `param(...)` per key.
 
-Each field is one documented meaning with its default beside it. ``source`` says where the default
-comes from: ``paper`` (a value the F-DRL paper states), ``inferred`` (a value the paper implies without
-stating it, e.g. 40 evaluations from Table 2's numbers; the reasoning is in ``help``), ``literature``
-(from the work cited in ``help``) or ``ours`` (a value the paper leaves open, with the reason in ``help``).
-``paper`` on a field is the paper's value (or, for an algorithm it names, the algorithm as written) where it
-has one; ``deviations`` lists every key of a config whose value differs from it and every key the paper
-leaves open. ``docs/hyperparameters.md`` is generated from these fields (``python -m fdrl.config`` prints
-it) and a test keeps it in sync.
-
-Presets live in ``configs/<name>.toml`` and override the defaults; ``--set section.key=value``
-overrides a preset. Types, ranges, choices and unknown keys are checked by the models (pydantic, also on
-assignment); every ``ValidationError`` becomes a one-line ``ConfigError`` naming the key and the fix.
+What a key's source, paper value and effect mean: ``KEYS_EXPLAINED``, the header of ``docs/hyperparameters.md``.
 """
 
 from __future__ import annotations
@@ -64,6 +53,36 @@ EFFECTS = ("result", "rounding", "execution", "report")
 SOURCES = ("paper", "inferred", "literature", "ours")
 """Where a config key's default comes from (``param``'s ``source``)."""
 INT64_MAX = 2**63 - 1
+"""Integer keys without a maximum stop here: numpy and torch hold them in 64 bits."""
+
+KEYS_EXPLAINED = """\
+Every config key, generated from the fields of `src/fdrl/config.py` by
+`python -m fdrl.config > docs/hyperparameters.md`; a test keeps the two in sync. Override any key with
+`--set section.key=value`; presets in `configs/` change some of them, and `--preset paper` (`configs/paper.toml`)
+is the paper as written. Unknown keys, wrong types, choices and out-of-range values are refused by the model (also
+on assignment) as a one-line `ConfigError` naming the key and the fix.
+
+Source: where the default comes from. **paper** = a value the F-DRL paper states; **inferred** = a value the
+paper implies without stating it; **literature** = from the cited work; **ours** = the paper leaves it open (the
+reasoning, the work or the reason is in the meaning column or the details below each table).
+Paper: the paper's value (or, for an algorithm it names, the algorithm as written) where it differs from our
+default or is not its source (`=` = the default; empty = the paper leaves the key open). `fdrl run` prints the
+deviations of its config from the paper (`deviations`) and the report lists them.
+
+Effect: what changing the key does to a run, and so whether it may change between invocations of one
+run directory (`fdrl run --out R --set KEY=VALUE` on an existing `R`). **result** = changes the results:
+refused (`ConfigError` naming the key, old -> new; rerun with the same options or choose a new `--out`).
+**rounding** = results equal only to float rounding (device, threads, compiled step): accepted with a
+one-line warning. **execution** = bit-identical results (how the run is spread over processes and
+machines, timeouts, checkpoint cadence) and **report** = only what the report shows: accepted silently;
+the last three are never deviations of the method.
+A few execution keys are bit-identical only under a condition (said in the column), else rounding:
+the federation ones group clients into stacks and `representation.compile = auto` decides per stack
+whether to compile; with `run.torch_threads = 0` method workers run one thread, the main process all.
+An accepted change updates the run's `config.toml` (the report shows what ran last) and is recorded
+in `stages/invocations.json`.
+"""
+"""The header of ``docs/hyperparameters.md``: what a key's source, paper value and effect mean."""
 
 
 @dataclass(frozen=True)
@@ -96,21 +115,14 @@ def param(
     effect: str = "result",
     details: str = "",
 ) -> Any:
-    """A config field (a pydantic ``Field``): its default, a one-line meaning, where the default comes from, its range.
+    """A config field (a pydantic ``Field``) carrying its documentation (a ``KeySpec``).
 
-    ``paper``: the value the paper states or fixes by naming an algorithm (TD3 "as written", eq 4 as written,
-    raw states), given wherever it differs from our default or is not the default's source; a
-    ``source="paper"`` field's default is the paper's value. Left out: the paper leaves the key open.
-    ``effect``: what changing the key does to a run's results. ``result`` = changes them; ``rounding`` = equal
-    to float rounding only (device, threads, compiled step); ``execution`` = bit-identical (how a run is spread
-    over processes and machines, timeouts, when it checkpoints; ``EXECUTION_IF`` lists the few that are only under a
-    condition); ``report`` = only what the report shows. ``fdrl.pipeline.prepare_run_dir`` lets every key but a
-    ``result`` one change between invocations of one run directory. ``help``: one line (<= 150 characters);
-    ``details``: the longer explanation, if needed, that only ``docs/hyperparameters.md`` shows.
-
-    Types are strict (no bool from 1, no int from "3"; a float takes an int); a list also takes ``a,b`` (``--set``)
-    and checks ``min``/``max``/``choices`` per item; a bool also takes the words true/false; a float with a range
-    refuses NaN and inf; an int without a maximum stops at 64 bits (numpy and torch).
+    ``source``, ``paper`` and ``effect`` mean what ``KEYS_EXPLAINED`` says; ``paper`` defaults to the default
+    of a ``source="paper"`` key, and left out means the paper leaves the key open. ``help``: one line (<= 150
+    characters); ``details``: the longer explanation, where one is needed, that only ``docs/hyperparameters.md``
+    shows. Types are strict (no bool from 1, no int from "3"; a float takes an int); a list also takes ``a,b``
+    (``--set``) and checks ``min``/``max``/``choices`` per item; a bool also takes the words true/false; a float
+    with a range refuses NaN and inf; an int without a maximum stops at 64 bits (numpy and torch).
     """
     if effect not in EFFECTS:
         raise ValueError(f"effect {effect!r} is not one of {EFFECTS}")
@@ -488,11 +500,15 @@ class Config:
     report: ReportSection = Field(default_factory=ReportSection)
 
 
+def _did_you_mean(word: str, options: Iterable[Any]) -> str:
+    nearest = difflib.get_close_matches(word, [str(o) for o in options], n=1)
+    return f" (did you mean {nearest[0]}?)" if nearest else ""
+
+
 def check_method(method: str, allowed: tuple[str, ...] = METHODS, stage: str = "training") -> str:
     """``method`` if ``stage`` knows it (``allowed``), else a one-line ``ConfigError`` naming the nearest valid one."""
     if method not in allowed:
-        nearest = difflib.get_close_matches(method, allowed, n=1)
-        hint = f" (did you mean {nearest[0]}?)" if nearest else ""
+        hint = _did_you_mean(method, allowed)
         raise ConfigError(f"method {method!r} has no {stage} stage{hint}; choose one of {', '.join(allowed)}")
     return method
 
@@ -576,7 +592,6 @@ def format_value(value: Any) -> str:
     return repr(value) if value is NOT_IN_PAPER else _toml_value(value)
 
 
-
 # ----------------------------------------------------------------------------- the keys
 
 
@@ -636,8 +651,7 @@ def _config_error(exc: ValidationError, section_name: str = "") -> ConfigError:
     if kind == "finite_number":
         return ConfigError(f"{key} = {value!r} is not a finite number; set {what} in [{spec.min}, {spec.max}]")
     if kind == "not_a_choice":
-        nearest = difflib.get_close_matches(str(value), list(map(str, spec.choices or ())), n=1)
-        hint = f" (did you mean {nearest[0]}?)" if nearest else ""
+        hint = _did_you_mean(str(value), spec.choices or ())
         return ConfigError(f"{key} = {value!r} is not one of {', '.join(map(str, spec.choices or ()))}{hint}")
     if is_list:
         return ConfigError(f"{key} must be a list of {item.__name__}, got {error['input']!r}; write e.g. "
@@ -693,8 +707,6 @@ def _check_consistency(config: Config) -> None:
                           "(one training and one validation episode)")
 
 
-
-
 def available_presets() -> list[str]:
     return sorted(p.stem for p in CONFIG_DIR.glob("*.toml"))
 
@@ -715,9 +727,8 @@ def load_config(
         path = CONFIG_DIR / f"{preset}.toml"
         if not path.is_file():
             presets = available_presets()
-            nearest = difflib.get_close_matches(preset, presets, n=1)
-            hint = f" (did you mean {nearest[0]}?)" if nearest else ""
-            raise ConfigError(f"unknown preset {preset!r}{hint}; valid presets: {', '.join(presets)}")
+            raise ConfigError(f"unknown preset {preset!r}{_did_you_mean(preset, presets)}; valid presets: "
+                              f"{', '.join(presets)}")
         file = path
     if file is not None:
         _merge(data, read_toml(file), str(file))
@@ -842,35 +853,7 @@ def config_changes(old: Config, new: Config) -> list[Change]:
 
 def hyperparameters_markdown() -> str:
     """The table of every config key, default, source and meaning (``docs/hyperparameters.md``)."""
-    out = [
-        "# Hyperparameters",
-        "",
-        "Generated from `src/fdrl/config.py` by `python -m fdrl.config > docs/hyperparameters.md`;",
-        "a test keeps the two in sync. Source: **paper** = a value the F-DRL paper states; **inferred** = a",
-        "value the paper implies without stating it (the reasoning is in the meaning column or the details",
-        "below each table); **literature** = from the cited work; **ours** = the paper leaves it open, the",
-        "reason is in the meaning column or the details.",
-        "Paper: the paper's value where it differs from our default or is not its source (`=` = the default;",
-        "empty = the paper leaves the key open). Effect: what changing the key does to a run: **result** =",
-        "changes results; **rounding** = float rounding only; **execution** = bit-identical; **report** = only",
-        "what the report shows (the last three are never deviations of the method).",
-        "`fdrl run` prints the deviations of its config from the paper and the report lists them;",
-        "`--preset paper` (`configs/paper.toml`) is the paper as written.",
-        "Override any key with `--set section.key=value`; presets in `configs/` change some of them.",
-        "",
-        "Effect: what changing the key does to a run, and so whether it may change between invocations of one",
-        "run directory (`fdrl run --out R --set KEY=VALUE` on an existing `R`). **result** = changes the results:",
-        "refused (`ConfigError` naming the key, old -> new; rerun with the same options or choose a new `--out`).",
-        "**rounding** = results equal only to float rounding (device, threads, compiled step): accepted with a",
-        "one-line warning. **execution** = bit-identical results (how the run is spread over processes and",
-        "machines, timeouts, checkpoint cadence) and **report** = only what the report shows: accepted silently.",
-        "A few execution keys are bit-identical only under a condition (said in the column), else rounding:",
-        "the federation ones group clients into stacks and `representation.compile = auto` decides per stack",
-        "whether to compile; with `run.torch_threads = 0` method workers run one thread, the main process all.",
-        "An accepted change updates the run's `config.toml` (the report shows what ran last) and is recorded",
-        "in `stages/invocations.json`.",
-        "",
-    ]
+    out = ["# Hyperparameters", "", KEYS_EXPLAINED]
     specs = key_specs()
     for section_name, cls in _sections().items():
         out += [f"## `{section_name}`", "", (cls.__doc__ or "").strip(), "",
