@@ -136,10 +136,10 @@ def param(
         info.metadata += [BeforeValidator(_as_list), AfterValidator(lambda v: [_check_item(meta, x) for x in v])]
     else:
         bounds: dict[str, Any] = {"ge": min, "le": max}
-        if isinstance(default, float):
+        if isinstance(default, (int, float)) and not isinstance(default, bool):
             bounds["allow_inf_nan"] = min is None and max is None
-        elif isinstance(default, int) and not isinstance(default, bool):
-            bounds = {"ge": -INT64_MAX - 1 if min is None else min, "le": INT64_MAX if max is None else max}
+        if isinstance(default, int) and not isinstance(default, bool):
+            bounds.update(ge=-INT64_MAX - 1 if min is None else min, le=INT64_MAX if max is None else max)
         info = Field(default, strict=True, **bounds)
         if isinstance(default, bool):
             info.metadata.append(BeforeValidator(_bool_word))
@@ -522,15 +522,10 @@ def downstream_tasks(config: Config) -> list[str]:
 
 
 @dataclass(frozen=True)
-class Setting:
-    """One config key in force, beside the paper's value for it (``NOT_IN_PAPER`` where it has none)."""
+class Setting(KeySpec):
+    """One config key in force: its ``KeySpec`` (``paper`` is ``NOT_IN_PAPER`` where the paper has none) and value."""
 
-    key: str
-    value: Any
-    paper: Any
-    source: str
-    effect: str
-    help: str
+    value: Any = None
 
     @property
     def of_the_method(self) -> bool:
@@ -571,7 +566,7 @@ def settings(config: Config) -> list[Setting]:
     for key, spec in key_specs().items():
         section_name, _, name = key.partition(".")
         value = _effective(config, key, getattr(getattr(config, section_name), name))
-        out.append(Setting(key, value, spec.paper, spec.source, spec.effect, spec.help))
+        out.append(Setting(**vars(spec), value=value))
     return out
 
 
