@@ -87,7 +87,10 @@ in `stages/invocations.json`.
 
 @dataclass(frozen=True)
 class KeySpec:
-    """One config key as its field declares it (``param``'s arguments, kept in the pydantic ``FieldInfo``)."""
+    """One config key as its field declares it (``param``'s arguments, kept in the pydantic ``FieldInfo``).
+
+    ``min``, ``max`` and ``choices`` bound each item of a list key; an int key without ``max`` stops at
+    ``INT64_MAX`` (and without ``min`` at ``-INT64_MAX - 1``)."""
 
     key: str
     annotation: Any
