@@ -111,6 +111,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--paper", type=Path, default=None,
                    help="the paper's Table 2 as CSV (default results/paper/table2.csv)")
 
+    p = sub.add_parser("diagnose", help="representation health of every pretrained (method, seed, client), held out: "
+                       "input scale, spread, F_phi vs trivial, wrong-action loss vs chance, client encoders, weights")
+    p.add_argument("run_dir", type=Path, help="a run directory or a committed study laid out as one (results/table2)")
+    p.add_argument("--out", type=Path, default=None, help="where to write diagnose.md and its CSVs "
+                   "(default RUN_DIR/diagnose)")
+    p.add_argument("--data-cache", type=Path, default=None, metavar="DIR",
+                   help="where to collect held-out datasets a run directory lacks (default ~/.cache/fdrl/datasets)")
+
     p = sub.add_parser("study", help="a study in chunks (e.g. --preset table2): run the chunks the committed results "
                        "tree lacks, exporting each as it finishes")
     _add_config_options(p, with_out=False)
@@ -199,6 +207,8 @@ def _main(args: argparse.Namespace, console, error_console=None) -> int:
         path = write_study_readme(args.run_dir or args.out or DEFAULT_OUT, args.paper or PAPER_TABLE)
         console.print(f"study README written: {path}")
         return 0
+    if args.command == "diagnose":
+        return _diagnose(args, console)
     if args.command == "report":
         run_dir = args.run_dir or args.out or DEFAULT_OUT
         config, layout = pipeline.open_run_dir(run_dir)
@@ -298,6 +308,28 @@ def _study(args: argparse.Namespace, console) -> int:
     skipped = f" ({', '.join(waiting)})" if waiting else ""
     console.print(f"ran {len(ran)} chunk(s); {len(waiting)} not run now{skipped}; README: {results / 'README.md'}",
                   soft_wrap=True)
+    return 0
+
+
+def _diagnose(args: argparse.Namespace, console) -> int:
+    """`fdrl diagnose`: write RUN_DIR/diagnose (or --out) and print its verdict summary."""
+    from rich.table import Table
+
+    from fdrl import pipeline
+    from fdrl.diagnose.files import summary_rows
+
+    config, layout = pipeline.open_run_dir(args.run_dir)
+    _set_threads(config.run.torch_threads)
+    with RichProgress(console) as progress:
+        diagnosis, paths = pipeline.diagnose(config, layout, args.out, args.data_cache, progress)
+    table = Table(title=f"fdrl diagnose {layout.root}", title_justify="left")
+    for column in ("method", "check", "unhealthy", "verdicts (count)"):
+        table.add_column(column)
+    for r in summary_rows(diagnosis):
+        table.add_row(r["method"], r["check"], f"{r['unhealthy']} of {r['of']}", r["verdicts"])
+    console.print(table)
+    console.print(f"{len(diagnosis.clients)} (method, seed, client) pairs in {diagnosis.seconds:.1f} s; written: "
+                  f"{paths['markdown']} (and CSVs beside it)", soft_wrap=True)
     return 0
 
 

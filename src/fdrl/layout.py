@@ -12,6 +12,7 @@ RUN_DIR/
     clients/<client>/                 Flower clients' own resume files
   rl/<method>/<task>/seed<k>/results.csv          method, task, seed, step, success, return
   rl/<method>/checkpoint.safetensors  every agent of the method: networks, Adam, buffers, RNGs, results
+  diagnose/                           diagnose.md, diagnose*.csv: representation health (`fdrl diagnose`)
   report/                             index.md, index.html, summary.json, figures/*.png, tables/*.csv|md
   tensorboard/                        event files for `tensorboard --logdir RUN_DIR`
   stages/<stage>.done                 completion markers (pretrain-<method>, train-<method>, report)
@@ -64,6 +65,11 @@ class RunLayout:
 
     def rl(self, method: str, task: str, seed: int) -> Path:
         return self.root / "rl" / method / task / f"seed{seed}"
+
+    @property
+    def diagnose(self) -> Path:
+        """``fdrl diagnose``'s tables (``fdrl.diagnose.files``)."""
+        return self.root / "diagnose"
 
     @property
     def report(self) -> Path:

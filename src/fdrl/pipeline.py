@@ -204,6 +204,36 @@ def report(config: Config, layout: RunLayout, progress: Progress = NULL_PROGRESS
     return path
 
 
+def diagnose(config: Config, layout: RunLayout, out: Path | None = None, cache: Path | None = None,
+             progress: Progress = NULL_PROGRESS):
+    """``fdrl diagnose``: the representation health of every pretrained (method, seed, client), written to
+    ``out`` (default ``RUN_DIR/diagnose``); returns the ``Diagnosis`` and the written paths."""
+    from fdrl.diagnose.files import write_diagnosis
+    from fdrl.diagnose.run_dir import diagnose as diagnose_run
+
+    clock = StageClock()
+    diagnosis = diagnose_run(config, layout, cache, progress)
+    paths = write_diagnosis(diagnosis, out or layout.diagnose, layout.root)
+    if out is None:
+        write_text(layout.stage_marker("diagnose"), diagnose_inputs(layout) + "\n")
+        clock.record(layout, "diagnose", accumulate=False)
+    return diagnosis, paths
+
+
+def diagnose_inputs(layout: RunLayout) -> str:
+    """A hash of the files ``diagnose`` reads in the run directory (encoder files and round logs)."""
+    from fdrl.evaluation.report import files_fingerprint
+
+    return files_fingerprint(layout.root, [*layout.root.glob("pretrain/*/seed*/encoders/*.safetensors"),
+                                           *layout.root.glob("pretrain/*/seed*/rounds/round_*.json")])
+
+
+def diagnose_is_current(layout: RunLayout) -> bool:
+    """True when ``RUN_DIR/diagnose`` was written from the run's current encoders and round logs."""
+    marker = layout.stage_marker("diagnose")
+    return marker.is_file() and marker.read_text().strip() == diagnose_inputs(layout)
+
+
 @dataclass(frozen=True)
 class StageResult:
     """One step of ``run_all``: its name, whether it did work now, and its wall time in this call."""

@@ -22,13 +22,16 @@ from fdrl.evaluation import plots, tables
 from fdrl.evaluation.paper import CELL_NOTE, HEADER, PAPER_TABLE, comparison, read_paper_table, tolerance_text
 from fdrl.evaluation.results import FinalFit, Rounds, load_curves, load_final_fit, load_rounds
 from fdrl.federation.seeds import pretrain_seeds
-from fdrl.io import read_json, write_json, write_text
+from fdrl.io import read_csv, read_json, write_json, write_text
 from fdrl.layout import RunLayout
 from fdrl.progress import NULL_PROGRESS, Progress
 
 PACKAGES = ("fdrl", "torch", "numpy", "metaworld", "mujoco", "gymnasium", "minari", "flwr", "ray", "rliable",
             "matplotlib", "safetensors")
 _STAGE_ORDER = ("collect", "pretrain", "train", "report")
+DIAGNOSE_FILES = ("diagnose_summary.csv", "diagnose.md")
+DIAGNOSE_COLUMNS = ("method", "check", "unhealthy", "of", "verdicts", "example", "threshold")
+"""What the report reads of ``fdrl diagnose``'s output in ``RUN_DIR/diagnose`` (``fdrl.diagnose.files.FILES``)."""
 WEIGHT_METHODS = ("fdrl", "fedavg")
 """Methods shown in the Fig. 5 analogue: ours and FedAvg for contrast (centralized has no aggregation)."""
 
@@ -82,8 +85,13 @@ def inputs_fingerprint(layout: RunLayout) -> str:
     """A hash of every file the report reads (name, size, mtime): it changes whenever a stage writes."""
     root = layout.root
     paths = [layout.config, *root.glob("rl/*/*/seed*/results.csv"), *root.glob("pretrain/*/seed*/rounds/round_*.json"),
-             *root.glob("pretrain/*/seed*/final_fit.json"),
+             *root.glob("pretrain/*/seed*/final_fit.json"), *(layout.diagnose / name for name in DIAGNOSE_FILES),
              *(p for p in root.glob("stages/*.done") if p != layout.stage_marker("report"))]
+    return files_fingerprint(root, paths)
+
+
+def files_fingerprint(root: Path, paths: list[Path]) -> str:
+    """A hash of the names (relative to ``root``), sizes and mtimes of those of ``paths`` that exist."""
     digest = hashlib.sha256()
     for path in sorted(p for p in paths if p.is_file()):
         stat = path.stat()
@@ -218,7 +226,7 @@ def _sections(config: Config, layout: RunLayout, data: ReportData) -> list[Secti
     overview.text("Completed stages: " + (", ".join(f"`{d}`" for d in data.done) if data.done else "none yet") + ".")
     return [overview, _deviations_section(config), _table2_section(config, data), _paper_section(config, data),
             _aggregate_section(config, data), _fig4_section(config, layout), _fig5_section(layout, data),
-            _representation_section(config, data), _losses_section(data), _cost_section(data),
+            _representation_section(config, data), _health_section(layout), _losses_section(data), _cost_section(data),
             *_closing_sections(config, layout)]
 
 
@@ -366,6 +374,23 @@ def _representation_section(config: Config, data: ReportData) -> Section:
     section.table(tables.final_fit_cells(data.fit_rows) if data.fit_rows
                   else (["Status"], [["no final-fit records (final_fit.json) yet"]]))
     return section
+
+
+def _health_section(layout: RunLayout) -> Section:
+    """``fdrl diagnose``'s verdict summary, read from ``RUN_DIR/diagnose/diagnose_summary.csv``."""
+    section = Section("Representation health (`fdrl diagnose`)")
+    path = layout.diagnose / DIAGNOSE_FILES[0]
+    if not path.is_file():
+        return section.text(f"Not diagnosed yet: `fdrl diagnose {layout.root}` writes `diagnose/` after pretraining "
+                            "(`fdrl run` does it on its own).")
+    rows = read_csv(path, DIAGNOSE_COLUMNS, f"; rerun `fdrl diagnose {layout.root}`")
+    section.text("Per (method, seed, client) on held-out data: input scale against the state's, within-task spread, "
+                 "F_phi against the trivial predictor, the wrong-action loss against its chance value and its ties; "
+                 "per (method, seed): how different the clients' exported encoders are and the effective clients "
+                 "per round. Full tables and the thresholds' reasons: `diagnose/diagnose.md`.")
+    return section.table((["Method", "Check", "Unhealthy", "Verdicts (count)", "Example (first unhealthy)",
+                           "Threshold"], [[tables.label(r["method"]), r["check"], f"{r['unhealthy']} of {r['of']}",
+                                           r["verdicts"], r["example"], r["threshold"]] for r in rows]))
 
 
 def _losses_section(data: ReportData) -> Section:

@@ -1,0 +1,173 @@
+"""``fdrl diagnose`` over one run directory (or a committed study laid out as one, e.g. ``results/table2``).
+
+For every pretrained (method, seed, client) with an exported encoder file it pushes the client's held-out
+(validation) rows through the pair and computes ``fdrl.diagnose.metrics``; per (method, seed) it compares the
+clients' encoders and reads the effective clients of every round from the round logs; every number gets a
+verdict (``fdrl.diagnose.verdicts``). Centralized's clients are the tasks: its one pooled encoder is published to
+every task's path and diagnosed on each task's states.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from fdrl.config import PRETRAIN_METHODS, Config
+from fdrl.data import Transitions
+from fdrl.diagnose import metrics, verdicts
+from fdrl.diagnose.loading import Embeddings, held_out, load_embeddings
+from fdrl.errors import DataError
+from fdrl.evaluation.metrics import effective_clients
+from fdrl.evaluation.results import Rounds, load_rounds
+from fdrl.layout import RunLayout
+from fdrl.progress import NULL_PROGRESS, Progress
+from fdrl.representation.local_training import derangement
+
+DERANGEMENT_SEED = 28
+"""Seeds the wrong actions of the held-out rows (with run.seed and the task's index): every method and seed of a
+task meets the same wrong actions."""
+
+
+@dataclass
+class Diagnosis:
+    """What ``diagnose`` found: one row per (method, seed, client), one per (method, seed), every verdict."""
+
+    clients: list[dict] = field(default_factory=list)
+    seeds: list[dict] = field(default_factory=list)
+    verdicts: list[dict] = field(default_factory=list)
+    data_source: str = ""
+    seconds: float = 0.0
+
+
+def pretrained(layout: RunLayout) -> dict[tuple[str, int], list[str]]:
+    """Every (method, seed) whose encoders directory holds encoder files, with the tasks they serve."""
+    found = {}
+    for method in PRETRAIN_METHODS:
+        for directory in layout.pretrain_method(method).glob("seed*"):
+            match = re.fullmatch(r"seed(\d+)", directory.name)
+            tasks = sorted(p.stem for p in (directory / "encoders").glob("*.safetensors"))
+            if match and tasks:
+                found[(method, int(match.group(1)))] = tasks
+    return dict(sorted(found.items(), key=lambda kv: (PRETRAIN_METHODS.index(kv[0][0]), kv[0][1])))
+
+
+def _tensor(x: np.ndarray) -> torch.Tensor:
+    return torch.as_tensor(np.ascontiguousarray(x), dtype=torch.float32)
+
+
+def wrong_action_settings(config: Config) -> tuple[str, int]:
+    """``representation.wrong_action_form`` and ``wrong_action_count`` (K): eq 7 as written with one wrong action
+    where the config has no such keys."""
+    cfg = config.representation
+    form = getattr(cfg, "wrong_action_form", "paper")
+    return form, (int(getattr(cfg, "wrong_action_count", 1)) if form != "paper" else 1)
+
+
+@torch.no_grad()
+def client_numbers(pair: Embeddings, split: Transitions, config: Config, wrong: np.ndarray) -> dict[str, float]:
+    """Every per-client number of one pair on one held-out split; ``wrong`` [K, B] the wrong actions' rows."""
+    rep = config.representation
+    form, _ = wrong_action_settings(config)
+    s, s_next, a = _tensor(split.observations), _tensor(split.next_observations), _tensor(split.actions)
+    z, z_next = pair.z(s), pair.z(s_next)
+    z_pred = pair.z_sa(z, a)
+    z_wrong = torch.stack([pair.z_sa(z, a[torch.as_tensor(rows)]) for rows in wrong])
+    origin = z if rep.wrong_action_cosine == "displacement" else None
+    held = metrics.wrong_action_heldout(z_pred, z_wrong, z_next, form, rep.contrastive_temperature,
+                                        rep.contrastive_eps, origin)
+    return (metrics.input_scale(s, z, z_pred) | metrics.within_task_spread(z)
+            | metrics.dynamics_ratio(z, z_pred, z_next) | {f"wrong_action_{k}": v for k, v in held.items()})
+
+
+def _round_client(rounds: Rounds, task: str) -> str | None:
+    """The round logs' client of ``task``: itself, or the one pooled client of centralized."""
+    if task in rounds.clients:
+        return task
+    return rounds.clients[0] if len(rounds.clients) == 1 else None
+
+
+def _train_losses(rounds: Rounds, client: str | None) -> list[float]:
+    """The round logs' wrong-action loss of ``client`` per round (the mean over its local epochs; NaN: not logged)."""
+    series = rounds.losses.get(client or "", {}).get("wrong_action")
+    return [] if series is None else [float(v) for v in series]
+
+
+def _add(diagnosis: Diagnosis, method: str, seed: int, client: str, verdict: verdicts.Verdict) -> None:
+    diagnosis.verdicts.append({"method": method, "seed": seed, "client": client, "check": verdict.check,
+                               "status": verdict.status, "verdict": verdict.text, "threshold": verdict.threshold})
+
+
+def _diagnose_seed(config: Config, layout: RunLayout, method: str, seed: int, tasks: list[str],
+                   splits: dict[str, Transitions], diagnosis: Diagnosis) -> None:
+    form, count = wrong_action_settings(config)
+    chance = metrics.wrong_action_chance(form, count, config.representation.contrastive_eps if form == "paper" else 0)
+    label = verdicts.chance_name(form, count)
+    rounds = load_rounds(layout, method, seed)
+    last_round = rounds.rounds[-1] if rounds.rounds else None
+    pairs = {task: load_embeddings(layout, method, seed, task) for task in tasks}
+    differences = metrics.encoder_differences([p.encoder_params for p in pairs.values()])
+    for i, task in enumerate(tasks):
+        task_index = list(config.run.tasks).index(task) if task in config.run.tasks else i
+        rng = np.random.default_rng([DERANGEMENT_SEED, config.run.seed, task_index])
+        wrong = np.stack([derangement(len(splits[task]), rng) for _ in range(count)])
+        row = {"method": method, "seed": seed, "client": task, "rows": len(splits[task])}
+        row |= client_numbers(pairs[task], splits[task], config, wrong)
+        train = _train_losses(rounds, _round_client(rounds, task))
+        since = metrics.chance_since(rounds.rounds, train, chance, verdicts.CHANCE_TOLERANCE) if train else None
+        row |= {"wrong_action_form": form, "wrong_action_count": count, "wrong_action_chance": chance,
+                "train_wrong_action_last": train[-1] if train else math.nan,
+                "train_wrong_action_chance_since": since if since is not None else "",
+                **{f"encoder_{k}": v for k, v in differences[i].items()}}
+        diagnosis.clients.append(row)
+        for verdict in (verdicts.scale_verdict(row["z_scale"], row["z_sa_scale"]),
+                        verdicts.spread_verdict(row["z_std"], row["z_spread"]),
+                        verdicts.dynamics_verdict(row["mse_ratio"]),
+                        verdicts.wrong_action_verdict(row["wrong_action_loss"], chance, label, since, last_round,
+                                                      row["train_wrong_action_last"]),
+                        verdicts.ties_verdict(row["wrong_action_ties"], row["wrong_action_accuracy"])):
+            _add(diagnosis, method, seed, task, verdict)
+    n_clients = len(rounds.clients) if rounds.clients else len(tasks)
+    eff = effective_clients(rounds.weights) if rounds.weights is not None else np.array([math.nan])
+    identical = max(int(d["identical"]) for d in differences) + 1 if differences else 0  # the largest group
+    distance = max((d["relative_distance"] for d in differences), default=math.nan)
+    seed_row = {"method": method, "seed": seed, "clients": n_clients, "rounds": len(rounds.rounds),
+                "encoders_identical": identical,
+                "encoder_max_relative_distance": distance,
+                "encoder_max_abs_diff": max((d["max_abs_diff"] for d in differences), default=math.nan),
+                "effective_clients_last": float(eff[-1]), "effective_clients_min": float(np.min(eff)),
+                "effective_clients_max": float(np.max(eff))}
+    diagnosis.seeds.append(seed_row)
+    for verdict in (verdicts.encoders_verdict(method, len(tasks), seed_row["encoders_identical"],
+                                              0.0 if math.isnan(distance) else distance,
+                                              config.federation.global_mix),
+                    verdicts.weights_verdict(method, n_clients, seed_row["effective_clients_last"],
+                                             seed_row["effective_clients_min"])):
+        _add(diagnosis, method, seed, "all", verdict)
+
+
+def diagnose(config: Config, layout: RunLayout, cache: Path | None = None,
+             progress: Progress = NULL_PROGRESS) -> Diagnosis:
+    """Diagnose every pretrained (method, seed, client) of the run directory; a one-line ``DataError`` if it has
+    no exported encoders. Held-out data: ``fdrl.diagnose.loading.held_out`` (``cache`` for collected datasets)."""
+    start = time.perf_counter()
+    found = pretrained(layout)
+    if not found:
+        raise DataError(f"{layout.root} has no pretrained encoders (no pretrain/<method>/seed<k>/encoders/"
+                        f"*.safetensors); run `fdrl pretrain --out {layout.root}` (or `fdrl run`) first")
+    order = {t: i for i, t in enumerate(config.run.tasks)}
+    found = {key: sorted(ts, key=lambda t: (order.get(t, len(order)), t)) for key, ts in found.items()}
+    tasks = list(dict.fromkeys(t for ts in found.values() for t in ts))
+    splits, source = held_out(config, layout, tasks, cache, progress)
+    diagnosis = Diagnosis(data_source=source)
+    progress.start("diagnose", len(found))
+    for (method, seed), method_tasks in found.items():
+        _diagnose_seed(config, layout, method, seed, method_tasks, splits, diagnosis)
+        progress.advance("diagnose")
+    diagnosis.seconds = time.perf_counter() - start
+    return diagnosis
