@@ -266,7 +266,7 @@ class RunSummary:
 
 def run_all(config: Config, layout: RunLayout, progress: Progress = NULL_PROGRESS) -> RunSummary:
     """Every stage for every method in ``config.run.methods``: collect, pretrain (fdrl, fedavg, centralized),
-    train (all methods), report. Skips what is complete, resumes what was interrupted (each stage resumes
+    diagnose (``fdrl diagnose`` of the pretrained encoders, when they changed), train (all methods), report. Skips what is complete, resumes what was interrupted (each stage resumes
     from its own files), and rewrites the report only if an input changed since it was written. With
     ``run.executor = ray`` the pretrain and train stages are Ray tasks (``fdrl.ray_executor``), reported in the
     order they finish; collect and report run here."""
@@ -279,6 +279,12 @@ def run_all(config: Config, layout: RunLayout, progress: Progress = NULL_PROGRES
     methods = list(config.run.methods)
     summary = RunSummary()
 
+    def diagnose_if_stale() -> bool:
+        if not any(m in PRETRAIN_METHODS for m in methods) or diagnose_is_current(layout):
+            return False
+        diagnose(config, layout, progress=progress)
+        return True
+
     def write_report_if_stale() -> bool:
         if report_is_current(layout):
             summary.report = layout.report / "index.html"
@@ -286,7 +292,7 @@ def run_all(config: Config, layout: RunLayout, progress: Progress = NULL_PROGRES
         summary.report = report(config, layout, progress)
         return True
 
-    total = len(steps) + len(methods) + 1
+    total = len(steps) + len(methods) + 2
     progress.start("run: all stages", total)
 
     def finished(name: str, did: bool, seconds: float) -> None:
@@ -307,9 +313,11 @@ def run_all(config: Config, layout: RunLayout, progress: Progress = NULL_PROGRES
             pretrain_methods = [m for m in methods if m in PRETRAIN_METHODS]
             for stage, did, seconds in run_stages(config, layout, pretrain_methods, methods, progress):
                 finished(stage, did, seconds)  # in the order the tasks finish
+        run_step("diagnose", diagnose_if_stale)
     else:
         for name, step in steps:
             run_step(name, step)
+        run_step("diagnose", diagnose_if_stale)  # the representations' health, before any RL
         for method, did, seconds in train_all(config, layout, methods, progress):  # several methods at once
             finished(f"train/{method}", did, seconds)
     run_step("report", write_report_if_stale)

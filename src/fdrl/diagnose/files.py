@@ -43,7 +43,7 @@ def summary_rows(diagnosis: Diagnosis) -> list[dict]:
         where = f"seed {example['seed']}" + ("" if example["client"] == "all" else f", {example['client']}")
         rows.append({"method": method, "check": check, "unhealthy": counts["unhealthy"], "ok": counts["ok"],
                      "n/a": counts["n/a"], "of": len(vs),
-                     "verdicts": "; ".join(f"{kind} {n}" for kind, n in kinds.most_common()),
+                     "verdicts": "; ".join(f"{kind} ({n})" for kind, n in kinds.most_common()),
                      "example": f"{example['verdict']} ({where})", "threshold": example["threshold"]})
     return rows
 

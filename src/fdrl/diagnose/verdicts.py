@@ -116,6 +116,9 @@ def wrong_action_verdict(loss: float, chance: float, chance_label: str, since: i
         return Verdict("wrong-action loss", False, f"inactive: loss = {chance_label} ± {CHANCE_TOLERANCE:g}{logged}",
                        threshold)
     ratio = loss / chance
+    if loss > chance:
+        return Verdict("wrong-action loss", False, f"above chance: loss {loss:.4g} = {ratio:.3f} x {chance_label}"
+                       f"{logged}", threshold)
     if ratio < ACTIVE_FRACTION:
         return Verdict("wrong-action loss", True, f"acts: loss {loss:.4g} = {ratio:.2f} x {chance_label}", threshold)
     return Verdict("wrong-action loss", False, f"weak: loss {loss:.4g} = {ratio:.3f} x {chance_label}{logged}",
