@@ -266,10 +266,10 @@ class RunSummary:
 
 def run_all(config: Config, layout: RunLayout, progress: Progress = NULL_PROGRESS) -> RunSummary:
     """Every stage for every method in ``config.run.methods``: collect, pretrain (fdrl, fedavg, centralized),
-    diagnose (``fdrl diagnose`` of the pretrained encoders, when they changed), train (all methods), report. Skips what is complete, resumes what was interrupted (each stage resumes
-    from its own files), and rewrites the report only if an input changed since it was written. With
-    ``run.executor = ray`` the pretrain and train stages are Ray tasks (``fdrl.ray_executor``), reported in the
-    order they finish; collect and report run here."""
+    diagnose (``fdrl diagnose`` of the pretrained encoders, when they changed), train (all methods), report. Skips
+    what is complete, resumes what was interrupted (each stage resumes from its own files), and rewrites the report
+    only if an input changed since it was written. With ``run.executor = ray`` the pretrain and train stages are Ray
+    tasks (``fdrl.ray_executor``), reported in the order they finish; collect, diagnose and report run here."""
     from fdrl.evaluation.report import report_is_current
 
     resolve_device(config.run.device)  # cuda without a GPU: one ConfigError before anything is collected
