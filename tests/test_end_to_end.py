@@ -50,7 +50,11 @@ def test_smoke_run_writes_every_report_file(smoke_run):
     assert {w["method"] for w in summary["aggregation"]} >= {"fdrl", "fedavg"}
     assert all(w["rounds"] == config.federation.rounds for w in summary["aggregation"])
     timing = json.loads((smoke_run / "stages" / "timing.json").read_text())
-    assert {"collect", "pretrain/fdrl", "train/raw", "report"} <= set(timing)
+    assert {"collect", "pretrain/fdrl", "diagnose", "train/raw", "report"} <= set(timing)
+    # fdrl diagnose after pretraining: every pretrained (method, client), and the report's section from its CSV
+    with open(smoke_run / "diagnose" / "diagnose.csv", newline="") as fh:
+        diagnosed = {(r["method"], r["client"]) for r in csv.DictReader(fh)}
+    assert diagnosed == {(m, t) for m in pretrained for t in config.run.tasks}
     # CPU time per stage, also for the train stages that ran in worker processes (rl.parallel_methods)
     cost = json.loads((smoke_run / "stages" / "cost.json").read_text())
     assert set(cost) == set(timing)
@@ -62,6 +66,7 @@ def test_smoke_run_writes_every_report_file(smoke_run):
     html = (report / "index.html").read_text()
     assert html.count("data:image/png;base64,") == len(list((report / "figures").glob("*.png")))
     assert "## Deviations from the paper" in (report / "index.md").read_text()
+    assert "| F-DRL (ours) | F_phi vs trivial |" in md.split("## Representation health (`fdrl diagnose`)")[1]
     assert any((smoke_run / "tensorboard").rglob("events.out.tfevents.*"))
 
 

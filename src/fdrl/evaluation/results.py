@@ -66,7 +66,7 @@ DIAGNOSTICS = ("val_mse_ratio", "val_wrong_action_accuracy", "val_dynamics", "va
 """Held-out F_phi diagnostics per client in the round logs and ``final_fit.json``: eq 6 of F_phi over that of
 the trivial predictor z(s') ~ z(s) (< 1: F_phi predicts better), the fraction of pairs where the true action's
 prediction is closer (cosine) to z(s') than a permuted one's (eq 7; 0.5 = chance; a tie counts as a miss, and
-float32 cosines of latents far from the origin tie often: benchmarks/embedding_scale.py), both MSEs, and z's std."""
+float32 cosines of latents far from the origin tie often: `fdrl diagnose` counts the ties), both MSEs, and z's std."""
 
 
 @dataclass

@@ -176,7 +176,7 @@ def study_readme(results: Path, paper_table: Path = PAPER_TABLE) -> str:
         lines += ["Held-out (validation split) MSE of z(s, a) = F_phi(z(s), a) against z(s'), divided by that of the "
                   "trivial predictor z(s') ~ z(s) (below 1: F_phi beats it), and the wrong-action accuracy (0.5 = "
                   "chance; a float32 tie of the two cosines counts as a miss, so large latents push it below 0.5: "
-                  "`benchmarks/embedding_scale.py` counts the ties), for the exported pair before and after the "
+                  "`fdrl diagnose` counts the ties), for the exported pair before and after the "
                   "final F_phi fit (`representation.final_dynamics_epochs`).", "",
                   tables.markdown_table(tables.final_fit_cells(tables.final_fit_table(fits))), ""]
     else:

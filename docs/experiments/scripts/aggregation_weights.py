@@ -6,7 +6,7 @@ weight vector and the Spearman rank correlation of consecutive weight vectors (1
 ``--temperatures`` it also recomputes, from each round's logged scores, the weights other settings would have
 given (offline: the training those weights would have caused is not rerun).
 
-    python benchmarks/aggregation_weights.py runs/measure/w-none runs/measure/w-z1 --from-round 5 \\
+    python docs/experiments/scripts/aggregation_weights.py runs/measure/w-none runs/measure/w-z1 --from-round 5 \\
         --temperatures none:0.01,zscore:0.5,zscore:1,zscore:2
 """
 

@@ -8,7 +8,7 @@ a TD3 checkpoint while its chunk runs (``rl/<method>/checkpoint.safetensors``: `
 a finished chunk's final checkpoint drops it. Episodes are the buffer's rows in blocks of 500 (one environment
 per agent, no early termination).
 
-    python benchmarks/drawer_displacement.py \
+    python docs/experiments/scripts/drawer_displacement.py \
         --checkpoint runs/table2/chunks/train/raw/drawer-open-v3/rl/raw/checkpoint.safetensors
 """
 

@@ -14,10 +14,10 @@ Subcommands, each printing markdown tables (docs/experiments/drawer-open-2026-12
 - ``td3``: an exploratory short raw-TD3 run (one seed): K agents in one batched trainer whose replay buffers
   are pre-filled with different offline rows (e.g. the client's expert episodes vs random ones).
 
-    python benchmarks/drawer_open_probe.py expert --episodes 10
-    python benchmarks/drawer_open_probe.py explore --episodes 30
-    python benchmarks/drawer_open_probe.py embed --pretrain results/table2/pretrain
-    python benchmarks/drawer_open_probe.py td3 --steps 30000 --out runs/drawer_probe
+    python docs/experiments/scripts/drawer_open_probe.py expert --episodes 10
+    python docs/experiments/scripts/drawer_open_probe.py explore --episodes 30
+    python docs/experiments/scripts/drawer_open_probe.py embed --pretrain results/table2/pretrain
+    python docs/experiments/scripts/drawer_open_probe.py td3 --steps 30000 --out runs/drawer_probe
 """
 
 from __future__ import annotations
