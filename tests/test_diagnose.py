@@ -13,14 +13,16 @@ import torch
 
 from fdrl import pipeline
 from fdrl.cli import main
-from fdrl.config import load_config
-from fdrl.diagnose import metrics, verdicts
+from fdrl.config import RepresentationSection, load_config
+from fdrl.data import load_client_data
+from fdrl.diagnose import metrics, run_dir, verdicts
 from fdrl.diagnose.files import FILES, SUMMARY_COLUMNS
 from fdrl.diagnose.loading import load_embeddings
 from fdrl.envs import ACTION_DIM, OBS_DIM
 from fdrl.evaluation import report
 from fdrl.io import read_json
 from fdrl.layout import RunLayout
+from fdrl.representation.local_training import derangement
 from fdrl.representation.networks import DynamicsModule, StateEncoder, save_representation
 
 REPO = Path(__file__).resolve().parents[1]
@@ -103,11 +105,11 @@ def test_encoder_differences_by_hand():
 
 def test_verdicts_say_what_and_why():
     v = verdicts.wrong_action_verdict(LN2 + 2e-5, LN2, "ln 2", since=9, last_round=100)
-    assert (v.ok, v.text) == (False, "inactive: loss = ln 2 ± 0.0001 since round 9") and "0.0001" in v.threshold
+    assert (v.ok, v.text) == (False, "eq 7 inactive: loss = ln 2 ± 1e-4 since round 9") and "1e-4" in v.threshold
     assert verdicts.wrong_action_verdict(0.4, LN2, "ln 2", None, 100).ok is True
     weak = verdicts.wrong_action_verdict(0.6, LN2, "ln 2", None, 100, train_last=0.59)
-    assert not weak.ok and weak.text.startswith("weak") and "0.59 at round 100" in weak.text
-    assert verdicts.wrong_action_verdict(0.9, LN2, "ln 2", None, None).text.startswith("above chance")
+    assert not weak.ok and weak.text.startswith("eq 7 weak") and "0.59 at round 100" in weak.text
+    assert verdicts.wrong_action_verdict(0.9, LN2, "ln 2", None, None).text.startswith("eq 7 above chance")
     assert verdicts.scale_verdict(1.0, 1.9).ok and not verdicts.scale_verdict(190.0, 190.0).ok
     assert verdicts.scale_verdict(0.1, 1.0).text.startswith("z(s) below")
     assert verdicts.dynamics_verdict(0.99).ok and not verdicts.dynamics_verdict(1.0).ok
@@ -151,6 +153,25 @@ def test_a_known_linear_encoder_through_the_encoder_file(tmp_path):
     assert scale["z_scale"] == pytest.approx(6.0)  # (5 + 7) / 2 over ||s|| = 1
     assert set(pair.encoder_params) == {"encoder.net.0.weight", "encoder.net.0.bias", "encoder.obs_mean",
                                         "encoder.obs_std"}
+
+
+def test_infonce_form_of_an_action_blind_dynamics_sits_at_ln_k_plus_1(tmp_path, small_datasets):
+    """F_phi that ignores the action, K = 3 wrong actions: every cosine tied, InfoNCE at ln 4 (eq 7 at ln 2)."""
+    layout, _ = small_datasets
+    encoder, dynamics = StateEncoder(OBS_DIM, [8], 4), DynamicsModule(4, ACTION_DIM, [8])
+    with torch.no_grad():
+        dynamics.net[0].weight[:, 4:] = 0.0  # the action columns of [z, a]
+    save_representation(RunLayout(tmp_path).encoder("fdrl", "reach-v3", 0), encoder, dynamics)
+    pair = load_embeddings(RunLayout(tmp_path), "fdrl", 0, "reach-v3")
+    split = load_client_data(layout.dataset("reach-v3"), "reach-v3").validation
+    rng = np.random.default_rng(0)
+    wrong = np.stack([derangement(len(split), rng) for _ in range(3)])
+    rep = RepresentationSection()
+    nce = run_dir.client_numbers(pair, split, rep, wrong, "infonce")
+    assert nce["wrong_action_loss"] == pytest.approx(math.log(4), abs=1e-6) and nce["wrong_action_ties"] == 1.0
+    eq7 = run_dir.client_numbers(pair, split, rep, wrong[:1])
+    assert eq7["wrong_action_loss"] == pytest.approx(metrics.wrong_action_chance("paper", eps=rep.contrastive_eps))
+    assert eq7["state_norm"] > 0 and eq7["wrong_action_ties"] == 1.0
 
 
 # ----------------------------------------------------------------------------- a tiny real run end to end

@@ -84,9 +84,10 @@ def markdown(diagnosis: Diagnosis, root: Path) -> str:
     lines = [
         "# Representation health (`fdrl diagnose`)", "",
         f"Run directory `{root}`: {n} exported (method, seed, client) pairs, {len(diagnosis.seeds)} (method, seed). "
-        f"Held-out data: each client's validation split, from `{diagnosis.data_source}`; wrong actions: "
+        f"Held-out data: each client's validation split, {diagnosis.data_source}; wrong actions: "
         f"derangements of the split's actions seeded ({DERANGEMENT_SEED}, run.seed, task index), the same for every "
-        f"method. Computed in {diagnosis.seconds:.1f} s. Centralized's clients are the tasks its one pooled encoder "
+        f"method. Wall time {diagnosis.seconds:.1f} s, {diagnosis.data_seconds:.1f} s of it reading or collecting the "
+        "data. Centralized's clients are the tasks its one pooled encoder "
         "serves, each diagnosed on that task's states; its round-log losses are the pooled client's.", "",
         "## Verdicts", "",
         markdown_table((["method", "check", "unhealthy", "verdicts (count)", "example (first unhealthy)", "threshold"],

@@ -66,10 +66,13 @@ def held_out(config: Config, layout: RunLayout, tasks: Sequence[str], cache: Pat
     splits, sources = {}, set()
     for task in tasks:
         directory = layout.dataset(task)
-        if not dataset_complete(directory):
+        if dataset_complete(directory):
+            sources.add("from the run directory's data/")
+        else:
             directory = data_cache(config, cache or DEFAULT_CACHE) / task
             if not dataset_complete(directory):
                 collect_client(task, config.collect, config.run.seed, directory, config.run.episode_steps, progress)
-        sources.add(str(directory.parent))
+            shown = str(directory.parent).replace(str(Path.home()), "~", 1)
+            sources.add(f"collected with run.seed = {config.run.seed} and the run's [collect] into {shown}")
         splits[task] = load_client_data(directory, task).validation
-    return splits, ", ".join(sorted(sources))
+    return splits, "; ".join(sorted(sources))

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from fdrl.config import PRETRAIN_METHODS, Config
+from fdrl.config import PRETRAIN_METHODS, Config, RepresentationSection
 from fdrl.data import Transitions
 from fdrl.diagnose import metrics, verdicts
 from fdrl.diagnose.loading import Embeddings, held_out, load_embeddings
@@ -43,6 +43,8 @@ class Diagnosis:
     verdicts: list[dict] = field(default_factory=list)
     data_source: str = ""
     seconds: float = 0.0
+    """Wall time of the whole diagnosis, ``data_seconds`` of it reading (or collecting) the held-out data."""
+    data_seconds: float = 0.0
 
 
 def pretrained(layout: RunLayout) -> dict[tuple[str, int], list[str]]:
@@ -70,10 +72,10 @@ def wrong_action_settings(config: Config) -> tuple[str, int]:
 
 
 @torch.no_grad()
-def client_numbers(pair: Embeddings, split: Transitions, config: Config, wrong: np.ndarray) -> dict[str, float]:
-    """Every per-client number of one pair on one held-out split; ``wrong`` [K, B] the wrong actions' rows."""
-    rep = config.representation
-    form, _ = wrong_action_settings(config)
+def client_numbers(pair: Embeddings, split: Transitions, rep: RepresentationSection, wrong: np.ndarray,
+                   form: str = "paper") -> dict[str, float]:
+    """Every per-client number of one pair on one held-out split; ``wrong`` [K, B] the wrong actions' rows (K = 1
+    for eq 7 as written, ``form`` paper; K for ``infonce``)."""
     s, s_next, a = _tensor(split.observations), _tensor(split.next_observations), _tensor(split.actions)
     z, z_next = pair.z(s), pair.z(s_next)
     z_pred = pair.z_sa(z, a)
@@ -108,6 +110,7 @@ def _diagnose_seed(config: Config, layout: RunLayout, method: str, seed: int, ta
     form, count = wrong_action_settings(config)
     chance = metrics.wrong_action_chance(form, count, config.representation.contrastive_eps if form == "paper" else 0)
     label = verdicts.chance_name(form, count)
+    term = "eq 7" if form == "paper" else f"eq 7 as InfoNCE (K = {count})"
     rounds = load_rounds(layout, method, seed)
     last_round = rounds.rounds[-1] if rounds.rounds else None
     pairs = {task: load_embeddings(layout, method, seed, task) for task in tasks}
@@ -117,7 +120,7 @@ def _diagnose_seed(config: Config, layout: RunLayout, method: str, seed: int, ta
         rng = np.random.default_rng([DERANGEMENT_SEED, config.run.seed, task_index])
         wrong = np.stack([derangement(len(splits[task]), rng) for _ in range(count)])
         row = {"method": method, "seed": seed, "client": task, "rows": len(splits[task])}
-        row |= client_numbers(pairs[task], splits[task], config, wrong)
+        row |= client_numbers(pairs[task], splits[task], config.representation, wrong, form)
         train = _train_losses(rounds, _round_client(rounds, task))
         since = metrics.chance_since(rounds.rounds, train, chance, verdicts.CHANCE_TOLERANCE) if train else None
         row |= {"wrong_action_form": form, "wrong_action_count": count, "wrong_action_chance": chance,
@@ -129,7 +132,7 @@ def _diagnose_seed(config: Config, layout: RunLayout, method: str, seed: int, ta
                         verdicts.spread_verdict(row["z_std"], row["z_spread"]),
                         verdicts.dynamics_verdict(row["mse_ratio"]),
                         verdicts.wrong_action_verdict(row["wrong_action_loss"], chance, label, since, last_round,
-                                                      row["train_wrong_action_last"]),
+                                                      row["train_wrong_action_last"], term),
                         verdicts.ties_verdict(row["wrong_action_ties"], row["wrong_action_accuracy"])):
             _add(diagnosis, method, seed, task, verdict)
     n_clients = len(rounds.clients) if rounds.clients else len(tasks)
@@ -164,7 +167,7 @@ def diagnose(config: Config, layout: RunLayout, cache: Path | None = None,
     found = {key: sorted(ts, key=lambda t: (order.get(t, len(order)), t)) for key, ts in found.items()}
     tasks = list(dict.fromkeys(t for ts in found.values() for t in ts))
     splits, source = held_out(config, layout, tasks, cache, progress)
-    diagnosis = Diagnosis(data_source=source)
+    diagnosis = Diagnosis(data_source=source, data_seconds=time.perf_counter() - start)
     progress.start("diagnose", len(found))
     for (method, seed), method_tasks in found.items():
         _diagnose_seed(config, layout, method, seed, method_tasks, splits, diagnosis)

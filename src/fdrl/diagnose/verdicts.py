@@ -102,26 +102,32 @@ def chance_name(form: str, count: int) -> str:
     return "ln 2" if form == "paper" else f"ln {count + 1}"
 
 
+def _tol(value: float) -> str:
+    """1e-4 as "1e-4" (not 0.0001)."""
+    return f"{value:.0e}".replace("e-0", "e-")
+
+
 def wrong_action_verdict(loss: float, chance: float, chance_label: str, since: int | None,
-                         last_round: int | None, train_last: float = math.nan) -> Verdict:
-    """The held-out wrong-action loss against its chance value (``CHANCE_TOLERANCE``, ``ACTIVE_FRACTION``);
-    ``since``: the round from which the rounds' (train) loss stayed at chance, if it did; ``train_last``: that
-    loss at the last round ``last_round``."""
-    threshold = (f"inactive: |loss − {chance_label}| ≤ {CHANCE_TOLERANCE:g}; "
+                         last_round: int | None, train_last: float = math.nan, term: str = "eq 7") -> Verdict:
+    """The held-out wrong-action loss (``term``: eq 7, or its InfoNCE form) against its chance value
+    (``CHANCE_TOLERANCE``, ``ACTIVE_FRACTION``); ``since``: the round from which the rounds' (train) loss stayed at
+    chance, if it did; ``train_last``: that loss at the last round ``last_round``."""
+    threshold = (f"inactive: |loss − {chance_label}| ≤ {_tol(CHANCE_TOLERANCE)}; "
                  f"acts: < {ACTIVE_FRACTION:g} x {chance_label}")
     logged = (f" since round {since}" if since is not None else
               f" (rounds' train loss {train_last:.4g} at round {last_round})"
               if last_round is not None and not math.isnan(train_last) else "")
     if abs(loss - chance) <= CHANCE_TOLERANCE:
-        return Verdict("wrong-action loss", False, f"inactive: loss = {chance_label} ± {CHANCE_TOLERANCE:g}{logged}",
-                       threshold)
+        return Verdict("wrong-action loss", False, f"{term} inactive: loss = {chance_label} ± "
+                       f"{_tol(CHANCE_TOLERANCE)}{logged}", threshold)
     ratio = loss / chance
     if loss > chance:
-        return Verdict("wrong-action loss", False, f"above chance: loss {loss:.4g} = {ratio:.3f} x {chance_label}"
-                       f"{logged}", threshold)
+        return Verdict("wrong-action loss", False, f"{term} above chance: loss {loss:.4g} = {ratio:.3f} x "
+                       f"{chance_label}{logged}", threshold)
     if ratio < ACTIVE_FRACTION:
-        return Verdict("wrong-action loss", True, f"acts: loss {loss:.4g} = {ratio:.2f} x {chance_label}", threshold)
-    return Verdict("wrong-action loss", False, f"weak: loss {loss:.4g} = {ratio:.3f} x {chance_label}{logged}",
+        return Verdict("wrong-action loss", True, f"{term} acts: loss {loss:.4g} = {ratio:.2f} x {chance_label}",
+                       threshold)
+    return Verdict("wrong-action loss", False, f"{term} weak: loss {loss:.4g} = {ratio:.3f} x {chance_label}{logged}",
                    threshold)
 
 
@@ -160,7 +166,7 @@ def weights_verdict(method: str, clients: int, effective_last: float, effective_
     if math.isnan(effective_min):
         return Verdict("effective clients", None, "no weights logged", threshold)
     if effective_min >= UNIFORM_FRACTION * clients:
-        design = " (FedAvg: by design)" if method == "fedavg" else " (eq 9-13 act as FedAvg)"
+        design = " (FedAvg by design)" if method == "fedavg" else " (eq 9-13 act as FedAvg)"
         return Verdict("effective clients", None if method == "fedavg" else False,
                        f"uniform in effect{design}: {numbers}", threshold)
     return Verdict("effective clients", True, f"selective: {numbers}", threshold)
