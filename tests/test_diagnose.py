@@ -214,6 +214,7 @@ def test_diagnose_a_run_directory_end_to_end(tiny_run, capsys):
     for r in rows[:2]:
         assert float(r["mse_ratio"]) == pytest.approx(fits[r["client"]]["after"]["val_mse_ratio"], rel=1e-4)
         assert int(r["rows"]) > 0 and float(r["wrong_action_chance"]) == pytest.approx(LN2, abs=1e-5)
+    assert "on 2 of the 2 clients that have one." in (layout.diagnose / FILES["markdown"]).read_text()
     verdict_rows = _rows(layout.diagnose / FILES["verdicts"])
     encoders = {(v["method"], v["check"]): v for v in verdict_rows if v["client"] == "all"}
     # federation.global_mix = 1 (the paper's): every client exports the global encoder

@@ -12,7 +12,7 @@ from collections import Counter
 from pathlib import Path
 
 from fdrl.diagnose import verdicts
-from fdrl.diagnose.run_dir import DERANGEMENT_SEED, Diagnosis
+from fdrl.diagnose.run_dir import DATA_CHECK_TOLERANCE, DERANGEMENT_SEED, Diagnosis, data_check
 from fdrl.evaluation.tables import markdown_table, to_csv
 from fdrl.io import write_text
 
@@ -81,6 +81,11 @@ def markdown(diagnosis: Diagnosis, root: Path) -> str:
     """The whole ``diagnose.md``."""
     summary = summary_rows(diagnosis)
     n = len(diagnosis.clients)
+    matches, checked = data_check(diagnosis)
+    check = (f"Check of the held-out data: F_phi's MSE ratio equals the one `final_fit.json` recorded after the final "
+             f"fit (to {DATA_CHECK_TOLERANCE:g} relative) on {matches} of the {checked} clients that have one"
+             + ("." if matches == checked else ": the others were diagnosed on other rows than their pretraining's."))
+    check = check if checked else "No `final_fit.json` to check the held-out data against."
     lines = [
         "# Representation health (`fdrl diagnose`)", "",
         f"Run directory `{root}`: {n} exported (method, seed, client) pairs, {len(diagnosis.seeds)} (method, seed). "
@@ -88,7 +93,7 @@ def markdown(diagnosis: Diagnosis, root: Path) -> str:
         f"derangements of the split's actions seeded ({DERANGEMENT_SEED}, run.seed, task index), the same for every "
         f"method. Wall time {diagnosis.seconds:.1f} s, {diagnosis.data_seconds:.1f} s of it reading or collecting the "
         "data. Centralized's clients are the tasks its one pooled encoder "
-        "serves, each diagnosed on that task's states; its round-log losses are the pooled client's.", "",
+        "serves, each diagnosed on that task's states; its round-log losses are the pooled client's.", "", check, "",
         "## Verdicts", "",
         markdown_table((["method", "check", "unhealthy", "verdicts (count)", "example (first unhealthy)", "threshold"],
                         [[r["method"], r["check"], f"{r['unhealthy']} of {r['of']}", r["verdicts"], r["example"],

@@ -25,9 +25,14 @@ from fdrl.diagnose.loading import Embeddings, held_out, load_embeddings
 from fdrl.errors import DataError
 from fdrl.evaluation.metrics import effective_clients
 from fdrl.evaluation.results import Rounds, load_rounds
+from fdrl.io import read_json
 from fdrl.layout import RunLayout
 from fdrl.progress import NULL_PROGRESS, Progress
 from fdrl.representation.local_training import derangement
+
+DATA_CHECK_TOLERANCE = 1e-4
+"""Relative difference within which F_phi's held-out MSE ratio counts as the pretraining's own (``final_fit.json``):
+the same encoder file on the same rows gives it to float rounding, other rows give another number."""
 
 DERANGEMENT_SEED = 28
 """Seeds the wrong actions of the held-out rows (with run.seed and the task's index): every method and seed of a
@@ -112,6 +117,8 @@ def _diagnose_seed(config: Config, layout: RunLayout, method: str, seed: int, ta
     label = verdicts.chance_name(form, count)
     term = "eq 7" if form == "paper" else f"eq 7 as InfoNCE (K = {count})"
     rounds = load_rounds(layout, method, seed)
+    fit_path = layout.final_fit(method, seed)
+    fits = read_json(fit_path).get("clients", {}) if fit_path.is_file() else {}
     last_round = rounds.rounds[-1] if rounds.rounds else None
     pairs = {task: load_embeddings(layout, method, seed, task) for task in tasks}
     differences = metrics.encoder_differences([p.encoder_params for p in pairs.values()])
@@ -125,6 +132,7 @@ def _diagnose_seed(config: Config, layout: RunLayout, method: str, seed: int, ta
         since = metrics.chance_since(rounds.rounds, train, chance, verdicts.CHANCE_TOLERANCE) if train else None
         row |= {"wrong_action_form": form, "wrong_action_count": count, "wrong_action_chance": chance,
                 "train_wrong_action_last": train[-1] if train else math.nan,
+                "final_fit_mse_ratio": float(fits.get(task, {}).get("after", {}).get("val_mse_ratio", math.nan)),
                 "train_wrong_action_chance_since": since if since is not None else "",
                 **{f"encoder_{k}": v for k, v in differences[i].items()}}
         diagnosis.clients.append(row)
@@ -174,3 +182,11 @@ def diagnose(config: Config, layout: RunLayout, cache: Path | None = None,
         progress.advance("diagnose")
     diagnosis.seconds = time.perf_counter() - start
     return diagnosis
+
+
+def data_check(diagnosis: Diagnosis) -> tuple[int, int]:
+    """(matches, of): clients whose held-out MSE ratio equals the one their ``final_fit.json`` recorded after the
+    final fit (``DATA_CHECK_TOLERANCE``), of those that have one: fewer matches mean other held-out rows."""
+    pairs = [(r["mse_ratio"], r["final_fit_mse_ratio"]) for r in diagnosis.clients
+             if not math.isnan(r["final_fit_mse_ratio"])]
+    return sum(abs(a - b) <= DATA_CHECK_TOLERANCE * abs(b) for a, b in pairs), len(pairs)
