@@ -67,9 +67,9 @@ def _client_cells(diagnosis: Diagnosis) -> tuple[list[str], list[list[str]]]:
 
 def _seed_cells(diagnosis: Diagnosis) -> tuple[list[str], list[list[str]]]:
     texts = {(v["method"], v["seed"], v["check"]): v["verdict"] for v in diagnosis.verdicts if v["client"] == "all"}
-    header = ["method", "seed", "rounds", "encoders byte-identical", "max rel. dist.", "max |Δθ|",
+    header = ["method", "seed", "rounds", "encoders byte-identical", "max rel. dist.", "max abs Δθ",
               "effective clients (last, min-max)", "client encoders", "aggregation weights"]
-    body = [[r["method"], str(r["seed"]), str(r["rounds"]), f"{r['encoders_identical']} of {r['clients']}",
+    body = [[r["method"], str(r["seed"]), str(r["rounds"]), f"{r['encoders_identical']} of {r['encoders']}",
              _g(r["encoder_max_relative_distance"]), _g(r["encoder_max_abs_diff"]),
              f"{_g(r['effective_clients_last'])} ({_g(r['effective_clients_min'])}-{_g(r['effective_clients_max'])})",
              texts[(r["method"], r["seed"], "client encoders")], texts[(r["method"], r["seed"], "effective clients")]]
@@ -83,7 +83,8 @@ def markdown(diagnosis: Diagnosis, root: Path) -> str:
     n = len(diagnosis.clients)
     matches, checked = data_check(diagnosis)
     check = (f"Check of the held-out data: F_phi's MSE ratio equals the one `final_fit.json` recorded after the final "
-             f"fit (to {DATA_CHECK_TOLERANCE:g} relative) on {matches} of the {checked} clients that have one"
+             f"fit (to {verdicts.tolerance_text(DATA_CHECK_TOLERANCE)} relative) on {matches} of the {checked} "
+             "clients that have one"
              + ("." if matches == checked else ": the others were diagnosed on other rows than their pretraining's."))
     check = check if checked else "No `final_fit.json` to check the held-out data against."
     lines = [

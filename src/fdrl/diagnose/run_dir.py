@@ -148,7 +148,7 @@ def _diagnose_seed(config: Config, layout: RunLayout, method: str, seed: int, ta
     identical = max(int(d["identical"]) for d in differences) + 1 if differences else 0  # the largest group
     distance = max((d["relative_distance"] for d in differences), default=math.nan)
     seed_row = {"method": method, "seed": seed, "clients": n_clients, "rounds": len(rounds.rounds),
-                "encoders_identical": identical,
+                "encoders": len(tasks), "encoders_identical": identical,
                 "encoder_max_relative_distance": distance,
                 "encoder_max_abs_diff": max((d["max_abs_diff"] for d in differences), default=math.nan),
                 "effective_clients_last": float(eff[-1]), "effective_clients_min": float(np.min(eff)),

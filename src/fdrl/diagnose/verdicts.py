@@ -24,8 +24,8 @@ THRESHOLDS = {
                   "dominates its pre-activations (issue 28's target for the inputs; SALE's AvgL1Norm fixes z's scale "
                   "for this reason).",
     "SPREAD_MIN": "z's within-task RMS spread sqrt(Σ var_j) below 10% of the norm of its mean: TD3 reads mostly one "
-                  "constant offset, the state sits in a small relative variation "
-                  "(docs/experiments/embedding-scale-2026-12-21.md measured 2-5%).",
+                  "constant offset and the state sits in a small relative variation "
+                  "(docs/experiments/embedding-scale-2026-12-21.md: per-dimension stds of 2-15 on norms of 10²-10³).",
     "COLLAPSE_STD": "mean per-dimension std below 0.1: eq 5's hinge pushes each dimension's std up to γ = 1; a tenth "
                     "of it means the variance term lost to the priors and z is collapsing.",
     "TRIVIAL_RATIO": "F_phi's held-out MSE at or above the trivial predictor z(s') ~ z(s)'s: it predicts the next "
@@ -102,7 +102,7 @@ def chance_name(form: str, count: int) -> str:
     return "ln 2" if form == "paper" else f"ln {count + 1}"
 
 
-def _tol(value: float) -> str:
+def tolerance_text(value: float) -> str:
     """1e-4 as "1e-4" (not 0.0001)."""
     return f"{value:.0e}".replace("e-0", "e-")
 
@@ -112,14 +112,14 @@ def wrong_action_verdict(loss: float, chance: float, chance_label: str, since: i
     """The held-out wrong-action loss (``term``: eq 7, or its InfoNCE form) against its chance value
     (``CHANCE_TOLERANCE``, ``ACTIVE_FRACTION``); ``since``: the round from which the rounds' (train) loss stayed at
     chance, if it did; ``train_last``: that loss at the last round ``last_round``."""
-    threshold = (f"inactive: |loss − {chance_label}| ≤ {_tol(CHANCE_TOLERANCE)}; "
+    threshold = (f"inactive: |loss − {chance_label}| ≤ {tolerance_text(CHANCE_TOLERANCE)}; "
                  f"acts: < {ACTIVE_FRACTION:g} x {chance_label}")
     logged = (f" since round {since}" if since is not None else
               f" (rounds' train loss {train_last:.4g} at round {last_round})"
               if last_round is not None and not math.isnan(train_last) else "")
     if abs(loss - chance) <= CHANCE_TOLERANCE:
         return Verdict("wrong-action loss", False, f"{term} inactive: loss = {chance_label} ± "
-                       f"{_tol(CHANCE_TOLERANCE)}{logged}", threshold)
+                       f"{tolerance_text(CHANCE_TOLERANCE)}{logged}", threshold)
     ratio = loss / chance
     if loss > chance:
         return Verdict("wrong-action loss", False, f"{term} above chance: loss {loss:.4g} = {ratio:.3f} x "
