@@ -110,55 +110,84 @@ def _add(diagnosis: Diagnosis, method: str, seed: int, client: str, verdict: ver
                                "status": verdict.status, "verdict": verdict.text, "threshold": verdict.threshold})
 
 
-def _diagnose_seed(config: Config, layout: RunLayout, method: str, seed: int, tasks: list[str],
-                   splits: dict[str, Transitions], diagnosis: Diagnosis) -> None:
+@dataclass(frozen=True)
+class _SeedContext:
+    """What every client row of one (method, seed) shares: the wrong-action form, its chance value and the logs."""
+
+    form: str
+    count: int
+    chance: float
+    label: str
+    term: str
+    rounds: Rounds
+    fits: dict
+
+
+def _seed_context(config: Config, layout: RunLayout, method: str, seed: int) -> _SeedContext:
     form, count = wrong_action_settings(config)
     chance = metrics.wrong_action_chance(form, count, config.representation.contrastive_eps if form == "paper" else 0)
-    label = verdicts.chance_name(form, count)
     term = "eq 7" if form == "paper" else f"eq 7 as InfoNCE (K = {count})"
-    rounds = load_rounds(layout, method, seed)
     fit_path = layout.final_fit(method, seed)
     fits = read_json(fit_path).get("clients", {}) if fit_path.is_file() else {}
+    return _SeedContext(form, count, chance, verdicts.chance_name(form, count), term, load_rounds(layout, method, seed),
+                        fits)
+
+
+def _client_row(config: Config, ctx: _SeedContext, task: str, pair: Embeddings,
+                split: Transitions) -> tuple[dict, list[verdicts.Verdict]]:
+    """One (method, seed, client)'s numbers and verdicts."""
+    task_index = list(config.run.tasks).index(task) if task in config.run.tasks else len(config.run.tasks)
+    rng = np.random.default_rng([DERANGEMENT_SEED, config.run.seed, task_index])
+    wrong = np.stack([derangement(len(split), rng) for _ in range(ctx.count)])
+    row = {"client": task, "rows": len(split)}
+    row |= client_numbers(pair, split, config.representation, wrong, ctx.form)
+    rounds = ctx.rounds
+    train = _train_losses(rounds, _round_client(rounds, task))
+    since = metrics.chance_since(rounds.rounds, train, ctx.chance, verdicts.CHANCE_TOLERANCE) if train else None
+    row |= {"wrong_action_form": ctx.form, "wrong_action_count": ctx.count, "wrong_action_chance": ctx.chance,
+            "train_wrong_action_last": train[-1] if train else math.nan,
+            "train_wrong_action_chance_since": since if since is not None else "",
+            "final_fit_mse_ratio": float(ctx.fits.get(task, {}).get("after", {}).get("val_mse_ratio", math.nan))}
     last_round = rounds.rounds[-1] if rounds.rounds else None
+    return row, [verdicts.scale_verdict(row["z_scale"], row["z_sa_scale"]),
+                 verdicts.spread_verdict(row["z_std"], row["z_spread"]),
+                 verdicts.dynamics_verdict(row["mse_ratio"]),
+                 verdicts.wrong_action_verdict(row["wrong_action_loss"], ctx.chance, ctx.label, since, last_round,
+                                               row["train_wrong_action_last"], ctx.term),
+                 verdicts.ties_verdict(row["wrong_action_ties"], row["wrong_action_accuracy"])]
+
+
+def _seed_row(config: Config, method: str, rounds: Rounds, differences: list[dict]) -> tuple[dict, list]:
+    """One (method, seed)'s client-encoder comparison and effective clients, and their verdicts."""
+    n_clients = len(rounds.clients) if rounds.clients else len(differences)
+    eff = effective_clients(rounds.weights) if rounds.weights is not None else np.array([math.nan])
+    distance = max((d["relative_distance"] for d in differences), default=math.nan)
+    row = {"clients": n_clients, "rounds": len(rounds.rounds), "encoders": len(differences),
+           "encoders_identical": max(int(d["identical"]) for d in differences) + 1,  # the largest identical group
+           "encoder_max_relative_distance": distance,
+           "encoder_max_abs_diff": max((d["max_abs_diff"] for d in differences), default=math.nan),
+           "effective_clients_last": float(eff[-1]), "effective_clients_min": float(np.min(eff)),
+           "effective_clients_max": float(np.max(eff))}
+    return row, [verdicts.encoders_verdict(method, len(differences), row["encoders_identical"],
+                                           0.0 if math.isnan(distance) else distance, config.federation.global_mix),
+                 verdicts.weights_verdict(method, n_clients, row["effective_clients_last"],
+                                          row["effective_clients_min"])]
+
+
+def _diagnose_seed(config: Config, layout: RunLayout, method: str, seed: int, tasks: list[str],
+                   splits: dict[str, Transitions], diagnosis: Diagnosis) -> None:
+    ctx = _seed_context(config, layout, method, seed)
     pairs = {task: load_embeddings(layout, method, seed, task) for task in tasks}
     differences = metrics.encoder_differences([p.encoder_params for p in pairs.values()])
-    for i, task in enumerate(tasks):
-        task_index = list(config.run.tasks).index(task) if task in config.run.tasks else i
-        rng = np.random.default_rng([DERANGEMENT_SEED, config.run.seed, task_index])
-        wrong = np.stack([derangement(len(splits[task]), rng) for _ in range(count)])
-        row = {"method": method, "seed": seed, "client": task, "rows": len(splits[task])}
-        row |= client_numbers(pairs[task], splits[task], config.representation, wrong, form)
-        train = _train_losses(rounds, _round_client(rounds, task))
-        since = metrics.chance_since(rounds.rounds, train, chance, verdicts.CHANCE_TOLERANCE) if train else None
-        row |= {"wrong_action_form": form, "wrong_action_count": count, "wrong_action_chance": chance,
-                "train_wrong_action_last": train[-1] if train else math.nan,
-                "final_fit_mse_ratio": float(fits.get(task, {}).get("after", {}).get("val_mse_ratio", math.nan)),
-                "train_wrong_action_chance_since": since if since is not None else "",
-                **{f"encoder_{k}": v for k, v in differences[i].items()}}
-        diagnosis.clients.append(row)
-        for verdict in (verdicts.scale_verdict(row["z_scale"], row["z_sa_scale"]),
-                        verdicts.spread_verdict(row["z_std"], row["z_spread"]),
-                        verdicts.dynamics_verdict(row["mse_ratio"]),
-                        verdicts.wrong_action_verdict(row["wrong_action_loss"], chance, label, since, last_round,
-                                                      row["train_wrong_action_last"], term),
-                        verdicts.ties_verdict(row["wrong_action_ties"], row["wrong_action_accuracy"])):
+    for task, difference in zip(tasks, differences, strict=True):
+        row, found = _client_row(config, ctx, task, pairs[task], splits[task])
+        diagnosis.clients.append({"method": method, "seed": seed, **row,
+                                  **{f"encoder_{k}": v for k, v in difference.items()}})
+        for verdict in found:
             _add(diagnosis, method, seed, task, verdict)
-    n_clients = len(rounds.clients) if rounds.clients else len(tasks)
-    eff = effective_clients(rounds.weights) if rounds.weights is not None else np.array([math.nan])
-    identical = max(int(d["identical"]) for d in differences) + 1 if differences else 0  # the largest group
-    distance = max((d["relative_distance"] for d in differences), default=math.nan)
-    seed_row = {"method": method, "seed": seed, "clients": n_clients, "rounds": len(rounds.rounds),
-                "encoders": len(tasks), "encoders_identical": identical,
-                "encoder_max_relative_distance": distance,
-                "encoder_max_abs_diff": max((d["max_abs_diff"] for d in differences), default=math.nan),
-                "effective_clients_last": float(eff[-1]), "effective_clients_min": float(np.min(eff)),
-                "effective_clients_max": float(np.max(eff))}
-    diagnosis.seeds.append(seed_row)
-    for verdict in (verdicts.encoders_verdict(method, len(tasks), seed_row["encoders_identical"],
-                                              0.0 if math.isnan(distance) else distance,
-                                              config.federation.global_mix),
-                    verdicts.weights_verdict(method, n_clients, seed_row["effective_clients_last"],
-                                             seed_row["effective_clients_min"])):
+    row, found = _seed_row(config, method, ctx.rounds, differences)
+    diagnosis.seeds.append({"method": method, "seed": seed, **row})
+    for verdict in found:
         _add(diagnosis, method, seed, "all", verdict)
 
 
