@@ -204,6 +204,36 @@ def report(config: Config, layout: RunLayout, progress: Progress = NULL_PROGRESS
     return path
 
 
+def diagnose(config: Config, layout: RunLayout, out: Path | None = None, cache: Path | None = None,
+             progress: Progress = NULL_PROGRESS):
+    """``fdrl diagnose``: the representation health of every pretrained (method, seed, client), written to
+    ``out`` (default ``RUN_DIR/diagnose``); returns the ``Diagnosis`` and the written paths."""
+    from fdrl.diagnose.files import write_diagnosis
+    from fdrl.diagnose.run_dir import diagnose as diagnose_run
+
+    clock = StageClock()
+    diagnosis = diagnose_run(config, layout, cache, progress)
+    paths = write_diagnosis(diagnosis, out or layout.diagnose, layout.root)
+    if out is None:
+        write_text(layout.stage_marker("diagnose"), diagnose_inputs(layout) + "\n")
+        clock.record(layout, "diagnose", accumulate=False)
+    return diagnosis, paths
+
+
+def diagnose_inputs(layout: RunLayout) -> str:
+    """A hash of the files ``diagnose`` reads in the run directory (encoder files and round logs)."""
+    from fdrl.evaluation.report import files_fingerprint
+
+    return files_fingerprint(layout.root, [*layout.root.glob("pretrain/*/seed*/encoders/*.safetensors"),
+                                           *layout.root.glob("pretrain/*/seed*/rounds/round_*.json")])
+
+
+def diagnose_is_current(layout: RunLayout) -> bool:
+    """True when ``RUN_DIR/diagnose`` was written from the run's current encoders and round logs."""
+    marker = layout.stage_marker("diagnose")
+    return marker.is_file() and marker.read_text().strip() == diagnose_inputs(layout)
+
+
 @dataclass(frozen=True)
 class StageResult:
     """One step of ``run_all``: its name, whether it did work now, and its wall time in this call."""
@@ -236,10 +266,10 @@ class RunSummary:
 
 def run_all(config: Config, layout: RunLayout, progress: Progress = NULL_PROGRESS) -> RunSummary:
     """Every stage for every method in ``config.run.methods``: collect, pretrain (fdrl, fedavg, centralized),
-    train (all methods), report. Skips what is complete, resumes what was interrupted (each stage resumes
-    from its own files), and rewrites the report only if an input changed since it was written. With
-    ``run.executor = ray`` the pretrain and train stages are Ray tasks (``fdrl.ray_executor``), reported in the
-    order they finish; collect and report run here."""
+    diagnose (``fdrl diagnose`` of the pretrained encoders, when they changed), train (all methods), report. Skips
+    what is complete, resumes what was interrupted (each stage resumes from its own files), and rewrites the report
+    only if an input changed since it was written. With ``run.executor = ray`` the pretrain and train stages are Ray
+    tasks (``fdrl.ray_executor``), reported in the order they finish; collect, diagnose and report run here."""
     from fdrl.evaluation.report import report_is_current
 
     resolve_device(config.run.device)  # cuda without a GPU: one ConfigError before anything is collected
@@ -249,6 +279,12 @@ def run_all(config: Config, layout: RunLayout, progress: Progress = NULL_PROGRES
     methods = list(config.run.methods)
     summary = RunSummary()
 
+    def diagnose_if_stale() -> bool:
+        if not any(m in PRETRAIN_METHODS for m in methods) or diagnose_is_current(layout):
+            return False
+        diagnose(config, layout, progress=progress)
+        return True
+
     def write_report_if_stale() -> bool:
         if report_is_current(layout):
             summary.report = layout.report / "index.html"
@@ -256,7 +292,7 @@ def run_all(config: Config, layout: RunLayout, progress: Progress = NULL_PROGRES
         summary.report = report(config, layout, progress)
         return True
 
-    total = len(steps) + len(methods) + 1
+    total = len(steps) + len(methods) + 2
     progress.start("run: all stages", total)
 
     def finished(name: str, did: bool, seconds: float) -> None:
@@ -277,9 +313,11 @@ def run_all(config: Config, layout: RunLayout, progress: Progress = NULL_PROGRES
             pretrain_methods = [m for m in methods if m in PRETRAIN_METHODS]
             for stage, did, seconds in run_stages(config, layout, pretrain_methods, methods, progress):
                 finished(stage, did, seconds)  # in the order the tasks finish
+        run_step("diagnose", diagnose_if_stale)
     else:
         for name, step in steps:
             run_step(name, step)
+        run_step("diagnose", diagnose_if_stale)  # the representations' health, before any RL
         for method, did, seconds in train_all(config, layout, methods, progress):  # several methods at once
             finished(f"train/{method}", did, seconds)
     run_step("report", write_report_if_stale)
