@@ -15,8 +15,10 @@ overrides a preset. Unknown keys, wrong types and out-of-range values are one-li
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import difflib
+import math
 import tomllib
 import types
 import typing
@@ -43,6 +45,9 @@ PRETRAIN_METHODS: tuple[str, ...] = ("fdrl", "fedavg", "centralized")
 
 METHODS: tuple[str, ...] = (*PRETRAIN_METHODS, "local", "raw")
 """All five compared methods: three pretrained encoders, local end-to-end, raw states."""
+
+INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
+"""Integer config keys reach numpy and torch as 64-bit integers: a value outside is refused when it is set."""
 
 CONFIG_DIR = Path(__file__).resolve().parent / "presets"  # package data; `configs/` in the repository links here
 
@@ -156,9 +161,11 @@ class RepresentationSection:
     """Local representation learning (section 3.4.1, 4.1): E_theta, F_phi and their losses (eq 1-8)."""
 
     latent_dim: int = param(16, "dimension D of z(s) and z(s,a)", source="paper", min=1)
-    encoder_hidden: list[int] = param([64, 64], "hidden layers of the state encoder E_theta (ReLU)", source="paper")
+    encoder_hidden: list[int] = param([64, 64], "hidden layers of the state encoder E_theta (ReLU)", source="paper",
+                                 min=1)
     dynamics_hidden: list[int] = param([64, 64], "hidden layers of the action-conditioned module F_phi (section "
-                                       "4.1 gives the sizes, not the activation: ReLU as E_theta's)", source="paper")
+                                       "4.1 gives the sizes, not the activation: ReLU as E_theta's)", source="paper",
+                                       min=1)
     dynamics_form: str = param("paper", "F_phi output: paper = MLP([z, a]) (section 4.1); residual = z + MLP([z, a]) "
                                "(use with weight_wrong_action 0.1); how each compares with the trivial z(s') ~ z(s): "
                                "docs/experiments/validity-2026-12-15.md", source="paper",
@@ -286,7 +293,7 @@ class RLSection:
                        source="paper", min=1)
     hidden: list[int] = param([256, 256], "hidden layers of the actor (section 4.1: two of 256) and of each critic "
                               "(\"following the TD3 formulation\": 2x256 as in Fujimoto's reference implementation "
-                              "sfujim/TD3; the 2018 paper had 400-300)", source="paper")
+                              "sfujim/TD3; the 2018 paper had 400-300)", source="paper", min=1)
     gamma: float = param(0.99, "discount factor", source="paper", min=0.0, max=1.0)
     tau: float = param(0.005, "Polyak coefficient of the target networks", source="paper", min=0.0, max=1.0)
     policy_delay: int = param(2, "critic updates per actor and target update", source="paper", min=1)
@@ -508,6 +515,12 @@ def _field_types(section_cls: type) -> dict[str, Any]:
     return typing.get_type_hints(section_cls)
 
 
+def _shown(value: Any, limit: int = 60) -> str:
+    """``repr(value)`` cut to ``limit`` characters, so that an error about a huge value stays one short line."""
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[:limit - 20]}...({len(text)} characters)"
+
+
 def _coerce(value: Any, annotation: Any, key: str) -> Any:
     origin = typing.get_origin(annotation)
     if origin is list:
@@ -515,7 +528,7 @@ def _coerce(value: Any, annotation: Any, key: str) -> Any:
         if isinstance(value, str):
             value = [v.strip() for v in value.split(",") if v.strip()]
         if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"config key {key} must be a list of {item_type.__name__}, got {value!r}; "
+            raise ConfigError(f"config key {key} must be a list of {item_type.__name__}, got {_shown(value)}; "
                               f"write e.g. {key}=a,b")
         return [_coerce(v, item_type, key) for v in value]
     if origin in (typing.Union, types.UnionType):
@@ -525,35 +538,41 @@ def _coerce(value: Any, annotation: Any, key: str) -> Any:
             return value
         if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
             return value.lower() in ("true", "1", "yes")
-        raise ConfigError(f"config key {key} must be true or false, got {value!r}")
+        raise ConfigError(f"config key {key} must be true or false, got {_shown(value)}")
     if annotation is int:
         if isinstance(value, bool):
-            raise ConfigError(f"config key {key} must be an integer, got {value!r}")
-        if isinstance(value, int):
-            return value
+            raise ConfigError(f"config key {key} must be an integer, got {_shown(value)}")
         if isinstance(value, float) and value.is_integer():
-            return int(value)
+            value = int(value)
         if isinstance(value, str):
-            try:
-                return int(value.replace("_", ""))
-            except ValueError:
-                pass
-        raise ConfigError(f"config key {key} must be an integer, got {value!r}")
+            with contextlib.suppress(ValueError):
+                value = int(value.replace("_", ""))
+        if isinstance(value, int):
+            if not INT64_MIN <= value <= INT64_MAX:
+                raise ConfigError(f"config key {key} = {_shown(value)} does not fit in a 64-bit integer; write a "
+                                  f"value between {INT64_MIN} and {INT64_MAX} (and within the key's range)")
+            return value
+        raise ConfigError(f"config key {key} must be an integer, got {_shown(value)}")
     if annotation is float:
         if isinstance(value, bool):
-            raise ConfigError(f"config key {key} must be a number, got {value!r}")
-        if isinstance(value, (int, float)):
-            return float(value)
+            raise ConfigError(f"config key {key} must be a number, got {_shown(value)}")
         if isinstance(value, str):
+            with contextlib.suppress(ValueError):
+                value = float(value)
+        if isinstance(value, (int, float)):
             try:
-                return float(value)
-            except ValueError:
-                pass
-        raise ConfigError(f"config key {key} must be a number, got {value!r}")
+                number = float(value)
+            except OverflowError:  # an integer beyond float's range
+                number = math.inf
+            if not math.isfinite(number):
+                raise ConfigError(f"config key {key} must be a finite number, got {_shown(value)}; write a finite "
+                                  f"value within the key's range (docs/hyperparameters.md)")
+            return number + 0.0  # -0.0 -> 0.0: one zero in config.toml and in comparisons of configs
+        raise ConfigError(f"config key {key} must be a number, got {_shown(value)}")
     if annotation is str:
         if isinstance(value, str):
             return value
-        raise ConfigError(f"config key {key} must be a string, got {value!r}")
+        raise ConfigError(f"config key {key} must be a string, got {_shown(value)}")
     raise ConfigError(f"internal: unsupported type {annotation} for {key}")
 
 
@@ -563,11 +582,42 @@ def _check_range(value: Any, meta: dict[str, Any], key: str) -> None:
         if meta["choices"] is not None and v not in meta["choices"]:
             nearest = difflib.get_close_matches(str(v), [str(c) for c in meta["choices"]], n=1)
             hint = f" (did you mean {nearest[0]}?)" if nearest else ""
-            raise ConfigError(f"config key {key} = {v!r} is not one of {', '.join(map(str, meta['choices']))}{hint}")
+            choices = ", ".join(map(str, meta["choices"]))
+            raise ConfigError(f"config key {key} = {_shown(v)} is not one of {choices}{hint}")
         if meta["min"] is not None and v < meta["min"]:
-            raise ConfigError(f"config key {key} = {v!r} is below its minimum {meta['min']}")
+            raise ConfigError(f"config key {key} = {_shown(v)} is below its minimum {meta['min']}")
         if meta["max"] is not None and v > meta["max"]:
-            raise ConfigError(f"config key {key} = {v!r} is above its maximum {meta['max']}")
+            raise ConfigError(f"config key {key} = {_shown(v)} is above its maximum {meta['max']}")
+
+
+@dataclass(frozen=True)
+class KeySpec:
+    """One config key as declared: its Python type (int, float, str, bool, list[str], list[int]), default,
+    range, choices (of each element for a list), the paper's value, source, effect and meaning (``param``)."""
+
+    key: str
+    annotation: Any
+    default: Any
+    min: float | None
+    max: float | None
+    choices: tuple[Any, ...] | None
+    paper: Any
+    source: str
+    effect: str
+    help: str
+
+
+def key_specs() -> dict[str, KeySpec]:
+    """``section.key -> KeySpec`` for every key a config accepts, in config order."""
+    specs = {}
+    for section, cls in _sections().items():
+        types_ = _field_types(cls)
+        for f in dataclasses.fields(cls):
+            key, meta = f"{section}.{f.name}", f.metadata
+            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+            specs[key] = KeySpec(key, types_[f.name], default, meta["min"], meta["max"], meta["choices"],
+                                 meta["paper"], meta["source"], meta["effect"], meta["help"])
+    return specs
 
 
 def valid_keys() -> list[str]:
@@ -613,19 +663,23 @@ def _check_consistency(config: Config) -> None:
         if task not in TASKS:
             nearest = difflib.get_close_matches(task, TASKS, n=1)
             hint = f" (did you mean {nearest[0]}?)" if nearest else ""
-            raise ConfigError(f"unknown task {task!r}{hint}; valid tasks: {', '.join(TASKS)}")
+            raise ConfigError(f"unknown task {_shown(task)}{hint}; valid tasks: {', '.join(TASKS)}")
     if not config.run.tasks:
         raise ConfigError("run.tasks is empty; choose at least one of: " + ", ".join(TASKS))
     if len(set(config.run.tasks)) != len(config.run.tasks):
         raise ConfigError("run.tasks lists a task twice; each task is one client")
+    if not config.run.methods:
+        raise ConfigError("run.methods is empty; choose at least one of: " + ", ".join(METHODS))
+    if len(set(config.run.methods)) != len(config.run.methods):
+        raise ConfigError("run.methods lists a method twice; list each method once")
     for method in config.run.methods:
         if method not in METHODS:
             nearest = difflib.get_close_matches(method, METHODS, n=1)
             hint = f" (did you mean {nearest[0]}?)" if nearest else ""
-            raise ConfigError(f"unknown method {method!r}{hint}; valid methods: {', '.join(METHODS)}")
+            raise ConfigError(f"unknown method {_shown(method)}{hint}; valid methods: {', '.join(METHODS)}")
     for task in config.rl.tasks:
         if task not in config.run.tasks:
-            raise ConfigError(f"rl.tasks lists {task!r}, which is not a client (run.tasks: "
+            raise ConfigError(f"rl.tasks lists {_shown(task)}, which is not a client (run.tasks: "
                               f"{', '.join(config.run.tasks)}); every downstream task must be a client")
     if len(set(config.rl.tasks)) != len(config.rl.tasks):
         raise ConfigError("rl.tasks lists a task twice; list each downstream task once")
