@@ -10,7 +10,7 @@ import time
 from contextlib import nullcontext
 from pathlib import Path
 
-from fdrl.errors import DataError, FdrlError
+from fdrl.errors import ConfigError, DataError, FdrlError
 
 DEFAULT_OUT = Path("runs/default")
 
@@ -132,15 +132,94 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+RUN_SUBDIRS = ("data", "pretrain", "rl", "report", "stages", "tensorboard")
+"""The directories fdrl keeps in a run directory (``fdrl.layout.RunLayout``)."""
+
+
+def _nearest_existing(path: Path) -> Path:
+    """``path`` or its nearest ancestor that exists (a dangling symlink counts as existing)."""
+    while not os.path.lexists(path) and path != path.parent:
+        path = path.parent
+    return path
+
+
+def check_directory(path: Path, flag: str, *, must_exist: bool = False) -> None:
+    """A one-line ``ConfigError`` unless ``path`` (the argument ``flag``) is a directory fdrl can write in, or a
+    new one it can create (missing parents are created): not a regular file (nor a file above it), not a
+    dangling symlink, not without write permission. Spaces and non-ASCII characters are fine."""
+    if os.path.islink(path) and not path.exists():
+        raise ConfigError(f"{flag} {path} is a symlink to {os.readlink(path)}, which does not exist; create its "
+                          f"target or choose another {flag}")
+    if path.exists() and not path.is_dir():
+        raise ConfigError(f"{flag} {path} is a file, not a directory; choose a directory for {flag}")
+    if must_exist and not path.exists():
+        return  # the command names what is missing (e.g. "not a run directory")
+    existing = _nearest_existing(path)
+    if existing != path and not existing.is_dir():
+        what = "a symlink whose target does not exist" if os.path.islink(existing) else "a file"
+        raise ConfigError(f"{flag} {path}: {existing} is {what}, so the directory cannot be created; choose "
+                          f"another {flag}")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise ConfigError(f"{flag} {path}: no permission to write in {existing}; choose a directory you can write "
+                          f"in, or change its permissions")
+
+
+def check_run_directory(path: Path, flag: str = "--out", *, must_exist: bool = False) -> None:
+    """``check_directory``, and in an existing run directory every path fdrl keeps there of the right kind
+    (``config.toml`` a file; data/, pretrain/, rl/, report/, stages/ directories) and writable."""
+    check_directory(path, flag, must_exist=must_exist)
+    if not path.is_dir():
+        return
+    config = path / "config.toml"
+    if os.path.lexists(config) and not config.is_file():
+        raise ConfigError(f"{flag} {path}: {config} is not a regular file; move it away (fdrl keeps the run's "
+                          f"config there) or choose another {flag}")
+    for name in RUN_SUBDIRS:
+        sub = path / name
+        if os.path.lexists(sub) and not sub.is_dir():
+            raise ConfigError(f"{flag} {path}: {sub} is not a directory; move it away (fdrl keeps its {name} "
+                              f"files there) or choose another {flag}")
+        if sub.is_dir() and not os.access(sub, os.W_OK | os.X_OK):
+            raise ConfigError(f"{flag} {path}: no permission to write in {sub}; change its permissions or choose "
+                              f"another {flag}")
+
+
+def check_input_file(path: Path, flag: str) -> None:
+    """A one-line ``ConfigError`` unless ``path`` (the argument ``flag``) is a regular file this process can read."""
+    if os.path.islink(path) and not path.exists():
+        raise ConfigError(f"{flag} {path} is a symlink to {os.readlink(path)}, which does not exist; fix {flag}")
+    if path.is_dir():
+        raise ConfigError(f"{flag} {path} is a directory, not a file; name a file for {flag}")
+    if path.exists() and not os.access(path, os.R_OK):
+        raise ConfigError(f"{flag} {path}: no permission to read it; change its permissions or copy it")
+
+
+def _command_methods(args: argparse.Namespace) -> list[str] | None:
+    """The methods the command pretrains or trains, checked (``None`` = every method in ``run.methods``)."""
+    from fdrl.config import METHODS, PRETRAIN_METHODS, check_method
+
+    if args.command == "collect":
+        return []
+    if args.command == "pretrain":
+        return [check_method(args.method, PRETRAIN_METHODS, "pretraining")]
+    if args.command == "train" and args.method:
+        return [check_method(args.method, METHODS, "training")]
+    return None
+
+
 def _resolve(args: argparse.Namespace, warn) -> tuple:
     """The command's config and run directory. On an existing run directory the options apply on top of its
     ``config.toml`` unless ``--preset``/``--config`` is given. A command that trains checks ``run.device`` before
     anything is written (``cuda`` without a GPU stops here, before any collection); ``collect`` uses no device."""
     from fdrl.config import load_config
-    from fdrl.pipeline import open_run_dir, prepare_run_dir
+    from fdrl.pipeline import open_run_dir, prepare_run_dir, validate_run
     from fdrl.progress import RecordingProgress
 
     out = args.out or DEFAULT_OUT
+    check_run_directory(out, "--out" if args.out else f"--out (default {DEFAULT_OUT})")
+    if args.config is not None:
+        check_input_file(args.config, "--config")
+    methods = _command_methods(args)
     extra = list(args.overrides)
     if getattr(args, "engine", None):
         extra.append(f"federation.engine={args.engine}")
@@ -155,36 +234,19 @@ def _resolve(args: argparse.Namespace, warn) -> tuple:
     existing = (out / "config.toml").is_file()
     if args.preset is None and args.config is None and not extra and existing:
         config, layout = open_run_dir(out)
-        _check_execution(config, args.command)
+        validate_run(config, args.command, methods)
         return config, layout
     if args.command == "train" and args.preset is None and args.config is None and not existing:
         raise DataError(f"{out} is not a run directory (no config.toml); check --out, or create it with "
                         f"`fdrl pretrain` / `fdrl run` (or pass --preset to train raw/local from scratch)")
     on_stored = args.preset is None and args.config is None and existing
     config = load_config(args.preset, extra, file=out / "config.toml" if on_stored else args.config)
-    _check_execution(config, args.command)
+    validate_run(config, args.command, methods)  # every check the config allows, before anything is written
     recorder = RecordingProgress()
     layout = prepare_run_dir(config, out, recorder)
     for message in recorder.messages:
         warn(message)
     return config, layout
-
-
-def _check_execution(config, command: str) -> None:
-    """Before anything is written or collected: ``run.device`` for a command that trains, and for the Ray
-    executor whether ``run.address`` is well formed and answers and ``run.storage`` can be written."""
-    from fdrl.devices import resolve_device
-
-    if command == "collect":
-        return
-    resolve_device(config.run.device)
-    if config.run.executor == "ray":
-        from fdrl.ray_executor import check_address
-        from fdrl.storage import open_storage
-
-        check_address(config.run.address)
-        if config.run.storage:
-            open_storage(config.run.storage)
 
 
 def _main(args: argparse.Namespace, console, error_console=None) -> int:
@@ -193,6 +255,8 @@ def _main(args: argparse.Namespace, console, error_console=None) -> int:
 
     if args.command == "study":
         return _study(args, console)
+    if args.command == "report":
+        _check_report_paths(args)
     if args.command == "report" and args.study:
         from fdrl.evaluation.study_report import PAPER_TABLE, write_study_readme
 
@@ -241,6 +305,18 @@ def _main(args: argparse.Namespace, console, error_console=None) -> int:
     return 0
 
 
+def _check_report_paths(args: argparse.Namespace) -> None:
+    """`fdrl report`: RUN_DIR (or a study's results tree) a directory it can write its report in, --paper a file."""
+    run_dir = args.run_dir or args.out or DEFAULT_OUT
+    flag = "RUN_DIR" if args.run_dir else "--out"
+    if args.study:
+        check_directory(run_dir, flag, must_exist=True)
+    else:
+        check_run_directory(run_dir, flag, must_exist=True)
+    if args.paper is not None:
+        check_input_file(args.paper, "--paper")
+
+
 def _tracking(args: argparse.Namespace, config, layout):
     """With ``--track``: a context that mirrors the command's scalars to a W&B run (``fdrl.tracking``) and
     yields it; else one that yields None."""
@@ -259,13 +335,17 @@ def _study(args: argparse.Namespace, console) -> int:
 
     from fdrl import study
     from fdrl.config import load_config
-    from fdrl.errors import ConfigError
+    from fdrl.pipeline import validate_run
 
     if args.preset is None and (args.out is None or args.results is None):
         raise ConfigError("fdrl study needs --preset (e.g. table2), or --out and --results with --config")
     name = args.preset or "study"
     out = args.out or Path("runs") / name
     results = args.results or Path("results") / name
+    check_directory(out, "--out" if args.out else f"--out (default {out})")
+    check_directory(results, "--results" if args.results else f"--results (default {results})")
+    if args.config is not None:
+        check_input_file(args.config, "--config")
     config = load_config(args.preset, list(args.overrides), file=args.config)
     chunks = study.select(study.plan(config), args.only)
     if args.list:
@@ -278,6 +358,7 @@ def _study(args: argparse.Namespace, console) -> int:
             table.add_row(chunk.id, status, progress or "-", ", ".join(chunk.depends) or "-")
         console.print(table)
         return 0
+    validate_run(config, "run")
     _set_threads(config.run.torch_threads)
 
     def committed(chunk) -> None:

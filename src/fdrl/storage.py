@@ -169,11 +169,17 @@ class Storage:
         self.fs.delete_file(self.path(rel))
 
 
-def open_storage(uri: str) -> Storage:
-    """``run.storage`` opened and checked (writable): a one-line ``ConfigError`` naming it and the fix if not."""
+def check_uri_form(uri: str) -> None:
+    """A one-line ``ConfigError`` unless ``run.storage`` is an absolute path or has a scheme (no filesystem is
+    opened: ``open_storage`` then finds whether pyarrow knows the scheme and the place can be written)."""
     if "://" not in uri and not Path(uri).is_absolute():
         raise ConfigError(f"run.storage = {uri!r} is neither an absolute path nor a filesystem URI; fix --storage "
                           f"(e.g. s3://bucket/prefix or file:///abs/path)")
+
+
+def open_storage(uri: str) -> Storage:
+    """``run.storage`` opened and checked (writable): a one-line ``ConfigError`` naming it and the fix if not."""
+    check_uri_form(uri)
     storage = Storage(uri)
     storage.check()
     return storage
