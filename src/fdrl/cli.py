@@ -438,7 +438,8 @@ def main(argv: list[str] | None = None) -> int:
     except FdrlError as exc:
         if args.debug:
             raise
-        error_console.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
+        one_line = str(exc).replace("\r", "\\r").replace("\n", "\\n")  # a value holding a newline stays one line
+        error_console.print(f"[bold red]error:[/] {escape(one_line)}", highlight=False, soft_wrap=True)
         return 2
     except KeyboardInterrupt:
         error_console.print("interrupted; rerun the same command to resume")

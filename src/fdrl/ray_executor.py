@@ -58,7 +58,7 @@ def parse_address(address: str) -> tuple[str, int] | None:
     if address in ("", "auto"):
         return None
     host, sep, port = address.removeprefix("ray://").rpartition(":")
-    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+    if not sep or not host or not (port.isascii() and port.isdigit()) or not 0 < int(port) < 65536:
         raise ConfigError(f"run.address = {address!r} is not auto or HOST:PORT (e.g. 10.0.0.5:6379, as `ray start "
                           f"--head` prints it); fix --address")
     return host.strip("[]"), int(port)
@@ -72,8 +72,8 @@ def check_address(address: str, timeout_s: float = 5.0) -> None:
     try:
         with socket.create_connection(target, timeout=timeout_s):
             pass
-    except OSError as exc:
-        reason = exc.strerror or type(exc).__name__
+    except (OSError, ValueError) as exc:  # ValueError: a host name IDNA cannot encode (UnicodeError), a NUL
+        reason = getattr(exc, "strerror", None) or type(exc).__name__
         raise ConfigError(f"no Ray cluster answers at run.address {address} ({reason}); start one with `ray start "
                           f"--head --port {target[1]}` on that host, or check --address") from None
 

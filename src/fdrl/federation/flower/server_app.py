@@ -20,8 +20,8 @@ from flwr.app import ArrayRecord, ConfigRecord, Context, Message, MetricRecord, 
 from flwr.serverapp import Grid, ServerApp
 from flwr.serverapp.strategy import FedAvg
 
-from fdrl.config import Config, load_config
-from fdrl.errors import FederationError
+from fdrl.config import PRETRAIN_METHODS, Config, load_config
+from fdrl.errors import ConfigError, FederationError
 from fdrl.federation import strategies
 from fdrl.federation.client import initial_global
 from fdrl.federation.flower.messages import (
@@ -148,6 +148,23 @@ def serve_seed(grid: Grid, config: Config, layout: RunLayout, method: str, seed:
                                                "clients": {c: fits[c] for c in strategy.clients}})
 
 
+def read_run_config(run_config: dict) -> tuple[RunLayout, str]:
+    """The run directory and method of ``flwr run``'s run config (``run-dir``, ``method``), each checked: a
+    one-line ``ConfigError`` naming the key and the fix (``--run-config "run-dir='RUN' method='fdrl'"``)."""
+    run_dir, method = run_config.get("run-dir", "runs/default"), run_config.get("method", "fdrl")
+    if not isinstance(run_dir, str) or not run_dir.strip():
+        raise ConfigError(f"--run-config run-dir = {run_dir!r} is not a path; pass --run-config \"run-dir='RUN_DIR'\" "
+                          f"(a quoted TOML string: a run directory made by `fdrl pretrain` or `fdrl run`)")
+    if not isinstance(method, str) or method not in PRETRAIN_METHODS:
+        raise ConfigError(f"--run-config method = {method!r} has no pretraining stage; pass --run-config "
+                          f"\"method='M'\" with M one of {', '.join(PRETRAIN_METHODS)}")
+    layout = RunLayout(Path(run_dir))
+    if not layout.config.is_file():
+        raise ConfigError(f"--run-config run-dir = {run_dir!r} is not a run directory (no config.toml there); create "
+                          f"it with `fdrl collect --out {run_dir}` on the server or fix run-dir")
+    return layout, method
+
+
 def make_server_app(config: Config | None = None, layout: RunLayout | None = None, method: str | None = None,
                     progress: Progress = NULL_PROGRESS, errors: list[BaseException] | None = None) -> ServerApp:
     """The fdrl ``ServerApp``; without ``config`` it reads ``run-dir`` and ``method`` from the run config.
@@ -161,9 +178,8 @@ def make_server_app(config: Config | None = None, layout: RunLayout | None = Non
     def main(grid: Grid, context: Context) -> None:
         try:
             if config is None:
-                run_layout = RunLayout(Path(str(context.run_config.get("run-dir", "runs/default"))))
-                serve(grid, load_config(file=run_layout.config), run_layout,
-                      str(context.run_config.get("method", "fdrl")), progress)
+                run_layout, run_method = read_run_config(context.run_config)
+                serve(grid, load_config(file=run_layout.config), run_layout, run_method, progress)
             else:
                 serve(grid, config, layout, method, progress)
         except Exception as exc:
