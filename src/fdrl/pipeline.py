@@ -142,33 +142,41 @@ def _mlp_params(sizes: Sequence[int]) -> int:
 def _check_memory(config: Config, pretrained: Sequence[str], methods: Sequence[str]) -> None:
     """Refuse a config whose largest single allocations (float32) cannot fit in this machine's memory: one
     method's replay buffers, its TD3 networks with their targets, gradients, Adam moments and a minibatch's
-    activations, or one pretraining's stacked E_theta and F_phi (every client and seed)."""
+    activations, one pretraining's stacked E_theta and F_phi (every client and seed) and their minibatches, or the
+    report's bootstrap resamples. The message names every key of the product."""
     rep, rl = config.representation, config.rl
     agents = len(downstream_tasks(config)) * rl.seeds
+    stacks = len(config.run.tasks) * rl.seeds
+    trained, tasks = "rl.seeds x rl.tasks (or run.tasks)", "rl.seeds x run.tasks"
     needs: list[tuple[int, str]] = []
     if methods:
         capacity = min(rl.buffer_size, rl.total_steps + (_train_rows(config) if rl.replay_offline else 0))
-        needs.append((4 * agents * capacity * (2 * OBS_DIM + ACTION_DIM + 3), "rl.buffer_size (or rl.total_steps)"))
+        needs.append((4 * agents * capacity * (2 * OBS_DIM + ACTION_DIM + 3),
+                      f"the replay buffers ({trained} x rl.buffer_size or rl.total_steps)"))
         width_in = OBS_DIM + 2 * rep.latent_dim
         params = _mlp_params([width_in, *rl.hidden, ACTION_DIM]) + 2 * _mlp_params([width_in + ACTION_DIM,
                                                                                    *rl.hidden, 1])
-        needs.append((4 * agents * 5 * params, "rl.hidden (or representation.latent_dim)"))
-        needs.append((4 * agents * 6 * rl.batch_size * (width_in + ACTION_DIM + sum(rl.hidden)), "rl.batch_size"))
+        needs.append((4 * agents * 5 * params, f"the TD3 networks ({trained} x rl.hidden, representation.latent_dim)"))
+        needs.append((4 * agents * 6 * rl.batch_size * (width_in + ACTION_DIM + sum(rl.hidden)),
+                      f"the TD3 minibatches ({trained} x rl.batch_size x rl.hidden)"))
     if pretrained or "local" in methods:
-        stacks = len(config.run.tasks) * rl.seeds
         params = (_mlp_params([OBS_DIM, *rep.encoder_hidden, rep.latent_dim])
                   + _mlp_params([rep.latent_dim + ACTION_DIM, *rep.dynamics_hidden, rep.latent_dim]))
-        needs.append((4 * stacks * 4 * params, "representation.encoder_hidden, dynamics_hidden or latent_dim"))
+        needs.append((4 * stacks * 4 * params, f"the representation networks ({tasks} x representation.encoder_hidden, "
+                      "representation.dynamics_hidden, representation.latent_dim)"))
         widths = OBS_DIM + rep.latent_dim + sum(rep.encoder_hidden) + sum(rep.dynamics_hidden)
-        needs.append((4 * stacks * 8 * rep.batch_size * widths, "representation.batch_size"))
-        needs.append((4 * stacks * 2 * rep.fingerprint_batch_size * widths, "representation.fingerprint_batch_size"))
+        needs.append((4 * stacks * 8 * rep.batch_size * widths,
+                      f"the representation minibatches ({tasks} x representation.batch_size)"))
+        needs.append((4 * stacks * 2 * rep.fingerprint_batch_size * widths,
+                      f"the fingerprint batches ({tasks} x representation.fingerprint_batch_size)"))
     checkpoints = max(1, rl.total_steps // rl.eval_every)
-    needs.append((8 * config.report.bootstrap_samples * rl.seeds * checkpoints, "report.bootstrap_samples"))
+    needs.append((8 * config.report.bootstrap_samples * rl.seeds * checkpoints,
+                  "the bootstrap resamples (report.bootstrap_samples x rl.seeds x rl.total_steps / rl.eval_every)"))
     memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") if hasattr(os, "sysconf") else None
-    need, key = max(needs)
+    need, what = max(needs)
     if memory and need > memory:
-        raise ConfigError(f"{key}: this config needs about {need / 2**30:.1f} GiB in one allocation, more than the "
-                          f"{memory / 2**30:.1f} GiB of this machine; lower {key.split(' ')[0]}")
+        raise ConfigError(f"{what} would need about {need / 2**30:.3g} GiB, more than the {memory / 2**30:.1f} GiB of "
+                          f"this machine; lower one of those keys")
 
 
 def prepare_run_dir(config: Config, out: Path, progress: Progress = NULL_PROGRESS) -> RunLayout:
