@@ -663,7 +663,7 @@ def _check_consistency(config: Config) -> None:
         if task not in TASKS:
             nearest = difflib.get_close_matches(task, TASKS, n=1)
             hint = f" (did you mean {nearest[0]}?)" if nearest else ""
-            raise ConfigError(f"unknown task {_shown(task)}{hint}; valid tasks: {', '.join(TASKS)}")
+            raise ConfigError(f"run.tasks lists unknown task {_shown(task)}{hint}; valid tasks: {', '.join(TASKS)}")
     if not config.run.tasks:
         raise ConfigError("run.tasks is empty; choose at least one of: " + ", ".join(TASKS))
     if len(set(config.run.tasks)) != len(config.run.tasks):
@@ -676,7 +676,7 @@ def _check_consistency(config: Config) -> None:
         if method not in METHODS:
             nearest = difflib.get_close_matches(method, METHODS, n=1)
             hint = f" (did you mean {nearest[0]}?)" if nearest else ""
-            raise ConfigError(f"unknown method {_shown(method)}{hint}; valid methods: {', '.join(METHODS)}")
+            raise ConfigError(f"run.methods lists unknown method {_shown(method)}{hint}; valid methods: {', '.join(METHODS)}")
     for task in config.rl.tasks:
         if task not in config.run.tasks:
             raise ConfigError(f"rl.tasks lists {_shown(task)}, which is not a client (run.tasks: "
@@ -755,13 +755,21 @@ def to_dict(config: Config) -> dict[str, dict[str, Any]]:
     return dataclasses.asdict(config)
 
 
+_TOML_ESCAPES = {"\\": "\\\\", '"': '\\"', "\b": "\\b", "\t": "\\t", "\n": "\\n", "\f": "\\f", "\r": "\\r"}
+
+
+def _is_control(c: str) -> bool:
+    """A character a TOML basic string must escape (U+0000-U+001F, U+007F)."""
+    return ord(c) < 0x20 or ord(c) == 0x7F
+
+
 def _toml_value(value: Any) -> str:
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, (int, float)):
         return repr(value)
     if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        return '"' + "".join(_TOML_ESCAPES.get(c) or (f"\\u{ord(c):04x}" if _is_control(c) else c) for c in value) + '"'
     if isinstance(value, list):
         return "[" + ", ".join(_toml_value(v) for v in value) + "]"
     raise TypeError(value)
