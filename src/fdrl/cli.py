@@ -190,7 +190,9 @@ def check_input_file(path: Path, flag: str) -> None:
         raise ConfigError(f"{flag} {path} is a symlink to {os.readlink(path)}, which does not exist; fix {flag}")
     if path.is_dir():
         raise ConfigError(f"{flag} {path} is a directory, not a file; name a file for {flag}")
-    if path.exists() and not os.access(path, os.R_OK):
+    if not path.exists():
+        raise ConfigError(f"{flag} {path} does not exist; name an existing file for {flag}")
+    if not os.access(path, os.R_OK):
         raise ConfigError(f"{flag} {path}: no permission to read it; change its permissions or copy it")
 
 

@@ -676,7 +676,8 @@ def _check_consistency(config: Config) -> None:
         if method not in METHODS:
             nearest = difflib.get_close_matches(method, METHODS, n=1)
             hint = f" (did you mean {nearest[0]}?)" if nearest else ""
-            raise ConfigError(f"run.methods lists unknown method {_shown(method)}{hint}; valid methods: {', '.join(METHODS)}")
+            raise ConfigError(f"run.methods lists unknown method {_shown(method)}{hint}; valid methods: "
+                              f"{', '.join(METHODS)}")
     for task in config.rl.tasks:
         if task not in config.run.tasks:
             raise ConfigError(f"rl.tasks lists {_shown(task)}, which is not a client (run.tasks: "
