@@ -214,7 +214,7 @@ def as_nobody(fn) -> tuple[int, str]:
             fd = os.open(err_name, os.O_WRONLY)
             os.dup2(fd, 2)
             os.dup2(fd, 1)
-            sys.stdout = sys.stderr = open(fd, "w", encoding="utf-8", closefd=False)  # not pytest's capture
+            sys.stdout = sys.stderr = open(fd, "w", encoding="utf-8", closefd=False)  # noqa: SIM115 (not pytest's capture)
             code = fn()
         finally:
             sys.stdout.flush()
