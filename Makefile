@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 
 PIP_INSTALL := $(BIN)/python -m pip install --quiet -c constraints.txt
 
-.PHONY: demo test venv bench lint clean
+.PHONY: demo test fuzz venv bench lint clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -29,6 +29,16 @@ TEST_WORKERS ?= auto
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile tests
+
+# The generated hostile-input tests with many more cases than `make test` runs: FUZZ_EXAMPLES per property, and
+# FUZZ_RUNS drawn values for the property that runs each accepted one through the whole pipeline at smoke size
+# (one task, 100 RL steps; about a minute and a half each on a 2-core machine, so few)
+FUZZ_EXAMPLES ?= 2000
+FUZZ_RUNS ?= 30
+
+fuzz: $(STAMP)
+	FDRL_FUZZ_EXAMPLES=$(FUZZ_EXAMPLES) FDRL_FUZZ_RUNS=$(FUZZ_RUNS) $(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile \
+		tests/test_generated_config.py tests/test_generated_paths.py tests/test_generated_entry_points.py
 
 bench: $(STAMP)
 	$(PIP_INSTALL) -e ".[dev,bench]"

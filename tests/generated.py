@@ -1,8 +1,9 @@
 """Shared parts of the generated (hypothesis) hostile-input tests, ``tests/test_generated_*.py``.
 
 ``examples(n)``: the number of generated cases a property tries; ``make test`` runs ``n``, ``make fuzz`` sets
-``FDRL_FUZZ_EXAMPLES`` (cases per property) for many more. Hypothesis keeps no example database (``database=None``):
-every run draws afresh from its seed, and a failure prints the falsifying example to rerun by hand.
+``FDRL_FUZZ_EXAMPLES`` (cases per property) for many more, and ``FDRL_FUZZ_RUNS`` for the property that runs
+stages. Hypothesis keeps no example database (``database=None``): every run draws afresh, and a failure prints the
+falsifying example to rerun by hand.
 """
 
 from __future__ import annotations
@@ -16,12 +17,14 @@ from typing import Any
 from hypothesis import HealthCheck, settings
 
 FUZZ_EXAMPLES = os.environ.get("FDRL_FUZZ_EXAMPLES")
+FUZZ_RUNS = os.environ.get("FDRL_FUZZ_RUNS")
+"""Cases of the property that runs accepted values through the whole pipeline (unset: it is skipped)."""
 
 
-def examples(n: int) -> settings:
-    """Hypothesis settings for a property: ``n`` cases (``FDRL_FUZZ_EXAMPLES`` under ``make fuzz``), no deadline
-    (the machine is shared), no database."""
-    count = int(FUZZ_EXAMPLES) if FUZZ_EXAMPLES else n
+def examples(n: int, override: str | None = FUZZ_EXAMPLES) -> settings:
+    """Hypothesis settings for a property: ``n`` cases (``override``: ``FDRL_FUZZ_EXAMPLES`` under ``make fuzz``),
+    no deadline (the machine is shared), no database."""
+    count = int(override) if override else n
     return settings(max_examples=count, deadline=None, database=None,
                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
                                            HealthCheck.filter_too_much, HealthCheck.function_scoped_fixture])

@@ -23,7 +23,7 @@ from fdrl.cli import main
 from fdrl.config import INT64_MAX, KeySpec, key_specs, load_config, to_toml
 from fdrl.errors import FdrlError
 from fdrl.pipeline import validate_run
-from tests.generated import FUZZ_EXAMPLES, assert_refusal, examples, toml_literal
+from tests.generated import FUZZ_RUNS, assert_refusal, examples, toml_literal
 
 SPECS = key_specs()
 KEYS = sorted(SPECS)
@@ -218,8 +218,8 @@ def test_each_key_outside_its_bounds_is_refused_naming_it(key, capsys, tmp_path)
         assert not out.exists()
 
 
-@pytest.mark.skipif(not FUZZ_EXAMPLES, reason="runs stages: `make fuzz` (FDRL_FUZZ_EXAMPLES) only")
-@examples(10)
+@pytest.mark.skipif(not FUZZ_RUNS, reason="runs stages: `make fuzz` (FDRL_FUZZ_RUNS) only")
+@examples(10, FUZZ_RUNS)
 @given(case=key_and_text())
 def test_accepted_values_run(case, capsys, tmp_path_factory):
     """An accepted value runs: the whole pipeline at smoke size (one task, 100 RL steps) exits 0."""
