@@ -50,7 +50,7 @@ def toml_literal(value: Any) -> str:
 
 
 FIX_WORDS = re.compile(r"choose|write|use |set |raise|lower|fix|did you mean|must be|is not one of|minimum|maximum|"
-                       r"create|move it|change its|name a|pass |valid \w+:|start |check ", re.IGNORECASE)
+                       r"create|move it|change its|name a|pass |valid \w+:|start |check |list each", re.IGNORECASE)
 """A refusal says what to do: one of these phrases (with the key or path it names)."""
 
 

@@ -667,7 +667,8 @@ def _check_consistency(config: Config) -> None:
     if not config.run.tasks:
         raise ConfigError("run.tasks is empty; choose at least one of: " + ", ".join(TASKS))
     if len(set(config.run.tasks)) != len(config.run.tasks):
-        raise ConfigError("run.tasks lists a task twice; each task is one client")
+        twice = next(t for t in config.run.tasks if config.run.tasks.count(t) > 1)
+        raise ConfigError(f"run.tasks lists {_shown(twice)} twice; list each task once (each task is one client)")
     if not config.run.methods:
         raise ConfigError("run.methods is empty; choose at least one of: " + ", ".join(METHODS))
     if len(set(config.run.methods)) != len(config.run.methods):
