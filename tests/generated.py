@@ -16,6 +16,12 @@ from typing import Any
 
 from hypothesis import HealthCheck, settings
 
+TINY_TASK = "reach-v3"
+# one client, 60-step episodes: what test_bad_input's runs use; a key's generated value comes after these
+TINY = ["--preset", "smoke", "--set", f"run.tasks={TINY_TASK}", "--set", "run.episode_steps=60",
+        "--set", "representation.batch_size=32", "--set", "rl.total_steps=100", "--set", "rl.learning_starts=50",
+        "--set", "rl.eval_every=100", "--set", "rl.checkpoint_every=100", "--set", "rl.batch_size=32",
+        "--set", "run.torch_threads=1"]
 FUZZ_EXAMPLES = os.environ.get("FDRL_FUZZ_EXAMPLES")
 FUZZ_RUNS = os.environ.get("FDRL_FUZZ_RUNS")
 """Cases of the property that runs accepted values through the whole pipeline (unset: it is skipped)."""

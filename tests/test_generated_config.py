@@ -23,16 +23,10 @@ from fdrl.cli import main
 from fdrl.config import INT64_MAX, KeySpec, key_specs, load_config, to_toml
 from fdrl.errors import FdrlError
 from fdrl.pipeline import validate_run
-from tests.generated import FUZZ_RUNS, assert_refusal, examples, toml_literal
+from tests.generated import FUZZ_RUNS, TINY, assert_refusal, examples, toml_literal
 
 SPECS = key_specs()
 KEYS = sorted(SPECS)
-TASK = "reach-v3"
-# one client, 60-step episodes: what test_bad_input's runs use; a key's generated value comes after these
-TINY = ["--preset", "smoke", "--set", f"run.tasks={TASK}", "--set", "run.episode_steps=60",
-        "--set", "representation.batch_size=32", "--set", "rl.total_steps=100", "--set", "rl.learning_starts=50",
-        "--set", "rl.eval_every=100", "--set", "rl.checkpoint_every=100", "--set", "rl.batch_size=32",
-        "--set", "run.torch_threads=1"]
 TINY_OVERRIDES = TINY[3::2]
 
 SPECIAL_NUMBERS = ["nan", "-nan", "inf", "-inf", "+inf", "1e400", "-1e400", "-0.0", "-0", "0", "1e300",

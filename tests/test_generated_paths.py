@@ -26,8 +26,7 @@ from hypothesis import strategies as st
 from fdrl.cli import check_directory, check_input_file, check_run_directory, main
 from fdrl.errors import ConfigError
 from fdrl.pipeline import validate_run
-from tests.generated import assert_refusal, examples
-from tests.test_generated_config import TINY
+from tests.generated import TINY, assert_refusal, examples
 
 STOP = ["--set", "rl.total_steps=0"]  # a refusal the config validation makes after the path checks passed
 STOP_NEEDLE = "rl.total_steps = 0 is below its minimum 1"
