@@ -37,6 +37,9 @@ PRETRAIN_METHODS: tuple[str, ...] = ("fdrl", "fedavg", "centralized")
 METHODS: tuple[str, ...] = (*PRETRAIN_METHODS, "local", "raw")
 """All five compared methods: three pretrained encoders, local end-to-end, raw states."""
 
+INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
+"""Integer config keys reach numpy and torch as 64-bit integers: a value outside is refused when it is set."""
+
 CONFIG_DIR = Path(__file__).resolve().parent / "presets"  # package data; `configs/` in the repository links here
 
 
@@ -146,6 +149,8 @@ def param(
         info = Field(default, strict=True, **bounds)
         if isinstance(default, bool):
             info.metadata.append(BeforeValidator(_bool_word))
+        if isinstance(default, float):
+            info.metadata.append(AfterValidator(lambda v: v + 0.0))  # -0.0 -> 0.0: one zero in config.toml
         if choices is not None:
             info.metadata.append(AfterValidator(lambda v: _check_item(meta, v)))
     info.metadata.append(meta)
@@ -503,6 +508,12 @@ class Config:
     report: ReportSection = Field(default_factory=ReportSection)
 
 
+def _shown(value: Any, limit: int = 60) -> str:
+    """``repr(value)`` cut to ``limit`` characters, so that an error about a huge value stays one short line."""
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[:limit - 20]}...({len(text)} characters)"
+
+
 def _did_you_mean(word: str, options: Iterable[Any]) -> str:
     nearest = difflib.get_close_matches(word, [str(o) for o in options], n=1)
     return f" (did you mean {nearest[0]}?)" if nearest else ""
@@ -641,20 +652,20 @@ def _config_error(exc: ValidationError, section_name: str = "") -> ConfigError:
     what, key = _KINDS.get(item, "a value"), f"config key {spec.key}"
     value = float(value) if item is float and type(value) is int else value
     if kind in ("greater_than_equal", "below_min") and spec.min is not None:
-        return ConfigError(f"{key} = {value!r} is below its minimum {spec.min}; set {what} >= {spec.min}")
+        return ConfigError(f"{key} = {_shown(value)} is below its minimum {spec.min}; set {what} >= {spec.min}")
     if kind in ("less_than_equal", "above_max") and spec.max is not None:
-        return ConfigError(f"{key} = {value!r} is above its maximum {spec.max}; set {what} <= {spec.max}")
+        return ConfigError(f"{key} = {_shown(value)} is above its maximum {spec.max}; set {what} <= {spec.max}")
     if kind in ("greater_than_equal", "less_than_equal", "above_max"):
-        return ConfigError(f"{key} = {value!r} does not fit in 64 bits; set an integer of at most {INT64_MAX}")
+        return ConfigError(f"{key} = {_shown(value)} does not fit in 64 bits; set an integer of at most {INT64_MAX}")
     if kind == "finite_number":
-        return ConfigError(f"{key} = {value!r} is not a finite number; set {what} in [{spec.min}, {spec.max}]")
+        return ConfigError(f"{key} = {_shown(value)} is not a finite number; set {what} in [{spec.min}, {spec.max}]")
     if kind == "not_a_choice":
         hint = _did_you_mean(str(value), spec.choices or ())
-        return ConfigError(f"{key} = {value!r} is not one of {', '.join(map(str, spec.choices or ()))}{hint}")
+        return ConfigError(f"{key} = {_shown(value)} is not one of {', '.join(map(str, spec.choices or ()))}{hint}")
     if is_list:
-        return ConfigError(f"{key} must be a list of {item.__name__}, got {error['input']!r}; write e.g. "
+        return ConfigError(f"{key} must be a list of {item.__name__}, got {_shown(error['input'])}; write e.g. "
                            f"--set {spec.key}=a,b or {spec.key} = [...] in TOML")
-    return ConfigError(f"{key} must be {what}, got {value!r}")
+    return ConfigError(f"{key} must be {what}, got {_shown(value)}")
 
 
 _CONFIG = TypeAdapter(Config)
@@ -684,19 +695,25 @@ def _check_consistency(config: Config) -> None:
         if task not in TASKS:
             nearest = difflib.get_close_matches(task, TASKS, n=1)
             hint = f" (did you mean {nearest[0]}?)" if nearest else ""
-            raise ConfigError(f"unknown task {task!r}{hint}; valid tasks: {', '.join(TASKS)}")
+            raise ConfigError(f"run.tasks lists unknown task {_shown(task)}{hint}; valid tasks: {', '.join(TASKS)}")
     if not config.run.tasks:
         raise ConfigError("run.tasks is empty; choose at least one of: " + ", ".join(TASKS))
     if len(set(config.run.tasks)) != len(config.run.tasks):
-        raise ConfigError("run.tasks lists a task twice; each task is one client")
+        twice = next(t for t in config.run.tasks if config.run.tasks.count(t) > 1)
+        raise ConfigError(f"run.tasks lists {_shown(twice)} twice; list each task once (each task is one client)")
+    if not config.run.methods:
+        raise ConfigError("run.methods is empty; choose at least one of: " + ", ".join(METHODS))
+    if len(set(config.run.methods)) != len(config.run.methods):
+        raise ConfigError("run.methods lists a method twice; list each method once")
     for method in config.run.methods:
         if method not in METHODS:
             nearest = difflib.get_close_matches(method, METHODS, n=1)
             hint = f" (did you mean {nearest[0]}?)" if nearest else ""
-            raise ConfigError(f"unknown method {method!r}{hint}; valid methods: {', '.join(METHODS)}")
+            raise ConfigError(f"run.methods lists unknown method {_shown(method)}{hint}; valid methods: "
+                              f"{', '.join(METHODS)}")
     for task in config.rl.tasks:
         if task not in config.run.tasks:
-            raise ConfigError(f"rl.tasks lists {task!r}, which is not a client (run.tasks: "
+            raise ConfigError(f"rl.tasks lists {_shown(task)}, which is not a client (run.tasks: "
                               f"{', '.join(config.run.tasks)}); every downstream task must be a client")
     if len(set(config.rl.tasks)) != len(config.rl.tasks):
         raise ConfigError("rl.tasks lists a task twice; list each downstream task once")
