@@ -161,9 +161,9 @@ def read_run_config(run_config: dict) -> tuple[RunLayout, str]:
                           f"\"method='M'\" with M one of {', '.join(PRETRAIN_METHODS)}")
     layout = RunLayout(Path(run_dir))
     if not layout.config.is_file():
+        shown = shlex.quote(run_dir) if run_dir.isprintable() else "<that path>"
         raise ConfigError(f"--run-config run-dir = {run_dir!r} is not a run directory (no config.toml there); create "
-                          f"it with `fdrl collect --out {shlex.quote(run_dir) if run_dir.isprintable() else '<that path>'}` on the "
-                          f"server or fix run-dir")
+                          f"it with `fdrl collect --out {shown}` on the server or fix run-dir")
     return layout, method
 
 
