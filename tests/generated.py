@@ -2,8 +2,9 @@
 
 ``examples(n)``: the number of generated cases a property tries; ``make test`` runs ``n``, ``make fuzz`` sets
 ``FDRL_FUZZ_EXAMPLES`` (cases per property) for many more, and ``FDRL_FUZZ_RUNS`` for the property that runs
-stages. Hypothesis keeps no example database (``database=None``): every run draws afresh, and a failure prints the
-falsifying example to rerun by hand.
+stages. Hypothesis keeps no example database (``database=None``). Under ``make test`` the draws are derandomized
+(the same cases on every run, so CI's verdict does not depend on luck); under ``make fuzz`` every run draws afresh,
+and a failure prints the falsifying example to rerun by hand.
 """
 
 from __future__ import annotations
@@ -29,9 +30,9 @@ FUZZ_RUNS = os.environ.get("FDRL_FUZZ_RUNS")
 
 def examples(n: int, override: str | None = FUZZ_EXAMPLES) -> settings:
     """Hypothesis settings for a property: ``n`` cases (``override``: ``FDRL_FUZZ_EXAMPLES`` under ``make fuzz``),
-    no deadline (the machine is shared), no database."""
+    no deadline (the machine is shared), no database; derandomized unless ``make fuzz`` sets the override."""
     count = int(override) if override else n
-    return settings(max_examples=count, deadline=None, database=None,
+    return settings(max_examples=count, deadline=None, database=None, derandomize=not override,
                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
                                            HealthCheck.filter_too_much, HealthCheck.function_scoped_fixture])
 
