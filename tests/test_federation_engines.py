@@ -72,7 +72,7 @@ def embedded_fdrl(data_dir, tmp_path_factory):
 
 
 def test_embedded_fdrl_writes_round_logs_and_encoder_files(embedded_fdrl):
-    from fdrl.representation.networks import load_representation
+    from tests.representation_reference import load_modules
 
     config, layout = embedded_fdrl
     logs = [read_json(layout.rounds("fdrl") / f"round_{r:04d}.json") for r in (1, 2)]
@@ -85,7 +85,7 @@ def test_embedded_fdrl_writes_round_logs_and_encoder_files(embedded_fdrl):
         assert set(log["losses"]) == set(TASKS)
         assert len(log["losses"]["reach-v3"]) == config.representation.local_epochs
     for task in TASKS:
-        encoder, dynamics = load_representation(layout.encoder("fdrl", task))
+        encoder, dynamics = load_modules(layout.encoder("fdrl", task))
         assert encoder(torch.zeros(2, 39)).shape == (2, 16)
     # global_mix = 1: every client's encoder equals the final global encoder; F_phi stays local
     g = global_params(layout, "fdrl")
@@ -174,7 +174,7 @@ def test_final_dynamics_fit_keeps_the_encoder_and_lowers_the_held_out_dynamics_l
     from fdrl.data import load_client_data
     from fdrl.io import load_tensors
     from fdrl.representation.local_training import validation_diagnostics
-    from fdrl.representation.networks import load_representation
+    from fdrl.representation.model import load_representation
 
     config, fitted = embedded_fdrl
     assert config.representation.final_dynamics_epochs > 0
@@ -195,7 +195,7 @@ def test_final_dynamics_fit_keeps_the_encoder_and_lowers_the_held_out_dynamics_l
 
         rng = np.random.default_rng(final_fit_seed(config.run.seed, task))
         validation = load_client_data(unfitted.dataset(task), task).validation
-        unfitted_diag = validation_diagnostics(*load_representation(unfitted.encoder("fdrl", task)), validation, rng)
+        unfitted_diag = validation_diagnostics(load_representation([unfitted.encoder("fdrl", task)]), validation, rng)
         assert unfitted_diag == pytest.approx(before, rel=1e-6)
         assert read_json(unfitted.final_fit("fdrl", 0))["clients"][task]["after"] == \
             read_json(unfitted.final_fit("fdrl", 0))["clients"][task]["before"]

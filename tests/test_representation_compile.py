@@ -17,6 +17,7 @@ from fdrl.config import CollectSection, load_config
 from fdrl.data import collect_episodes, episodes_to_transitions
 from fdrl.errors import ConfigError
 from fdrl.representation.local_training import ClientStack, epoch_plan
+from fdrl.representation.model import LossBatch
 from fdrl.representation.step import has_cpp_compiler, step_gradients, use_compiled_step
 from tests.test_representation_stack import CFG, assert_same_state, client_data
 
@@ -109,7 +110,7 @@ def _first_gradients(stack: ClientStack, data, plans) -> list[torch.Tensor]:
     tables, indices, _ = _first_batches(stack, data, plans)
     n = len(stack)
     batch = [t[i[0].reshape(-1)].view(n, i.shape[2], *t.shape[1:]) for t, i in zip(tables, indices, strict=True)]
-    return step_gradients(stack.params, len(list(stack.encoder.parameters())), *batch, CFG)[0]
+    return step_gradients(stack.representation, stack.params, LossBatch(*batch), CFG)[0]
 
 
 def _flat(tensors) -> torch.Tensor:

@@ -11,8 +11,8 @@ import torch
 from fdrl.config import RepresentationSection
 from fdrl.representation.dynamics import latent_dynamics_loss, state_action_losses, wrong_action_loss
 from fdrl.representation.fingerprint import client_summary, gram_fingerprint
-from fdrl.representation.networks import StateEncoder
 from fdrl.representation.priors import causality, proportionality, repeatability, temporal_coherence, variance
+from tests.representation_reference import StateEncoder
 
 E = math.e
 

@@ -15,9 +15,16 @@ from fdrl.config import CollectSection, RepresentationSection
 from fdrl.data import collect_episodes, episodes_to_transitions
 from fdrl.errors import DataError, TrainingError
 from fdrl.representation.local_training import ClientStack, epoch_plan
-from fdrl.representation.networks import build_networks, load_representation
-from fdrl.representation.reference import make_optimizer, module_losses, train_modules_epoch
-from fdrl.representation.step import LOSS_TERMS, AdamState, masked_adam, step_gradients
+from fdrl.representation.model import LOSS_TERMS, LossBatch
+from fdrl.representation.step import AdamState, masked_adam, step_gradients
+from tests.representation_reference import (
+    build_networks,
+    load_modules,
+    make_optimizer,
+    module_losses,
+    to_modules,
+    train_modules_epoch,
+)
 
 CFG = RepresentationSection(batch_size=32, fingerprint_batches=3, fingerprint_batch_size=16)
 
@@ -93,7 +100,7 @@ def test_stack_step_matches_the_plain_module_reference(reach, wrong_action_cosin
     indices, _ = stack._epoch_indices([plan], offsets, len(actions))
     batch = [table[idx[0].reshape(-1)].view(1, idx.shape[2], *table.shape[1:])
              for table, idx in zip((states, actions, rewards), indices, strict=True)]
-    our_grads, ours = step_gradients(stack.params, 6, *batch, cfg)
+    our_grads, ours = step_gradients(stack.representation, stack.params, LossBatch(*batch), cfg)
     theirs = module_losses(encoder, dynamics, train, plan.first[0], plan.second[0], plan.wrong[0], cfg)
     for k, key in enumerate(LOSS_TERMS):
         assert ours[0, k].item() == pytest.approx(theirs[key].item(), rel=1e-5), key
@@ -194,8 +201,8 @@ def test_export_round_trips_through_the_encoder_file(reach, tmp_path, form):
     stack = ClientStack.create(cfg, [2, 3])
     stack.train_round([train, train], 1, [5, 6])
     stack.export(1, tmp_path / "enc.safetensors")
-    encoder, dynamics = load_representation(tmp_path / "enc.safetensors")
-    ref_encoder, ref_dynamics = stack.modules(1)
+    encoder, dynamics = load_modules(tmp_path / "enc.safetensors")
+    ref_encoder, ref_dynamics = to_modules(stack.representation, 1)
     obs, act = torch.as_tensor(train.observations[:8]), torch.as_tensor(train.actions[:8])
     with torch.no_grad():
         assert torch.equal(encoder(obs), ref_encoder(obs))

@@ -149,7 +149,7 @@ def _copy_datasets(source: RunLayout, layout: RunLayout, tasks) -> None:
 def encoder_run(tmp_path_factory, small_datasets):
     """A run directory holding random-initialised encoder files for every pretrained method (real files) and the
     offline dataset (local trains its representation on it)."""
-    from fdrl.representation.networks import build_networks, save_representation
+    from tests.representation_reference import build_networks, save_modules
 
     cfg = _config(100, "run.tasks=reach-v3", "representation.encoder_hidden=16,16",
                   "representation.dynamics_hidden=16,16")
@@ -157,8 +157,7 @@ def encoder_run(tmp_path_factory, small_datasets):
     for i, method in enumerate(PRETRAIN_METHODS):
         for task in cfg.run.tasks:
             torch.manual_seed(i)
-            save_representation(layout.encoder(method, task, encoder_seed(cfg, 0)),
-                                *build_networks(cfg.representation))
+            save_modules(layout.encoder(method, task, encoder_seed(cfg, 0)), *build_networks(cfg.representation))
     _copy_datasets(small_datasets[0], layout, cfg.run.tasks)
     return cfg, layout
 
@@ -204,7 +203,7 @@ def test_missing_dataset_of_a_local_agent_names_the_collect_command(tmp_path):
 @pytest.mark.parametrize("per_seed", [True, False])
 def test_rl_seed_k_loads_the_encoders_of_its_pretraining_seed(tmp_path, per_seed):
     """federation.pretrain_per_seed: RL seed k uses pretrain/<method>/seed<k>/encoders/<task>; else seed0's."""
-    from fdrl.representation.networks import build_networks, save_representation
+    from tests.representation_reference import build_networks, save_modules
 
     cfg = _config(100, "rl.seeds=2", f"federation.pretrain_per_seed={str(per_seed).lower()}",
                   "representation.encoder_hidden=8,8", "representation.dynamics_hidden=8,8")
@@ -212,7 +211,7 @@ def test_rl_seed_k_loads_the_encoders_of_its_pretraining_seed(tmp_path, per_seed
     for seed in (0, 1) if per_seed else (0,):
         for i, task in enumerate(TASKS):
             torch.manual_seed(10 * seed + i)
-            save_representation(layout.encoder("fedavg", task, seed), *build_networks(cfg.representation))
+            save_modules(layout.encoder("fedavg", task, seed), *build_networks(cfg.representation))
     agents = stage.make_agents(cfg, layout, "fedavg")
     assert [(a.task, a.seed_index) for a in agents] == [(t, k) for t in TASKS for k in (0, 1)]
     td3 = stage.build_td3(cfg, layout, "fedavg", agents, torch.device("cpu"))

@@ -110,7 +110,7 @@ def test_targets_follow_polyak_of_the_online_networks():
 
 @pytest.fixture
 def encoder_files(tmp_path):
-    from fdrl.representation.networks import build_networks, save_representation
+    from tests.representation_reference import build_networks, save_modules
 
     cfg = RepresentationSection(encoder_hidden=[8, 8], dynamics_hidden=[8, 8], latent_dim=4)
     paths = []
@@ -118,19 +118,19 @@ def encoder_files(tmp_path):
         torch.manual_seed(k)
         encoder, dynamics = build_networks(cfg)
         encoder.obs_mean.fill_(0.1 * k)
-        save_representation(tmp_path / f"enc{k}.safetensors", encoder, dynamics)
+        save_modules(tmp_path / f"enc{k}.safetensors", encoder, dynamics)
         paths.append(tmp_path / f"enc{k}.safetensors")
     return paths
 
 
 def test_stacked_frozen_encoders_equal_the_files_modules(encoder_files):
-    from fdrl.representation.networks import load_representation
+    from tests.representation_reference import load_modules
 
     rep = load_frozen(encoder_files)
     obs, a = torch.randn(2, 5, 39), torch.rand(2, 5, 4)
     z = rep.z(obs)
     for k, path in enumerate(encoder_files):
-        encoder, dynamics = load_representation(path)
+        encoder, dynamics = load_modules(path)
         assert torch.allclose(z[k], encoder(obs[k]), atol=1e-6)
         assert torch.allclose(rep.z_sa(z, a)[k], dynamics(encoder(obs[k]), a[k]), atol=1e-6)
 

@@ -202,6 +202,34 @@ class RepresentationSection:
         "displacement = each minus z(s), the predicted change against the actual one, which does not vanish when a "
         "step moves z by a small fraction of its norm (fdrl.representation.dynamics)", source="paper",
         choices=("absolute", "displacement"))
+    output_norm: str = param(
+        "none", "normalisation of z(s) and z(s, a) at the outputs of E_theta and F_phi, so that eq 1-8 and TD3 see "
+        "bounded embeddings: none = the raw MLP outputs (section 4.1); avg_l1 = x / max(mean |x|, 1e-8) over the "
+        "features, TD7's AvgL1Norm (Fujimoto et al. 2023, sfujim/TD7, which applies it to z_s only); layer_norm = "
+        "LayerNorm without affine parameters (eps 1e-5; MR.Q, Fujimoto et al. 2025)", source="paper",
+        choices=("none", "avg_l1", "layer_norm"))
+    dynamics_target: str = param(
+        "online", "encoder that gives eq 6-8's target z(s'): online = the current E_theta under stop-gradient "
+        "(section 3.4.1); ema = a stop-gradient target encoder, an exponential moving average of E_theta at rate "
+        "target_ema_tau per step (MR.Q's target encoder; local client state, never sent or aggregated)",
+        source="paper", choices=("online", "ema"))
+    target_ema_tau: float = param(
+        0.01, "with dynamics_target = ema: target <- (1 - tau) target + tau E_theta after every optimiser step "
+        "(0.01: a horizon of ~100 steps, a few per cent of a round; TD3's Polyak 0.005 is the same rule)",
+        min=0.0, max=1.0)
+    dynamics_shapes_encoder: bool = param(
+        False, "false = z(s) enters F_phi under stop-gradient, so eq 6-8 train F_phi only (section 3.4.1); true = "
+        "eq 6-8's gradient also reaches E_theta through z(s), as TD7's SALE trains its state encoder (the target "
+        "z(s') stays stop-gradient)", source="paper")
+    wrong_action_form: str = param(
+        "paper", "wrong-action term of eq 8: paper = eq 7 (one permuted action, sigmoid of a cosine margin; chance "
+        "ln 2); infonce = -log softmax over the K + 1 predictions z_hat(s, a), z_hat(s, a~_1..K) of their cosine "
+        "with z(s') / T, the true one's entry (chance ln(K + 1)); the K wrong actions of row i are those of rows "
+        "sigma(i), ..., sigma^K(i) of its minibatch, sigma the step's random B-cycle (K distinct rows, never i)",
+        source="paper", choices=("paper", "infonce"))
+    wrong_action_count: int = param(
+        7, "K, the wrong actions per sample of wrong_action_form = infonce (fewer than batch_size); 7: chance "
+        "ln 8 = 2.08, so an inactive term is plain against ln 2's 0.69 (ours)", min=1)
     observation_std_floor: float = param(
         0.0, "if > 0, standardise observations per client with std floored at this value; 0 = raw "
         "observations as in the paper (section 4.1: E_theta maps \"the raw state\"; a floor avoids amplifying "
@@ -629,6 +657,11 @@ def _check_consistency(config: Config) -> None:
                               f"{', '.join(config.run.tasks)}); every downstream task must be a client")
     if len(set(config.rl.tasks)) != len(config.rl.tasks):
         raise ConfigError("rl.tasks lists a task twice; list each downstream task once")
+    rep = config.representation
+    if rep.wrong_action_form == "infonce" and rep.wrong_action_count >= rep.batch_size:
+        raise ConfigError(f"representation.wrong_action_count={rep.wrong_action_count} needs fewer wrong actions than "
+                          f"representation.batch_size={rep.batch_size} (they are other rows of the minibatch); "
+                          f"lower the count or raise the batch size")
     if config.collect.random_episodes + config.collect.expert_episodes < 2:
         raise ConfigError("collect.random_episodes + collect.expert_episodes must be at least 2 "
                           "(one training and one validation episode)")

@@ -101,18 +101,18 @@ def finish_clients(stack, members: Sequence[Member], data: Sequence[ClientData],
     """
     from fdrl.representation.final_fit import fit_dynamics
     from fdrl.representation.local_training import validation_diagnostics
-    from fdrl.representation.networks import save_representation
+    from fdrl.representation.model import save_representation
 
     rep = config.representation
     out = []
     for i, (member, part, path) in enumerate(zip(members, data, paths, strict=True)):
         local = to_numpy(stack.get_params(i))
         stack.set_params(i, interpolate(global_params[member.seed], local, config.federation.global_mix))
-        encoder, dynamics = stack.modules(i)
+        exported = stack.member(i)
         seed = final_fit_seed(pretraining_seed(config.run.seed, member.seed), member.client)
-        before = validation_diagnostics(encoder, dynamics, part.validation, np.random.default_rng(seed))
-        fit_dynamics(encoder, dynamics, part.train, rep, rep.final_dynamics_epochs, np.random.default_rng(seed + 1))
-        after = validation_diagnostics(encoder, dynamics, part.validation, np.random.default_rng(seed))
-        save_representation(path, encoder, dynamics)
+        before = validation_diagnostics(exported, part.validation, np.random.default_rng(seed))
+        fit_dynamics(exported, part.train, rep, rep.final_dynamics_epochs, np.random.default_rng(seed + 1))
+        after = validation_diagnostics(exported, part.validation, np.random.default_rng(seed))
+        save_representation(path, exported)
         out.append({"before": before, "after": after})
     return out

@@ -18,42 +18,51 @@ import torch
 from fdrl.config import RepresentationSection
 from fdrl.data import Transitions, minibatch_indices
 from fdrl.errors import check_finite
-from fdrl.representation.dynamics import state_action_losses
-from fdrl.representation.local_training import derangement
-from fdrl.representation.networks import DynamicsModule, StateEncoder
+from fdrl.representation.dynamics import wrong_action_count
+from fdrl.representation.local_training import cycle_powers, derangement
+from fdrl.representation.model import StackedRepresentation
 
 
-def fit_dynamics(encoder: StateEncoder, dynamics: DynamicsModule, train: Transitions, cfg: RepresentationSection,
-                 epochs: int, rng: np.random.Generator) -> list[float]:
-    """Fit ``dynamics`` in place to the frozen ``encoder`` on ``train`` (eq 6-8 only); mean L_SA per epoch.
+def fit_dynamics(rep: StackedRepresentation, train: Transitions, cfg: RepresentationSection, epochs: int,
+                 rng: np.random.Generator) -> list[float]:
+    """Fit F_phi of the one-member ``rep`` in place to its frozen E_theta on ``train`` (eq 6-8 only, through
+    ``StackedRepresentation.state_action_losses``); the mean L_SA per epoch.
 
-    ``encoder`` is not modified (no gradient reaches it: its outputs are computed once under ``no_grad``).
+    E_theta is not modified (no gradient reaches it: z(s) and z(s') are computed once under ``no_grad``); the
+    target is E_theta's own z(s') whatever ``dynamics_target`` (the exported encoder is fixed, so a target
+    encoder would only lag behind it).
     """
     if epochs <= 0:
         return []
-    device = next(encoder.parameters()).device
+    device = rep.obs_mean.device
 
     def tensor(x: np.ndarray) -> torch.Tensor:
-        return torch.as_tensor(np.ascontiguousarray(x), dtype=torch.float32, device=device)
+        return torch.as_tensor(np.ascontiguousarray(x), dtype=torch.float32, device=device)[None]
 
     with torch.no_grad():
-        z, z_next = encoder(tensor(train.observations)), encoder(tensor(train.next_observations))
+        z, z_next = rep.z(tensor(train.observations)), rep.z(tensor(train.next_observations))
     actions = tensor(train.actions)
-    optimiser = torch.optim.Adam(dynamics.parameters(), lr=cfg.learning_rate)
+    params = list(rep.dynamics.parameters())
+    for p in params:
+        p.requires_grad_(True)
+    optimiser = torch.optim.Adam(params, lr=cfg.learning_rate)
     history = []
     for epoch in range(epochs):
         total, steps = 0.0, 0
         for rows in minibatch_indices(len(train), cfg.batch_size, rng):
             index = torch.as_tensor(rows, device=device)
-            a = actions[index]
-            wrong = a[torch.as_tensor(derangement(len(rows), rng), device=device)]
-            z_rows = z[index]
-            z_pred, z_pred_wrong = dynamics(z_rows, a), dynamics(z_rows, wrong)
-            loss = state_action_losses(z_rows, z_pred, z_pred_wrong, z_next[index], cfg)["state_action_total"]
+            a = actions[:, index]
+            cycle = derangement(len(rows), rng)
+            wrong = torch.cat([a[:, torch.as_tensor(w, device=device)]
+                               for w in cycle_powers(cycle, wrong_action_count(cfg))], dim=1)
+            loss = rep.state_action_losses(z[:, index], z_next[:, index], a, wrong, cfg, fused=False)
+            loss = loss["state_action_total"].sum()
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             optimiser.step()
             total, steps = total + loss.item(), steps + 1
         history.append(total / steps)
         check_finite(history[-1], what="final F_phi fit loss state_action_total", where=f"epoch {epoch}", epoch=epoch)
+    for p in params:
+        p.requires_grad_(False)
     return history

@@ -12,9 +12,9 @@ Flower engine (one client per process) agree exactly. Clients with fewer minibat
 the trailing steps of the largest client (a mask on Adam). Adam moments persist across rounds (the
 paper is silent; our documented choice). ``centralized`` pretraining is a stack of 1 on pooled data.
 
-Speed: the networks are ``nn.stacked.StackedMLP``s (one ``baddbmm`` per layer over the stack), the loss
-is ``priors``/``dynamics`` written once, autograd computes the gradients and Adam is elementwise with a
-row mask (``step.train_step``). On a shared machine use one torch thread (``run.torch_threads = 1``):
+Speed: the networks are one ``model.StackedRepresentation`` (one ``baddbmm`` per layer over the stack), the loss
+is its ``losses`` (eq 1-8 assembled once), autograd computes the gradients and Adam is elementwise with a
+row mask (``step.client_stack_step``). On a shared machine use one torch thread (``run.torch_threads = 1``):
 OpenMP threads that wait for a busy core make every op many times slower.
 ``benchmarks/representation_throughput.py`` measures it. The eager step is the reference;
 ``compiled=True`` (``representation.compile``: on, or auto, the default, for long embedded runs) runs the
@@ -34,11 +34,10 @@ from fdrl.config import RepresentationSection
 from fdrl.data import Transitions, minibatch_indices
 from fdrl.envs import OBS_DIM
 from fdrl.errors import DataError, check_finite
-from fdrl.nn.stacked import StackedMLP
-from fdrl.representation.dynamics import wrong_action_margin
+from fdrl.representation.dynamics import wrong_action_count, wrong_action_margin
 from fdrl.representation.fingerprint import client_summary
-from fdrl.representation.networks import DynamicsModule, StateEncoder, build_networks, save_representation
-from fdrl.representation.step import LOSS_TERMS, AdamState, compiled_train_step, train_step
+from fdrl.representation.model import LOSS_TERMS, StackedRepresentation, save_representation
+from fdrl.representation.step import AdamState, client_stack_step, compiled_client_stack_step
 
 # ----------------------------------------------------------------------------- sampling
 
@@ -49,6 +48,18 @@ def derangement(n: int, rng: np.random.Generator) -> np.ndarray:
     out = np.empty(n, np.int64)
     out[order] = np.roll(order, -1)
     return out
+
+
+def cycle_powers(cycle: np.ndarray, count: int) -> list[np.ndarray]:
+    """sigma, sigma^2, ..., sigma^count of the cycles ``cycle`` [..., B] (row-wise, ``derangement``'s B-cycles).
+
+    Row i's wrong actions are those of rows sigma(i), ..., sigma^K(i) (``wrong_action_form = infonce``): for a
+    B-cycle and K < B these are K distinct rows, none of them i.
+    """
+    powers = [cycle]
+    for _ in range(count - 1):
+        powers.append(np.take_along_axis(cycle, powers[-1], axis=-1))
+    return powers
 
 
 @dataclass
@@ -92,29 +103,26 @@ def observation_stats(observations: np.ndarray, std_floor: float) -> tuple[np.nd
 # ----------------------------------------------------------------------------- validation and summaries
 
 
-def _linears(module: torch.nn.Module) -> list[torch.nn.Linear]:
-    return [m for m in module.net if isinstance(m, torch.nn.Linear)]
-
-
 def _tensor(x: np.ndarray, device: torch.device | str) -> torch.Tensor:
     return torch.as_tensor(np.ascontiguousarray(x), dtype=torch.float32, device=device)
 
 
 @torch.no_grad()
-def validation_diagnostics(encoder: StateEncoder, dynamics: DynamicsModule, transitions: Transitions,
-                           rng: np.random.Generator) -> dict[str, float]:
-    """How well F_phi predicts on held-out data (DESIGN: report both numbers).
+def validation_diagnostics(rep: StackedRepresentation, transitions: Transitions, rng: np.random.Generator
+                           ) -> dict[str, float]:
+    """How well F_phi of the one-member ``rep`` predicts on held-out data (DESIGN: report both numbers).
 
     ``val_mse_ratio``: E||z_hat(s,a) - z(s')||^2 / E||z(s) - z(s')||^2 (below 1: F beats the trivial
     predictor z(s)); ``val_wrong_action_accuracy``: fraction of samples where cos(z_hat(s,a), z(s')) >
     cos(z_hat(s,a~), z(s')) for a~ a derangement of the actions; plus eq 6 and the mean std of z's dims.
     """
-    device = next(encoder.parameters()).device
-    obs, nxt, act = (_tensor(x, device) for x in (transitions.observations, transitions.next_observations,
-                                                    transitions.actions))
-    z, z_next = encoder(obs), encoder(nxt)
-    z_pred = dynamics(z, act)
-    z_wrong = dynamics(z, act[torch.as_tensor(derangement(len(act), rng), device=device)])
+    device = rep.obs_mean.device
+    obs, nxt, act = (_tensor(x, device)[None] for x in (transitions.observations, transitions.next_observations,
+                                                          transitions.actions))
+    z, z_next = rep.z(obs), rep.z(nxt)
+    z_pred = rep.z_sa(z, act)[0]
+    z_wrong = rep.z_sa(z, act[:, torch.as_tensor(derangement(act.shape[1], rng), device=device)])[0]
+    z, z_next = z[0], z_next[0]
     mse = (z_pred - z_next).square().sum(-1).mean()
     trivial = (z - z_next).square().sum(-1).mean()
     accuracy = (wrong_action_margin(z_pred, z_wrong, z_next) > 0).float().mean()
@@ -128,19 +136,19 @@ def validation_diagnostics(encoder: StateEncoder, dynamics: DynamicsModule, tran
 
 
 @torch.no_grad()
-def fingerprint_summary(encoder: StateEncoder, dynamics: DynamicsModule, transitions: Transitions,
-                        cfg: RepresentationSection, rng: np.random.Generator) -> np.ndarray:
-    """Client summary e_i (section 4.1): mean Gram fingerprint of z(s, a) over random validation batches.
+def fingerprint_summary(rep: StackedRepresentation, transitions: Transitions, cfg: RepresentationSection,
+                        rng: np.random.Generator) -> np.ndarray:
+    """Client summary e_i (section 4.1) of the one-member ``rep``: mean Gram fingerprint of z(s, a) over random
+    validation batches.
 
     ``cfg.fingerprint_batches`` batches of ``cfg.fingerprint_batch_size`` rows, each drawn without
     replacement (with replacement if the split is smaller than a batch).
     """
     n, size = len(transitions), cfg.fingerprint_batch_size
     rows = np.stack([rng.choice(n, size, replace=n < size) for _ in range(cfg.fingerprint_batches)])
-    device = next(encoder.parameters()).device
-    obs, act = _tensor(transitions.observations[rows.ravel()], device), _tensor(transitions.actions[rows.ravel()],
-                                                                               device)
-    z_sa = dynamics(encoder(obs), act)
+    device = rep.obs_mean.device
+    obs, act = (_tensor(x[rows.ravel()], device)[None] for x in (transitions.observations, transitions.actions))
+    z_sa = rep.z_sa(rep.z(obs), act)[0]
     return client_summary(z_sa.cpu().numpy().reshape(cfg.fingerprint_batches, size, -1))
 
 
@@ -148,22 +156,24 @@ def fingerprint_summary(encoder: StateEncoder, dynamics: DynamicsModule, transit
 
 
 class ClientStack:
-    """N clients' E_theta, F_phi (``StackedMLP``s) and optimiser states as stacked tensors (client i = index i)."""
+    """N clients' representation (one ``StackedRepresentation``) and Adam states as stacked tensors (client i =
+    index i); with ``dynamics_target = ema`` also their target encoders (local state: never sent)."""
 
-    def __init__(self, cfg: RepresentationSection, encoder: StackedMLP, dynamics: StackedMLP, adam: AdamState,
-                 obs_mean: np.ndarray, obs_std: np.ndarray, device: torch.device | str = "cpu", compiled: bool = False):
+    def __init__(self, cfg: RepresentationSection, representation: StackedRepresentation, adam: AdamState,
+                 device: torch.device | str = "cpu", compiled: bool = False):
         self.cfg = cfg
-        self.compiled = compiled  # train with step.compiled_train_step instead of the eager step
-        self.encoder, self.dynamics = encoder.requires_grad_(False), dynamics.requires_grad_(False)
-        named = [(f"encoder.{k}", v) for k, v in encoder.named_parameters()]
-        named += [(f"dynamics.{k}", v) for k, v in dynamics.named_parameters()]
+        self.compiled = compiled  # train with step.compiled_client_stack_step instead of the eager step
+        self.representation = representation.requires_grad_(False)
+        named = [(f"encoder.{k}", v) for k, v in representation.encoder.named_parameters()]
+        named += [(f"dynamics.{k}", v) for k, v in representation.dynamics.named_parameters()]
         self.names = [k for k, _ in named]  # encoder.net.0.weight, ..., dynamics.net.4.bias
         self.params = [v for _, v in named]  # [N, ...] each
         self.by_name = dict(named)
+        target = representation.target_encoder
+        self.target = [] if target is None else list(target.parameters())  # EMA target encoder's tensors
+        self.target_names = [] if target is None else [f"target_encoder.{k}" for k, _ in target.named_parameters()]
         self.adam = adam
-        self.obs_mean = obs_mean  # [N, 39]
-        self.obs_std = obs_std  # [N, 39]
-        self.stats_set = np.zeros(len(obs_mean), bool)
+        self.stats_set = np.zeros(len(representation), bool)
         self.device = torch.device(device)
 
     @classmethod
@@ -171,21 +181,14 @@ class ClientStack:
                compiled: bool = False) -> ClientStack:
         """Client i initialised exactly as a lone client with ``seeds[i]`` (PyTorch's default init under that seed).
 
-        ``compiled``: train with the compiled step (``step.train_step``; equal to eager to float rounding).
+        ``compiled``: train with the compiled step (``step.client_stack_step``; equal to eager to float rounding).
         """
-        members = []
-        for seed in seeds:
-            with torch.random.fork_rng(devices=[]):
-                torch.manual_seed(seed)
-                members.append(build_networks(cfg))
-        encoder = StackedMLP.from_linears([_linears(e) for e, _ in members]).to(device)
-        dynamics = StackedMLP.from_linears([_linears(d) for _, d in members]).to(device)
-        n = len(seeds)
-        return cls(cfg, encoder, dynamics, AdamState.zeros([*encoder.parameters(), *dynamics.parameters()]),
-                   np.zeros((n, OBS_DIM), np.float32), np.ones((n, OBS_DIM), np.float32), device, compiled)
+        rep = StackedRepresentation.from_seeds(seeds, cfg).to(device)
+        return cls(cfg, rep, AdamState.zeros([*rep.encoder.parameters(), *rep.dynamics.parameters()]), device,
+                   compiled)
 
     def __len__(self) -> int:
-        return len(self.obs_mean)
+        return len(self.representation)
 
     # ------------------------------------------------------------------ parameters and state
 
@@ -195,9 +198,10 @@ class ClientStack:
 
     def set_params(self, i: int, params: dict[str, np.ndarray]) -> None:
         """Overwrite some or all of client i's parameters (e.g. only ``encoder.*`` after aggregation)."""
+        targets = self.by_name | dict(zip(self.target_names, self.target, strict=True))
         with torch.no_grad():
             for name, value in params.items():
-                target = self.by_name.get(name)
+                target = targets.get(name)
                 if target is None:
                     raise DataError(f"unknown representation parameter {name!r}; expected names like "
                                     f"{self.names[0]}")
@@ -213,30 +217,33 @@ class ClientStack:
         return sum(p[0].numel() for p in self.params)
 
     def state_arrays(self, i: int) -> dict[str, np.ndarray]:
-        """Everything client i keeps across rounds: parameters, Adam moments and step, input standardisation.
+        """Everything client i keeps across rounds: parameters, Adam moments and step, input standardisation, and
+        the EMA target encoder (``target_encoder.*``, with ``dynamics_target = ema``).
 
         The moments are flat vectors [P], the parameters one after another in ``names`` order.
         """
         def flat(tensors: list[torch.Tensor]) -> np.ndarray:
             return torch.cat([t[i].reshape(-1) for t in tensors]).cpu().numpy()
 
+        rep = self.representation
         return self.get_params(i) | {
             "adam.exp_avg": flat(self.adam.exp_avg),
             "adam.exp_avg_sq": flat(self.adam.exp_avg_sq),
             "adam.step": np.array([self.adam.steps[i]], np.int64),
-            "encoder.obs_mean": self.obs_mean[i].copy(),
-            "encoder.obs_std": self.obs_std[i].copy(),
+            "encoder.obs_mean": rep.obs_mean[i, 0].cpu().numpy().copy(),
+            "encoder.obs_std": rep.obs_std[i, 0].cpu().numpy().copy(),
             "stats_set": np.array([self.stats_set[i]]),
-        }
+        } | {name: t[i].detach().cpu().numpy().copy() for name, t in zip(self.target_names, self.target, strict=True)}
 
     def load_state_arrays(self, i: int, arrays: dict[str, np.ndarray]) -> None:
         """Restore what ``state_arrays(i)`` returned (exactly)."""
         missing = {"adam.exp_avg", "adam.exp_avg_sq", "adam.step", "encoder.obs_mean", "encoder.obs_std",
-                   "stats_set"} - set(arrays)
+                   "stats_set", *self.target_names} - set(arrays)
         if missing:
             raise DataError(f"client state lacks {', '.join(sorted(missing))}; it was not written by "
-                            f"ClientStack.state_arrays, start the client afresh")
-        self.set_params(i, {k: v for k, v in arrays.items() if k in self.by_name})
+                            f"ClientStack.state_arrays with this representation.dynamics_target, start the client "
+                            f"afresh")
+        self.set_params(i, {k: v for k, v in arrays.items() if k in self.by_name or k in self.target_names})
         for name, targets in (("adam.exp_avg", self.adam.exp_avg), ("adam.exp_avg_sq", self.adam.exp_avg_sq)):
             if arrays[name].shape != (self._size,):
                 raise DataError(f"client state {name} has shape {arrays[name].shape}, expected "
@@ -245,35 +252,35 @@ class ClientStack:
             for target, part in zip(targets, parts, strict=True):
                 target[i] = part.view(target.shape[1:])
         self.adam.steps[i] = int(arrays["adam.step"][0])
-        self.obs_mean[i], self.obs_std[i] = arrays["encoder.obs_mean"], arrays["encoder.obs_std"]
+        with torch.no_grad():
+            self.representation.obs_mean[i, 0] = _tensor(arrays["encoder.obs_mean"], self.device)
+            self.representation.obs_std[i, 0] = _tensor(arrays["encoder.obs_std"], self.device)
         self.stats_set[i] = bool(arrays["stats_set"][0])
 
-    def modules(self, i: int) -> tuple[StateEncoder, DynamicsModule]:
-        """Client i as ordinary ``nn.Module``s (eval mode) holding copies of its parameters."""
-        encoder, dynamics = build_networks(self.cfg)
-        encoder.load_state_dict(self.encoder.member_state(i) | {"obs_mean": torch.from_numpy(self.obs_mean[i].copy()),
-                                                                "obs_std": torch.from_numpy(self.obs_std[i].copy())})
-        dynamics.load_state_dict(self.dynamics.member_state(i))
-        return encoder.to(self.device).eval(), dynamics.to(self.device).eval()
+    def member(self, i: int) -> StackedRepresentation:
+        """Client i as a representation of one member holding copies of its tensors."""
+        return self.representation.select([i])
 
     def export(self, i: int, path: Path | str) -> None:
-        """Write client i's E_theta and F_phi in the encoder file format (``save_representation``)."""
-        encoder, dynamics = self.modules(i)
-        save_representation(path, encoder, dynamics)
+        """Write client i's E_theta and F_phi as an encoder file (``model.save_representation``)."""
+        save_representation(path, self.representation, i)
 
     # ------------------------------------------------------------------ training
 
     def _client_tables(self, data: list[Transitions]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[int]]:
-        """All clients' rows in one table: states [2T, 39] (s then s', standardised), actions [T, 4], rewards [T]."""
+        """All clients' rows in one table: states [2T, 39] (s then s', raw: ``z`` standardises), actions [T, 4],
+        rewards [T]; sets each client's input standardisation on first sight of its data."""
         if len(data) != len(self):
             raise DataError(f"train_round got data for {len(data)} clients, the stack holds {len(self)}")
+        rep = self.representation
         for i, d in enumerate(data):
             if self.cfg.observation_std_floor > 0 and not self.stats_set[i]:
-                self.obs_mean[i], self.obs_std[i] = observation_stats(d.observations, self.cfg.observation_std_floor)
+                mean, std = observation_stats(d.observations, self.cfg.observation_std_floor)
+                with torch.no_grad():
+                    rep.obs_mean[i, 0], rep.obs_std[i, 0] = _tensor(mean, self.device), _tensor(std, self.device)
                 self.stats_set[i] = True
-        obs = [(d.observations - self.obs_mean[i]) / self.obs_std[i] for i, d in enumerate(data)]
-        nxt = [(d.next_observations - self.obs_mean[i]) / self.obs_std[i] for i, d in enumerate(data)]
-        states = _tensor(np.concatenate(obs + nxt), self.device)
+        states = _tensor(np.concatenate([d.observations for d in data] + [d.next_observations for d in data]),
+                         self.device)
         actions = _tensor(np.concatenate([d.actions for d in data]), self.device)
         rewards = _tensor(np.concatenate([d.rewards for d in data]), self.device)
         offsets = np.cumsum([0] + [len(d) for d in data])[:-1].tolist()
@@ -282,8 +289,9 @@ class ClientStack:
     def _epoch_indices(self, plans: list[EpochPlan], offsets: list[int], total: int
                        ) -> tuple[list[torch.Tensor], np.ndarray]:
         """Row indices of one epoch of every client, padded to the longest: into the state table [S, N, 4B],
-        the action table [S, N, 3B], the reward table [S, N, 2B]; and the step mask [S, N]."""
-        steps = max(len(p.first) for p in plans)
+        the action table [S, N, (2 + W) B] (W wrong actions per row), the reward table [S, N, 2B]; and the step mask
+        [S, N]."""
+        steps, count = max(len(p.first) for p in plans), wrong_action_count(self.cfg)
         mask = np.zeros((steps, len(plans)), bool)
         s_idx, a_idx, r_idx = [], [], []
         for i, (plan, off) in enumerate(zip(plans, offsets, strict=True)):
@@ -291,9 +299,9 @@ class ClientStack:
             pad = np.zeros(steps - len(plan.first), np.int64)  # masked steps reuse batch 0; never applied
             first, second = (np.concatenate([x, x[pad]]) + off for x in (plan.first, plan.second))
             wrong = np.concatenate([plan.wrong, plan.wrong[pad]])
-            first_wrong = np.take_along_axis(first, wrong, axis=1)
+            first_wrong = [np.take_along_axis(first, w, axis=1) for w in cycle_powers(wrong, count)]
             s_idx.append(np.concatenate([first, first + total, second, second + total], axis=1))
-            a_idx.append(np.concatenate([first, second, first_wrong], axis=1))
+            a_idx.append(np.concatenate([first, second, *first_wrong], axis=1))
             r_idx.append(np.concatenate([first, second], axis=1))
         return [torch.as_tensor(np.stack(x, axis=1), device=self.device) for x in (s_idx, a_idx, r_idx)], mask
 
@@ -303,10 +311,10 @@ class ClientStack:
         """One training step of every client; the losses [N, K]. ``scalars``: the epoch's Adam step sizes, bias
         corrections and step mask [S, N] on the device (rows where the mask is False skip the step)."""
         step_size, bc2_sqrt, keep = (x[step] for x in scalars)
-        fn = compiled_train_step() if self.compiled else train_step
-        return fn(self.params, self.adam.exp_avg, self.adam.exp_avg_sq, step_size, bc2_sqrt, keep, tables,
-                  tuple(idx[step] for idx in indices), len(list(self.encoder.parameters())), self.cfg,
-                  self.adam.betas, self.adam.eps)
+        fn = compiled_client_stack_step() if self.compiled else client_stack_step
+        return fn(self.representation, self.params, self.target, self.adam.exp_avg, self.adam.exp_avg_sq, step_size,
+                  bc2_sqrt, keep, tables, tuple(idx[step] for idx in indices), self.cfg, self.adam.betas,
+                  self.adam.eps)
 
     def train_round(self, data: list[Transitions], epochs: int, seeds: list[int]) -> list[list[dict[str, float]]]:
         """``epochs`` passes over each client's training split; per client, per epoch, the mean of each loss term.
@@ -337,10 +345,10 @@ class ClientStack:
 
     def validation_diagnostics(self, validation: list[Transitions], seeds: list[int]) -> list[dict[str, float]]:
         """``validation_diagnostics`` of each client on its validation split (one dict per client)."""
-        return [validation_diagnostics(*self.modules(i), v, np.random.default_rng(s))
+        return [validation_diagnostics(self.member(i), v, np.random.default_rng(s))
                 for i, (v, s) in enumerate(zip(validation, seeds, strict=True))]
 
     def summaries(self, validation: list[Transitions], seeds: list[int]) -> np.ndarray:
         """[N, m] client summaries e_i: mean Gram fingerprints of z(s, a) on each validation split."""
-        return np.stack([fingerprint_summary(*self.modules(i), v, self.cfg, np.random.default_rng(s))
+        return np.stack([fingerprint_summary(self.member(i), v, self.cfg, np.random.default_rng(s))
                          for i, (v, s) in enumerate(zip(validation, seeds, strict=True))])

@@ -1,14 +1,13 @@
-"""One training step of a ``ClientStack``: eq 1-8 written once, autograd for the gradients, a masked Adam.
+"""One training step of a ``ClientStack``: eq 1-8 from the representation object, autograd, a masked Adam.
 
-``step_losses`` encodes one step's four state batches with E_theta, evaluates eq 1-5 (``priors.state_losses``)
-on z, F_phi on the detached z(s) (the stop-gradient of section 3.4.1) and eq 6-8
-(``dynamics.state_action_losses``), for N clients at once ([N, B, D] tensors, one loss per client).
-``train_step`` differentiates the clients' summed totals (client i's loss depends only on client i's
-parameters, so its gradient is client i's own) and takes one ``masked_adam`` step. It is a pure function
-of tensors: eagerly it is the reference (client i in a stack equals client i alone bit for bit), and
-``torch.compile`` (``representation.compile``) turns forward, backward and Adam into a few fused C++
-loops around the matmuls. Compiled results equal eager ones to float rounding, not bit for bit (inductor
-fuses and reorders the arithmetic; ``tests/test_representation_compile.py`` measures the deviation).
+``step_gradients`` differentiates the clients' summed totals of ``StackedRepresentation.losses`` (client i's loss
+depends only on client i's parameters, so its gradient is client i's own) with respect to explicitly passed
+parameter tensors; ``client_stack_step`` takes one ``masked_adam`` step and moves the EMA target encoder
+(``representation.dynamics_target = ema``). It is a pure function of tensors: eagerly it is the reference (client
+i in a stack equals client i alone bit for bit), and ``torch.compile`` (``representation.compile``) turns
+forward, backward and Adam into a few fused C++ loops around the matmuls. Compiled results equal eager ones to
+float rounding, not bit for bit (inductor fuses and reorders the arithmetic;
+``tests/test_representation_compile.py`` measures the deviation).
 
 Compiled, this step costs about what the former hand-derived gradients did, so they were deleted (issue 15);
 eagerly it pays autograd's graph and allocations, as the Flower engine and short runs do (the measurements:
@@ -27,45 +26,22 @@ import torch
 
 from fdrl.config import Config, RepresentationSection
 from fdrl.errors import ConfigError
-from fdrl.nn.stacked import mlp_forward
-from fdrl.representation.dynamics import STATE_ACTION_TERMS, state_action_losses
-from fdrl.representation.priors import STATE_TERMS, state_losses
+from fdrl.representation.model import LOSS_TERMS, LossBatch, StackedRepresentation
 
-LOSS_TERMS = (*STATE_TERMS, "state_total", *STATE_ACTION_TERMS, "state_action_total")
-"""Keys of every per-epoch loss dict, in this order."""
 _TOTALS = [LOSS_TERMS.index("state_total"), LOSS_TERMS.index("state_action_total")]
 
 
-def step_losses(encoder: Sequence[torch.Tensor], dynamics: Sequence[torch.Tensor], states: torch.Tensor,
-                actions: torch.Tensor, rewards: torch.Tensor, cfg: RepresentationSection) -> torch.Tensor:
-    """Every loss term [N, K] (``LOSS_TERMS``) of one step of N clients (eq 1-8).
-
-    ``encoder``/``dynamics``: stacked layers [W_0 [N, out, in], b_0 [N, out], ...]; states [N, 4B, 39] =
-    (s_t1, s'_t1, s_t2, s'_t2) standardised, actions [N, 3B, 4] = (a_t1, a_t2, a~_t1), rewards [N, 2B].
-    """
-    batch = cfg.batch_size
-    z1, z1_next, z2, z2_next = mlp_forward(encoder, states).split(batch, dim=1)
-    a1, a2, a_wrong = actions.split(batch, dim=1)
-    r1, r2 = rewards.split(batch, dim=1)
-    losses = state_losses(z1, z1_next, z2, z2_next, a1, a2, r1, r2, cfg)
-    z_s, z_target = z1.detach(), z1_next.detach()  # stop-gradient: eq 6-8 train F_phi only
-    inputs = torch.cat([torch.cat([z_s, a1], dim=-1), torch.cat([z_s, a_wrong], dim=-1)], dim=1)
-    z_pred, z_pred_wrong = mlp_forward(dynamics, inputs).split(batch, dim=1)
-    if cfg.dynamics_form == "residual":
-        z_pred, z_pred_wrong = z_pred + z_s, z_pred_wrong + z_s
-    losses |= state_action_losses(z_s, z_pred, z_pred_wrong, z_target, cfg)
-    return torch.stack([losses[k] for k in LOSS_TERMS], dim=1)
-
-
-def step_gradients(params: Sequence[torch.Tensor], encoder_tensors: int, states: torch.Tensor,
-                   actions: torch.Tensor, rewards: torch.Tensor, cfg: RepresentationSection
+def step_gradients(representation: StackedRepresentation, params: Sequence[torch.Tensor], batch: LossBatch,
+                   cfg: RepresentationSection, target: Sequence[torch.Tensor] = ()
                    ) -> tuple[list[torch.Tensor], torch.Tensor]:
-    """d(L_state + L_SA)/d params of every client, and the losses [N, K]; ``params`` = encoder's then F_phi's.
+    """d(L_state + L_SA)/d params of every client, and the losses [N, K] (``LOSS_TERMS``).
 
+    ``params`` = E_theta's then F_phi's tensors; ``target`` the EMA target encoder's (empty: none).
     Eagerly ``torch.autograd.grad``; under ``torch.compile`` ``torch.func.grad`` (the form dynamo traces).
     """
     def objective(layers: Sequence[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-        losses = step_losses(layers[:encoder_tensors], layers[encoder_tensors:], states, actions, rewards, cfg)
+        terms = representation.losses(batch, cfg, layers, list(target) or None)
+        losses = torch.stack([terms[k] for k in LOSS_TERMS], dim=1)
         return losses[:, _TOTALS].sum(), losses.detach()
 
     if torch.compiler.is_compiling():
@@ -132,31 +108,41 @@ def masked_adam(params: Sequence[torch.Tensor], grads: Sequence[torch.Tensor], e
         v.copy_(torch.where(row_keep, new_v, v))
 
 
-def train_step(params: list[torch.Tensor], exp_avgs: list[torch.Tensor], exp_avg_sqs: list[torch.Tensor],
-               step_size: torch.Tensor, bc2_sqrt: torch.Tensor, keep: torch.Tensor, tables: tuple[torch.Tensor, ...],
-               indices: tuple[torch.Tensor, ...], encoder_tensors: int, cfg: RepresentationSection,
-               betas: tuple[float, float], eps: float) -> torch.Tensor:
-    """One step of N clients: updates ``params`` and the moments in place; returns the losses [N, K].
+def ema_update(target: Sequence[torch.Tensor], online: Sequence[torch.Tensor], tau: float, keep: torch.Tensor
+               ) -> None:
+    """target <- target + tau (online - target) in place for the rows where ``keep`` [N] is True (``torch.lerp``)."""
+    for t, p in zip(target, online, strict=True):
+        t.copy_(torch.where(keep.view((-1,) + (1,) * (t.dim() - 1)), torch.lerp(t, p, tau), t))
 
-    ``tables`` = (states [2T, 39], actions [T, 4], rewards [T]) of all clients and ``indices`` this
-    step's rows into them ([N, 4B], [N, 3B], [N, 2B], as ``ClientStack._epoch_indices``).
+
+def client_stack_step(representation: StackedRepresentation, params: list[torch.Tensor], target: list[torch.Tensor],
+                      exp_avgs: list[torch.Tensor], exp_avg_sqs: list[torch.Tensor], step_size: torch.Tensor,
+                      bc2_sqrt: torch.Tensor, keep: torch.Tensor, tables: tuple[torch.Tensor, ...],
+                      indices: tuple[torch.Tensor, ...], cfg: RepresentationSection, betas: tuple[float, float],
+                      eps: float) -> torch.Tensor:
+    """One step of N clients: updates ``params``, the moments and ``target`` in place; returns the losses [N, K].
+
+    ``tables`` = (raw states [2T, 39], actions [T, 4], rewards [T]) of all clients and ``indices`` this
+    step's rows into them ([N, 4B], [N, (2 + W) B], [N, 2B], as ``ClientStack._epoch_indices``).
     """
     n = params[0].shape[0]
-    states, actions, rewards = (t[i.reshape(-1)].view(n, i.shape[1], *t.shape[1:])
-                                for t, i in zip(tables, indices, strict=True))
-    grads, losses = step_gradients(params, encoder_tensors, states, actions, rewards, cfg)
+    batch = LossBatch(*(t[i.reshape(-1)].view(n, i.shape[1], *t.shape[1:]) for t, i in zip(tables, indices,
+                                                                                              strict=True)))
+    grads, losses = step_gradients(representation, params, batch, cfg, target)
     masked_adam(params, grads, exp_avgs, exp_avg_sqs, step_size, bc2_sqrt, keep, betas, eps)
+    if target:
+        ema_update(target, params[:len(target)], cfg.target_ema_tau, keep)
     return losses
 
 
 _COMPILED: Callable[..., torch.Tensor] | None = None
 
 
-def compiled_train_step() -> Callable[..., torch.Tensor]:
-    """``train_step`` under ``torch.compile`` (inductor, static shapes; compiled on first call per shape)."""
+def compiled_client_stack_step() -> Callable[..., torch.Tensor]:
+    """``client_stack_step`` under ``torch.compile`` (inductor, static shapes; compiled on first call per shape)."""
     global _COMPILED
     if _COMPILED is None:
-        _COMPILED = torch.compile(train_step, dynamic=False, fullgraph=True)
+        _COMPILED = torch.compile(client_stack_step, dynamic=False, fullgraph=True)
     return _COMPILED
 
 

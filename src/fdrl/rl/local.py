@@ -37,9 +37,9 @@ from fdrl.config import RepresentationSection
 from fdrl.data import Transitions
 from fdrl.envs import ACTION_DIM, OBS_DIM
 from fdrl.errors import DataError
-from fdrl.representation.dynamics import state_action_losses
+from fdrl.representation.dynamics import wrong_action_count
 from fdrl.representation.local_training import derangement, observation_stats
-from fdrl.representation.priors import state_losses
+from fdrl.representation.model import LossBatch, StackedRepresentation
 from fdrl.rl.buffer import Batch, StackedReplayBuffer
 
 
@@ -119,25 +119,34 @@ def load_train_splits(layout, tasks: Sequence[str], needed_by: str) -> list[Tran
     return [cache[t] for t in tasks]
 
 
-def representation_loss(representation, cfg: RepresentationSection, batch: RepresentationBatch
-                        ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """L_state (eq 5: eq 1-4 + variance) + L_SA (eq 8: eq 6 + eq 7) of every agent ``[K]``, and each term (detached).
-
-    E_theta encodes the four state batches (s_t1, s'_t1, s_t2, s'_t2) in one forward; F_phi sees z(s_t1) and
-    z(s'_t1) detached (stop-gradient), so eq 6-8 train F_phi only and eq 1-5 train E_theta only.
-    """
+def loss_batch(batch: RepresentationBatch, count: int = 1) -> LossBatch:
+    """The ``LossBatch`` of ``batch``: the four state batches, a_t1, a_t2 and ``count`` blocks of wrong actions
+    (row i's are those of rows w(i), w(w(i)), ... of the first batch, w = ``batch.wrong``; ``count`` = 1: eq 7)."""
     first, second = batch.first, batch.second
     states = torch.cat([first.observations, first.next_observations, second.observations,
                         second.next_observations], dim=1)
-    z1, z1_next, z2, z2_next = representation.z(states).chunk(4, dim=1)
-    state = state_losses(z1, z1_next, z2, z2_next, first.actions, second.actions, first.rewards, second.rewards, cfg)
+    rows = [batch.wrong]
+    for _ in range(count - 1):
+        rows.append(torch.gather(batch.wrong, 1, rows[-1]))
+    wrong = torch.cat(rows, dim=1)
+    wrong_actions = torch.gather(first.actions, 1, wrong[..., None].expand(-1, -1, ACTION_DIM))
+    return LossBatch(states, torch.cat([first.actions, second.actions, wrong_actions], dim=1),
+                     torch.cat([first.rewards, second.rewards], dim=1))
 
-    z_fixed, z_next_fixed = z1.detach(), z1_next.detach()
-    wrong_actions = torch.gather(first.actions, 1, batch.wrong[..., None].expand(-1, -1, ACTION_DIM))
-    z_pred = representation.z_sa(z_fixed, first.actions)
-    z_pred_wrong = representation.z_sa(z_fixed, wrong_actions)
-    state_action = state_action_losses(z_fixed, z_pred, z_pred_wrong, z_next_fixed, cfg)
 
-    total = state["state_total"] + state_action["state_action_total"]
-    terms = {f"representation_{name}": value.detach() for name, value in (state | state_action).items()}
-    return total, terms | {"representation_loss": total.detach()}
+def representation_loss(representation: StackedRepresentation, cfg: RepresentationSection,
+                        batch: RepresentationBatch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """L_state (eq 5: eq 1-4 + variance) + L_SA (eq 8: eq 6 + eq 7) of every agent ``[K]``, and each term (detached).
+
+    ``StackedRepresentation.losses``: E_theta encodes the four state batches in one forward; F_phi sees z(s_t1)
+    and z(s'_t1) detached (stop-gradient, unless ``dynamics_shapes_encoder``), so eq 6-8 train F_phi only and
+    eq 1-5 train E_theta only. With ``dynamics_target = ema`` the target encoder first moves toward E_theta as
+    it stands after the previous optimiser step (the same sequence as a move after each step, and the target is
+    in the representation's state_dict, so in the checkpoint).
+    """
+    if cfg.dynamics_target == "ema":
+        representation.update_target(cfg.target_ema_tau)
+    terms = representation.losses(loss_batch(batch, wrong_action_count(cfg)), cfg, fused=False)
+    total = terms["state_total"] + terms["state_action_total"]
+    return total, {f"representation_{name}": value.detach() for name, value in terms.items()} | {
+        "representation_loss": total.detach()}
