@@ -1,6 +1,7 @@
 """Throughput of local representation learning: naive per-client loop vs the batched ClientStack.
 
     .venv/bin/python benchmarks/representation_throughput.py [--threads 1] [--repeats 3] [--synthetic] [--compiled]
+        [--options]
 
 Data: one client's default-sized dataset (10 random + 10 noisy-expert episodes of 500 steps of
 drawer-open-v3, 80/20 split by episode, ~8k training transitions), given to every client of the
@@ -10,6 +11,10 @@ step, samples per second (transitions per second, batch 128), the wall time of o
 epochs, plus the per-round summaries). The box is shared and noisy: every row is the median of
 ``--repeats`` runs, and the naive loop is the baseline measured in the same run; CPU time (process
 time) is shown beside wall time because it is less sensitive to other processes.
+
+``--options``: also the step of each F-DRL+ representation option (issue 28: output_norm, dynamics_target = ema,
+dynamics_shapes_encoder, wrong_action_form = infonce, and all of them together) against the paper's step, each a
+stack of ``--clients`` clients, interleaved in the same run; prints each one's cost ratio to the paper step.
 
 Issue 15: the step's gradients were hand-derived (``fused.py``, a hand-written stacked backward) until
 this run decided for autograd on the loss written once (``--synthetic --compiled --repeats 7``, one
@@ -35,8 +40,11 @@ One client: hand compiled 1.01, autograd compiled 1.06 CPU ms per step. Rechecke
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import statistics
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -44,8 +52,9 @@ import torch
 from fdrl.config import CollectSection, RepresentationSection
 from fdrl.data import Transitions, collect_episodes, episodes_to_transitions, split_episodes
 from fdrl.representation.local_training import ClientStack, epoch_plan
-from fdrl.representation.networks import build_networks
-from fdrl.representation.reference import make_optimizer, train_modules_epoch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the readable reference lives in the tests
+from tests.representation_reference import build_networks, make_optimizer, train_modules_epoch  # noqa: E402
 
 CLIENTS, ROUNDS, EPOCHS = 7, 100, 20
 
@@ -85,6 +94,7 @@ def main() -> None:
     parser.add_argument("--synthetic", action="store_true")
     parser.add_argument("--compiled", action="store_true", help="also the compiled step (representation.compile)")
     parser.add_argument("--clients", type=int, default=CLIENTS, help="clients of the stacked rows")
+    parser.add_argument("--options", action="store_true", help="also the F-DRL+ options' steps (issue 28)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     cfg = RepresentationSection()
@@ -141,6 +151,44 @@ def main() -> None:
     print(f"paper-sized pretraining ({CLIENTS} clients x {ROUNDS} rounds x {EPOCHS} epochs), extrapolated: "
           f"ClientStack {total_stack / 60:.1f} min, naive per-client loop {total_naive / 60:.1f} min "
           f"(ratio {total_naive / total_stack:.2f})")
+    if args.options:
+        option_costs(cfg, train, args.clients, args.repeats, steps_per_epoch, forms)
+
+
+OPTIONS = {
+    "paper": {},
+    "output_norm = avg_l1": {"output_norm": "avg_l1"},
+    "output_norm = layer_norm": {"output_norm": "layer_norm"},
+    "dynamics_target = ema": {"dynamics_target": "ema"},
+    "dynamics_shapes_encoder": {"dynamics_shapes_encoder": True},
+    "wrong_action_form = infonce (K 7)": {"wrong_action_form": "infonce", "wrong_action_count": 7},
+    "all of them (avg_l1)": {"output_norm": "avg_l1", "dynamics_target": "ema", "dynamics_shapes_encoder": True,
+                             "wrong_action_form": "infonce", "wrong_action_count": 7},
+}
+
+
+def option_costs(cfg: RepresentationSection, train: Transitions, clients: int, repeats: int, steps: int,
+                 forms: list[bool]) -> None:
+    """ms per step of each option's stack against the paper's, rows interleaved in one run."""
+    stacks = {(name, compiled): ClientStack.create(dataclasses.replace(cfg, **change), list(range(clients)),
+                                                   compiled=compiled)
+              for name, change in OPTIONS.items() for compiled in forms}
+    for stack in stacks.values():
+        stack.train_round([train] * clients, 1, list(range(clients)))  # warm-up (and the compile)
+    runs = {key: [] for key in stacks}
+    for _ in range(repeats):
+        for key, stack in stacks.items():
+            runs[key].append(timed(lambda s=stack: s.train_round([train] * clients, 1, list(range(clients)))))
+    print()
+    print(f"F-DRL+ options, {clients} clients, median of {repeats} interleaved epochs")
+    print("| step | compiled | wall ms/step | cpu ms/step | wall / paper | cpu / paper |")
+    print("|---|---|---|---|---|---|")
+    for (name, compiled), rs in runs.items():
+        wall, cpu = (statistics.median(r[i] for r in rs) for i in (0, 1))
+        base = runs["paper", compiled]
+        base_wall, base_cpu = (statistics.median(r[i] for r in base) for i in (0, 1))
+        print(f"| {name} | {'yes' if compiled else 'no'} | {wall / steps * 1e3:.2f} | {cpu / steps * 1e3:.2f} "
+              f"| {wall / base_wall:.3f} | {cpu / base_cpu:.3f} |")
 
 
 if __name__ == "__main__":
