@@ -310,7 +310,7 @@ def _balanced_accuracy(features: np.ndarray, label: np.ndarray, train: np.ndarra
 def cmd_embed(args) -> None:
     import torch
 
-    from fdrl.representation.networks import load_representation
+    from fdrl.representation.model import load_representation
 
     task = "drawer-open-v3"
     states, group, step, episode = _labelled_states(task, args.seed, args.episodes)
@@ -331,9 +331,9 @@ def cmd_embed(args) -> None:
     add("hand - handle (3 numbers, hand-made)", states[:, :3] - states[:, 4:7])
     for method in args.methods.split(","):
         for path in sorted(Path(args.pretrain, method).glob(f"seed*/encoders/{task}.safetensors")):
-            encoder, _ = load_representation(path)
+            rep = load_representation([path])
             with torch.no_grad():
-                z = encoder(torch.as_tensor(states)).numpy()
+                z = rep.z(torch.as_tensor(states)[None])[0].numpy()
             add(f"z(s) {method}/{path.parts[-3]}", z)
             add(f"[s, z(s)] {method}/{path.parts[-3]}", np.hstack([states, z]))
     print(f"## Linear probes on {len(states)} drawer-open states ({4 * args.episodes} episodes: random, reach-and-hold "

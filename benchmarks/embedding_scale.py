@@ -33,9 +33,10 @@ from fdrl.data import ClientData, Transitions, load_client_data
 from fdrl.evaluation.tables import markdown_table
 from fdrl.federation.client import pooled_data
 from fdrl.representation.dynamics import cosine
-from fdrl.representation.final_fit import fit_dynamics
-from fdrl.representation.local_training import derangement, validation_diagnostics
-from fdrl.representation.networks import load_representation
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the module-level reference lives in the tests
+from fdrl.representation.local_training import derangement  # noqa: E402
+from tests.representation_reference import fit_modules, load_modules, module_diagnostics  # noqa: E402
 
 METHODS = ("centralized", "fedavg", "fdrl")
 
@@ -47,7 +48,7 @@ def _tensor(x: np.ndarray) -> torch.Tensor:
 @torch.no_grad()
 def scale_row(path: Path, split: Transitions, seed: int) -> list[str]:
     """One encoder file's row on ``split`` (the columns of ``HEADER``)."""
-    encoder, dynamics = load_representation(path)
+    encoder, dynamics = load_modules(path)
     s, s_next, a = _tensor(split.observations), _tensor(split.next_observations), _tensor(split.actions)
     z, z_next = encoder(s), encoder(s_next)
     wrong = a[torch.as_tensor(derangement(len(a), np.random.default_rng(seed)))]
@@ -70,7 +71,7 @@ def pooled_rows(pretrain: Path, splits: dict[str, Transitions]) -> list[list[str
     rows = []
     task = next(iter(splits))  # the pooled encoder is published to every task's encoder path: any one will do
     for path in sorted(pretrain.glob(f"centralized/seed*/encoders/{task}.safetensors")):
-        encoder, _ = load_representation(path)
+        encoder, _ = load_modules(path)
         zs = [encoder(_tensor(split.observations)) for split in splits.values()]
         pooled, within = torch.cat(zs).std(0).mean(), torch.stack([z.std(0).mean() for z in zs]).mean()
         rows.append([path.parts[-3], f"{pooled:.1f}", f"{within:.1f}"])
@@ -80,13 +81,13 @@ def pooled_rows(pretrain: Path, splits: dict[str, Transitions]) -> list[list[str
 def refit_rows(path: Path, data: list[ClientData], draws: int) -> list[list[str]]:
     """The final fit repeated ``draws`` times from the pair in ``path`` on the pooled splits of ``data``."""
     pooled, cfg = pooled_data(data), RepresentationSection()
-    encoder, exported = load_representation(path)
-    ratio = validation_diagnostics(encoder, exported, pooled.validation, np.random.default_rng(0))["val_mse_ratio"]
+    encoder, exported = load_modules(path)
+    ratio = module_diagnostics(encoder, exported, pooled.validation, np.random.default_rng(0))["val_mse_ratio"]
     rows = [["as exported", f"{ratio:.2f}"]]
     for draw in range(draws):
-        _, dynamics = load_representation(path)
-        fit_dynamics(encoder, dynamics, pooled.train, cfg, cfg.final_dynamics_epochs, np.random.default_rng(100 + draw))
-        after = validation_diagnostics(encoder, dynamics, pooled.validation, np.random.default_rng(0))
+        _, dynamics = load_modules(path)
+        fit_modules(encoder, dynamics, pooled.train, cfg, cfg.final_dynamics_epochs, np.random.default_rng(100 + draw))
+        after = module_diagnostics(encoder, dynamics, pooled.validation, np.random.default_rng(0))
         rows.append([f"refit, draw {draw}", f"{after['val_mse_ratio']:.2f}"])
     return rows
 

@@ -29,9 +29,9 @@ from fdrl.federation.client import create_stack
 from fdrl.federation.methods import client_ids, load_client
 from fdrl.federation.records import load_state
 from fdrl.pipeline import open_run_dir
-from fdrl.representation.final_fit import fit_dynamics
-from fdrl.representation.local_training import validation_diagnostics
-from fdrl.representation.networks import build_networks
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the module-level reference lives in the tests
+from tests.representation_reference import build_networks, fit_modules, module_diagnostics, to_modules  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -53,7 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     seconds: dict[str, list[float]] = {}
 
     def record(label: str, encoder, dynamics, validation, seed: int) -> None:
-        d = validation_diagnostics(encoder, dynamics, validation, np.random.default_rng(seed))
+        d = module_diagnostics(encoder, dynamics, validation, np.random.default_rng(seed))
         rows.setdefault(label, []).append((d["val_mse_ratio"], d["val_wrong_action_accuracy"]))
 
     clients = client_ids(config, args.method)
@@ -63,12 +63,12 @@ def main(argv: list[str] | None = None) -> int:
         stack.load_state_arrays(0, state.clients[client])
         local = {k: v for k, v in stack.get_params(0).items()}
         stack.set_params(0, interpolate(state.global_params, local, config.federation.global_mix))
-        encoder, exported = stack.modules(0)
+        encoder, exported = to_modules(stack.representation, 0)
         record("exported pair, no fit (paper)", encoder, exported, data.validation, c)
         for e in epochs:
-            _, dynamics = stack.modules(0)
+            _, dynamics = to_modules(stack.representation, 0)
             start = time.perf_counter()
-            fit_dynamics(encoder, dynamics, data.train, config.representation, e, np.random.default_rng(100 + c))
+            fit_modules(encoder, dynamics, data.train, config.representation, e, np.random.default_rng(100 + c))
             seconds.setdefault(f"warm {e}", []).append(time.perf_counter() - start)
             record(f"local F_phi + fit {e} epochs", encoder, dynamics, data.validation, c)
         for form in filter(None, args.forms.split(",")):
@@ -78,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
             for e in epochs:
                 torch.manual_seed(1000 + c)
                 _, dynamics = build_networks(cfg)
-                fit_dynamics(encoder, dynamics, data.train, cfg, e, np.random.default_rng(100 + c))
+                fit_modules(encoder, dynamics, data.train, cfg, e, np.random.default_rng(100 + c))
                 record(f"fresh {form} F_phi (w_wa {cfg.weight_wrong_action:g}) + fit {e} epochs", encoder,
                        dynamics, data.validation, c)
     print(f"{args.run} {args.method} seed {args.seed}: held-out F_phi / trivial z(s') ~ z(s) MSE ratio and "

@@ -37,9 +37,10 @@ from fdrl.config import RepresentationSection
 from fdrl.data import Transitions, load_client_data
 from fdrl.evaluation.tables import markdown_table
 from fdrl.representation.dynamics import wrong_action_loss, wrong_action_margin
-from fdrl.representation.final_fit import fit_dynamics
 from fdrl.representation.local_training import derangement
-from fdrl.representation.networks import load_representation
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the module-level reference lives in the tests
+from tests.representation_reference import fit_modules, load_modules  # noqa: E402
 
 CHOICES = ("absolute", "displacement")
 HEADER = ["method", "seed", "task", "F_phi fitted with eq 7", "MSE ratio", "eq 7 absolute", "eq 7 displacement",
@@ -83,14 +84,14 @@ def main(argv: list[str] | None = None) -> int:
         for seed in (int(k) for k in args.seeds.split(",")):
             for task, data in datasets.items():
                 path = args.pretrain / method / f"seed{seed}" / "encoders" / f"{task}.safetensors"
-                encoder, exported = load_representation(path)
+                encoder, exported = load_modules(path)
                 rows.append([method, str(seed), task, "(exported, no fit)",
                              *held_out(encoder, exported, data.validation, base, seed), "0"])
                 for choice in CHOICES:
                     cfg = dataclasses.replace(base, wrong_action_cosine=choice)
                     dynamics = copy.deepcopy(exported)
                     start = time.perf_counter()
-                    fit_dynamics(encoder, dynamics, data.train, cfg, args.epochs, np.random.default_rng(100 + seed))
+                    fit_modules(encoder, dynamics, data.train, cfg, args.epochs, np.random.default_rng(100 + seed))
                     seconds = time.perf_counter() - start
                     rows.append([method, str(seed), task, choice, *held_out(encoder, dynamics, data.validation, cfg,
                                                                             seed), f"{seconds:.0f}"])

@@ -21,7 +21,8 @@ from fdrl.config import RepresentationSection
 from fdrl.data import Transitions
 from fdrl.envs import ACTION_DIM, OBS_DIM
 from fdrl.representation.dynamics import state_action_losses
-from fdrl.representation.local_training import EpochPlan
+from fdrl.representation.final_fit import fit_dynamics
+from fdrl.representation.local_training import EpochPlan, validation_diagnostics
 from fdrl.representation.model import LOSS_TERMS, StackedRepresentation, load_representation, save_representation
 from fdrl.representation.priors import state_losses
 
@@ -149,3 +150,18 @@ def save_modules(path: Path | str, encoder: StateEncoder, dynamics: DynamicsModu
 def load_modules(path: Path | str) -> tuple[StateEncoder, DynamicsModule]:
     """An encoder file (``model.load_representation``) as reference modules."""
     return to_modules(load_representation([path]))
+
+
+def fit_modules(encoder: StateEncoder, dynamics: DynamicsModule, train: Transitions, cfg: RepresentationSection,
+                epochs: int, rng: np.random.Generator) -> list[float]:
+    """``final_fit.fit_dynamics`` on reference modules: ``dynamics`` is fitted in place to the frozen ``encoder``."""
+    rep = from_modules(encoder, dynamics)
+    history = fit_dynamics(rep, train, cfg, epochs, rng)
+    dynamics.load_state_dict(to_modules(rep)[1].state_dict())
+    return history
+
+
+def module_diagnostics(encoder: StateEncoder, dynamics: DynamicsModule, split: Transitions,
+                       rng: np.random.Generator) -> dict[str, float]:
+    """``local_training.validation_diagnostics`` of reference modules."""
+    return validation_diagnostics(from_modules(encoder, dynamics), split, rng)
