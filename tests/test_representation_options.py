@@ -138,7 +138,8 @@ def test_output_norm_bounds_z_and_z_sa_and_travels_in_the_file(tmp_path, norm):
         else:
             torch.testing.assert_close(x.mean(-1), torch.zeros(2, 8), atol=1e-5, rtol=0)
     save_representation(tmp_path / "enc.safetensors", rep, 1)
-    assert load_metadata(tmp_path / "enc.safetensors") == {"dynamics_form": "paper", "output_norm": norm}
+    assert load_metadata(tmp_path / "enc.safetensors") == {
+        "architecture": f'{{"dynamics_form": "paper", "output_norm": "{norm}"}}'}
     loaded = load_representation([tmp_path / "enc.safetensors"])
     assert torch.equal(loaded.z(obs[1:]), z[1:]) and torch.equal(loaded.z_sa(z[1:], act[1:]), z_sa[1:])
     with pytest.raises(ConfigError, match="output_norm"):
@@ -313,6 +314,6 @@ def test_a_federated_run_with_every_option_resumes_to_the_uninterrupted_result(d
     log = read_json(whole.rounds("fdrl") / "round_0002.json")
     for task in TASKS:  # every loss term of every epoch is logged per round
         assert all(set(epoch) == set(LOSS_TERMS) for epoch in log["losses"][task])
-    assert load_metadata(whole.encoder("fdrl", TASKS[0]))["output_norm"] == "avg_l1"
+    assert "avg_l1" in load_metadata(whole.encoder("fdrl", TASKS[0]))["architecture"]
     rep = load_representation([whole.encoder("fdrl", t) for t in TASKS])
     assert rep.target_encoder is None  # the target is training state, not exported

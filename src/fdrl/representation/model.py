@@ -16,15 +16,18 @@ its parameters explicitly for ``torch.func``), the final F_phi fit, the ``local`
 
 File contract (``layout.encoder(method, task, seed)``): one safetensors file per member with its tensors under
 ``encoder.`` and ``dynamics.`` (``encoder.net.0.weight`` [out, in], ..., ``encoder.obs_mean``,
-``encoder.obs_std``, ``dynamics.net.4.bias``) and metadata ``dynamics_form`` (and ``output_norm`` unless it is
-``none``, so that the paper's files are byte for byte those of earlier versions). ``save_representation`` writes
-one member; ``load_representation`` stacks files straight into a frozen ``StackedRepresentation``.
+``encoder.obs_std``, ``dynamics.net.4.bias``) and metadata ``{"dynamics_form": "paper" | "residual"}``, or,
+with an ``output_norm`` other than ``none``, one key ``architecture`` holding both as sorted JSON (safetensors
+writes metadata keys in no fixed order, so one key keeps files byte-reproducible; ``none`` keeps the earlier
+files' bytes). ``save_representation`` writes one member; ``load_representation`` stacks files straight into a
+frozen ``StackedRepresentation``.
 """
 
 from __future__ import annotations
 
 import copy
 import dataclasses
+import json
 import re
 from collections.abc import Sequence
 from pathlib import Path
@@ -237,9 +240,11 @@ class StackedRepresentation(nn.Module):
 
 def save_representation(path: Path | str, rep: StackedRepresentation, member: int = 0) -> None:
     """Write member ``member`` of ``rep`` as one encoder file (the contract above), atomically."""
-    metadata = {"dynamics_form": "residual" if rep.residual else "paper"}
-    if rep.output_norm != "none":
-        metadata["output_norm"] = rep.output_norm
+    form = "residual" if rep.residual else "paper"
+    metadata = {"dynamics_form": form}
+    if rep.output_norm != "none":  # one key: safetensors writes a header's metadata keys in no fixed order
+        metadata = {"architecture": json.dumps({"dynamics_form": form, "output_norm": rep.output_norm},
+                                               sort_keys=True)}
     save_tensors(path, rep.member_tensors(member), metadata=metadata)
 
 
@@ -260,6 +265,11 @@ def _read_file(path: Path) -> tuple[dict[str, torch.Tensor], RepresentationSecti
     if bad:
         raise DataError(f"{path} holds NaN or inf values (in {bad[0]}); delete it and rerun `fdrl pretrain`")
     metadata = load_metadata(path)
+    if "architecture" in metadata:
+        try:
+            metadata = json.loads(metadata["architecture"])
+        except ValueError:
+            raise DataError(f"{path} has an unreadable architecture entry; rerun `fdrl pretrain`") from None
     form, norm = metadata.get("dynamics_form", "paper"), metadata.get("output_norm", "none")
     if form not in DYNAMICS_FORMS or norm not in OUTPUT_NORMS:
         raise DataError(f"{path} has dynamics_form {form!r} / output_norm {norm!r}, expected one of "
