@@ -23,7 +23,7 @@ from fdrl.evaluation import report
 from fdrl.io import read_json
 from fdrl.layout import RunLayout
 from fdrl.representation.local_training import derangement
-from fdrl.representation.networks import DynamicsModule, StateEncoder, save_representation
+from tests.representation_reference import DynamicsModule, StateEncoder, save_modules
 
 REPO = Path(__file__).resolve().parents[1]
 LN2 = math.log(2)
@@ -140,7 +140,7 @@ def test_a_known_linear_encoder_through_the_encoder_file(tmp_path):
             dynamics.net[0].weight[i, i] = dynamics.net[0].weight[i, 2 + i] = 1.0
         dynamics.net[0].bias.zero_()
     layout = RunLayout(tmp_path)
-    save_representation(layout.encoder("fdrl", "reach-v3", 0), encoder, dynamics)
+    save_modules(layout.encoder("fdrl", "reach-v3", 0), encoder, dynamics)
     pair = load_embeddings(layout, "fdrl", 0, "reach-v3")
     s = torch.zeros(2, OBS_DIM)
     s[0, 0], s[1, 1] = 1.0, 1.0
@@ -161,7 +161,7 @@ def test_infonce_form_of_an_action_blind_dynamics_sits_at_ln_k_plus_1(tmp_path, 
     encoder, dynamics = StateEncoder(OBS_DIM, [8], 4), DynamicsModule(4, ACTION_DIM, [8])
     with torch.no_grad():
         dynamics.net[0].weight[:, 4:] = 0.0  # the action columns of [z, a]
-    save_representation(RunLayout(tmp_path).encoder("fdrl", "reach-v3", 0), encoder, dynamics)
+    save_modules(RunLayout(tmp_path).encoder("fdrl", "reach-v3", 0), encoder, dynamics)
     pair = load_embeddings(RunLayout(tmp_path), "fdrl", 0, "reach-v3")
     split = load_client_data(layout.dataset("reach-v3"), "reach-v3").validation
     rng = np.random.default_rng(0)

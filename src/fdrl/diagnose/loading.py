@@ -1,7 +1,7 @@
 """What ``fdrl diagnose`` reads: one exported pair as callables, and every client's held-out split.
 
 ``load_embeddings`` is the only place the diagnosis opens an encoder file: it goes through the loader TD3 uses
-(``fdrl.rl.embeddings.load_frozen``), so a new save format needs only this function re-pointed.
+(``fdrl.representation.model.load_representation``), so a new save format needs only this function re-pointed.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from fdrl.config import Config
 from fdrl.data import Transitions, collect_client, dataset_complete, load_client_data
 from fdrl.layout import RunLayout
 from fdrl.progress import NULL_PROGRESS, Progress
-from fdrl.rl.embeddings import load_frozen
+from fdrl.representation.model import load_representation
 
 DEFAULT_CACHE = Path.home() / ".cache" / "fdrl" / "datasets"
 """Where held-out data is collected when the run directory has no datasets (a committed study)."""
@@ -36,7 +36,7 @@ class Embeddings:
 
 def load_embeddings(layout: RunLayout, method: str, seed: int, client: str) -> Embeddings:
     """The frozen E_theta and F_phi that ``client``'s agents of pretraining seed ``seed`` read for ``method``."""
-    rep = load_frozen([layout.encoder(method, client, seed)])
+    rep = load_representation([layout.encoder(method, client, seed)])
     params = {f"encoder.{k}": v[0] for k, v in rep.encoder.state_dict().items()}
     params |= {"encoder.obs_mean": rep.obs_mean[0, 0], "encoder.obs_std": rep.obs_std[0, 0]}
 
