@@ -3,7 +3,7 @@
     python benchmarks/ray_overhead.py [--preset smoke|demo] [--set KEY=VALUE ...] [--repeats 1] [--rows local,started]
 
 The datasets are collected once (not timed) and copied into a fresh run directory per measurement; each
-measurement is ``fdrl.pipeline.run_all`` (pretrain, train, report; collection is then skipped). Rows:
+measurement is ``fdrl.execution.run_all`` (pretrain, train, report; collection is then skipped). Rows:
 
 - local: ``run.executor = local`` (method workers, ``rl.parallel_methods``; the baseline);
 - ray, started for the run: ``run.executor = ray`` with an empty ``run.address``, so the run starts and stops a
@@ -28,7 +28,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from fdrl import pipeline
+from fdrl import execution, pipeline
 from fdrl.config import load_config
 from fdrl.layout import RunLayout
 from fdrl.workers import usable_cores
@@ -46,7 +46,7 @@ def timed_run(config, data: Path, root: Path) -> tuple[float, dict[str, bytes]]:
     shutil.copytree(data, root / "data")
     layout = pipeline.prepare_run_dir(config, root)
     start = time.perf_counter()
-    pipeline.run_all(config, layout)
+    execution.run_all(config, layout)
     return time.perf_counter() - start, outputs(root)
 
 

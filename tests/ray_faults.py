@@ -1,7 +1,7 @@
 """Test hook for the Ray executor: a stage whose worker process dies once, right after its first checkpoint.
 
-``DiesOnce(stage, kind, markers)`` wraps a local stage function (``fdrl.pipeline.pretrain_local`` /
-``train_local``). In the Ray worker it logs each attempt (``fresh`` or ``resumed``: whether the stage's checkpoint
+``DiesOnce(stage, kind, markers)`` wraps a local stage function (``fdrl.pipeline.pretrain_stage`` /
+``train_stage``). In the Ray worker it logs each attempt (``fresh`` or ``resumed``: whether the stage's checkpoint
 existed when the attempt began) to ``markers/attempts.log``; the first attempt ``os._exit``s at the first progress
 call after the checkpoint appears, as a worker killed mid-run would, leaving ``markers/<kind>-<method>.died``.
 ``LogsWhere`` records where a stage ran (a ``run.storage`` task: its scratch directory, not the run directory).
@@ -22,7 +22,7 @@ def checkpoint_of(layout: RunLayout, kind: str, method: str) -> Path:
     """The file a stage resumes from: the train stage's batch checkpoint, pretraining seed 0's round state."""
     if kind == "train":
         return layout.root / "rl" / method / "checkpoint.safetensors"
-    return layout.pretrain(method, 0) / "state.npz"
+    return layout.pretraining(method, 0) / "state.npz"
 
 
 class _ExitAfterCheckpoint:

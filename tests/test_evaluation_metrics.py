@@ -8,7 +8,7 @@ import pytest
 from fdrl.errors import DataError
 from fdrl.evaluation.metrics import (
     aggregate_across_tasks,
-    effective_clients,
+    effective_clients_per_round,
     mean_ci,
     relative_change,
     saturated,
@@ -142,7 +142,7 @@ def test_weight_matrix_rejects_wrong_shape_and_negative_weights():
 
 def test_effective_clients_and_similarity_spread():
     weights = np.array([[0.25, 0.25, 0.25, 0.25], [1.0, 0.0, 0.0, 0.0], [0.5, 0.5, 0.0, 0.0]])
-    np.testing.assert_allclose(effective_clients(weights), [4.0, 1.0, 2.0])
+    np.testing.assert_allclose(effective_clients_per_round(weights), [4.0, 1.0, 2.0])
     np.testing.assert_allclose(similarity_spread(np.array([[0.9, 0.95, 0.99], [0.5, 0.5, 0.5]])), [0.09, 0.0])
 
 

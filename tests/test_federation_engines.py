@@ -59,7 +59,7 @@ def encoder_files(layout: RunLayout, method: str) -> dict[str, bytes]:
 
 
 def global_params(layout: RunLayout, method: str, seed: int = 0) -> dict[str, np.ndarray]:
-    return {k: v for k, v in load_arrays(layout.pretrain(method, seed) / "state.npz").items()
+    return {k: v for k, v in load_arrays(layout.pretraining(method, seed) / "state.npz").items()
             if k.startswith("global::")}
 
 
@@ -319,7 +319,7 @@ def test_a_round_without_valid_replies_stops_with_one_clear_error(data_dir, tmp_
         pretrain(config, layout, "fdrl")
     assert "update_norm_bound" in str(info.value) and "\n" not in str(info.value)
     assert not layout.stage_marker("pretrain-fdrl").exists()
-    assert not (layout.pretrain("fdrl") / "state.npz").exists()
+    assert not (layout.pretraining("fdrl") / "state.npz").exists()
 
 
 # ----------------------------------------------------------------------------- Flower simulation

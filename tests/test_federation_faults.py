@@ -134,7 +134,7 @@ def test_one_clients_nan_loss_stops_the_embedded_run_naming_client_round_and_epo
         assert needle in err, (needle, err)
     rounds = RunLayout(out).rounds("fdrl")
     assert sorted(p.name for p in rounds.glob("*.json")) == ["round_0001.json"]
-    assert int(load_arrays(RunLayout(out).pretrain("fdrl") / "state.npz")["round"]) == 1
+    assert int(load_arrays(RunLayout(out).pretraining("fdrl") / "state.npz")["round"]) == 1
 
 
 DIVERGING_LR = 300.0
@@ -169,7 +169,7 @@ def test_a_real_divergence_stops_the_run_and_the_rerun_resumes_only_after_the_ad
     found = re.search(r"representation loss \w+ became (nan|inf) in stage 'pretrain' \(method fdrl, client "
                       r"[\w-]+, pretraining seed 0, round 1, epoch \d+\)", err)
     assert found and "no round had completed, nothing was saved" in err and "representation.learning_rate" in err, err
-    assert not list(layout.rounds("fdrl").glob("*.json")) and not (layout.pretrain("fdrl") / "state.npz").exists()
+    assert not list(layout.rounds("fdrl").glob("*.json")) and not (layout.pretraining("fdrl") / "state.npz").exists()
 
     assert main(["pretrain", "--method", "fdrl", "--out", str(out)]) == 2  # no fix: the same divergence
     assert capsys.readouterr().err.strip() == err
@@ -181,7 +181,7 @@ def test_a_real_divergence_stops_the_run_and_the_rerun_resumes_only_after_the_ad
     assert rc == 0, capsys.readouterr().err
     logs = [read_json(layout.rounds("fdrl") / f"round_{r:04d}.json") for r in range(1, rounds + 1)]
     assert [log["participants"] for log in logs] == [TASKS] * rounds
-    assert int(load_arrays(layout.pretrain("fdrl") / "state.npz")["round"]) == rounds
+    assert int(load_arrays(layout.pretraining("fdrl") / "state.npz")["round"]) == rounds
     assert all(layout.encoder("fdrl", t).is_file() for t in TASKS)
 
 
@@ -215,7 +215,7 @@ def test_one_clients_nan_loss_stops_the_flower_run_with_the_same_error(small_dat
     for needle in [*NEEDLES, "epoch 0"]:
         assert needle in str(info.value), (needle, str(info.value))
     assert sorted(p.name for p in layout.rounds("fdrl").glob("*.json")) == ["round_0001.json"]
-    assert int(load_arrays(layout.pretrain("fdrl") / "state.npz")["round"]) == 1
+    assert int(load_arrays(layout.pretraining("fdrl") / "state.npz")["round"]) == 1
 
 
 # ----------------------------------------------------------------------------- 4. damaged round logs

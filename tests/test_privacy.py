@@ -166,7 +166,7 @@ def test_poisoned_replies_are_excluded_while_the_round_goes_on(flower_run):
     assert "shape" in second["excluded"][TASKS[0]]
     # the single valid reply of round 2 is the new global encoder, bit for bit; nothing of the bad one
     _, honest = sent_messages(record_dir, "train")["train-p1-r2"]
-    state = load_arrays(layout.pretrain("fdrl") / "state.npz")
+    state = load_arrays(layout.pretraining("fdrl") / "state.npz")
     for name, value in honest.items():
         np.testing.assert_array_equal(state[f"global::{name}"], value)
     assert all(np.isfinite(v).all() for k, v in state.items() if k.startswith("global::"))

@@ -20,7 +20,7 @@ import pytest
 
 ray = pytest.importorskip("ray")
 
-from fdrl import pipeline  # noqa: E402
+from fdrl import execution, pipeline  # noqa: E402
 from fdrl.cli import main  # noqa: E402
 from fdrl.config import load_config  # noqa: E402
 from fdrl.errors import ConfigError, DataError, TrainingError  # noqa: E402
@@ -74,8 +74,8 @@ def reference(tmp_path_factory, small_datasets):
     config = load_config("smoke", SWEEP)
     layout = run_dir(tmp_path_factory.mktemp("local"), small_datasets)
     pipeline.prepare_run_dir(config, layout.root)
-    assert pipeline.pretrain(config, layout, "fedavg")
-    assert [did for _, did, _ in pipeline.train_all(config, layout, ["fedavg", "raw"])] == [True, True]
+    assert execution.run_pretraining(config, layout, "fedavg")
+    assert [did for _, did, _ in execution.run_training(config, layout, ["fedavg", "raw"])] == [True, True]
     return files(layout.root)
 
 
@@ -137,7 +137,7 @@ def test_a_task_whose_worker_dies_is_retried_from_its_checkpoint(ray_cluster, re
     markers = tmp_path / "markers"
     markers.mkdir()
     stages = {kind: ray_faults.LogsWhere(ray_faults.DiesOnce(stage, kind, markers), kind, markers, layout.root)
-              for kind, stage in (("pretrain", pipeline.pretrain_local), ("train", pipeline.train_local))}
+              for kind, stage in (("pretrain", pipeline.pretrain_stage), ("train", pipeline.train_stage))}
     done = list(run_stages(config, layout, ["fedavg"], ["fedavg", "raw"], RecordingProgress(), stages))
     assert sorted((stage, did) for stage, did, _ in done) == [("pretrain/fedavg", True), ("train/fedavg", True),
                                                              ("train/raw", True)]
@@ -172,7 +172,7 @@ def test_a_worker_dying_on_every_try_stops_with_one_line_and_keeps_the_checkpoin
     layout = RunLayout(tmp_path / "run")
     markers = tmp_path / "markers"
     markers.mkdir()
-    stages = {"train": ray_faults.DiesOnce(pipeline.train_local, "train", markers)}
+    stages = {"train": ray_faults.DiesOnce(pipeline.train_stage, "train", markers)}
     with pytest.raises(TrainingError, match="train/raw died 1 time") as error:
         list(run_stages(config, layout, [], ["raw"], RecordingProgress(), stages))
     assert "\n" not in str(error.value) and "rerun to resume" in str(error.value)
@@ -183,14 +183,14 @@ def test_a_worker_dying_on_every_try_stops_with_one_line_and_keeps_the_checkpoin
 def test_a_stage_error_in_a_task_is_its_one_line_error(ray_cluster, tmp_path):
     config = load_config("smoke", ["run.tasks=reach-v3", "run.executor=ray"])
     with pytest.raises(DataError, match="fdrl pretrain --method fdrl") as error:  # no encoders: never pretrained
-        pipeline.train_all(config, RunLayout(tmp_path), ["raw", "fdrl"])
+        execution.run_training(config, RunLayout(tmp_path), ["raw", "fdrl"])
     assert "\n" not in str(error.value)
 
 
 def test_the_flower_engine_inside_a_ray_task_is_refused_in_one_line(ray_cluster, tmp_path):
     config = load_config("smoke", ["run.tasks=reach-v3", "run.executor=ray", "federation.engine=flower"])
     with pytest.raises(ConfigError, match="use --engine embedded with --executor ray"):
-        pipeline.pretrain(config, RunLayout(tmp_path), "fdrl")
+        execution.run_pretraining(config, RunLayout(tmp_path), "fdrl")
     assert not (tmp_path / "pretrain").exists()
 
 

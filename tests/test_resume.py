@@ -38,7 +38,7 @@ TRAIN = ["train", "--method", "raw", "--preset", "smoke", "--set", "run.tasks=re
 
 ENCODERS = str(RunLayout(Path()).encoder("fdrl", "*", 0))  # pretrain/fdrl/seed0/encoders/*.safetensors
 ROUNDS = str(RunLayout(Path()).rounds("fdrl", 0) / "*.json")  # pretrain/fdrl/seed0/rounds/*.json
-STATE = str(RunLayout(Path()).pretrain("fdrl", 0) / "state.npz")
+STATE = str(RunLayout(Path()).pretraining("fdrl", 0) / "state.npz")
 pytestmark = pytest.mark.slow
 
 

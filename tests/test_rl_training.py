@@ -14,9 +14,8 @@ import torch
 from fdrl.config import METHODS, PRETRAIN_METHODS, load_config
 from fdrl.data import load_client_data
 from fdrl.errors import ConfigError, DataError
-from fdrl.federation.seeds import encoder_seed
 from fdrl.io import load_tensors
-from fdrl.layout import RunLayout
+from fdrl.layout import RunLayout, encoder_seed
 from fdrl.rl import stage
 from fdrl.rl.embeddings import StackedRepresentation
 from fdrl.rl.local import OfflineData
@@ -166,7 +165,7 @@ def encoder_run(tmp_path_factory, small_datasets):
 @pytest.mark.parametrize("method", METHODS)
 def test_train_stage_of_each_method_writes_its_results(encoder_run, method):
     cfg, layout = encoder_run
-    assert stage.train(cfg, layout, method) is True
+    assert stage.train_agents(cfg, layout, method) is True
     for task in cfg.run.tasks:
         rows = _rows(layout.rl(method, task, 0) / "results.csv")
         assert list(rows[0]) == ["method", "task", "seed", "step", "success", "return"]
@@ -174,7 +173,7 @@ def test_train_stage_of_each_method_writes_its_results(encoder_run, method):
         # one evaluation episode (TINY): success is 0 or 100 percent, not a fraction or a mean over steps
         assert float(rows[0]["success"]) in (0.0, 100.0) and np.isfinite(float(rows[0]["return"]))
     assert (layout.tensorboard / "rl" / method / TASKS[0] / "seed0").is_dir()
-    assert stage.train(cfg, layout, method) is False
+    assert stage.train_agents(cfg, layout, method) is False
 
     # the checkpoint's encoder: frozen methods keep the file's weights, local trains its own from scratch
     saved = load_tensors(stage.checkpoint_path(layout, method))
@@ -191,13 +190,13 @@ def test_train_stage_of_each_method_writes_its_results(encoder_run, method):
 def test_missing_encoder_file_names_the_pretrain_command(tmp_path):
     cfg = _config(100)
     with pytest.raises(DataError, match="fdrl pretrain --method fdrl"):
-        stage.train(cfg, RunLayout(tmp_path), "fdrl")
+        stage.train_agents(cfg, RunLayout(tmp_path), "fdrl")
 
 
 def test_missing_dataset_of_a_local_agent_names_the_collect_command(tmp_path):
     cfg = _config(100)
     with pytest.raises(DataError, match=r"reach-v3.*fdrl collect") as info:
-        stage.train(cfg, RunLayout(tmp_path), "local")
+        stage.train_agents(cfg, RunLayout(tmp_path), "local")
     assert "\n" not in str(info.value)
 
 
@@ -229,7 +228,7 @@ def test_rl_tasks_trains_only_the_listed_tasks_agents(tmp_path):
     cfg = _config(100, f"rl.tasks={TASKS[1]}")
     layout = RunLayout(tmp_path)
     assert [a.task for a in stage.make_agents(cfg, layout, "raw")] == [TASKS[1]]
-    assert stage.train(cfg, layout, "raw") is True
+    assert stage.train_agents(cfg, layout, "raw") is True
     assert [r["task"] for r in _rows(layout.rl("raw", TASKS[1], 0) / "results.csv")] == [TASKS[1]]
     assert not (layout.root / "rl" / "raw" / TASKS[0]).exists()
     from safetensors import safe_open
@@ -333,14 +332,14 @@ class _Recorder:
 
 
 def test_methods_trained_side_by_side_equal_one_after_another(tmp_path, small_datasets):
-    from fdrl import pipeline
+    from fdrl import execution, pipeline
 
     outputs = {}
     for workers in (1, 2):
         cfg = _config(100, "run.tasks=reach-v3", f"rl.parallel_methods={workers}")
         layout, progress = RunLayout(tmp_path / f"workers{workers}"), _Recorder()
         _copy_datasets(small_datasets[0], layout, cfg.run.tasks)
-        results = pipeline.train_all(cfg, layout, ["raw", "local"], progress)
+        results = execution.run_training(cfg, layout, ["raw", "local"], progress)
         assert [(m, did) for m, did, _ in results] == [("raw", True), ("local", True)]
         outputs[workers] = {m: ((layout.rl(m, "reach-v3", 0) / "results.csv").read_bytes(),
                                 load_tensors(stage.checkpoint_path(layout, m))) for m in ("raw", "local")}
@@ -355,11 +354,11 @@ def test_methods_trained_side_by_side_equal_one_after_another(tmp_path, small_da
 
 
 def test_a_method_failing_in_a_worker_raises_its_one_line_error(tmp_path):
-    from fdrl import pipeline
+    from fdrl import execution
 
     cfg = _config(100, "run.tasks=reach-v3", "rl.parallel_methods=2")
     with pytest.raises(DataError, match="fdrl pretrain --method fdrl"):
-        pipeline.train_all(cfg, RunLayout(tmp_path), ["raw", "fdrl"])
+        execution.run_training(cfg, RunLayout(tmp_path), ["raw", "fdrl"])
 
 
 # ----------------------------------------------------------------------------- replay buffer wrap, episode ends
@@ -452,7 +451,7 @@ def test_train_stage_with_replay_offline_reads_each_agents_dataset(tmp_path, sma
     assert stage.needs_offline_data(cfg, "raw") and not stage.needs_offline_data(_config(100), "raw")
     layout = RunLayout(tmp_path / "run")
     with pytest.raises(DataError, match=r"rl.replay_offline .*reach-v3.*fdrl collect"):
-        stage.train(cfg, layout, "raw")
+        stage.train_agents(cfg, layout, "raw")
     _copy_datasets(small_datasets[0], layout, TASKS)
     agents = stage.make_agents(cfg, layout, "raw")
     tables = stage.replay_prefill(cfg, stage.offline_splits(cfg, layout, "raw", agents))
@@ -460,19 +459,20 @@ def test_train_stage_with_replay_offline_reads_each_agents_dataset(tmp_path, sma
     np.testing.assert_array_equal(tables[1].observations,
                                   load_client_data(layout.dataset(TASKS[1]), TASKS[1]).train.observations)
     assert stage.replay_prefill(_config(100), tables) is None
-    assert stage.train(cfg, layout, "raw") is True
+    assert stage.train_agents(cfg, layout, "raw") is True
     assert [r["step"] for r in _rows(layout.rl("raw", TASKS[0], 0) / "results.csv")] == ["100"]
 
 
 def test_train_stage_of_local_with_replay_offline_reads_each_dataset_once(tmp_path, small_datasets, monkeypatch):
     """local's representation data and the replay prefill are the same tables, read from disk once per task."""
     import fdrl.data
+    import fdrl.rl.local
 
     cfg = _config(100, "rl.replay_offline=true")
     layout = RunLayout(tmp_path / "run")
     _copy_datasets(small_datasets[0], layout, TASKS)
     reads, read = [], fdrl.data.load_client_data
-    monkeypatch.setattr(fdrl.data, "load_client_data", lambda path, task: reads.append(task) or read(path, task))
+    monkeypatch.setattr(fdrl.rl.local, "load_client_data", lambda path, task: reads.append(task) or read(path, task))
     seen = {}
     init = BatchedTrainer.__init__
 
@@ -481,7 +481,7 @@ def test_train_stage_of_local_with_replay_offline_reads_each_dataset_once(tmp_pa
         init(self, agents, rl, td3, episode_steps, checkpoint, terminate, offline, prefill)
 
     monkeypatch.setattr(BatchedTrainer, "__init__", spy)
-    assert stage.train(cfg, layout, "local") is True
+    assert stage.train_agents(cfg, layout, "local") is True
     assert sorted(reads) == sorted(TASKS)  # once each, not once for local and again for the prefill
     for k, task in enumerate(TASKS):
         prefill = seen["prefill"][k]
@@ -646,8 +646,8 @@ def test_train_stage_with_standardise_embeddings_scales_pretrained_methods_only(
     np.testing.assert_allclose(z.mean(0).numpy(), 0.0, atol=2e-3)
     np.testing.assert_allclose(z.std(0).numpy(), 1.0, rtol=2e-3)
     assert not torch.allclose(z, z_plain)
-    assert stage.train(on, RunLayout(tmp_path / "raw-run"), "raw") is True  # raw needs no dataset for it
+    assert stage.train_agents(on, RunLayout(tmp_path / "raw-run"), "raw") is True  # raw needs no dataset for it
     bare = RunLayout(tmp_path / "no-data")
-    shutil.copytree(layout.pretrain("fdrl", 0), bare.pretrain("fdrl", 0))
+    shutil.copytree(layout.pretraining("fdrl", 0), bare.pretraining("fdrl", 0))
     with pytest.raises(DataError, match=r"rl.standardise_embeddings .*reach-v3.*fdrl collect"):
-        stage.train(on, bare, "fdrl")
+        stage.train_agents(on, bare, "fdrl")

@@ -255,10 +255,8 @@ class _StopError(Exception):
 
 
 def test_stages_use_the_configured_device(no_cuda, monkeypatch, tmp_path):
-    from fdrl import pipeline
-    from fdrl.federation import inprocess
+    from fdrl import execution
     from fdrl.federation import stage as federation_stage
-    from fdrl.rl import parallel
     from fdrl.rl import stage as rl_stage
 
     seen = {}
@@ -269,23 +267,24 @@ def test_stages_use_the_configured_device(no_cuda, monkeypatch, tmp_path):
             raise _StopError
         return record
 
-    monkeypatch.setattr(inprocess, "run_embedded", lambda config, layout, method, device, progress: capture(
+    monkeypatch.setattr(federation_stage, "run_embedded", lambda config, layout, method, device, progress: capture(
         "pretrain")(method, device))
     monkeypatch.setattr(rl_stage, "build_td3", lambda config, layout, method, agents, device, *rest: capture("train")(
         device))
-    monkeypatch.setattr(parallel, "train_methods", lambda train, config, layout, methods, device, progress: capture(
+    monkeypatch.setattr(execution, "train_methods", lambda train, config, layout, methods, device, progress: capture(
         "train_all")(device))
     config = smoke("run.device=cpu")
     layout = prepare_run_dir(config, tmp_path / "run")
-    for name, call in [("pretrain", lambda: federation_stage.pretrain(config, layout, "fdrl")),
-                       ("train", lambda: rl_stage.train(config, layout, "raw")),
-                       ("train_all", lambda: pipeline.train_all(config, layout, ["raw"]))]:
+    for name, call in [("pretrain", lambda: federation_stage.pretrain_encoders(config, layout, "fdrl")),
+                       ("train", lambda: rl_stage.train_agents(config, layout, "raw")),
+                       ("train_all", lambda: execution.run_training(config, layout, ["raw"]))]:
         with pytest.raises(_StopError):
             call()
         assert str(seen[name]) == "cpu", name
     cuda = smoke("run.device=cuda")
-    for call in (lambda: federation_stage.pretrain(cuda, layout, "fdrl"), lambda: rl_stage.train(cuda, layout, "raw"),
-                 lambda: pipeline.train_all(cuda, layout, ["raw"]), lambda: pipeline.run_all(cuda, layout)):
+    for call in (lambda: federation_stage.pretrain_encoders(cuda, layout, "fdrl"),
+                 lambda: rl_stage.train_agents(cuda, layout, "raw"),
+                 lambda: execution.run_training(cuda, layout, ["raw"]), lambda: execution.run_all(cuda, layout)):
         with pytest.raises(ConfigError, match="torch sees no CUDA GPU"):
             call()
     assert not layout.data.exists()  # (run_all checks before collecting)

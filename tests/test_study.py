@@ -12,24 +12,14 @@ import subprocess
 
 import pytest
 
+from fdrl.chunks import Chunk, chunk_config, chunk_config_path, manifest_path, plan
 from fdrl.cli import main
 from fdrl.config import load_config, set_value, to_toml
 from fdrl.errors import ConfigError
 from fdrl.evaluation.study_report import explained_ids, study_readme, write_study_readme
 from fdrl.io import read_json, write_json
-from fdrl.pipeline import collect, prepare_run_dir, train_local
-from fdrl.study import (
-    Chunk,
-    chunk_config,
-    chunk_config_path,
-    chunk_dir,
-    chunk_progress,
-    chunk_status,
-    manifest_path,
-    plan,
-    run_study,
-    select,
-)
+from fdrl.pipeline import collect, prepare_run_dir, train_stage
+from fdrl.study import chunk_dir, chunk_progress, chunk_status, run_study, select
 
 from .conftest import REPO
 
@@ -226,7 +216,7 @@ def test_local_train_chunk_collects_its_task_dataset_and_equals_a_run_directory(
 
     plain = prepare_run_dir(config, tmp_path / "plain")  # one run directory: every client's data, then train
     collect(config, plain)
-    train_local(config, plain, "local")
+    train_stage(config, plain, "local")
     exported = results / "rl" / "local" / "drawer-close-v3" / "seed0" / "results.csv"
     assert exported.read_text() == (plain.rl("local", "drawer-close-v3", 0) / "results.csv").read_text()
     assert len(exported.read_text().splitlines()) == 1 + 2  # header + the evaluations at 100 and 200 steps

@@ -10,7 +10,19 @@ import time
 from contextlib import nullcontext
 from pathlib import Path
 
-from fdrl.errors import DataError, FdrlError
+from fdrl import study
+from fdrl.chunks import plan
+from fdrl.config import METHODS, PRETRAIN_METHODS, check_method, deviations, format_value, load_config
+from fdrl.devices import resolve_device
+from fdrl.errors import ConfigError, DataError, FdrlError
+from fdrl.evaluation.study_report import PAPER_TABLE, write_study_readme
+from fdrl.execution import run_all, run_pretraining, run_training
+from fdrl.layout import open_run_dir
+from fdrl.pipeline import collect, prepare_run_dir, report
+from fdrl.progress import RecordingProgress
+from fdrl.ray_executor import check_address
+from fdrl.storage import open_storage
+from fdrl.tracking import TrackOptions, require_wandb, tracked
 
 DEFAULT_OUT = Path("runs/default")
 
@@ -136,10 +148,6 @@ def _resolve(args: argparse.Namespace, warn) -> tuple:
     """The command's config and run directory. On an existing run directory the options apply on top of its
     ``config.toml`` unless ``--preset``/``--config`` is given. A command that trains checks ``run.device`` before
     anything is written (``cuda`` without a GPU stops here, before any collection); ``collect`` uses no device."""
-    from fdrl.config import load_config
-    from fdrl.pipeline import open_run_dir, prepare_run_dir
-    from fdrl.progress import RecordingProgress
-
     out = args.out or DEFAULT_OUT
     extra = list(args.overrides)
     if getattr(args, "engine", None):
@@ -173,44 +181,32 @@ def _resolve(args: argparse.Namespace, warn) -> tuple:
 def _check_execution(config, command: str) -> None:
     """Before anything is written or collected: ``run.device`` for a command that trains, and for the Ray
     executor whether ``run.address`` is well formed and answers and ``run.storage`` can be written."""
-    from fdrl.devices import resolve_device
-
     if command == "collect":
         return
     resolve_device(config.run.device)
     if config.run.executor == "ray":
-        from fdrl.ray_executor import check_address
-        from fdrl.storage import open_storage
-
         check_address(config.run.address)
         if config.run.storage:
             open_storage(config.run.storage)
 
 
 def _main(args: argparse.Namespace, console, error_console=None) -> int:
-    from fdrl import pipeline
-    from fdrl.config import METHODS, PRETRAIN_METHODS, check_method
-
     if args.command == "study":
         return _study(args, console)
     if args.command == "report" and args.study:
-        from fdrl.evaluation.study_report import PAPER_TABLE, write_study_readme
-
         path = write_study_readme(args.run_dir or args.out or DEFAULT_OUT, args.paper or PAPER_TABLE)
         console.print(f"study README written: {path}")
         return 0
     if args.command == "report":
         run_dir = args.run_dir or args.out or DEFAULT_OUT
-        config, layout = pipeline.open_run_dir(run_dir)
+        config, layout = open_run_dir(run_dir)
         with RichProgress(console) as progress:
-            path = pipeline.report(config, layout, progress)
+            path = report(config, layout, progress)
         console.print(f"report written: {path}")
         return 0
 
     error_console = error_console or console
     if getattr(args, "track", False):
-        from fdrl.tracking import require_wandb
-
         require_wandb()  # before the run directory is written
     config, layout = _resolve(args, lambda message: error_console.print(message, highlight=False, soft_wrap=True,
                                                                         markup=False))
@@ -220,22 +216,22 @@ def _main(args: argparse.Namespace, console, error_console=None) -> int:
         if run is not None:
             console.print(f"tracking: W&B run {run.name} ({run.settings.mode}) in {run.dir}", soft_wrap=True)
         if args.command == "collect":
-            done = pipeline.collect(config, layout, progress)
+            done = collect(config, layout, progress)
             console.print(f"collected {len(done)} dataset(s) in {layout.data}" if done
                           else f"nothing to do: every dataset in {layout.data} is complete")
         elif args.command == "pretrain":
             check_method(args.method, PRETRAIN_METHODS, "pretraining")  # before any collection
-            pipeline.collect(config, layout, progress)
-            did = pipeline.pretrain(config, layout, args.method, progress)
+            collect(config, layout, progress)
+            did = run_pretraining(config, layout, args.method, progress)
             console.print(f"pretrained {args.method} in {layout.pretrain_method(args.method)}" if did
                           else f"nothing to do: {args.method} pretraining is complete")
         elif args.command == "train":
             methods = [check_method(args.method, METHODS, "training")] if args.method else config.run.methods
-            for method, did, _ in pipeline.train_all(config, layout, methods, progress):
+            for method, did, _ in run_training(config, layout, methods, progress):
                 console.print(f"trained {method}" if did else f"nothing to do: {method} training is complete")
         elif args.command == "run":
             _print_deviations(console, config)
-            summary = pipeline.run_all(config, layout, progress)
+            summary = run_all(config, layout, progress)
             _print_summary(console, summary)
     console.print(f"done in {time.perf_counter() - start:.1f} s; run directory {layout.root}")
     return 0
@@ -246,8 +242,6 @@ def _tracking(args: argparse.Namespace, config, layout):
     yields it; else one that yields None."""
     if not getattr(args, "track", False):
         return nullcontext()
-    from fdrl.tracking import TrackOptions, tracked
-
     method = getattr(args, "method", None)
     name = args.wandb_name or "-".join([layout.root.name, args.command] + ([method] if method else []))
     return tracked(config, layout, TrackOptions(args.wandb_project, args.wandb_entity, name, args.wandb_mode))
@@ -257,17 +251,13 @@ def _study(args: argparse.Namespace, console) -> int:
     """`fdrl study`: list the chunks, or run those the results tree lacks (optionally committing each)."""
     from rich.table import Table
 
-    from fdrl import study
-    from fdrl.config import load_config
-    from fdrl.errors import ConfigError
-
     if args.preset is None and (args.out is None or args.results is None):
         raise ConfigError("fdrl study needs --preset (e.g. table2), or --out and --results with --config")
     name = args.preset or "study"
     out = args.out or Path("runs") / name
     results = args.results or Path("results") / name
     config = load_config(args.preset, list(args.overrides), file=args.config)
-    chunks = study.select(study.plan(config), args.only)
+    chunks = study.select(plan(config), args.only)
     if args.list:
         table = Table(title=f"study {name}: {results}", title_justify="left")
         for column in ("chunk", "status", "progress here", "needs"):
@@ -285,14 +275,14 @@ def _study(args: argparse.Namespace, console) -> int:
             commit = study.commit_results(results, f"study: chunk {chunk.id}")
             console.print(f"committed {chunk.id}: {commit or 'nothing changed'}")
 
-    def report(outcome) -> None:
+    def show(outcome) -> None:
         if outcome.ran:
             console.print(f"chunk {outcome.chunk.id}: done in {outcome.seconds / 60:.1f} min, exported to {results}")
         else:
             console.print(f"chunk {outcome.chunk.id}: skipped, {outcome.reason}")
 
     with RichProgress(console) as progress:
-        outcomes = study.run_study(config, out, results, args.only, progress, on_chunk=report, after_export=committed)
+        outcomes = study.run_study(config, out, results, args.only, progress, on_chunk=show, after_export=committed)
     ran = [o.chunk.id for o in outcomes if o.ran]
     waiting = [o.chunk.id for o in outcomes if not o.ran and o.reason != "committed"]
     skipped = f" ({', '.join(waiting)})" if waiting else ""
@@ -317,8 +307,6 @@ def _print_summary(console, summary) -> None:
 def _print_deviations(console, config) -> None:
     """What this run does that the paper does not say (``fdrl.config.deviations``), before it starts."""
     from rich.table import Table
-
-    from fdrl.config import deviations, format_value
 
     d = deviations(config)
     if d.differs:

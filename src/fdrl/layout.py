@@ -18,12 +18,32 @@ RUN_DIR/
   stages/timing.json                  wall time per stage
   stages/invocations.json             config keys an invocation changed (execution, report, rounding)
 ```
+
+Which pretraining seeds a run has, and which one each RL seed's agents use: with ``federation.pretrain_per_seed``
+(the default) RL seed k of a pretrained method uses representations pretrained with pretraining seed k, so a seed
+covers the whole pipeline (initialisation, minibatch order, wrong-action permutations of the representation, then
+TD3); all seeds of a method pretrain as one batched job. Without it one pretraining (seed 0) serves every RL seed:
+the cheaper reading of the paper. The offline datasets are the same files for every seed (they come from the run
+seed alone).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+
+from fdrl.config import Config, load_config, read_toml
+from fdrl.errors import DataError
+
+
+def pretrain_seeds(config: Config) -> list[int]:
+    """The pretraining seed indices of the run (``pretrain/<method>/seed<k>/``): one per RL seed, or just 0."""
+    return list(range(config.rl.seeds)) if config.federation.pretrain_per_seed else [0]
+
+
+def encoder_seed(config: Config, rl_seed_index: int) -> int:
+    """The pretraining seed whose encoders RL seed ``rl_seed_index`` uses."""
+    return rl_seed_index if config.federation.pretrain_per_seed else 0
 
 
 @dataclass(frozen=True)
@@ -47,20 +67,20 @@ class RunLayout:
         """Every pretraining seed of ``method``."""
         return self.root / "pretrain" / method
 
-    def pretrain(self, method: str, seed: int = 0) -> Path:
-        """Pretraining seed ``seed`` of ``method`` (``fdrl.federation.seeds``)."""
+    def pretraining(self, method: str, seed: int = 0) -> Path:
+        """Pretraining seed ``seed`` of ``method`` (``pretrain_seeds``)."""
         return self.pretrain_method(method) / f"seed{seed}"
 
     def rounds(self, method: str, seed: int = 0) -> Path:
-        return self.pretrain(method, seed) / "rounds"
+        return self.pretraining(method, seed) / "rounds"
 
     def encoder(self, method: str, task: str, seed: int = 0) -> Path:
         """The frozen E_theta and F_phi of pretraining seed ``seed`` that ``task``'s agents use for ``method``."""
-        return self.pretrain(method, seed) / "encoders" / f"{task}.safetensors"
+        return self.pretraining(method, seed) / "encoders" / f"{task}.safetensors"
 
     def final_fit(self, method: str, seed: int = 0) -> Path:
         """Held-out F_phi diagnostics of every client before and after the final F_phi fit (JSON)."""
-        return self.pretrain(method, seed) / "final_fit.json"
+        return self.pretraining(method, seed) / "final_fit.json"
 
     def rl(self, method: str, task: str, seed: int) -> Path:
         return self.root / "rl" / method / task / f"seed{seed}"
@@ -75,3 +95,12 @@ class RunLayout:
 
     def stage_marker(self, stage: str) -> Path:
         return self.root / "stages" / f"{stage}.done"
+
+
+def open_run_dir(out: Path) -> tuple[Config, RunLayout]:
+    """The config and layout of an existing run directory (for stages run on their own, and the reports)."""
+    layout = RunLayout(Path(out))
+    if not layout.config.is_file():
+        raise DataError(f"{out} is not a run directory (no config.toml); create it with `fdrl collect` or `fdrl run`")
+    read_toml(layout.config)
+    return load_config(file=layout.config), layout

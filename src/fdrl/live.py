@@ -11,10 +11,8 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import TYPE_CHECKING
 
-if TYPE_CHECKING:
-    from fdrl.config import Config
+from fdrl.config import Config, to_toml
 
 _writers: dict[Path, object] = {}
 Mirror = Callable[[Path, int, dict[str, float]], None]
@@ -69,8 +67,6 @@ def log_text(directory: Path, tag: str, text: str) -> None:
 
 def log_hyperparameters(config: Config, directories: Iterable[Path]) -> None:
     """The run's resolved config (TOML) as the ``hyperparameters`` text of each TensorBoard directory."""
-    from fdrl.config import to_toml
-
     text = "```toml\n" + to_toml(config) + "```"
     for directory in directories:
         log_text(directory, "hyperparameters", text)

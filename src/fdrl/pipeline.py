@@ -1,35 +1,28 @@
 """Stage orchestration over one run directory: collect -> pretrain -> train -> report.
 
 Each stage reads and writes only files in the run directory (``fdrl.layout``), skips work that is
-already complete and resumes what was interrupted. The CLI calls these functions; they never print.
+already complete and resumes what was interrupted. The stages run here, in this process, and know nothing of who
+runs them: ``fdrl.execution`` runs them where ``run.executor`` says (worker processes of this machine, or Ray tasks
+of ``fdrl.ray_executor``). They never print.
 """
 
 from __future__ import annotations
 
 import os
 import time
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Sequence
 from datetime import UTC, datetime
-from functools import partial
 from pathlib import Path
 
-from fdrl.config import (
-    METHODS,
-    PRETRAIN_METHODS,
-    Config,
-    check_method,
-    config_changes,
-    load_config,
-    read_toml,
-    to_toml,
-)
+from fdrl.config import METHODS, PRETRAIN_METHODS, Config, check_method, config_changes, load_config, to_toml
 from fdrl.data import collect_client, dataset_complete
-from fdrl.devices import resolve_device
-from fdrl.errors import ConfigError, DataError
+from fdrl.errors import ConfigError
+from fdrl.evaluation import report as report_module
+from fdrl.federation.stage import pretrain_encoders
 from fdrl.io import exclusive_lock, read_json, write_json, write_text
 from fdrl.layout import RunLayout
 from fdrl.progress import NULL_PROGRESS, Progress
+from fdrl.rl.stage import train_agents
 from fdrl.workers import cpu_seconds, machine
 
 
@@ -66,15 +59,6 @@ def prepare_run_dir(config: Config, out: Path, progress: Progress = NULL_PROGRES
         write_json(path, invocations)
         write_text(layout.config, to_toml(config))
     return layout
-
-
-def open_run_dir(out: Path) -> tuple[Config, RunLayout]:
-    """The config and layout of an existing run directory (for stages run on their own)."""
-    layout = RunLayout(Path(out))
-    if not layout.config.is_file():
-        raise DataError(f"{out} is not a run directory (no config.toml); create it with `fdrl collect` or `fdrl run`")
-    read_toml(layout.config)
-    return load_config(file=layout.config), layout
 
 
 def record_stage_time(layout: RunLayout, stage: str, seconds: float, accumulate: bool = True,
@@ -139,148 +123,23 @@ def _timed(layout: RunLayout, stage: str, run) -> bool:
     return did
 
 
-def pretrain(config: Config, layout: RunLayout, method: str, progress: Progress = NULL_PROGRESS) -> bool:
-    """Federated (or pooled) representation pretraining for ``method``, here or (``run.executor = ray``) as a Ray
-    task; returns False if already complete."""
+def pretrain_stage(config: Config, layout: RunLayout, method: str, progress: Progress = NULL_PROGRESS) -> bool:
+    """Federated (or pooled) representation pretraining of ``method`` (``fdrl.federation.stage``), timed under
+    ``pretrain/<method>``; returns False if already complete."""
     check_method(method, PRETRAIN_METHODS, "pretraining")
-    if config.run.executor == "ray":
-        return _on_ray(config, layout, [method], [], progress)[0][1]
-    return pretrain_local(config, layout, method, progress)
+    return _timed(layout, f"pretrain/{method}", lambda: pretrain_encoders(config, layout, method, progress))
 
 
-def pretrain_local(config: Config, layout: RunLayout, method: str, progress: Progress = NULL_PROGRESS) -> bool:
-    """``pretrain`` in this process (what a Ray task runs)."""
-    check_method(method, PRETRAIN_METHODS, "pretraining")
-    from fdrl.federation import stage
-
-    return _timed(layout, f"pretrain/{method}", lambda: stage.pretrain(config, layout, method, progress))
-
-
-def train(config: Config, layout: RunLayout, method: str, progress: Progress = NULL_PROGRESS) -> bool:
-    """Downstream TD3 for every (task, seed) of ``method``, here or (``run.executor = ray``) as a Ray task;
-    returns False if already complete."""
-    return train_all(config, layout, [method], progress)[0][1]
-
-
-def train_local(config: Config, layout: RunLayout, method: str, progress: Progress = NULL_PROGRESS) -> bool:
-    """``train`` of one method in this process (what a method worker and a Ray task run)."""
+def train_stage(config: Config, layout: RunLayout, method: str, progress: Progress = NULL_PROGRESS) -> bool:
+    """Downstream TD3 for every (task, seed) agent of ``method`` (``fdrl.rl.stage``), timed under
+    ``train/<method>``; returns False if already complete."""
     check_method(method, METHODS, "training")
-    from fdrl.rl import stage
-
-    return _timed(layout, f"train/{method}", lambda: stage.train(config, layout, method, progress))
-
-
-def train_all(config: Config, layout: RunLayout, methods: Sequence[str],
-              progress: Progress = NULL_PROGRESS) -> list[tuple[str, bool, float]]:
-    """``train`` for every method: as Ray tasks (``run.executor = ray``), else several at once where
-    ``rl.parallel_methods`` allows (``fdrl.rl.parallel``); ``(method, did work, wall seconds)`` per method, in
-    order."""
-    for method in methods:
-        check_method(method, METHODS, "training")
-    if config.run.executor == "ray":
-        done = {stage: (did, seconds) for stage, did, seconds in _on_ray(config, layout, [], methods, progress)}
-        return [(m, *done[f"train/{m}"]) for m in methods]
-    from fdrl.rl.parallel import train_methods
-
-    return train_methods(train_local, config, layout, methods, str(resolve_device(config.run.device)), progress)
-
-
-def _on_ray(config: Config, layout: RunLayout, pretrain: Sequence[str], train: Sequence[str],
-            progress: Progress) -> list[tuple[str, bool, float]]:
-    """``fdrl.ray_executor.run_stages`` in a Ray session of its own: ``(stage, did work, seconds)`` per task."""
-    from fdrl.ray_executor import ray_session, run_stages
-
-    with ray_session(config):
-        return list(run_stages(config, layout, pretrain, train, progress))
+    return _timed(layout, f"train/{method}", lambda: train_agents(config, layout, method, progress))
 
 
 def report(config: Config, layout: RunLayout, progress: Progress = NULL_PROGRESS) -> Path:
     """Write ``report/index.md`` and ``report/index.html`` from whatever the run directory holds."""
-    from fdrl.evaluation import report as report_module
-
     clock = StageClock()
     path = report_module.write_report(config, layout, progress)
     clock.record(layout, "report", accumulate=False)  # the latest report's time
     return path
-
-
-@dataclass(frozen=True)
-class StageResult:
-    """One step of ``run_all``: its name, whether it did work now, and its wall time in this call."""
-
-    stage: str
-    ran: bool
-    seconds: float
-
-
-@dataclass
-class RunSummary:
-    """What ``run_all`` did, step by step (the CLI prints it as a table), and where the report is."""
-
-    stages: list[StageResult] = field(default_factory=list)
-    report: Path | None = None
-
-    @property
-    def ran(self) -> list[str]:
-        return [s.stage for s in self.stages if s.ran]
-
-    @property
-    def message(self) -> str:
-        if not self.ran:
-            return f"nothing to do: every stage is complete and the report is current ({self.report})"
-        return f"ran {', '.join(self.ran)}; report at {self.report}"
-
-    def __str__(self) -> str:
-        return self.message
-
-
-def run_all(config: Config, layout: RunLayout, progress: Progress = NULL_PROGRESS) -> RunSummary:
-    """Every stage for every method in ``config.run.methods``: collect, pretrain (fdrl, fedavg, centralized),
-    train (all methods), report. Skips what is complete, resumes what was interrupted (each stage resumes
-    from its own files), and rewrites the report only if an input changed since it was written. With
-    ``run.executor = ray`` the pretrain and train stages are Ray tasks (``fdrl.ray_executor``), reported in the
-    order they finish; collect and report run here."""
-    from fdrl.evaluation.report import report_is_current
-
-    resolve_device(config.run.device)  # cuda without a GPU: one ConfigError before anything is collected
-    steps: list[tuple[str, Callable[[], bool]]] = [("collect", lambda: bool(collect(config, layout, progress)))]
-    steps += [(f"pretrain/{m}", partial(pretrain, config, layout, m, progress))
-              for m in config.run.methods if m in PRETRAIN_METHODS]
-    methods = list(config.run.methods)
-    summary = RunSummary()
-
-    def write_report_if_stale() -> bool:
-        if report_is_current(layout):
-            summary.report = layout.report / "index.html"
-            return False
-        summary.report = report(config, layout, progress)
-        return True
-
-    total = len(steps) + len(methods) + 1
-    progress.start("run: all stages", total)
-
-    def finished(name: str, did: bool, seconds: float) -> None:
-        summary.stages.append(StageResult(name, did, seconds))
-        progress.info(f"[{len(summary.stages)}/{total}] {name}: "
-                      + (f"done in {seconds:.1f} s" if did else "already complete"))
-        progress.advance("run: all stages")
-
-    def run_step(name: str, step: Callable[[], bool]) -> None:
-        start = time.perf_counter()
-        finished(name, step(), time.perf_counter() - start)
-
-    if config.run.executor == "ray":  # collect here, then every pretraining and training as Ray tasks
-        from fdrl.ray_executor import ray_session, run_stages
-
-        with ray_session(config):  # a bad address stops the run before anything is collected
-            run_step(*steps[0])
-            pretrain_methods = [m for m in methods if m in PRETRAIN_METHODS]
-            for stage, did, seconds in run_stages(config, layout, pretrain_methods, methods, progress):
-                finished(stage, did, seconds)  # in the order the tasks finish
-    else:
-        for name, step in steps:
-            run_step(name, step)
-        for method, did, seconds in train_all(config, layout, methods, progress):  # several methods at once
-            finished(f"train/{method}", did, seconds)
-    run_step("report", write_report_if_stale)
-    return summary

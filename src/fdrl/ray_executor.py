@@ -3,8 +3,8 @@
 Each method's pretraining (all its seeds: one batched job, ``federation.pretrain_per_seed``) and each method's
 training (all its agents: one batched trainer) is one Ray task with a CPU/GPU request; a method's train task takes
 its pretrain task's result as an argument, so Ray starts it when that pretraining is done and the other methods'
-tasks run meanwhile. The tasks run the local stages themselves (``fdrl.pipeline.pretrain_local`` and
-``train_local``): on the run directory, which every node must then see at the same path (a shared filesystem,
+tasks run meanwhile. The tasks run the pipeline's stages themselves (``fdrl.pipeline.pretrain_stage`` and
+``train_stage``): on the run directory, which every node must then see at the same path (a shared filesystem,
 checked by ``check_shared_run_dir``), or, with ``run.storage`` set to a pyarrow filesystem URI (``s3://...``), each
 in a node-local scratch copy of the run directory's copy on that storage (``fdrl.storage``: the driver uploads the
 run directory first, a task uploads every file as it is written, the driver downloads each finished stage's files
@@ -35,6 +35,7 @@ from fdrl.config import Config
 from fdrl.errors import ConfigError, FdrlError, TrainingError
 from fdrl.io import write_text
 from fdrl.layout import RunLayout
+from fdrl.pipeline import pretrain_stage, train_stage
 from fdrl.progress import NULL_PROGRESS, Progress
 from fdrl.rl.parallel import TrainStage as StageFn
 from fdrl.rl.parallel import relay_events, run_reporting
@@ -213,12 +214,6 @@ def _stage_task(stage: StageFn, config: Config, layout: RunLayout, method: str, 
     return run_reporting(stage, config, layout, method, events, mirror)
 
 
-def _local_stages() -> dict[str, StageFn]:
-    from fdrl import pipeline
-
-    return {"pretrain": pipeline.pretrain_local, "train": pipeline.train_local}
-
-
 def run_stages(config: Config, layout: RunLayout, pretrain: Sequence[str], train: Sequence[str],
                progress: Progress = NULL_PROGRESS, stages: Mapping[str, StageFn] | None = None,
                ) -> Iterator[tuple[str, bool, float]]:
@@ -230,7 +225,7 @@ def run_stages(config: Config, layout: RunLayout, pretrain: Sequence[str], train
     (an ``FdrlError`` as itself, a worker that died more than ``run.task_retries`` times as a ``TrainingError``)
     after the other tasks are cancelled; a rerun resumes each stage from its own checkpoints. With ``run.storage``
     the run directory is pushed there first, and each finished task's files (at the end, also after a failure,
-    everything the tasks wrote) are pulled back before its stage is yielded. ``stages`` replaces the local stage
+    everything the tasks wrote) are pulled back before its stage is yielded. ``stages`` replaces the pipeline's stage
     functions (tests wrap them to inject faults).
     """
     ray = _import_ray()
@@ -239,7 +234,7 @@ def run_stages(config: Config, layout: RunLayout, pretrain: Sequence[str], train
     if config.federation.engine == "flower" and pretrain:
         raise ConfigError("run.executor = ray runs each pretraining as a Ray task; federation.engine = flower would "
                           "start a Ray of its own inside it: use --engine embedded with --executor ray")
-    stages = dict(stages or _local_stages())
+    stages = dict(stages or {"pretrain": pretrain_stage, "train": train_stage})
     layout = RunLayout(layout.root.resolve())  # a worker's working directory is not ours
     store = open_storage(config.run.storage) if config.run.storage else None
     several_nodes = config.run.address or sum(node["Alive"] for node in ray.nodes()) > 1  # (a local Ray: here)

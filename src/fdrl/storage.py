@@ -35,6 +35,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from fdrl import live
 from fdrl.errors import ConfigError, DataError
 from fdrl.io import atomic_path, exclusive_lock, on_written, read_json, write_json, write_text
 from fdrl.layout import RunLayout
@@ -298,7 +299,7 @@ class _TreeSync:
 
 @dataclass
 class ScratchStage:
-    """A local stage function (``fdrl.pipeline.pretrain_local`` / ``train_local``) run in a node-local scratch copy
+    """A local stage function (``fdrl.pipeline.pretrain_stage`` / ``train_stage``) run in a node-local scratch copy
     of the storage's run directory, uploading each file as it is written (what a Ray task runs).
 
     The scratch directory is ``<temp>/fdrl-scratch-<token>/<kind>-<method>`` (``token``: one per ``run_stages``
@@ -313,8 +314,6 @@ class ScratchStage:
         return Path(tempfile.gettempdir()) / f"fdrl-scratch-{self.token}" / f"{self.kind}-{method}"
 
     def __call__(self, config, layout: RunLayout, method: str, progress) -> bool:
-        from fdrl import live
-
         storage = Storage(self.uri)
         scratch = RunLayout(self.scratch(method))
         shutil.rmtree(scratch.root, ignore_errors=True)

@@ -1,7 +1,7 @@
 """A study in chunks: each chunk short enough to finish between failures of the machine, each in its own run
 directory, each exported into a committed results tree as soon as it finishes (issue 13, Table 2).
 
-Chunks (``plan``), in the order a study runs them:
+Chunks (``fdrl.chunks.plan``), in the order a study runs them:
 
 - ``pretrain/<method>``: every pretraining seed of fdrl, fedavg or centralized (one batched job);
 - ``train/<method>/<task>``: the ``rl.seeds`` agents of one method on one downstream task (``rl.tasks``),
@@ -37,7 +37,6 @@ pretraining is not committed yet is skipped, to be run by a later invocation.
 
 from __future__ import annotations
 
-import copy
 import datetime
 import difflib
 import fnmatch
@@ -49,13 +48,22 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from fdrl import pipeline
-from fdrl.config import PRETRAIN_METHODS, Config, config_changes, downstream_tasks, set_value, to_toml
+import torch
+
+from fdrl.chunks import Chunk, chunk_config, chunk_config_path, config_sha256, manifest_path, plan
+from fdrl.config import PRETRAIN_METHODS, Config
+from fdrl.devices import resolve_device
 from fdrl.errors import ConfigError, DataError
-from fdrl.federation.seeds import pretrain_seeds
+from fdrl.evaluation.report import package_versions
+from fdrl.evaluation.results import read_results_csv
+from fdrl.evaluation.study_report import write_study_readme
+from fdrl.execution import run_pretraining, run_training
 from fdrl.io import atomic_path, exclusive_lock, read_json, write_json
-from fdrl.layout import RunLayout
+from fdrl.layout import RunLayout, pretrain_seeds
+from fdrl.pipeline import collect, prepare_run_dir
 from fdrl.progress import NULL_PROGRESS, Progress
+from fdrl.rl.stage import checkpoint_path, make_agents, needs_offline_data
+from fdrl.rl.train import checkpoint_state
 from fdrl.workers import cpu_seconds, machine
 
 REPO = Path(__file__).resolve().parents[2]
@@ -63,69 +71,6 @@ REPO = Path(__file__).resolve().parents[2]
 
 PRETRAIN_EXPORTS = ("seed*/rounds/round_*.json", "seed*/encoders/*.safetensors", "seed*/final_fit.json")
 """What a pretrain chunk exports, under ``pretrain/<method>/``: never state.npz, clients/ or datasets."""
-
-
-@dataclass(frozen=True)
-class Chunk:
-    """One unit of a study: a method's pretraining, or one method's agents on one task."""
-
-    method: str
-    task: str | None = None
-
-    @property
-    def kind(self) -> str:
-        return "pretrain" if self.task is None else "train"
-
-    @property
-    def id(self) -> str:
-        return f"pretrain/{self.method}" if self.task is None else f"train/{self.method}/{self.task}"
-
-    @property
-    def depends(self) -> tuple[str, ...]:
-        """Chunks that must be committed first: a pretrained method's train chunk needs its pretraining."""
-        return (f"pretrain/{self.method}",) if self.task is not None and self.method in PRETRAIN_METHODS else ()
-
-    def overrides(self) -> dict[str, list[str]]:
-        """The config keys this chunk changes in the study config."""
-        keys = {"run.methods": [self.method]}
-        if self.task is not None:
-            keys["rl.tasks"] = [self.task]
-        return keys
-
-
-def plan(config: Config) -> list[Chunk]:
-    """Every chunk of the study ``config``, in the order they run."""
-    chunks = [Chunk(m) for m in config.run.methods if m in PRETRAIN_METHODS]
-    free = [m for m in config.run.methods if m not in PRETRAIN_METHODS]  # raw, local: nothing to wait for
-    pretrained = [m for m in config.run.methods if m in PRETRAIN_METHODS]
-    for task in downstream_tasks(config):
-        chunks += [Chunk(m, task) for m in free + pretrained]
-    return chunks
-
-
-def chunk_config(config: Config, chunk: Chunk) -> Config:
-    """The study config with the chunk's overrides (``run.methods = [method]``, ``rl.tasks = [task]``)."""
-    out = copy.deepcopy(config)
-    for key, value in chunk.overrides().items():
-        set_value(out, key, value)
-    return out
-
-
-def config_sha256(config: Config) -> str:
-    """The hash of a resolved config (of its ``config.toml`` text)."""
-    return hashlib.sha256(to_toml(config).encode()).hexdigest()
-
-
-def chunk_config_path(results: Path, chunk: Chunk) -> Path:
-    """The resolved config a committed chunk ran with (its run directory's ``config.toml``)."""
-    return Path(results) / "chunks" / f"{chunk.id}.toml"
-
-
-def protocol_differences(study: Config, chunk: Chunk, ran_with: Config) -> list[str]:
-    """The ``effect = result`` keys on which ``ran_with`` (a chunk's resolved config) differs from the study config
-    with the chunk's overrides: empty when the chunk ran the study's protocol, whatever execution, rounding or
-    report keys it had (e.g. keys that a later version added with their defaults). Both are read by this version."""
-    return [c.key for c in config_changes(chunk_config(study, chunk), ran_with) if c.effect == "result"]
 
 
 def select(chunks: Sequence[Chunk], patterns: Sequence[str] | None) -> list[Chunk]:
@@ -141,10 +86,6 @@ def select(chunks: Sequence[Chunk], patterns: Sequence[str] | None) -> list[Chun
             raise ConfigError(f"--only {pattern!r} matches no chunk of this study{hint}; `fdrl study --list` "
                               f"lists them")
     return [c for c in chunks if any(fnmatch.fnmatchcase(c.id, p) for p in patterns)]
-
-
-def manifest_path(results: Path, chunk: Chunk) -> Path:
-    return Path(results) / "chunks" / f"{chunk.id}.json"
 
 
 def chunk_dir(out: Path, chunk: Chunk) -> Path:
@@ -172,10 +113,6 @@ def chunk_progress(out: Path, config: Config, chunk: Chunk) -> str:
     if chunk.kind == "pretrain":
         rounds = min(len(list(layout.rounds(chunk.method, k).glob("round_*.json"))) for k in pretrain_seeds(config))
         return f"round {rounds} of {config.federation.rounds}"
-    from fdrl.evaluation.results import read_results_csv
-    from fdrl.rl.stage import checkpoint_path
-    from fdrl.rl.train import checkpoint_state
-
     evaluated = []
     for seed in range(config.rl.seeds):
         path = layout.rl(chunk.method, chunk.task, seed) / "results.csv"
@@ -276,23 +213,21 @@ def _exports(config: Config, layout: RunLayout, chunk: Chunk) -> list[Path]:
 
 def run_chunk(config: Config, layout: RunLayout, chunk: Chunk, results: RunLayout,
               progress: Progress = NULL_PROGRESS) -> None:
-    """Run (or resume) one chunk in its run directory with the pipeline's stage functions."""
+    """Run (or resume) one chunk in its run directory with the pipeline's stages (``fdrl.execution``)."""
     if chunk.kind == "pretrain":
-        pipeline.collect(config, layout, progress)
-        pipeline.pretrain(config, layout, chunk.method, progress)
+        collect(config, layout, progress)
+        run_pretraining(config, layout, chunk.method, progress)
         return
     if chunk.method in PRETRAIN_METHODS:
         copy_pretraining(results, layout, chunk.method)
-    from fdrl.rl.stage import make_agents, needs_offline_data
-
     if needs_offline_data(config, chunk.method):  # (local: its own task's dataset, the rows pretraining saw)
-        pipeline.collect(config, layout, progress, tasks=[chunk.task])
+        collect(config, layout, progress, tasks=[chunk.task])
 
     trained = sorted({a.task for a in make_agents(config, layout, chunk.method)})
     if trained != [chunk.task]:  # a train stage that ignores rl.tasks: right results, more time than planned
         progress.info(f"chunk {chunk.id}: this version's train stage trains {len(trained)} tasks, not only "
                       f"{chunk.task} (rl.tasks); only {chunk.task}'s results are exported")
-    pipeline.train(config, layout, chunk.method, progress)
+    run_training(config, layout, [chunk.method], progress)
 
 
 def export_chunk(config: Config, layout: RunLayout, chunk: Chunk, results: RunLayout, study_sha256: str,
@@ -333,10 +268,8 @@ def run_study(config: Config, out: Path, results: Path, only: Sequence[str] | No
     """Run the study's chunks that RESULTS does not hold yet (of those ``only`` selects), in plan order, exporting
     each as soon as it finishes. ``after_export(chunk)`` runs while the results lock is held (the README and a
     commit go there); ``on_chunk`` gets every chunk's outcome. A killed chunk resumes in its run directory."""
-    from fdrl.evaluation.study_report import write_study_readme
-
     out, results = Path(out), Path(results)
-    results_layout = pipeline.prepare_run_dir(config, results)  # the study config; refuses another study's tree
+    results_layout = prepare_run_dir(config, results)  # the study config; refuses another study's tree
     study_sha = config_sha256(config)
     chunks = select(plan(config), only)
     outcomes = []
@@ -362,7 +295,7 @@ def _run_one(config, out, results_layout, chunk, study_sha, progress, write_read
         if manifest_path(results, chunk).is_file():  # another process finished it meanwhile
             return ChunkRun(chunk, False, "committed")
         cfg = chunk_config(config, chunk)
-        layout = pipeline.prepare_run_dir(cfg, directory)
+        layout = prepare_run_dir(cfg, directory)
         started = _utc_now()
         attempts = [*_attempts(layout), started]
         write_json(layout.root / "study_attempts.json", attempts)
@@ -371,8 +304,6 @@ def _run_one(config, out, results_layout, chunk, study_sha, progress, write_read
         wall0, cpu0 = time.perf_counter(), cpu_seconds()
         run_chunk(cfg, layout, chunk, results_layout, progress)
         wall, cpu = time.perf_counter() - wall0, cpu_seconds() - cpu0
-        from fdrl.evaluation.report import package_versions  # (matplotlib: imported only when a chunk is done)
-
         provenance = {
             "git": git_state(), "versions": package_versions(), "machine": machine(),
             "device": _device(cfg), "started_utc": started, "finished_utc": _utc_now(),
@@ -390,12 +321,8 @@ def _run_one(config, out, results_layout, chunk, study_sha, progress, write_read
 
 
 def _device(config: Config) -> str:
-    from fdrl.devices import resolve_device
-
     device = resolve_device(config.run.device)
     if device.type == "cuda":
-        import torch
-
         return f"cuda ({torch.cuda.get_device_name(device)})"
     return str(device)
 

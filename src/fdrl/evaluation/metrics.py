@@ -6,7 +6,7 @@
   stratified-bootstrap intervals (Agarwal et al. 2021), an addition the paper does not have.
 - ``change_interval``: a bootstrap interval over seeds of F-DRL's relative change against FedAvg in a std
   metric of Table 2: is the difference more than noise?
-- ``weight_matrix``, ``effective_clients``, ``similarity_spread``: the aggregation weight analysis of
+- ``weight_matrix``, ``effective_clients_per_round``, ``similarity_spread``: the aggregation weight analysis of
   section 4.5 (Fig. 5).
 
 Success rates are in percent. Curves are arrays ``[seeds, checkpoints]``.
@@ -176,7 +176,7 @@ def weight_matrix(weights: np.ndarray, clients: list[str]) -> tuple[np.ndarray, 
     return W[:, order].T, [clients[i] for i in order]
 
 
-def effective_clients(weights: np.ndarray) -> np.ndarray:
+def effective_clients_per_round(weights: np.ndarray) -> np.ndarray:
     """Effective number of clients 1 / sum_i w_i^2 per round of ``weights`` [rounds, clients] (normalised first):
     N for uniform weights, 1 when one client gets all the weight."""
     W = np.asarray(weights, dtype=np.float64)

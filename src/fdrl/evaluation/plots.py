@@ -18,7 +18,7 @@ import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.ticker import MaxNLocator, NullFormatter  # noqa: E402
 
-from fdrl.evaluation.metrics import effective_clients, mean_ci, similarity_spread, weight_matrix  # noqa: E402
+from fdrl.evaluation.metrics import effective_clients_per_round, mean_ci, similarity_spread, weight_matrix  # noqa: E402
 from fdrl.evaluation.results import Curves, Rounds  # noqa: E402
 from fdrl.evaluation.tables import label  # noqa: E402
 from fdrl.io import atomic_path  # noqa: E402
@@ -116,8 +116,8 @@ def weight_heatmap(rounds: list[Rounds]) -> Figure:
         ax_w.set_title(f"{rounds_title(r)}: aggregation weights W (uniform = {1 / n:.3f})", fontsize=9)
         ax_w.tick_params(labelsize=7)
         fig.colorbar(image, ax=ax_w, fraction=0.04, pad=0.02).ax.tick_params(labelsize=7)
-        ax_n.plot(r.rounds, effective_clients(r.weights), color=color(r.method), lw=1.6, marker="o", ms=2.5,
-                  label="effective clients 1/Σw²")
+        ax_n.plot(r.rounds, effective_clients_per_round(r.weights), color=color(r.method), lw=1.6, marker="o",
+                  ms=2.5, label="effective clients 1/Σw²")
         ax_n.axhline(n, color="k", lw=0.8, ls=":", label=f"N = {n} (uniform)")
         ax_n.set_ylim(0, n + 0.5)
         ax_n.set_xlabel("federated round", fontsize=8)

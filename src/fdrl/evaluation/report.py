@@ -21,9 +21,8 @@ from fdrl.errors import DataError
 from fdrl.evaluation import plots, tables
 from fdrl.evaluation.paper import CELL_NOTE, HEADER, PAPER_TABLE, comparison, read_paper_table, tolerance_text
 from fdrl.evaluation.results import FinalFit, Rounds, load_curves, load_final_fit, load_rounds
-from fdrl.federation.seeds import pretrain_seeds
 from fdrl.io import read_json, write_json, write_text
-from fdrl.layout import RunLayout
+from fdrl.layout import RunLayout, pretrain_seeds
 from fdrl.progress import NULL_PROGRESS, Progress
 
 PACKAGES = ("fdrl", "torch", "numpy", "metaworld", "mujoco", "gymnasium", "minari", "flwr", "ray", "rliable",

@@ -14,6 +14,7 @@ import hashlib
 import re
 from pathlib import Path
 
+from fdrl.chunks import chunk_config_path, plan, protocol_differences
 from fdrl.config import PRETRAIN_METHODS, Config, deviations, downstream_tasks, load_config
 from fdrl.evaluation import plots, tables
 from fdrl.evaluation.paper import (
@@ -27,8 +28,8 @@ from fdrl.evaluation.paper import (
 )
 from fdrl.evaluation.report import WEIGHT_METHODS
 from fdrl.evaluation.results import load_curves, load_final_fit, load_rounds
-from fdrl.federation.seeds import pretrain_seeds
 from fdrl.io import read_json, write_text
+from fdrl.layout import open_run_dir, pretrain_seeds
 
 
 def explained_ids(text: str) -> set[str]:
@@ -41,8 +42,6 @@ def committed_status(config: Config, root: Path, chunk, manifest: dict, study_sh
     committed beside its manifest) the same ``effect = result`` keys; else which keys differ."""
     if manifest.get("study_config_sha256") == study_sha256:
         return "committed"
-    from fdrl.study import chunk_config_path, protocol_differences
-
     ran_with = chunk_config_path(root, chunk)
     if not ran_with.is_file():
         return "committed, **other study config** (rerun it)"
@@ -86,9 +85,6 @@ def _versions(manifests: dict[str, dict]) -> list[list[str]]:
 
 def study_readme(results: Path, paper_table: Path = PAPER_TABLE) -> str:
     """The README text of the study in ``results`` (writes its figures under ``results/figures/``)."""
-    from fdrl.pipeline import open_run_dir
-    from fdrl.study import plan
-
     config, layout = open_run_dir(Path(results))
     root = layout.root
     chunks = plan(config)

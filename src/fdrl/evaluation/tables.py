@@ -8,16 +8,18 @@ import math
 
 import numpy as np
 
-from fdrl.config import ReportSection
+from fdrl.config import ReportSection, format_value
 from fdrl.evaluation.metrics import (
     STABILITY_STATISTICS,
     aggregate_across_tasks,
     change_interval,
+    effective_clients_per_round,
     relative_change,
     saturated,
+    similarity_spread,
     stability,
 )
-from fdrl.evaluation.results import Curves
+from fdrl.evaluation.results import DIAGNOSTICS, Curves
 
 METHOD_LABELS = {"fdrl": "F-DRL (ours)", "fedavg": "FedAvg", "centralized": "Centralized", "local": "Local",
                  "raw": "Raw states"}
@@ -188,13 +190,11 @@ def markdown_table(cells: Cells) -> str:
 
 def weights_table(rounds: list) -> list[dict]:
     """Per pretraining method and seed: how selective the aggregation was (section 4.5), from its round logs."""
-    from fdrl.evaluation.metrics import effective_clients, similarity_spread
-
     rows = []
     for r in rounds:
         if r.weights is None:
             continue
-        n_eff = effective_clients(r.weights)
+        n_eff = effective_clients_per_round(r.weights)
         normalised = r.weights / r.weights.sum(axis=1, keepdims=True)
         spread = similarity_spread(r.similarity) if r.similarity is not None else None
         rows.append({"method": r.method, "seed": r.seed, "rounds": len(r.rounds), "clients": len(r.clients),
@@ -216,8 +216,6 @@ def weights_cells(rows: list[dict]) -> Cells:
 
 def diagnostics_table(rounds: list) -> list[dict]:
     """The last logged round's held-out F_phi diagnostics per (method, seed, client) (``results.DIAGNOSTICS``)."""
-    from fdrl.evaluation.results import DIAGNOSTICS
-
     rows = []
     for r in rounds:
         for client, values in r.diagnostics.items():
@@ -241,8 +239,6 @@ def diagnostics_cells(rows: list[dict]) -> Cells:
 
 def final_fit_table(fits: list) -> list[dict]:
     """Per (method, seed, client): the held-out diagnostics before and after the final F_phi fit."""
-    from fdrl.evaluation.results import DIAGNOSTICS
-
     rows = []
     for fit in fits:
         for client in fit.before.keys() | fit.after.keys():
@@ -264,8 +260,6 @@ def final_fit_cells(rows: list[dict]) -> Cells:
 
 def deviation_cells(settings: list, with_paper: bool) -> Cells:
     """``fdrl.config.Setting``s as a table: key, value in force (and the paper's), source, effect."""
-    from fdrl.config import format_value
-
     header = ["Key", "Value", *(["Paper"] if with_paper else []), "Source", "Effect"]
     body = [[s.key, format_value(s.value), *([format_value(s.paper)] if with_paper else []), s.source,
              s.effect if s.of_the_method else f"{s.effect} (not a deviation of the method)"] for s in settings]

@@ -26,6 +26,9 @@ from fdrl.federation.protocol import (
     shared_names,
 )
 from fdrl.federation.seeds import pretraining_seed
+from fdrl.representation.final_fit import fit_dynamics
+from fdrl.representation.local_training import ClientStack, validation_diagnostics
+from fdrl.representation.networks import save_representation
 
 
 def to_numpy(params: Mapping[str, object]) -> dict[str, np.ndarray]:
@@ -50,8 +53,6 @@ def create_stack(config: Config, seeds: Sequence[int], device: str, compiled: bo
 
     ``compiled``: train with the compiled step (decide with ``representation.step.use_compiled_step``).
     """
-    from fdrl.representation.local_training import ClientStack
-
     inits = [init_seed(pretraining_seed(config.run.seed, k)) for k in seeds]
     return ClientStack.create(config.representation, inits, device, compiled)
 
@@ -99,10 +100,6 @@ def finish_clients(stack, members: Sequence[Member], data: Sequence[ClientData],
     on the frozen exported encoder; the exported E_theta is exactly eq 14's. Returns, per member, the held-out
     diagnostics of the exported pair before and after the fit (the same wrong-action draw for both).
     """
-    from fdrl.representation.final_fit import fit_dynamics
-    from fdrl.representation.local_training import validation_diagnostics
-    from fdrl.representation.networks import save_representation
-
     rep = config.representation
     out = []
     for i, (member, part, path) in enumerate(zip(members, data, paths, strict=True)):

@@ -31,11 +31,10 @@ from fdrl.federation.client import client_round, create_stack, finish_clients, i
 from fdrl.federation.methods import client_ids, encoder_paths, load_client, publish_encoders, summary_dim
 from fdrl.federation.protocol import ClientReply, Member, divergence_error
 from fdrl.federation.records import ServerState, client_states, load_state, restore_clients, save_state, write_round
-from fdrl.federation.seeds import pretrain_seeds
 from fdrl.federation.strategies import server_round
 from fdrl.federation.validation import ReplySpec
 from fdrl.io import write_json
-from fdrl.layout import RunLayout
+from fdrl.layout import RunLayout, pretrain_seeds
 from fdrl.progress import NULL_PROGRESS, Progress
 from fdrl.representation.step import planned_steps, use_compiled_step
 from fdrl.workers import WorkerPool, usable_cores

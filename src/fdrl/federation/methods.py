@@ -45,7 +45,7 @@ def encoder_path(layout: RunLayout, method: str, client: str, seed: int) -> Path
     """Where ``client`` of pretraining seed ``seed`` writes its final encoder file (the pooled one beside the
     per-task files)."""
     if client == POOLED_CLIENT:
-        return layout.pretrain(method, seed) / "pooled.safetensors"
+        return layout.pretraining(method, seed) / "pooled.safetensors"
     return layout.encoder(method, client, seed)
 
 

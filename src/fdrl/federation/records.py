@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from fdrl.federation.client import to_numpy
 from fdrl.federation.protocol import Member
 from fdrl.io import load_arrays, save_arrays, write_json
 from fdrl.layout import RunLayout
@@ -28,7 +29,7 @@ def round_path(layout: RunLayout, method: str, round_number: int, seed: int = 0)
 
 
 def state_path(layout: RunLayout, method: str, seed: int = 0) -> Path:
-    return layout.pretrain(method, seed) / "state.npz"
+    return layout.pretraining(method, seed) / "state.npz"
 
 
 def write_round(layout: RunLayout, method: str, log: dict[str, Any], seed: int = 0) -> None:
@@ -88,8 +89,6 @@ def load_state(layout: RunLayout, method: str, seed: int = 0) -> ServerState | N
 
 def client_states(stack, group: list[Member]) -> dict[Member, dict[str, np.ndarray]]:
     """Every member's ``state_arrays`` from a stack (parameters, optimiser moments, step counters)."""
-    from fdrl.federation.client import to_numpy
-
     return {m: to_numpy(stack.state_arrays(i)) for i, m in enumerate(group)}
 
 

@@ -1,6 +1,6 @@
 """The pretrain stage: run a method's federated (or pooled) rounds with the configured engine.
 
-``fdrl.pipeline.pretrain`` calls ``pretrain``. It is complete when ``stages/pretrain-<method>.done``
+``fdrl.pipeline.pretrain_stage`` calls ``pretrain_encoders``. It is complete when ``stages/pretrain-<method>.done``
 exists; until then a rerun resumes every pretraining seed from its last completed round
 (``pretrain/<method>/seed<k>/state.npz``).
 """
@@ -11,9 +11,9 @@ import time
 
 from fdrl.config import PRETRAIN_METHODS, Config, check_method
 from fdrl.devices import resolve_device
-from fdrl.federation.seeds import pretrain_seeds
+from fdrl.federation.inprocess import run_embedded
 from fdrl.io import write_json
-from fdrl.layout import RunLayout
+from fdrl.layout import RunLayout, pretrain_seeds
 from fdrl.live import log_hyperparameters
 from fdrl.progress import NULL_PROGRESS, Progress
 
@@ -22,7 +22,7 @@ def marker(layout: RunLayout, method: str):
     return layout.stage_marker(f"pretrain-{method}")
 
 
-def pretrain(config: Config, layout: RunLayout, method: str, progress: Progress = NULL_PROGRESS) -> bool:
+def pretrain_encoders(config: Config, layout: RunLayout, method: str, progress: Progress = NULL_PROGRESS) -> bool:
     """Pretrain ``method`` (fdrl, fedavg or centralized); False if it was already complete."""
     check_method(method, PRETRAIN_METHODS, "pretraining")
     done = marker(layout, method)
@@ -32,13 +32,11 @@ def pretrain(config: Config, layout: RunLayout, method: str, progress: Progress 
     start = time.perf_counter()
     device = str(resolve_device(config.run.device))  # (cuda without a GPU: one ConfigError before any round)
     engine = config.federation.engine
-    if engine == "flower":
+    if engine == "flower":  # (flwr, an optional dependency: imported only for this engine)
         from fdrl.federation.flower.simulation import run_simulation
 
         run_simulation(config, layout, method, progress)
     else:
-        from fdrl.federation.inprocess import run_embedded
-
         run_embedded(config, layout, method, device, progress)
     seconds = time.perf_counter() - start
     # after the rounds: a pretraining that fails (bad data) leaves the run directory as it was

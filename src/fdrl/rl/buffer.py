@@ -9,13 +9,12 @@ terminations only: a time-limit truncation is not terminal in the TD target (the
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 import torch
 
-if TYPE_CHECKING:
-    from fdrl.data import Transitions
+from fdrl.data import Transitions
 
 FIELDS = ("observations", "actions", "rewards", "next_observations", "dones")
 

@@ -11,18 +11,16 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import torch
 from torch import nn
 
 from fdrl.config import RepresentationSection
+from fdrl.data import Transitions
 from fdrl.envs import ACTION_DIM, OBS_DIM
 from fdrl.errors import ConfigError, DataError
 from fdrl.nn.stacked import StackedMLP
-
-if TYPE_CHECKING:
-    from fdrl.data import Transitions
+from fdrl.representation.networks import load_representation
 
 EMBEDDING_STD_FLOOR = 1e-3
 """``standardise_embeddings`` divides by max(std, this): a dimension constant on the offline rows is not blown up."""
@@ -63,8 +61,6 @@ def _linears(module: nn.Module) -> list[nn.Linear]:
 
 def load_frozen(paths: Sequence[Path], device: torch.device | str = "cpu") -> StackedRepresentation:
     """Stack the frozen encoder files ``paths`` (one per agent); the architecture is read from the files."""
-    from fdrl.representation.networks import load_representation
-
     pairs = [load_representation(p, "cpu") for p in paths]
     forms = {dynamics.form for _, dynamics in pairs}
     if len(forms) != 1:

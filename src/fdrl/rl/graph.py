@@ -31,6 +31,7 @@ from torch.autograd.graph import increment_version
 
 from fdrl.envs import ACTION_DIM
 from fdrl.errors import ConfigError
+from fdrl.representation.step import has_cpp_compiler
 from fdrl.rl import sampling
 from fdrl.rl.buffer import StackedReplayBuffer
 from fdrl.rl.optim import Adam, in_param_strides
@@ -170,12 +171,9 @@ class GraphedUpdate:
             raise ValueError("the graphed update covers frozen (or no) representations; local's update is eager")
         if mode == "cudagraph" and td3.device.type != "cuda":
             raise ConfigError(f"rl.update_graph = cudagraph needs a CUDA device, not {td3.device}; use compile or off")
-        if mode == "compile" and td3.device.type == "cpu":
-            from fdrl.representation.step import has_cpp_compiler
-
-            if not has_cpp_compiler():
-                raise ConfigError("rl.update_graph = compile needs a C++ compiler on the CPU (g++ or clang++, or CXX "
-                                  "set); install one or set rl.update_graph=off")
+        if mode == "compile" and td3.device.type == "cpu" and not has_cpp_compiler():
+            raise ConfigError("rl.update_graph = compile needs a C++ compiler on the CPU (g++ or clang++, or CXX "
+                              "set); install one or set rl.update_graph=off")
         self.td3, self.buffer, self.mode, self.device_sampling = td3, buffer, mode, device_sampling
         K, B, device = td3.agents, td3.cfg.batch_size, td3.device
         self.draws = Draws(torch.zeros(K, B, dtype=torch.int64, device=device),

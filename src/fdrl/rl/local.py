@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from fdrl.config import RepresentationSection
-from fdrl.data import Transitions
+from fdrl.data import Transitions, dataset_complete, load_client_data
 from fdrl.envs import ACTION_DIM, OBS_DIM
 from fdrl.errors import DataError
 from fdrl.representation.dynamics import state_action_losses
@@ -107,8 +107,6 @@ class OfflineData:
 def load_train_splits(layout, tasks: Sequence[str], needed_by: str) -> list[Transitions]:
     """The train split of each of ``tasks`` (one per agent) from ``layout.dataset(task)``; a missing one is a
     ``DataError`` naming ``needed_by`` (what reads it) and the collect command."""
-    from fdrl.data import dataset_complete, load_client_data
-
     cache: dict[str, Transitions] = {}
     for task in tasks:
         if task not in cache:

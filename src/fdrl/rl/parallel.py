@@ -25,7 +25,7 @@ from fdrl.progress import Progress
 from fdrl.workers import WorkerPool, usable_cores
 
 TrainStage = Callable[[Config, RunLayout, str, Progress], bool]
-"""``pipeline.train_local`` (or ``pretrain_local``): one method's stage here; returns whether it did work."""
+"""``pipeline.train_stage`` (or ``pretrain_stage``): one method's stage here; returns whether it did work."""
 
 
 def parallel_methods(config: Config, methods: int, device: str) -> int:

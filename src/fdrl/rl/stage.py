@@ -1,4 +1,4 @@
-"""The ``train`` stage: every (task, seed) agent of one method as ONE batched TD3 trainer.
+"""The train stage: every (task, seed) agent of one method as ONE batched TD3 trainer.
 
 Writes ``layout.rl(method, task, seed)/results.csv`` per agent, a checkpoint of the whole batch in
 ``rl/<method>/checkpoint.safetensors`` every ``rl.checkpoint_every`` steps (a killed run resumes from
@@ -9,16 +9,15 @@ it), TensorBoard scalars under ``tensorboard/rl/<method>/<task>/seed<k>`` and th
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import torch
 
 from fdrl.config import METHODS, PRETRAIN_METHODS, Config, downstream_tasks
+from fdrl.data import Transitions
 from fdrl.devices import resolve_device
 from fdrl.errors import ConfigError, DataError
-from fdrl.federation.seeds import encoder_seed
 from fdrl.io import write_text
-from fdrl.layout import RunLayout
+from fdrl.layout import RunLayout, encoder_seed
 from fdrl.live import log_hyperparameters
 from fdrl.progress import NULL_PROGRESS, Progress
 from fdrl.rl.embeddings import StackedRepresentation, load_frozen, standardise_embeddings
@@ -26,9 +25,6 @@ from fdrl.rl.local import OfflineData, load_train_splits
 from fdrl.rl.networks import agent_generators
 from fdrl.rl.td3 import BatchedTD3
 from fdrl.rl.train import AgentSpec, BatchedTrainer, agent_seed
-
-if TYPE_CHECKING:
-    from fdrl.data import Transitions
 
 
 def make_agents(config: Config, layout: RunLayout, method: str) -> list[AgentSpec]:
@@ -120,7 +116,7 @@ def checkpoint_path(layout: RunLayout, method: str) -> Path:
     return layout.root / "rl" / method / "checkpoint.safetensors"
 
 
-def train(config: Config, layout: RunLayout, method: str, progress: Progress = NULL_PROGRESS) -> bool:
+def train_agents(config: Config, layout: RunLayout, method: str, progress: Progress = NULL_PROGRESS) -> bool:
     """Train (or resume) every agent of ``method``; returns False if the method was already complete."""
     marker = layout.stage_marker(f"train-{method}")
     agents = make_agents(config, layout, method)

@@ -32,7 +32,7 @@ from fdrl.config import RLSection
 from fdrl.data import Transitions
 from fdrl.envs import ACTION_DIM, OBS_DIM
 from fdrl.errors import ConfigError, DataError, check_finite
-from fdrl.io import atomic_path, load_metadata, write_text
+from fdrl.io import atomic_path, load_metadata, load_tensors, write_text
 from fdrl.live import LossWindow, log_scalars
 from fdrl.progress import NULL_PROGRESS, Progress
 from fdrl.rl.buffer import Batch, StackedReplayBuffer
@@ -355,8 +355,6 @@ class BatchedTrainer:
 
     def load_checkpoint(self, path: Path) -> None:
         """Restore everything ``save_checkpoint`` wrote and bring each environment back to its exact state."""
-        from fdrl.io import load_tensors
-
         if self.step != 0 or self.evaluations != 0:
             raise RuntimeError("load_checkpoint restores a freshly constructed trainer only")
         tensors = load_tensors(path)

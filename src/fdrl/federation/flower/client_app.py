@@ -81,7 +81,7 @@ def _client_data(config: Config, layout: RunLayout, method: str, client: str) ->
 
 
 def client_checkpoint(layout: RunLayout, method: str, member: Member, round_number: int) -> Path:
-    return layout.pretrain(method, member.seed) / "clients" / member.client / f"round_{round_number:04d}.npz"
+    return layout.pretraining(method, member.seed) / "clients" / member.client / f"round_{round_number:04d}.npz"
 
 
 def _state_keys(member: Member) -> tuple[str, str]:
@@ -121,7 +121,7 @@ def _save_local_state(context: Context, layout: RunLayout, method: str, member: 
             old.unlink(missing_ok=True)
 
 
-def train(message: Message, context: Context, server_paths: bool = False) -> Message:
+def local_round(message: Message, context: Context, server_paths: bool = False) -> Message:
     """One round of local training of this client (``client.client_round`` on a stack of one)."""
     config, layout, method, member, round_number = client_context(message, context, server_paths)
     device = client_device(config)  # (cuda on a node without a GPU: one ConfigError before any data is read)
@@ -175,7 +175,7 @@ def make_client_app(simulation: bool = False) -> ClientApp:
 
     @app.train()
     def train_handler(message: Message, context: Context) -> Message:
-        return train(message, context, simulation)
+        return local_round(message, context, simulation)
 
     @app.query("export")
     def export_handler(message: Message, context: Context) -> Message:

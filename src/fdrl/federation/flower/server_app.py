@@ -35,10 +35,9 @@ from fdrl.federation.flower.messages import (
 from fdrl.federation.methods import client_ids, summary_dim
 from fdrl.federation.protocol import divergence_error
 from fdrl.federation.records import ServerState, load_state, save_state, write_round
-from fdrl.federation.seeds import pretrain_seeds
 from fdrl.federation.validation import ReplySpec
 from fdrl.io import write_json
-from fdrl.layout import RunLayout
+from fdrl.layout import RunLayout, pretrain_seeds
 from fdrl.progress import NULL_PROGRESS, Progress
 
 
@@ -143,7 +142,7 @@ def serve_seed(grid: Grid, config: Config, layout: RunLayout, method: str, seed:
     if missing:
         raise FederationError(f"clients {', '.join(missing)} did not write their encoder files after round {rounds} "
                               f"of pretraining seed {seed}; the global model is saved in "
-                              f"{layout.pretrain(method, seed)}, rerun to retry the export")
+                              f"{layout.pretraining(method, seed)}, rerun to retry the export")
     write_json(layout.final_fit(method, seed), {"epochs": config.representation.final_dynamics_epochs,
                                                "clients": {c: fits[c] for c in strategy.clients}})
 

@@ -23,8 +23,7 @@ from fdrl.federation.flower.client_app import simulation_app
 from fdrl.federation.flower.server_app import make_server_app
 from fdrl.federation.methods import client_ids, encoder_path
 from fdrl.federation.records import load_state
-from fdrl.federation.seeds import pretrain_seeds
-from fdrl.layout import RunLayout
+from fdrl.layout import RunLayout, pretrain_seeds
 from fdrl.progress import NULL_PROGRESS, Progress
 
 
