@@ -134,6 +134,16 @@ def test_report_writes_every_file_with_real_numbers(tmp_path):
     assert drawer_fdrl["bootstrap_samples"] == str(config.report.bootstrap_samples)
     assert "Is F-DRL's change against FedAvg more than noise?" in md and "[95% CI]" in md
     assert "## Deviations from the paper" in md and "rl.actor_preactivation_penalty" in md
+    # results lead: the run summary, Table 2 and the paper's beside it, then the deviations
+    titles = [line.removeprefix("## ") for line in md.splitlines() if line.startswith("## ")]
+    assert titles[0] == "Run" and titles[1].startswith("Table 2 analogue")
+    assert titles[2:4] == ["Table 2: ours beside the paper's", "Deviations from the paper"]
+    # the deviations of the method stay in view; the values the paper leaves open fold away (Markdown and HTML)
+    section = md.split("## Deviations from the paper")[1].split("\n## ")[0]
+    visible, folded = section.split("<details><summary>Values the paper leaves open (")
+    assert "| rl.actor_preactivation_penalty | 0.1 | 0.0 | ours | result |" in visible
+    assert "| collect.expert_action_noise |" in folded and folded.rstrip().endswith("</details>")
+    assert html.count("<details><summary>Values the paper leaves open (") == html.count("<details>") == 1
     diag = read_csv(out / "tables" / "diagnostics.csv")
     assert {(r["method"], r["client"]) for r in diag} >= {("fdrl", t) for t in TASKS}
     assert all(r["round"] == "6" and float(r["val_mse_ratio"]) == pytest.approx(0.5) for r in diag)

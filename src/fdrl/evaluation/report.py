@@ -55,6 +55,11 @@ class Section:
         self.blocks.append(("code", value))
         return self
 
+    def collapsed(self, summary: str, cells: tables.Cells) -> Section:
+        """A table shown folded under ``summary`` (HTML ``<details>``, in the Markdown too): detail, not results."""
+        self.blocks.append(("details", (summary, cells)))
+        return self
+
 
 def package_versions() -> dict[str, str]:
     versions = {"python": platform.python_version(), "platform": platform.platform()}
@@ -215,7 +220,8 @@ def _sections(config: Config, layout: RunLayout, data: ReportData) -> list[Secti
         f"epochs, {len(pretrain_seeds(config))} pretraining seed(s) per method. RL results for {len(data.curves)} of "
         f"{len(config.run.methods) * len(tasks)} (method, task) pairs.")
     overview.text("Completed stages: " + (", ".join(f"`{d}`" for d in data.done) if data.done else "none yet") + ".")
-    return [overview, _deviations_section(config), _table2_section(config, data), _paper_section(config, data),
+    # results first (the run, Table 2 and the paper's beside it), then what differs from the paper, then the rest
+    return [overview, _table2_section(config, data), _paper_section(config, data), _deviations_section(config),
             _aggregate_section(config, data), _fig4_section(config, layout), _fig5_section(layout, data),
             _representation_section(config, data), _losses_section(data), _cost_section(data),
             *_closing_sections(config, layout)]
@@ -257,10 +263,9 @@ def _deviations_section(config: Config) -> Section:
         section.table(tables.deviation_cells(d.differs, with_paper=True))
     else:
         section.text("Values that differ from the paper's: none; every value the paper states is in force.")
-    section.text("Values the paper leaves open (source: ours = our choice, reason in docs/hyperparameters.md; "
-                 "literature = the cited work; inferred = implied by the paper's numbers):")
-    section.table(tables.deviation_cells(d.open, with_paper=False))
-    return section
+    return section.collapsed(f"Values the paper leaves open ({len(d.open)} keys; source: ours = our choice, reason in "
+                             "docs/hyperparameters.md; literature = the cited work; inferred = implied by the "
+                             "paper's numbers)", tables.deviation_cells(d.open, with_paper=False))
 
 
 def _table2_section(config: Config, data: ReportData) -> Section:
@@ -303,7 +308,7 @@ def _paper_section(config: Config, data: ReportData, paper_table: Path = PAPER_T
         f"The paper's numbers (`results/paper/table2.csv`) come from 3 seeds x 200000 TD3 steps, 500-step episodes, "
         f"one evaluation of 10 episodes every 5000 steps; this run has {rl.seeds} seed(s) x {rl.total_steps} steps, "
         f"{config.run.episode_steps}-step episodes, {rl.eval_episodes} episode(s) every {rl.eval_every} steps. "
-        "Where it is smaller (see the deviations above) its numbers are not expected to match. " + CELL_NOTE)
+        "Where it is smaller (see the deviations below) its numbers are not expected to match. " + CELL_NOTE)
     if not any(t in in_paper for t in tasks):
         return section.text(f"None of this run's downstream tasks ({', '.join(tasks)}) is in the paper's Table 2 "
                             f"({', '.join(in_paper)}): add one to `rl.tasks` to compare.")
@@ -397,6 +402,10 @@ def render_markdown(sections: list[Section], base: Path) -> str:
                 lines += [f"![{caption}]({path.relative_to(base).as_posix()})", "", f"*{caption}*", ""]
             elif kind == "code":
                 lines += ["```toml", value.rstrip(), "```", ""]
+            elif kind == "details":
+                summary, cells = value
+                lines += [f"<details><summary>{html.escape(summary)}</summary>", "", tables.markdown_table(cells),
+                          "</details>", ""]
     return "\n".join(lines)
 
 
@@ -412,6 +421,12 @@ def _inline(text: str) -> str:
     return "".join(f"<code>{p}</code>" if i % 2 else p for i, p in enumerate(parts))
 
 
+def _html_table(cells: tables.Cells) -> list[str]:
+    header, body = cells
+    return ["<table><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in header) + "</tr>",
+            *["<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>" for row in body], "</table>"]
+
+
 def render_html(sections: list[Section]) -> str:
     """One self-contained HTML page: figures embedded as base64 PNG."""
     out = ["<!doctype html><html><head><meta charset='utf-8'><title>F-DRL run report</title>",
@@ -422,10 +437,10 @@ def render_html(sections: list[Section]) -> str:
             if kind == "text":
                 out.append(f"<p>{_inline(value)}</p>")
             elif kind == "table":
-                header, body = value
-                out.append("<table><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in header) + "</tr>")
-                out += ["<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>" for row in body]
-                out.append("</table>")
+                out += _html_table(value)
+            elif kind == "details":
+                summary, cells = value
+                out += [f"<details><summary>{_inline(summary)}</summary>", *_html_table(cells), "</details>"]
             elif kind == "image":
                 path, caption = value
                 data = base64.b64encode(Path(path).read_bytes()).decode("ascii")
