@@ -248,13 +248,12 @@ def _is_worker(pid: int) -> bool:
     return b"spawn_main" in cmdline
 
 
-def test_a_round_past_its_deadline_or_with_a_dead_worker_excludes_the_group_and_restarts_it():
+def test_a_round_past_its_deadline_excludes_the_group_and_restarts_it():
     """The timeout logic without wall-clock races: a finished round counts even past its deadline; a pending one
-    (deadline passed) is a timeout; a worker found dead at submit time is 'died'; each restarts from ``before``."""
+    (deadline passed) is a timeout; each restarts from ``before``."""
     from concurrent.futures import Future
 
-    from fdrl.federation.inprocess import WorkerGroup, _group_result
-    from fdrl.federation.protocol import Member
+    from fdrl.federation.inprocess import _group_result
 
     member = Member(0, TASKS[0])
     before = {member: {"w": np.zeros(2)}}
@@ -274,57 +273,93 @@ def test_a_round_past_its_deadline_or_with_a_dead_worker_excludes_the_group_and_
     assert (replies, failures, states) == ({}, {member: "no reply within federation.client_timeout_s=4 s"}, before)
     assert Group.restarts == [before]
 
-    class BrokenPool:
-        def submit(self, *args):
-            from concurrent.futures.process import BrokenProcessPool
 
-            raise BrokenProcessPool("a child process terminated abruptly")
+@pytest.mark.slow
+def test_a_worker_found_dead_at_submit_time_excludes_its_clients_and_restarts(small_datasets, tmp_path):
+    """A real worker group whose pool noticed its worker's death before the round: the round's future holds the
+    BrokenProcessPool, the client is left out as dead and the group restarts from ``before`` with a fresh worker."""
+    from concurrent.futures.process import BrokenProcessPool
 
-    dead = object.__new__(WorkerGroup)  # a group whose pool noticed its worker's death before this round
-    dead.ready, dead.executor = done, BrokenPool()
-    replies, failures, states = _group_result(Group(), dead.submit_round({}, 2), time.monotonic() + 60, before, 4.0)
-    assert (replies, failures, states) == ({}, {member: "its worker process died"}, before)
-    assert Group.restarts == [before, before]
+    from fdrl.federation.inprocess import WorkerGroup, _group_result, fresh_states
+
+    config = load_config("smoke", [f"run.tasks={','.join(TASKS)}", "run.torch_threads=1"])
+    layout = RunLayout(run_dir(small_datasets, tmp_path / "run"))
+    member = Member(0, TASKS[0])
+    group = WorkerGroup(config, layout, "fdrl", [member], "cpu", None)
+    try:
+        group.ready.result()  # started, its data loaded
+        (dead,) = group.executor._processes
+        group.executor.kill()
+        with pytest.raises(BrokenProcessPool):  # the pool has noticed (a future of it fails: no clock involved)
+            group.executor.submit(os.getpid).result()
+        before = fresh_states(config, [member], "cpu")
+        replies, failures, states = _group_result(group, group.submit_round({}, 2), time.monotonic() + 60, before,
+                                                  4.0)
+        assert (replies, failures, states) == ({}, {member: "its worker process died"}, before)
+        assert group.compiled in (True, False)  # a fresh worker started
+        (fresh,) = group.executor._processes
+        assert fresh != dead and not alive(dead)
+    finally:
+        group.close()
 
 
 @pytest.mark.slow
-def test_a_stuck_embedded_worker_is_left_out_of_the_round_and_restarted(small_datasets, tmp_path):
-    """SIGSTOP one of two workers: its client is excluded after federation.client_timeout_s, then rejoins.
+def test_a_stuck_embedded_worker_is_left_out_of_the_round_and_restarted(monkeypatch, small_datasets, tmp_path):
+    """SIGSTOP the worker of the first client group after round 1 (event-driven, as the SIGKILL test below): it
+    cannot answer round 2, so at federation.client_timeout_s its client is left out as a timeout, the worker is
+    killed and restarted from its state before round 2, and its client rejoins in round 3.
 
-    The timeout (15 s) is far above a smoke round on a loaded box; should a healthy round still miss it, the
-    test accepts more exclusions, but each must be a timeout and the stopped worker's client must be one."""
-    out = run_dir(small_datasets, tmp_path / "run")
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-    proc = subprocess.Popen([str(FDRL), "pretrain", *SMOKE, "--set", "federation.rounds=5", "--set",
-                             "federation.embedded_workers=2", "--set", "federation.client_timeout_s=15",
-                             "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env,
-                            start_new_session=True)
-    rounds = RunLayout(out).rounds("fdrl")
-    stopped = None
+    No verdict depends on how long a healthy round takes on a loaded machine: the deadline can only pass for the
+    stopped worker, which never answers; healthy workers are waited for until they reply."""
+    from fdrl.federation import inprocess
+    from fdrl.pipeline import prepare_run_dir
+
+    made: list[inprocess.WorkerGroup] = []
+    real_init = inprocess.WorkerGroup.__init__
+
+    def record(self, *args, **kwargs):
+        real_init(self, *args, **kwargs)
+        made.append(self)
+
+    monkeypatch.setattr(inprocess.WorkerGroup, "__init__", record)
+    stopped: list[int] = []
+    real_result = inprocess._group_result
+
+    def patient(group, future, deadline, before, timeout_s):
+        if set(group.executor._processes) != set(stopped):  # a healthy worker: its reply, however late
+            future.exception()
+        return real_result(group, future, deadline, before, timeout_s)
+
+    monkeypatch.setattr(inprocess, "_group_result", patient)
+
+    class StopAfterFirstRound:
+        def start(self, name, total) -> None:
+            pass
+
+        def info(self, message) -> None:
+            pass
+
+        def advance(self, name, n=1) -> None:
+            if n and not stopped:
+                pid, = made[0].executor._processes  # the group's one worker process
+                os.kill(pid, signal.SIGSTOP)
+                stopped.append(pid)
+
+    config = load_config("smoke", [f"run.tasks={','.join(TASKS)}", "run.torch_threads=1", "federation.rounds=3",
+                                   "representation.local_epochs=2", "federation.embedded_workers=2",
+                                   "federation.client_timeout_s=2"])
+    layout = prepare_run_dir(config, run_dir(small_datasets, tmp_path / "run"))
     try:
-        deadline = time.monotonic() + 300
-        while not (rounds / "round_0001.json").exists():
-            assert proc.poll() is None and time.monotonic() < deadline, "the run stopped before its first round"
-            time.sleep(0.02)
-        workers = sorted(pid for pid in descendants(proc.pid) if _is_worker(pid))
-        assert len(workers) == 2, workers
-        stopped = workers[0]
-        os.kill(stopped, signal.SIGSTOP)
-        _, err = proc.communicate(timeout=300)
-        assert proc.returncode == 0, err.decode()[-2000:]
+        inprocess.run_embedded(config, layout, "fdrl", "cpu", StopAfterFirstRound())
     finally:
-        for pid in {proc.pid, *descendants(proc.pid)}:
-            send(pid, signal.SIGKILL)
-        proc.wait(timeout=30)
-    logs = [read_json(rounds / f"round_{r:04d}.json") for r in range(1, 6)]
-    excluded = {(r, client): reason for r, log in enumerate(logs, 1) for client, reason in log["excluded"].items()}
-    assert excluded and all("no reply within federation.client_timeout_s=15 s" in v for v in excluded.values())
-    for (r, client) in excluded:
-        assert client not in logs[r - 1]["participants"]
-    first = min(r for r, _ in excluded)
-    assert 2 <= first < 5 and len(logs[first - 1]["participants"]) == 1  # the round in flight lost the stopped worker
-    assert any(log["participants"] == TASKS for log in logs[first:]), excluded  # restarted, it rejoins
-    assert not alive(stopped)  # the stuck worker was killed, not left behind
+        for pid in stopped:
+            if alive(pid):  # (the test failed before the engine killed it: never leave a stopped process behind)
+                send(pid, signal.SIGKILL)
+    logs = [read_json(layout.rounds("fdrl") / f"round_{r:04d}.json") for r in (1, 2, 3)]
+    assert [log["participants"] for log in logs] == [TASKS, [TASKS[1]], TASKS]
+    assert logs[1]["excluded"] == {TASKS[0]: "failed: no reply within federation.client_timeout_s=2 s"}
+    assert all(layout.encoder("fdrl", t).is_file() for t in TASKS)
+    assert len(stopped) == 1 and not alive(stopped[0])  # the stuck worker was killed, not left behind
 
 
 # ----------------------------------------------------------------------------- 6. a dead embedded worker
