@@ -1,4 +1,4 @@
-"""Processes for loopback Flower tests: reserved free ports, waiting for a listener, stopping a process tree.
+"""Processes for loopback Flower tests: reserved ports, waiting for a listener, stopping a process tree.
 
 Flower's SuperLink and SuperNodes start detached children (``flower-superexec``, ClientApp and
 ServerApp processes), so stopping only the process group is not enough: ``stop_all`` also signals
@@ -15,54 +15,23 @@ import subprocess
 import time
 from pathlib import Path
 
-_RESERVED: dict[int, object] = {}
-"""Ports this test process holds (their lock files stay open, so the locks last as long as the process)."""
+_HELD: list[socket.socket] = []
+"""The sockets that hold this test process's reserved ports (bound, never listening) while the process runs."""
 
 
-def _ephemeral_range() -> tuple[int, int]:
-    try:
-        low, high = map(int, Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split())
-        return low, high
-    except (OSError, ValueError):
-        return 32768, 60999
+def reserve_port() -> int:
+    """A loopback TCP port for a server the test starts, held until the server takes it (and afterwards).
 
-
-def free_port(low: int = 20000, high: int = 32000) -> int:
-    """A loopback TCP port for a server the test starts, chosen so that nothing else takes it before the server binds.
-
-    Binding port 0 and releasing it (the usual trick) leaves a race: the kernel may hand that ephemeral port to any
-    other process's ``bind(0)`` or outgoing connection before the server binds it. Ports here come from outside the
-    kernel's ephemeral range (``ip_local_port_range``), which the kernel never hands out on its own; other test
-    sessions on the machine (parallel suites) skip a port one of them holds an ``flock`` on; and the port must be
-    free to bind now.
+    The kernel picks the port (bind to port 0, read it back) and this process keeps that socket bound, not listening,
+    with ``SO_REUSEADDR``: no other process's ``bind(0)`` or outgoing connection is given the port meanwhile, and a
+    server that binds it with ``SO_REUSEADDR`` too (asyncio's default, so uvicorn's: Flower's SuperLink and SuperNode
+    HTTP APIs) takes it and listens. Nothing is released and bound again later, so there is no window for a race.
     """
-    import fcntl
-    import random
-    import tempfile
-
-    ephemeral = _ephemeral_range()
-    locks = Path(tempfile.gettempdir()) / "fdrl-test-ports"
-    locks.mkdir(exist_ok=True)
-    candidates = [port for port in range(low, high) if not ephemeral[0] <= port <= ephemeral[1]
-                  and port not in _RESERVED]
-    random.shuffle(candidates)
-    for port in candidates[:500]:
-        fh = open(locks / f"{port}.lock", "w")  # noqa: SIM115 - kept open: the lock lasts while this process runs
-        try:
-            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            fh.close()
-            continue
-        with socket.socket() as s:
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                fcntl.flock(fh, fcntl.LOCK_UN)
-                fh.close()
-                continue
-        _RESERVED[port] = fh
-        return port
-    raise RuntimeError(f"no free loopback port in {low}-{high} outside the ephemeral range {ephemeral}")
+    held = socket.socket()
+    held.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    held.bind(("127.0.0.1", 0))
+    _HELD.append(held)
+    return held.getsockname()[1]
 
 
 def wait_for_port(port: int, process: subprocess.Popen, timeout: float = 60.0) -> None:

@@ -21,7 +21,7 @@ from fdrl.io import load_tensors
 from fdrl.pipeline import prepare_run_dir
 
 from .conftest import REPO
-from .flower_processes import free_port, stop_all, wait_for_port
+from .flower_processes import reserve_port, stop_all, wait_for_port
 
 TASKS = ["reach-v3", "drawer-close-v3"]
 BIN = Path(sys.executable).parent
@@ -38,7 +38,7 @@ def test_loopback_superlink_and_two_supernodes(small_datasets, tmp_path):
         shutil.copytree(data_layout.dataset(task), directory / "data" / task)
         client_dirs.append(directory)
 
-    link, node_ports = free_port(), [free_port(), free_port()]
+    link, node_ports = reserve_port(), [reserve_port(), reserve_port()]
     home = tmp_path / "flwr"
     home.mkdir()
     (home / "config.toml").write_text(

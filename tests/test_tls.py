@@ -28,7 +28,7 @@ from fdrl.config import load_config
 from fdrl.io import read_json, write_bytes, write_text
 from fdrl.pipeline import prepare_run_dir
 
-from .flower_processes import free_port, stop_all
+from .flower_processes import reserve_port, stop_all
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -86,7 +86,7 @@ def tls_env(tmp_path):
                    capture_output=True, timeout=60)
     keys = tmp_path / "keys"
     keys.mkdir()
-    port = free_port()
+    port = reserve_port()
     flwr_home = tmp_path / "flwr-home"
     write_text(flwr_home / "config.toml",
                f'[superlink]\ndefault = "{CONNECTION}"\n\n[superlink.{CONNECTION}]\n'
@@ -144,15 +144,15 @@ def test_tls_round_with_two_supernodes_and_intruders_refused(tls_env, small_data
                              timeout=60)
             assert registered.returncode == 0, registered.stdout + registered.stderr
             procs.start(f"node{i}", BIN / "flower-supernode", "--root-certificates", certs / "ca.crt",
-                        "--superlink", superlink, "--port", free_port(), "--auth-supernode-private-key", key,
+                        "--superlink", superlink, "--port", reserve_port(), "--auth-supernode-private-key", key,
                         "--node-config", f"partition-id={i} num-partitions=2 run-dir='{layout.root}'")
         intruders = {
-            "no-ca": procs.start("no-ca", BIN / "flower-supernode", "--superlink", superlink, "--port", free_port(),
+            "no-ca": procs.start("no-ca", BIN / "flower-supernode", "--superlink", superlink, "--port", reserve_port(),
                                  "--auth-supernode-private-key", make_key(keys, "node0-copy-without-ca"),
                                  "--max-retries", "1", "--max-wait-time", "20",
                                  "--node-config", "partition-id=0 num-partitions=2"),
             "unregistered": procs.start("unregistered", BIN / "flower-supernode", "--root-certificates",
-                                        certs / "ca.crt", "--superlink", superlink, "--port", free_port(),
+                                        certs / "ca.crt", "--superlink", superlink, "--port", reserve_port(),
                                         "--auth-supernode-private-key", make_key(keys, "rogue"),
                                         "--max-retries", "1", "--max-wait-time", "20",
                                         "--node-config", "partition-id=1 num-partitions=2"),
