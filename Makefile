@@ -1,18 +1,19 @@
 # The two commands: `make demo` and `make test`. Both build .venv from scratch if needed, always with the
-# pinned versions of constraints.txt (pyproject.toml holds ranges; an unconstrained torch is a CUDA build).
+# pinned versions of constraints.txt (pyproject.toml holds ranges; an unconstrained torch is a CUDA build),
+# pip and the build backend included (PIP_CONSTRAINT reaches pip's isolated build environment too).
 # `make bench` adds the benchmarks' extra (stable-baselines3).
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-PIP_INSTALL := $(BIN)/python -m pip install --quiet -c constraints.txt
+PIP_INSTALL := PIP_CONSTRAINT=$(CURDIR)/constraints.txt $(BIN)/python -m pip install --quiet -c constraints.txt
 
 .PHONY: demo test venv bench lint clean
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(PIP_INSTALL) --upgrade pip
 	$(PIP_INSTALL) -e ".[dev]"
 	touch $(STAMP)
 
@@ -23,8 +24,8 @@ demo: $(STAMP)
 	@echo "Report: runs/demo/report/index.html (and index.md)"
 
 # The suite runs on every core (pytest-xdist, one worker per core; a test file stays on one worker, so its module
-# fixtures run once). On a quiet 2-core box six of the slowest files took 294 s in two workers against 514 s in one
-# (2026-12-21, same run). `make test TEST_WORKERS=0` runs it in this process, one test after another.
+# fixtures run once; what that saves: docs/testing.md). `make test TEST_WORKERS=0` runs it in this process, one test
+# after another.
 TEST_WORKERS ?= auto
 
 test: $(STAMP)

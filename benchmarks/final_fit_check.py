@@ -28,7 +28,7 @@ from fdrl.federation.aggregation import interpolate
 from fdrl.federation.client import create_stack
 from fdrl.federation.methods import client_ids, load_client
 from fdrl.federation.records import load_state
-from fdrl.pipeline import open_run_dir
+from fdrl.layout import open_run_dir
 from fdrl.representation.final_fit import fit_dynamics
 from fdrl.representation.local_training import validation_diagnostics
 from fdrl.representation.networks import build_networks

@@ -164,7 +164,7 @@ def test_flower_pretraining_on_cuda_equals_the_embedded_engine_on_cuda(small_dat
     float rounding (on the CPU bit for bit: tests/test_federation_engines.py)."""
     pytest.importorskip("flwr")  # (not in the device's image: carry its wheels to run this there)
     pytest.importorskip("ray")
-    from fdrl.federation.stage import pretrain
+    from fdrl.federation.stage import pretrain_encoders
     from fdrl.io import read_json
     from tests.test_federation_engines import encoder_files, global_params, make_run, round_files
 
@@ -173,7 +173,7 @@ def test_flower_pretraining_on_cuda_equals_the_embedded_engine_on_cuda(small_dat
     for engine in ("embedded", "flower"):
         config, layout = make_run(data.data, tmp_path / engine, f"federation.engine={engine}", "run.device=cuda",
                                   "rl.seeds=1", tasks=TASKS)
-        assert pretrain(config, layout, "fdrl") is True
+        assert pretrain_encoders(config, layout, "fdrl") is True
         runs[engine] = layout
     flower, embedded = runs["flower"], runs["embedded"]
     assert sorted(round_files(flower, "fdrl")) == sorted(round_files(embedded, "fdrl")) != []

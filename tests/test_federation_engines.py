@@ -11,7 +11,7 @@ import torch
 
 from fdrl.config import load_config
 from fdrl.errors import FederationError
-from fdrl.federation.stage import pretrain
+from fdrl.federation.stage import pretrain_encoders
 from fdrl.io import load_arrays, read_json
 from fdrl.layout import RunLayout
 from fdrl.pipeline import prepare_run_dir
@@ -67,7 +67,7 @@ def global_params(layout: RunLayout, method: str, seed: int = 0) -> dict[str, np
 def embedded_fdrl(data_dir, tmp_path_factory):
     """One uninterrupted embedded fdrl run (3 clients, 2 rounds), the reference of several tests."""
     config, layout = make_run(data_dir, tmp_path_factory.mktemp("embedded") / "run")
-    assert pretrain(config, layout, "fdrl") is True
+    assert pretrain_encoders(config, layout, "fdrl") is True
     return config, layout
 
 
@@ -96,7 +96,7 @@ def test_embedded_fdrl_writes_round_logs_and_encoder_files(embedded_fdrl):
         np.testing.assert_array_equal(f["encoder.net.0.weight"].numpy(), g["global::encoder.net.0.weight"])
     assert not np.array_equal(files[0]["dynamics.net.0.weight"].numpy(), files[1]["dynamics.net.0.weight"].numpy())
     assert layout.stage_marker("pretrain-fdrl").is_file()
-    assert pretrain(config, layout, "fdrl") is False
+    assert pretrain_encoders(config, layout, "fdrl") is False
     events = list((layout.tensorboard / "pretrain" / "fdrl" / "seed1").glob("events.out.tfevents.*"))
     assert events and events[0].stat().st_size > 0  # weights and losses per round for TensorBoard
 
@@ -118,13 +118,13 @@ class StopAfter(NullProgress):
 def test_killed_run_resumes_from_the_last_round_with_the_same_result(embedded_fdrl, data_dir, tmp_path):
     config, layout = make_run(data_dir, tmp_path / "run")
     with pytest.raises(KeyboardInterrupt):
-        pretrain(config, layout, "fdrl", StopAfter(1))
+        pretrain_encoders(config, layout, "fdrl", StopAfter(1))
     assert sorted(round_files(layout, "fdrl")) == ["seed0/rounds/round_0001.json", "seed1/rounds/round_0001.json"]
     assert not layout.encoder("fdrl", TASKS[0]).exists()
     first_round = layout.rounds("fdrl") / "round_0001.json"
     stamp = first_round.stat().st_mtime_ns
     progress = StopAfter(99)
-    assert pretrain(config, layout, "fdrl", progress) is True
+    assert pretrain_encoders(config, layout, "fdrl", progress) is True
     assert progress.first == 2  # resumed after round 1 of both seeds
     assert first_round.stat().st_mtime_ns == stamp  # round 1 was not redone
     _, reference = embedded_fdrl
@@ -134,7 +134,7 @@ def test_killed_run_resumes_from_the_last_round_with_the_same_result(embedded_fd
 
 def test_worker_processes_give_bit_identical_results(embedded_fdrl, data_dir, tmp_path):
     config, layout = make_run(data_dir, tmp_path / "run", "federation.embedded_workers=2")
-    assert pretrain(config, layout, "fdrl")
+    assert pretrain_encoders(config, layout, "fdrl")
     _, reference = embedded_fdrl
     assert round_files(layout, "fdrl") == round_files(reference, "fdrl")
     assert encoder_files(layout, "fdrl") == encoder_files(reference, "fdrl")
@@ -163,7 +163,7 @@ def test_seeds_saved_at_different_rounds_catch_up_to_the_uninterrupted_result(em
     with pytest.raises(KeyboardInterrupt):  # seed 0 completes round 1, seed 1 has not started (a kill in between)
         run_embedded(config, layout, "fdrl", "cpu", StopAfter(1), seeds=[0])
     assert sorted(round_files(layout, "fdrl")) == ["seed0/rounds/round_0001.json"]
-    assert pretrain(config, layout, "fdrl") is True
+    assert pretrain_encoders(config, layout, "fdrl") is True
     _, reference = embedded_fdrl
     assert round_files(layout, "fdrl") == round_files(reference, "fdrl")
     assert encoder_files(layout, "fdrl") == encoder_files(reference, "fdrl")
@@ -179,7 +179,7 @@ def test_final_dynamics_fit_keeps_the_encoder_and_lowers_the_held_out_dynamics_l
     config, fitted = embedded_fdrl
     assert config.representation.final_dynamics_epochs > 0
     _, unfitted = make_run(data_dir, tmp_path / "run", "representation.final_dynamics_epochs=0")
-    assert pretrain(load_config(file=unfitted.config), unfitted, "fdrl")
+    assert pretrain_encoders(load_config(file=unfitted.config), unfitted, "fdrl")
     log = read_json(fitted.final_fit("fdrl", 0))
     assert log["epochs"] == config.representation.final_dynamics_epochs and sorted(log["clients"]) == sorted(TASKS)
     for task in TASKS:
@@ -240,11 +240,11 @@ def test_smoke_and_demo_presets_stay_in_one_eager_process():
 
 def test_fedavg_and_centralized(data_dir, tmp_path):
     config, layout = make_run(data_dir, tmp_path / "run")
-    assert pretrain(config, layout, "fedavg")
+    assert pretrain_encoders(config, layout, "fedavg")
     log = read_json(layout.rounds("fedavg") / "round_0002.json")
     assert log["weights"] == [1 / 3] * 3 and log["effective_clients"] == pytest.approx(3.0)
     assert all(s is not None for s in log["similarity"])
-    assert pretrain(config, layout, "centralized")
+    assert pretrain_encoders(config, layout, "centralized")
     log = read_json(layout.rounds("centralized") / "round_0001.json")
     assert log["clients"] == ["pooled"] and log["weights"] == [1.0]
     total = sum(read_json(layout.dataset(t) / "manifest.json")["splits"]["train"]["transitions"] for t in TASKS)
@@ -265,7 +265,7 @@ def test_partial_global_mix_and_share_dynamics_through_real_rounds(data_dir, tmp
     config, layout = make_run(data_dir, tmp_path / "run", f"federation.global_mix={mix}", "rl.seeds=1",
                               f"federation.share_dynamics={str(share_dynamics).lower()}",
                               "representation.final_dynamics_epochs=0", tasks=tasks)  # export the pair as trained
-    assert pretrain(config, layout, "fdrl")
+    assert pretrain_encoders(config, layout, "fdrl")
     state = load_state(layout, "fdrl")
     weights = read_json(layout.rounds("fdrl") / f"round_{config.federation.rounds:04d}.json")["weights"]
     shared = {n for n in state.global_params}
@@ -316,7 +316,7 @@ def test_a_client_that_raises_is_excluded_and_the_others_are_unchanged(data_dir,
 def test_a_round_without_valid_replies_stops_with_one_clear_error(data_dir, tmp_path):
     config, layout = make_run(data_dir, tmp_path / "run", "federation.update_norm_bound=1e-9")
     with pytest.raises(FederationError, match="round 1 of fdrl pretraining got no valid client reply") as info:
-        pretrain(config, layout, "fdrl")
+        pretrain_encoders(config, layout, "fdrl")
     assert "update_norm_bound" in str(info.value) and "\n" not in str(info.value)
     assert not layout.stage_marker("pretrain-fdrl").exists()
     assert not (layout.pretraining("fdrl") / "state.npz").exists()
@@ -330,7 +330,7 @@ def test_flower_simulation_matches_the_embedded_runner_bit_for_bit(embedded_fdrl
     """Also: the Flower clients' ``run.device = cpu`` equals the reference's ``auto`` (this CPU machine)."""
     config, layout = make_run(data_dir, tmp_path / "run", "federation.engine=flower", "run.device=cpu")
     assert embedded_fdrl[0].run.device == "auto"
-    assert pretrain(config, layout, "fdrl") is True
+    assert pretrain_encoders(config, layout, "fdrl") is True
     _, reference = embedded_fdrl
     assert round_files(layout, "fdrl") == round_files(reference, "fdrl")
     assert encoder_files(layout, "fdrl") == encoder_files(reference, "fdrl")
@@ -344,7 +344,7 @@ def test_flower_simulation_of_centralized_matches_the_embedded_runner_bit_for_bi
     runs = {}
     for engine in ("embedded", "flower"):
         config, layout = make_run(data_dir, tmp_path / engine, f"federation.engine={engine}", "rl.seeds=1")
-        assert pretrain(config, layout, "centralized") is True
+        assert pretrain_encoders(config, layout, "centralized") is True
         runs[engine] = layout
     got, want = runs["flower"], runs["embedded"]
     assert round_files(got, "centralized") == round_files(want, "centralized") != {}
@@ -392,7 +392,7 @@ def test_flower_run_killed_after_a_round_resumes_with_the_same_result(embedded_f
         run_simulation(config, layout, "fdrl", CrashAfter(1))
     assert sorted(round_files(layout, "fdrl")) == ["seed0/rounds/round_0001.json"]  # Flower serves seeds in turn
     stamp = (layout.rounds("fdrl") / "round_0001.json").stat().st_mtime_ns
-    assert pretrain(config, layout, "fdrl") is True  # a new simulation: clients resume from their checkpoints
+    assert pretrain_encoders(config, layout, "fdrl") is True  # a new simulation: clients resume from their checkpoints
     assert (layout.rounds("fdrl") / "round_0001.json").stat().st_mtime_ns == stamp
     _, reference = embedded_fdrl
     assert round_files(layout, "fdrl") == round_files(reference, "fdrl")

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from fdrl.config import load_config
-from fdrl.federation.stage import pretrain
+from fdrl.federation.stage import pretrain_encoders
 from fdrl.io import load_tensors
 from fdrl.pipeline import prepare_run_dir
 
@@ -81,7 +81,7 @@ def test_loopback_superlink_and_two_supernodes(small_datasets, tmp_path):
     reference = prepare_run_dir(config, tmp_path / "embedded")
     for task in TASKS:
         shutil.copytree(data_layout.dataset(task), reference.dataset(task))
-    assert pretrain(config, reference, "fdrl")
+    assert pretrain_encoders(config, reference, "fdrl")
     assert (server.rounds("fdrl") / "round_0001.json").read_bytes() == \
         (reference.rounds("fdrl") / "round_0001.json").read_bytes()
     for directory, task in zip(client_dirs, TASKS, strict=True):

@@ -36,6 +36,71 @@ def test_exact_pins_live_in_the_constraints_file_and_dev_leaves_out_sb3():
     assert "$(STAMP): pyproject.toml constraints.txt" in (REPO / "Makefile").read_text()
 
 
+def _pins() -> dict[str, str]:
+    from packaging.utils import canonicalize_name
+
+    pins = {}
+    for line in (REPO / "constraints.txt").read_text().splitlines():
+        line = line.split("#")[0].strip()
+        if line:
+            name, sep, version = line.partition("==")
+            assert sep, f"constraints.txt: {line!r} is not an exact pin (name==version)"
+            pins[canonicalize_name(name)] = version
+    return pins
+
+
+def test_constraints_pin_every_distribution_the_two_commands_install():
+    """`make` installs `.[dev]` with -c constraints.txt: fdrl's dependencies, the dev extra's and all of theirs (walked
+    through the installed distributions' metadata, extras and markers as pip evaluates them), pip and the build
+    backend each have an exact pin there, within pyproject's range and equal to the version installed here."""
+    import tomllib
+    from importlib import metadata
+
+    from packaging.requirements import Requirement
+    from packaging.utils import canonicalize_name
+    from packaging.version import Version
+
+    pins = _pins()
+    pyproject = tomllib.loads((REPO / "pyproject.toml").read_text())
+    roots = [*pyproject["project"]["dependencies"], *pyproject["project"]["optional-dependencies"]["dev"], "pip",
+             *pyproject["build-system"]["requires"]]
+    todo: list[tuple[Requirement, tuple[str, ...]]] = [(Requirement(r), ()) for r in roots]
+    seen, problems = set(), []
+    while todo:
+        requirement, wanted_extras = todo.pop()
+        if requirement.marker is not None and not any(requirement.marker.evaluate({"extra": e})
+                                                      for e in wanted_extras or ("",)):
+            continue
+        name = canonicalize_name(requirement.name)
+        if (name, frozenset(requirement.extras)) in seen:
+            continue
+        seen.add((name, frozenset(requirement.extras)))
+        if name not in pins:
+            problems.append(f"{requirement} is not pinned")
+            continue
+        if not requirement.specifier.contains(pins[name], prereleases=True):
+            problems.append(f"{name}=={pins[name]} is outside {requirement}")
+        try:
+            installed = metadata.version(requirement.name)
+        except metadata.PackageNotFoundError:
+            problems.append(f"{name} is pinned but not installed here")
+            continue
+        if Version(installed).public != Version(pins[name]).public:
+            problems.append(f"{name}: {installed} installed, {pins[name]} pinned")
+        todo += [(Requirement(r), tuple(requirement.extras)) for r in metadata.requires(requirement.name) or []]
+    assert {"torch", "metaworld", "mujoco", "ray", "pyarrow", "import-linter"} <= {n for n, _ in seen}
+    assert not problems, "constraints.txt (take versions from `pip freeze --all`): " + "; ".join(sorted(problems))
+
+
+def test_no_dated_measurements_in_build_files():
+    """Measurements (with their date, commit and machine) live in docs/, not in the Makefile or constraints.txt."""
+    import re
+
+    for name in ("Makefile", "constraints.txt"):
+        text = (REPO / name).read_text()
+        assert not re.search(r"20\d\d-\d\d-\d\d|\d+(\.\d+)? ?(s|ms|min)\b(?! *=)", text), name
+
+
 def test_tests_do_not_import_stable_baselines3():
     module = "stable_" + "baselines3"  # (spelled in two parts so that this file passes its own check)
     for path in sorted((REPO / "tests").glob("*.py")):
