@@ -303,6 +303,41 @@ def test_a_worker_found_dead_at_submit_time_excludes_its_clients_and_restarts(sm
         group.close()
 
 
+def record_worker_groups(monkeypatch) -> list:
+    """Every ``WorkerGroup`` the embedded engine makes, in order."""
+    from fdrl.federation import inprocess
+
+    made: list[inprocess.WorkerGroup] = []
+    real_init = inprocess.WorkerGroup.__init__
+
+    def record(self, *args, **kwargs):
+        real_init(self, *args, **kwargs)
+        made.append(self)
+
+    monkeypatch.setattr(inprocess.WorkerGroup, "__init__", record)
+    return made
+
+
+class AfterFirstRound:
+    """A ``Progress`` that, at the progress call that follows the saved round 1 (event-driven, no clock), calls
+    ``act(pid)`` on the first worker group's one process and keeps the pid in ``pids``."""
+
+    def __init__(self, made: list, act) -> None:
+        self.made, self.act, self.pids = made, act, []
+
+    def start(self, name, total) -> None:
+        pass
+
+    def info(self, message) -> None:
+        pass
+
+    def advance(self, name, n=1) -> None:
+        if n and not self.pids:
+            pid, = self.made[0].executor._processes
+            self.act(pid)
+            self.pids.append(pid)
+
+
 @pytest.mark.slow
 def test_a_stuck_embedded_worker_is_left_out_of_the_round_and_restarted(monkeypatch, small_datasets, tmp_path):
     """SIGSTOP the worker of the first client group after round 1 (event-driven, as the SIGKILL test below): it
@@ -314,15 +349,8 @@ def test_a_stuck_embedded_worker_is_left_out_of_the_round_and_restarted(monkeypa
     from fdrl.federation import inprocess
     from fdrl.pipeline import prepare_run_dir
 
-    made: list[inprocess.WorkerGroup] = []
-    real_init = inprocess.WorkerGroup.__init__
-
-    def record(self, *args, **kwargs):
-        real_init(self, *args, **kwargs)
-        made.append(self)
-
-    monkeypatch.setattr(inprocess.WorkerGroup, "__init__", record)
-    stopped: list[int] = []
+    progress = AfterFirstRound(record_worker_groups(monkeypatch), lambda pid: os.kill(pid, signal.SIGSTOP))
+    stopped = progress.pids
     real_result = inprocess._group_result
 
     def patient(group, future, deadline, before, timeout_s):
@@ -331,26 +359,12 @@ def test_a_stuck_embedded_worker_is_left_out_of_the_round_and_restarted(monkeypa
         return real_result(group, future, deadline, before, timeout_s)
 
     monkeypatch.setattr(inprocess, "_group_result", patient)
-
-    class StopAfterFirstRound:
-        def start(self, name, total) -> None:
-            pass
-
-        def info(self, message) -> None:
-            pass
-
-        def advance(self, name, n=1) -> None:
-            if n and not stopped:
-                pid, = made[0].executor._processes  # the group's one worker process
-                os.kill(pid, signal.SIGSTOP)
-                stopped.append(pid)
-
     config = load_config("smoke", [f"run.tasks={','.join(TASKS)}", "run.torch_threads=1", "federation.rounds=3",
                                    "representation.local_epochs=2", "federation.embedded_workers=2",
                                    "federation.client_timeout_s=2"])
     layout = prepare_run_dir(config, run_dir(small_datasets, tmp_path / "run"))
     try:
-        inprocess.run_embedded(config, layout, "fdrl", "cpu", StopAfterFirstRound())
+        inprocess.run_embedded(config, layout, "fdrl", "cpu", progress)
     finally:
         for pid in stopped:
             if alive(pid):  # (the test failed before the engine killed it: never leave a stopped process behind)
@@ -373,14 +387,7 @@ def test_a_sigkilled_embedded_worker_is_left_out_of_one_round_and_restarted(monk
     from fdrl.federation import inprocess
     from fdrl.pipeline import prepare_run_dir
 
-    made: list[inprocess.WorkerGroup] = []
-    real_init = inprocess.WorkerGroup.__init__
-
-    def record(self, *args, **kwargs):
-        real_init(self, *args, **kwargs)
-        made.append(self)
-
-    monkeypatch.setattr(inprocess.WorkerGroup, "__init__", record)
+    made = record_worker_groups(monkeypatch)
     restarted: list[list[str]] = []
     real_restart = inprocess.WorkerGroup.restart
 
@@ -389,29 +396,21 @@ def test_a_sigkilled_embedded_worker_is_left_out_of_one_round_and_restarted(monk
         real_restart(self, states)
 
     monkeypatch.setattr(inprocess.WorkerGroup, "restart", restart)
-    killed: list[int] = []
 
-    class KillAfterFirstRound:
-        def start(self, name, total) -> None:
-            pass
+    def kill(pid: int) -> None:
+        os.kill(pid, signal.SIGKILL)
+        deadline = time.monotonic() + 60
+        while alive(pid):
+            assert time.monotonic() < deadline, f"worker {pid} survived SIGKILL"
+            time.sleep(0.01)
 
-        def info(self, message) -> None:
-            pass
-
-        def advance(self, name, n=1) -> None:
-            if n and not killed:
-                pid, = made[0].executor._processes  # the group's one worker process
-                os.kill(pid, signal.SIGKILL)
-                deadline = time.monotonic() + 60
-                while alive(pid):
-                    assert time.monotonic() < deadline, f"worker {pid} survived SIGKILL"
-                    time.sleep(0.01)
-                killed.append(pid)
+    progress = AfterFirstRound(made, kill)
+    killed = progress.pids
 
     config = load_config("smoke", [f"run.tasks={','.join(TASKS)}", "run.torch_threads=1", "federation.rounds=3",
                                    "federation.embedded_workers=2"])
     layout = prepare_run_dir(config, run_dir(small_datasets, tmp_path / "run"))
-    inprocess.run_embedded(config, layout, "fdrl", "cpu", KillAfterFirstRound())
+    inprocess.run_embedded(config, layout, "fdrl", "cpu", progress)
     assert len(made) == 2 and [m.client for m in made[0].members] == [TASKS[0]] and killed
     logs = [read_json(layout.rounds("fdrl") / f"round_{r:04d}.json") for r in (1, 2, 3)]
     assert [log["participants"] for log in logs] == [TASKS, [TASKS[1]], TASKS]
