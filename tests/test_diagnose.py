@@ -190,7 +190,7 @@ def tiny_run(tmp_path_factory):
     layout = pipeline.prepare_run_dir(config, out)
     pipeline.collect(config, layout)
     for method in ("fdrl", "centralized"):
-        pipeline.pretrain(config, layout, method)
+        pipeline.pretrain_stage(config, layout, method)
     return config, layout
 
 

@@ -16,12 +16,12 @@ import numpy as np
 import pytest
 
 from fdrl.config import load_config
-from fdrl.federation.stage import pretrain
+from fdrl.federation.stage import pretrain_encoders
 from fdrl.io import load_tensors
 from fdrl.pipeline import prepare_run_dir
 
 from .conftest import REPO
-from .flower_processes import free_port, stop_all, wait_for_port
+from .flower_processes import reserve_port, stop_all, wait_for_port
 
 TASKS = ["reach-v3", "drawer-close-v3"]
 BIN = Path(sys.executable).parent
@@ -38,7 +38,7 @@ def test_loopback_superlink_and_two_supernodes(small_datasets, tmp_path):
         shutil.copytree(data_layout.dataset(task), directory / "data" / task)
         client_dirs.append(directory)
 
-    link, node_ports = free_port(), [free_port(), free_port()]
+    link, node_ports = reserve_port(), [reserve_port(), reserve_port()]
     home = tmp_path / "flwr"
     home.mkdir()
     (home / "config.toml").write_text(
@@ -81,7 +81,7 @@ def test_loopback_superlink_and_two_supernodes(small_datasets, tmp_path):
     reference = prepare_run_dir(config, tmp_path / "embedded")
     for task in TASKS:
         shutil.copytree(data_layout.dataset(task), reference.dataset(task))
-    assert pretrain(config, reference, "fdrl")
+    assert pretrain_encoders(config, reference, "fdrl")
     assert (server.rounds("fdrl") / "round_0001.json").read_bytes() == \
         (reference.rounds("fdrl") / "round_0001.json").read_bytes()
     for directory, task in zip(client_dirs, TASKS, strict=True):

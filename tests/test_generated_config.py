@@ -5,7 +5,7 @@ outside each bound, NaN, +-inf, integers beyond 64 bits, negative zero, empty an
 of the wrong length or element type, near-misses of its choices, and values of another key's type. Each case is
 either refused before any stage starts (exit 2, one ``error:`` line naming the key and the fix, no file written) or
 accepted: then the value in force is of the key's type, finite, within its range and choices, survives the
-run directory's ``config.toml`` unchanged, and ``fdrl.pipeline.validate_run`` (what a run does before its first
+run directory's ``config.toml`` unchanged, and ``fdrl.preflight.validate_run`` (what a run does before its first
 stage) passes. ``test_accepted_values_run`` (``make fuzz`` only: it runs stages) runs accepted cases at smoke size.
 """
 
@@ -22,7 +22,7 @@ from hypothesis import strategies as st
 from fdrl.cli import main
 from fdrl.config import INT64_MAX, KeySpec, key_specs, load_config, to_toml
 from fdrl.errors import FdrlError
-from fdrl.pipeline import validate_run
+from fdrl.preflight import validate_run
 from tests.generated import FUZZ_RUNS, TINY, assert_refusal, examples, toml_literal
 
 SPECS = key_specs()

@@ -23,7 +23,7 @@ from fdrl.data import Transitions
 from fdrl.diagnose import metrics, verdicts
 from fdrl.diagnose.loading import Embeddings, held_out, load_embeddings
 from fdrl.errors import DataError
-from fdrl.evaluation.metrics import effective_clients
+from fdrl.evaluation.metrics import effective_clients_per_round
 from fdrl.evaluation.results import Rounds, load_rounds
 from fdrl.io import read_json
 from fdrl.layout import RunLayout
@@ -160,7 +160,7 @@ def _client_row(config: Config, ctx: _SeedContext, task: str, pair: Embeddings,
 def _seed_row(config: Config, method: str, rounds: Rounds, differences: list[dict]) -> tuple[dict, list]:
     """One (method, seed)'s client-encoder comparison and effective clients, and their verdicts."""
     n_clients = len(rounds.clients) if rounds.clients else len(differences)
-    eff = effective_clients(rounds.weights) if rounds.weights is not None else np.array([math.nan])
+    eff = effective_clients_per_round(rounds.weights) if rounds.weights is not None else np.array([math.nan])
     distance = max((d["relative_distance"] for d in differences), default=math.nan)
     row = {"clients": n_clients, "rounds": len(rounds.rounds), "encoders": len(differences),
            "encoders_identical": max(int(d["identical"]) for d in differences) + 1,  # the largest identical group

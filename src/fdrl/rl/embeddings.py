@@ -10,16 +10,13 @@ per task): their weights are stacked like every other network here. This module 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
 
 import torch
 
+from fdrl.data import Transitions
 from fdrl.errors import ConfigError
 from fdrl.representation.model import StackedRepresentation
 from fdrl.representation.model import load_representation as load_frozen
-
-if TYPE_CHECKING:
-    from fdrl.data import Transitions
 
 __all__ = ["EMBEDDING_STD_FLOOR", "StackedRepresentation", "load_frozen", "standardise_embeddings"]
 
