@@ -117,3 +117,27 @@ def test_bad_input_is_a_one_line_error():
         permutation_test(np.zeros((3, 4)), np.zeros((3, 5)))
     with pytest.raises(DataError, match="unknown test statistic"):
         permutation_test(np.zeros((3, 4)), np.zeros((3, 4)), "median")
+
+
+def test_power_model_by_hand():
+    from fdrl.evaluation.power import PowerPoint, detectable_change, power_at, power_at_change, seed_model, simulate_arm
+
+    success = np.array([[40.0, 50.0, 50.0, 40.0], [60.0, 70.0, 70.0, 60.0]])
+    model = seed_model(success, "x", window=1.0, smooth=1)
+    assert model.mean.tolist() == pytest.approx([0.5, 0.6, 0.6, 0.5])
+    np.testing.assert_allclose(model.deviations, [[-0.1] * 4, [0.1] * 4])
+    assert model.measured_mean_seed_std == pytest.approx(10.0)
+    rng = np.random.default_rng(0)
+    # no seed variation (r = 0) and 1000 episodes: every seed is the mean curve up to binomial noise (sd <= 1.6)
+    flat = simulate_arm(model, 0.0, 50, 1000, rng)
+    assert np.abs(flat.mean(axis=0) - [50, 60, 60, 50]).max() < 1.5
+    # r = 1: a Gaussian with the seeds' sample covariance, 0.1 (g2 - g1): sd sqrt(0.02) = 14.1 points (the measured
+    # ddof=0 std of two seeds, 10, is its biased estimate), plus binomial variance p(1 - p) / 1000 (~2.4 points^2)
+    same = simulate_arm(model, 1.0, 4000, 1000, rng)
+    assert same.std(axis=0).mean() == pytest.approx(np.sqrt(200 + 2.4), rel=0.03)
+    assert simulate_arm(model, 0.5, 4000, 1000, rng).std(axis=0).mean() == pytest.approx(np.sqrt(50 + 2.4), rel=0.03)
+    points = [PowerPoint(0.9, -10.0, 0.2, 100), PowerPoint(0.5, -40.0, 0.6, 100), PowerPoint(0.2, -70.0, 1.0, 100)]
+    assert detectable_change(points) == pytest.approx(-55.0)  # halfway from 0.6 to 1.0 power
+    assert power_at_change(points, -25.0) == pytest.approx(0.4) and math.isnan(power_at_change(points, -90.0))
+    null = power_at(model, 1.0, 5, 10, simulations=60, permutations=99)
+    assert null.power <= 0.05 + 3 * math.sqrt(0.05 * 0.95 / 60)  # the test's level, not power
