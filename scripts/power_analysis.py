@@ -100,7 +100,7 @@ def document(results: Path, simulations: int, permutations: int) -> str:
         "",
         "Smallest reachable p-value: " + ", ".join(
             f"{n} + {n} seeds {smallest_p_value(n, n, permutations):.3g}" for n in (3, *SEEDS))
-        + f" (3 + 3 = 20 splits: no test at 3 seeds can reject at 0.05, so its power is 0).",
+        + " (3 + 3 = 20 splits: no test at 3 seeds can reject at 0.05, so its power is 0).",
         "",
         "## Smallest detectable change in mean seed std (80% power, alpha 0.05)",
         "",
@@ -169,7 +169,7 @@ def document(results: Path, simulations: int, permutations: int) -> str:
     minutes = {n: n * 200_000 * rates["train_wall_ms"] / 6e4 for n in (1, 2, 3)}
     lines += ["", "One train chunk at the measured wall rate: " + ", ".join(
         f"{n} seed(s) x 200k {m:.0f} min" for n, m in minutes.items())
-        + f"; x 100k: half. Chunks of about 90 minutes: 1 seed at 200k, 3 seeds at 100k (`study.seeds_per_chunk`).",
+        + "; x 100k: half. Chunks of about 90 minutes: 1 seed at 200k, 3 seeds at 100k (`study.seeds_per_chunk`).",
         ""]
     return "\n".join(lines)
 

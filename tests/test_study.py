@@ -7,6 +7,7 @@ made); after a change to ``fdrl.evaluation.study_report`` regenerate its README 
 
 from __future__ import annotations
 
+import re
 import shutil
 import subprocess
 
@@ -230,3 +231,149 @@ def test_local_train_chunk_collects_its_task_dataset_and_equals_a_run_directory(
     exported = results / "rl" / "local" / "drawer-close-v3" / "seed0" / "results.csv"
     assert exported.read_text() == (plain.rl("local", "drawer-close-v3", 0) / "results.csv").read_text()
     assert len(exported.read_text().splitlines()) == 1 + 2  # header + the evaluations at 100 and 200 steps
+
+
+ARMS_STUDY = """# a study with arms (tests/test_study.py)
+[run]
+tasks = ["reach-v3", "drawer-close-v3"]
+episode_steps = 50
+torch_threads = 1
+
+[collect]
+random_episodes = 2
+expert_episodes = 2
+
+[representation]
+latent_dim = 2
+encoder_hidden = [4]
+dynamics_hidden = [4]
+local_epochs = 1
+fingerprint_batches = 2
+compile = "off"
+batch_size = 32
+fingerprint_batch_size = 16
+
+[federation]
+rounds = 2
+embedded_workers = 1
+
+[rl]
+tasks = ["reach-v3"]
+total_steps = 200
+learning_starts = 50
+eval_every = 100
+eval_episodes = 1
+seeds = 2
+checkpoint_every = 200
+batch_size = 32
+hidden = [16, 16]
+
+[study]
+seeds_per_chunk = SPLIT
+alpha = 0.05
+permutations = 99
+power = "none at this size"
+
+[[study.arms]]
+name = "raw-paper"
+method = "raw"
+preset = "paper"
+role = "TD3 as written"
+
+[[study.arms]]
+name = "raw-noisy"
+method = "raw"
+set = { "rl.exploration_noise" = 0.5 }
+
+[[study.arms]]
+name = "fedavg-mix"
+method = "fedavg"
+set = { "federation.global_mix" = 0.5 }
+
+[[study.questions]]
+title = "Does more exploration noise matter?"
+arm = "raw-noisy"
+against = ["raw-paper"]
+"""
+
+
+def arms_study(tmp_path, split: int = 0, text: str = ARMS_STUDY):
+    from fdrl.study_arms import load_study
+
+    path = tmp_path / "arms.toml"
+    path.write_text(text.replace("SPLIT", str(split)))
+    return path, load_study(file=path)
+
+
+def test_a_study_of_arms_plans_chunks_per_arm_and_resolves_each_arms_config(tmp_path):
+    from fdrl.study_arms import arm_config
+
+    _, study = arms_study(tmp_path)
+    assert [c.id for c in plan(study)] == ["pretrain/fedavg-mix", "train/raw-paper/reach-v3",
+                                           "train/raw-noisy/reach-v3", "train/fedavg-mix/reach-v3"]
+    assert study.config.run.methods == ["raw", "fedavg"]
+    paper, noisy = arm_config(study, study.arm("raw-paper")), arm_config(study, study.arm("raw-noisy"))
+    # the preset, then the shared sections, then the arm's keys
+    assert paper.rl.actor_preactivation_penalty == 0.0 and noisy.rl.actor_preactivation_penalty == 0.1
+    assert (paper.rl.total_steps, paper.run.episode_steps) == (200, 50)
+    assert paper.run.tasks == ["reach-v3", "drawer-close-v3"]
+    assert (noisy.rl.exploration_noise, paper.rl.exploration_noise) == (0.5, 0.2)
+    chunk = plan(study)[3]
+    assert chunk.depends == ("pretrain/fedavg-mix",) and chunk.method == "fedavg"
+    cfg = chunk_config(study, chunk)
+    assert cfg.federation.global_mix == 0.5 and cfg.run.methods == ["fedavg"] and cfg.rl.tasks == ["reach-v3"]
+
+    # split seeds: one chunk per seed; running one needs the RL stage's first-seed key
+    _, split = arms_study(tmp_path, split=1)
+    ids = [c.id for c in plan(split)]
+    assert ids[1:3] == ["train/raw-paper/reach-v3/seed0", "train/raw-paper/reach-v3/seed1"] and len(ids) == 7
+    assert plan(split)[2].overrides() == {"run.methods": ["raw"], "rl.tasks": ["reach-v3"], "rl.first_seed": 1,
+                                          "rl.seeds": 1}
+    with pytest.raises(ConfigError, match="needs the config key rl.first_seed"):
+        chunk_config(split, plan(split)[2])
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    (('against = ["raw-paper"]', 'against = ["raw-pape"]'), "names arm 'raw-pape', which the study does not have"),
+    (('name = "raw-noisy"', 'name = "raw-paper"'), "two arms are named alike"),
+    (('set = { "rl.exploration_noise" = 0.5 }', 'set = { "rl.seeds" = 5 }'), "changes rl.seeds, which every arm"),
+    (('method = "fedavg"', 'method = "fedavgg"'), "did you mean fedavg"),
+    (('name = "raw-noisy"', 'name = "Raw Noisy"'), "must be lower-case"),
+    (('seeds_per_chunk = SPLIT', 'seeds_per_chunks = SPLIT'), "unknown key(s) seeds_per_chunks"),
+])
+def test_bad_study_files_are_one_line_errors(tmp_path, change, message):
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        arms_study(tmp_path, text=ARMS_STUDY.replace(*change))
+
+
+def test_an_arms_study_runs_exports_under_the_arm_names_and_answers_its_question(tmp_path, capsys):
+    path, study = arms_study(tmp_path)
+    results = tmp_path / "results"
+    outcomes = run_study(study, tmp_path / "work", results)
+    assert [o.ran for o in outcomes] == [True] * 4
+    names = {p.relative_to(results).as_posix() for p in results.rglob("*") if p.is_file()}
+    for arm in ("raw-paper", "raw-noisy", "fedavg-mix"):
+        assert {f"rl/{arm}/reach-v3/seed0/results.csv", f"rl/{arm}/reach-v3/seed1/results.csv"} <= names
+    assert "pretrain/fedavg-mix/seed1/encoders/reach-v3.safetensors" in names and "study.toml" in names
+    assert not [n for n in names if n.startswith(("rl/raw/", "rl/fedavg/", "pretrain/fedavg/"))]
+    manifest = read_json(manifest_path(results, plan(study)[3]))
+    assert manifest["arm"] == "fedavg-mix" and "rl/fedavg-mix/reach-v3/seed0/results.csv" in manifest["files"]
+    # the chunk's own run directory keeps the method's names; its config is the arm's
+    assert load_config(file=chunk_config_path(results, plan(study)[2])).rl.exploration_noise == 0.5
+
+    readme = (results / "README.md").read_text()
+    assert "| `train/fedavg-mix/reach-v3` | committed |" in readme and "# Study results" in readme
+    assert "### Does more exploration noise matter?" in readme and "| reach-v3 | `raw-noisy` / `raw-paper` | 2 / 2 |" \
+        in readme
+    assert "cannot answer at 0.05 (smallest reachable p 0.33)" in readme  # 2 + 2 seeds: 6 splits
+    assert "### Arm `raw-paper` (raw, preset paper)" in readme and "Power (fixed before the run): none" in readme
+    assert study_readme(results) == readme  # the same files give the same bytes
+    # the same study continues (nothing left); another study file is refused on this tree
+    assert [o.ran for o in run_study(study, tmp_path / "work2", results)] == [False] * 4
+    _, other = arms_study(tmp_path, text=ARMS_STUDY.replace("0.5 }", "0.4 }"))
+    with pytest.raises(ConfigError, match="holds another study"):
+        run_study(other, tmp_path / "work", results)
+    capsys.readouterr()
+    assert main(["study", "--config", str(path), "--out", str(tmp_path / "work"), "--results", str(results),
+                 "--list"]) == 0
+    assert "train/raw-noisy/reach-v3" in capsys.readouterr().out

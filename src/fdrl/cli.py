@@ -258,15 +258,15 @@ def _study(args: argparse.Namespace, console) -> int:
     from rich.table import Table
 
     from fdrl import study
-    from fdrl.config import load_config
     from fdrl.errors import ConfigError
+    from fdrl.study_arms import load_study
 
     if args.preset is None and (args.out is None or args.results is None):
         raise ConfigError("fdrl study needs --preset (e.g. table2), or --out and --results with --config")
     name = args.preset or "study"
     out = args.out or Path("runs") / name
     results = args.results or Path("results") / name
-    config = load_config(args.preset, list(args.overrides), file=args.config)
+    config = load_study(args.preset, list(args.overrides), file=args.config)  # a config, or a study with arms
     chunks = study.select(study.plan(config), args.only)
     if args.list:
         table = Table(title=f"study {name}: {results}", title_justify="left")
@@ -278,7 +278,7 @@ def _study(args: argparse.Namespace, console) -> int:
             table.add_row(chunk.id, status, progress or "-", ", ".join(chunk.depends) or "-")
         console.print(table)
         return 0
-    _set_threads(config.run.torch_threads)
+    _set_threads(config.config.run.torch_threads)
 
     def committed(chunk) -> None:
         if args.commit:

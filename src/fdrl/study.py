@@ -1,21 +1,29 @@
 """A study in chunks: each chunk short enough to finish between failures of the machine, each in its own run
 directory, each exported into a committed results tree as soon as it finishes (issue 13, Table 2).
 
+A study is a set of arms (``fdrl.study_arms``): an arm is a method with its own settings (a preset and keys);
+a config without a ``[study]`` table has one arm per ``run.methods`` entry, named after the method (Table 2).
 Chunks (``plan``), in the order a study runs them:
 
-- ``pretrain/<method>``: every pretraining seed of fdrl, fedavg or centralized (one batched job);
-- ``train/<method>/<task>``: the ``rl.seeds`` agents of one method on one downstream task (``rl.tasks``),
-  raw and local first per task (they need nothing), then the pretrained methods, which need their
-  ``pretrain/<method>`` chunk committed first.
+- ``pretrain/<arm>``: every pretraining seed of an arm whose method is fdrl, fedavg or centralized (one
+  batched job);
+- ``train/<arm>/<task>``: the ``rl.seeds`` agents of one arm on one downstream task (``rl.tasks``), the arms
+  that need nothing (raw, local, sale) first per task, then the pretrained arms, which need their
+  ``pretrain/<arm>`` chunk committed first. With ``study.seeds_per_chunk = k`` an arm's seeds are split over
+  chunks ``train/<arm>/<task>/seeds<a>-<b>`` of k seeds (``seed<a>`` for one), so that a chunk ends in about
+  90 minutes (the config header says the rate behind k); a split chunk runs ``rl.seeds = b - a + 1`` agents
+  from ``FIRST_SEED_KEY = a``.
 
 ```
-OUT/chunks/<chunk-id>/       the chunk's run directory: the study config with run.methods = [method] (and
+OUT/chunks/<chunk-id>/       the chunk's run directory: the arm's config with run.methods = [method] (and
                              rl.tasks = [task]); everything a resume needs lives here (datasets, state.npz,
-                             checkpoints with buffers, Flower client files) and is never exported
+                             checkpoints with buffers, Flower client files) and is never exported; inside
+                             it the arm's files sit under its method's name (pretrain/<method>, rl/<method>)
 RESULTS/                     committed, laid out as a run directory (fdrl.evaluation reads it):
-  config.toml                the study config
-  pretrain/<m>/seed<k>/      rounds/round_XXXX.json, encoders/<task>.safetensors, final_fit.json
-  rl/<m>/<task>/seed<k>/     results.csv
+  config.toml                the study config (with arms: the protocol they share)
+  study.toml                 with arms: the study file's bytes (its arms and questions)
+  pretrain/<arm>/seed<k>/    rounds/round_XXXX.json, encoders/<task>.safetensors, final_fit.json
+  rl/<arm>/<task>/seed<k>/   results.csv
   chunks/<chunk-id>.json     the chunk's manifest, written last: a chunk is committed when it exists
   README.md, figures/        regenerated from the files above (``fdrl.evaluation.study_report``)
   explanations.md            written by people; the README includes it, nothing here writes it
@@ -37,7 +45,6 @@ pretraining is not committed yet is skipped, to be run by a later invocation.
 
 from __future__ import annotations
 
-import copy
 import datetime
 import difflib
 import fnmatch
@@ -56,6 +63,7 @@ from fdrl.federation.seeds import pretrain_seeds
 from fdrl.io import atomic_path, exclusive_lock, read_json, write_json
 from fdrl.layout import RunLayout
 from fdrl.progress import NULL_PROGRESS, Progress
+from fdrl.study_arms import STUDY_FILE, Study, arm_config, as_study, study_sha256
 from fdrl.workers import cpu_seconds, machine
 
 REPO = Path(__file__).resolve().parents[2]
@@ -65,12 +73,26 @@ PRETRAIN_EXPORTS = ("seed*/rounds/round_*.json", "seed*/encoders/*.safetensors",
 """What a pretrain chunk exports, under ``pretrain/<method>/``: never state.npz, clients/ or datasets."""
 
 
+FIRST_SEED_KEY = "rl.first_seed"
+"""The key a split train chunk sets to its first RL seed index (agents ``first_seed .. first_seed + rl.seeds - 1``,
+each with the seeds and encoders of that global index). Not in this version's config: a study that splits seeds
+(``study.seeds_per_chunk``) runs once the RL stage has it."""
+
+
 @dataclass(frozen=True)
 class Chunk:
-    """One unit of a study: a method's pretraining, or one method's agents on one task."""
+    """One unit of a study: an arm's pretraining, or one arm's agents (all its seeds, or ``seeds``) on one task."""
 
     method: str
     task: str | None = None
+    arm: str = ""
+    """the arm's name; empty = the method's own (a study without arms)."""
+    seeds: tuple[int, int] | None = None
+    """the RL seed indices ``[first, stop)`` of a split train chunk; None = all of ``rl.seeds``."""
+
+    @property
+    def name(self) -> str:
+        return self.arm or self.method
 
     @property
     def kind(self) -> str:
@@ -78,42 +100,75 @@ class Chunk:
 
     @property
     def id(self) -> str:
-        return f"pretrain/{self.method}" if self.task is None else f"train/{self.method}/{self.task}"
+        if self.task is None:
+            return f"pretrain/{self.name}"
+        if self.seeds is None:
+            return f"train/{self.name}/{self.task}"
+        first, stop = self.seeds
+        part = f"seed{first}" if stop - first == 1 else f"seeds{first}-{stop - 1}"
+        return f"train/{self.name}/{self.task}/{part}"
 
     @property
     def depends(self) -> tuple[str, ...]:
-        """Chunks that must be committed first: a pretrained method's train chunk needs its pretraining."""
-        return (f"pretrain/{self.method}",) if self.task is not None and self.method in PRETRAIN_METHODS else ()
+        """Chunks that must be committed first: a pretrained arm's train chunk needs its pretraining."""
+        return (f"pretrain/{self.name}",) if self.task is not None and self.method in PRETRAIN_METHODS else ()
 
-    def overrides(self) -> dict[str, list[str]]:
-        """The config keys this chunk changes in the study config."""
-        keys = {"run.methods": [self.method]}
+    def overrides(self) -> dict[str, list[str] | int]:
+        """The config keys this chunk changes in its arm's config."""
+        keys: dict[str, list[str] | int] = {"run.methods": [self.method]}
         if self.task is not None:
             keys["rl.tasks"] = [self.task]
+        if self.seeds is not None:
+            keys[FIRST_SEED_KEY] = self.seeds[0]
+            keys["rl.seeds"] = self.seeds[1] - self.seeds[0]
         return keys
 
 
-def plan(config: Config) -> list[Chunk]:
-    """Every chunk of the study ``config``, in the order they run."""
-    chunks = [Chunk(m) for m in config.run.methods if m in PRETRAIN_METHODS]
-    free = [m for m in config.run.methods if m not in PRETRAIN_METHODS]  # raw, local: nothing to wait for
-    pretrained = [m for m in config.run.methods if m in PRETRAIN_METHODS]
-    for task in downstream_tasks(config):
-        chunks += [Chunk(m, task) for m in free + pretrained]
+def seed_ranges(seeds: int, per_chunk: int) -> list[tuple[int, int] | None]:
+    """The seed ranges of one arm's train chunks on one task: ``[None]`` (one chunk, every seed) unless
+    ``per_chunk`` splits them into ``[first, stop)`` ranges of ``per_chunk`` seeds (the last one shorter)."""
+    if per_chunk <= 0 or per_chunk >= seeds:
+        return [None]
+    return [(first, min(first + per_chunk, seeds)) for first in range(0, seeds, per_chunk)]
+
+
+def plan(config: Config | Study) -> list[Chunk]:
+    """Every chunk of the study ``config`` (a config: one arm per method), in the order they run."""
+    study = as_study(config)
+    arm_of = {a.name: a for a in study.arms}
+
+    def chunk(arm, task=None, seeds=None) -> Chunk:
+        return Chunk(arm.method, task, arm.name if study.has_arms else "", seeds)
+
+    pretrained = [a for a in study.arms if a.method in PRETRAIN_METHODS]
+    free = [a for a in study.arms if a.method not in PRETRAIN_METHODS]  # raw, local, sale: nothing to wait for
+    chunks = [chunk(a) for a in pretrained]
+    ranges = seed_ranges(study.config.rl.seeds, study.seeds_per_chunk)
+    for task in downstream_tasks(study.config):
+        chunks += [chunk(arm_of[a.name], task, r) for a in free + pretrained for r in ranges]
     return chunks
 
 
-def chunk_config(config: Config, chunk: Chunk) -> Config:
-    """The study config with the chunk's overrides (``run.methods = [method]``, ``rl.tasks = [task]``)."""
-    out = copy.deepcopy(config)
+def chunk_config(config: Config | Study, chunk: Chunk) -> Config:
+    """The chunk's arm's config with the chunk's overrides (``run.methods = [method]``, ``rl.tasks = [task]``, and
+    a split chunk's seeds)."""
+    study = as_study(config)
+    out = arm_config(study, study.arm(chunk.name))
     for key, value in chunk.overrides().items():
-        set_value(out, key, value)
+        try:
+            set_value(out, key, value)
+        except ConfigError:
+            if key != FIRST_SEED_KEY:
+                raise
+            raise ConfigError(f"chunk {chunk.id} splits the seeds (study.seeds_per_chunk), which needs the config "
+                              f"key {FIRST_SEED_KEY}; this version has none: set study.seeds_per_chunk = 0") from None
     return out
 
 
-def config_sha256(config: Config) -> str:
-    """The hash of a resolved config (of its ``config.toml`` text)."""
-    return hashlib.sha256(to_toml(config).encode()).hexdigest()
+def config_sha256(config: Config | Study) -> str:
+    """The hash of a resolved config (of its ``config.toml`` text; a study with arms: and of its study file)."""
+    study = as_study(config)
+    return study_sha256(to_toml(study.config).encode(), study.text)
 
 
 def chunk_config_path(results: Path, chunk: Chunk) -> Path:
@@ -121,7 +176,7 @@ def chunk_config_path(results: Path, chunk: Chunk) -> Path:
     return Path(results) / "chunks" / f"{chunk.id}.toml"
 
 
-def protocol_differences(study: Config, chunk: Chunk, ran_with: Config) -> list[str]:
+def protocol_differences(study: Config | Study, chunk: Chunk, ran_with: Config) -> list[str]:
     """The ``effect = result`` keys on which ``ran_with`` (a chunk's resolved config) differs from the study config
     with the chunk's overrides: empty when the chunk ran the study's protocol, whatever execution, rounding or
     report keys it had (e.g. keys that a later version added with their defaults). Both are read by this version."""
@@ -160,7 +215,7 @@ def chunk_status(out: Path, results: Path, chunk: Chunk) -> str:
     return "to run"
 
 
-def chunk_progress(out: Path, config: Config, chunk: Chunk) -> str:
+def chunk_progress(out: Path, config: Config | Study, chunk: Chunk) -> str:
     """How far a started chunk's run directory got, for ``fdrl study --list``; "" if it has not started.
 
     Pretrain: the federated rounds logged by its slowest seed. Train: the TD3 step its slowest agent was last
@@ -169,6 +224,7 @@ def chunk_progress(out: Path, config: Config, chunk: Chunk) -> str:
     layout = RunLayout(chunk_dir(out, chunk))
     if not layout.config.is_file():
         return ""
+    config = chunk_config(config, chunk)
     if chunk.kind == "pretrain":
         rounds = min(len(list(layout.rounds(chunk.method, k).glob("round_*.json"))) for k in pretrain_seeds(config))
         return f"round {rounds} of {config.federation.rounds}"
@@ -177,7 +233,7 @@ def chunk_progress(out: Path, config: Config, chunk: Chunk) -> str:
     from fdrl.rl.train import checkpoint_state
 
     evaluated = []
-    for seed in range(config.rl.seeds):
+    for seed in _seed_indices(config, chunk):
         path = layout.rl(chunk.method, chunk.task, seed) / "results.csv"
         rows = read_results_csv(path) if path.is_file() else []
         evaluated.append(rows[-1]["step"] if rows else 0)
@@ -232,10 +288,16 @@ class ChunkRun:
     manifest: Path | None = None
 
 
-def copy_pretraining(results: RunLayout, layout: RunLayout, method: str) -> int:
-    """Copy ``method``'s committed pretraining outputs (encoders, round logs, final fit) into a train chunk's
-    run directory; files already there are kept. Returns how many files were copied."""
-    source = results.pretrain_method(method)
+def _seed_indices(config: Config, chunk: Chunk) -> range:
+    """The RL seed indices a train chunk trains (its split range, or every seed of ``config``)."""
+    return range(*chunk.seeds) if chunk.seeds is not None else range(config.rl.seeds)
+
+
+def copy_pretraining(results: RunLayout, layout: RunLayout, method: str, arm: str = "") -> int:
+    """Copy the committed pretraining outputs (encoders, round logs, final fit) of ``arm`` (default: the method's
+    own) into a train chunk's run directory, under ``method``; files already there are kept. Returns how many
+    files were copied."""
+    source = results.pretrain_method(arm or method)
     copied = 0
     for pattern in PRETRAIN_EXPORTS:
         for path in sorted(source.glob(pattern)):
@@ -251,9 +313,16 @@ def _copy(source: Path, target: Path) -> None:
         shutil.copyfile(source, tmp)
 
 
+def _results_path(rel: Path, chunk: Chunk) -> Path:
+    """Where a chunk's file (relative to its run directory: ``pretrain/<method>/...``, ``rl/<method>/...``) goes in
+    RESULTS: under the arm's name (the same path in a study without arms)."""
+    parts = rel.parts
+    return Path(parts[0], chunk.name, *parts[2:]) if parts[1] == chunk.method else rel
+
+
 def _exports(config: Config, layout: RunLayout, chunk: Chunk) -> list[Path]:
-    """The files of a finished chunk that go into RESULTS (relative to the run directory); a missing one is a
-    ``DataError``: the chunk is not complete."""
+    """The files of a finished chunk that go into RESULTS (relative to the run directory; ``_results_path`` says
+    where); a missing one is a ``DataError``: the chunk is not complete."""
     root = layout.root
     if chunk.kind == "pretrain":
         base = layout.pretrain_method(chunk.method)
@@ -267,7 +336,7 @@ def _exports(config: Config, layout: RunLayout, chunk: Chunk) -> list[Path]:
                                 f"stage does not write pretraining seed {seed} (is per-seed pretraining in this "
                                 f"version?)")
     else:
-        files = [layout.rl(chunk.method, chunk.task, k) / "results.csv" for k in range(config.rl.seeds)]
+        files = [layout.rl(chunk.method, chunk.task, k) / "results.csv" for k in _seed_indices(config, chunk)]
         missing = [p for p in [*files, layout.stage_marker(f"train-{chunk.method}")] if not p.is_file()]
         if missing:
             raise DataError(f"chunk {chunk.id} finished without {missing[0].relative_to(root)}")
@@ -282,7 +351,7 @@ def run_chunk(config: Config, layout: RunLayout, chunk: Chunk, results: RunLayou
         pipeline.pretrain(config, layout, chunk.method, progress)
         return
     if chunk.method in PRETRAIN_METHODS:
-        copy_pretraining(results, layout, chunk.method)
+        copy_pretraining(results, layout, chunk.method, chunk.arm)
     from fdrl.rl.stage import make_agents, needs_offline_data
 
     if needs_offline_data(config, chunk.method):  # (local: its own task's dataset, the rows pretraining saw)
@@ -301,7 +370,7 @@ def export_chunk(config: Config, layout: RunLayout, chunk: Chunk, results: RunLa
     chunk is committed). Returns the manifest's path."""
     files = _exports(config, layout, chunk)
     for rel in files:
-        _copy(layout.root / rel, results.root / rel)
+        _copy(layout.root / rel, results.root / _results_path(rel, chunk))
     _copy(layout.config, chunk_config_path(results.root, chunk))  # what it ran with (the report compares it)
     timing_path = layout.root / "stages" / "timing.json"
     manifest = {
@@ -309,8 +378,10 @@ def export_chunk(config: Config, layout: RunLayout, chunk: Chunk, results: RunLa
         "depends": list(chunk.depends), "overrides": chunk.overrides(),
         "config_sha256": config_sha256(config), "study_config_sha256": study_sha256,
         "rl_seeds": config.rl.seeds, "pretrain_seeds": pretrain_seeds(config) if chunk.kind == "pretrain" else [],
-        "files": {rel.as_posix(): {"bytes": (layout.root / rel).stat().st_size, "sha256": _sha256(layout.root / rel)}
-                  for rel in files},
+        **({"arm": chunk.arm} if chunk.arm else {}),
+        **({"seeds": list(range(*chunk.seeds))} if chunk.seeds is not None else {}),
+        "files": {_results_path(rel, chunk).as_posix(): {"bytes": (layout.root / rel).stat().st_size,
+                                                         "sha256": _sha256(layout.root / rel)} for rel in files},
         "stage_timing_s": read_json(timing_path) if timing_path.is_file() else {},
         **provenance,
     }
@@ -327,7 +398,7 @@ def _attempts(layout: RunLayout) -> list[str]:
 # ----------------------------------------------------------------------------- the study
 
 
-def run_study(config: Config, out: Path, results: Path, only: Sequence[str] | None = None,
+def run_study(config: Config | Study, out: Path, results: Path, only: Sequence[str] | None = None,
               progress: Progress = NULL_PROGRESS, on_chunk: Callable[[ChunkRun], None] | None = None,
               after_export: Callable[[Chunk], None] | None = None) -> list[ChunkRun]:
     """Run the study's chunks that RESULTS does not hold yet (of those ``only`` selects), in plan order, exporting
@@ -336,16 +407,34 @@ def run_study(config: Config, out: Path, results: Path, only: Sequence[str] | No
     from fdrl.evaluation.study_report import write_study_readme
 
     out, results = Path(out), Path(results)
-    results_layout = pipeline.prepare_run_dir(config, results)  # the study config; refuses another study's tree
-    study_sha = config_sha256(config)
-    chunks = select(plan(config), only)
+    study = as_study(config)
+    results_layout = pipeline.prepare_run_dir(study.config, results)  # the study config; refuses another study's
+    _keep_study_file(study, results)
+    study_sha = config_sha256(study)
+    chunks = select(plan(study), only)
     outcomes = []
     for chunk in chunks:
-        outcome = _run_one(config, out, results_layout, chunk, study_sha, progress, write_study_readme, after_export)
+        outcome = _run_one(study, out, results_layout, chunk, study_sha, progress, write_study_readme, after_export)
         outcomes.append(outcome)
         if on_chunk is not None:
             on_chunk(outcome)
     return outcomes
+
+
+def _keep_study_file(study: Study, results: Path) -> None:
+    """Keep a study's file (its arms) as RESULTS/study.toml; a tree that holds another study's is refused."""
+    path = results / STUDY_FILE
+    if study.text is None:
+        if path.is_file():
+            raise ConfigError(f"{results} holds a study with arms ({STUDY_FILE}); run it with its study file, or "
+                              "choose another --results")
+        return
+    if path.is_file() and path.read_bytes() != study.text:
+        raise ConfigError(f"{results} holds another study ({STUDY_FILE} differs from the study file); rerun with "
+                          "the same file to continue it, or choose another --results")
+    if not path.is_file():
+        with atomic_path(path) as tmp:
+            tmp.write_bytes(study.text)
 
 
 def _run_one(config, out, results_layout, chunk, study_sha, progress, write_readme, after_export) -> ChunkRun:
