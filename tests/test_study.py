@@ -366,6 +366,7 @@ def test_an_arms_study_runs_exports_under_the_arm_names_and_answers_its_question
     assert "### Does more exploration noise matter?" in readme and "| reach-v3 | `raw-noisy` / `raw-paper` | 2 / 2 |" \
         in readme
     assert "cannot answer at 0.05 (smallest reachable p 0.33)" in readme  # 2 + 2 seeds: 6 splits
+    assert "### Every arm across tasks" in readme and "| `fedavg-mix` | 2 x 1 |" in readme
     assert "### Arm `raw-paper` (raw, preset paper)" in readme and "Power (fixed before the run): none" in readme
     assert study_readme(results) == readme  # the same files give the same bytes
     # the same study continues (nothing left); another study file is refused on this tree
@@ -377,3 +378,37 @@ def test_an_arms_study_runs_exports_under_the_arm_names_and_answers_its_question
     assert main(["study", "--config", str(path), "--out", str(tmp_path / "work"), "--results", str(results),
                  "--list"]) == 0
     assert "train/raw-noisy/reach-v3" in capsys.readouterr().out
+
+
+def test_a_placeholder_arm_refuses_to_load_until_filled_in(tmp_path):
+    text = ARMS_STUDY.replace('role = "TD3 as written"', 'role = "TD3 as written"\nplaceholder = true')
+    with pytest.raises(ConfigError, match="is a placeholder .*fill in its set"):
+        arms_study(tmp_path, text=text)
+
+
+@pytest.mark.parametrize("name", ["screening", "powered"])
+def test_the_protocol_configs_are_fixed_and_refuse_to_run_until_their_placeholders_are_filled(name):
+    import tomllib
+
+    from fdrl.study_arms import load_study
+
+    path = REPO / "configs" / f"{name}.toml"
+    text = path.read_text()
+    header = "\n".join(line for line in text.splitlines() if line.startswith("#"))
+    for part in ("Arms", "Tasks", "Budget", "Rule", "tie", "Smallest detectable effect", "Predicted cost",
+                 "episodes", "permutation test"):
+        assert part.lower() in header.lower(), part
+    spec = tomllib.loads(text)
+    arms = {a["name"]: a for a in spec["study"]["arms"]}
+    placeholders = [n for n, a in arms.items() if a.get("placeholder")]
+    if name == "screening":
+        assert spec["rl"]["tasks"] == ["drawer-close-v3", "reach-v3"]  # not Table 2's tasks
+        assert (spec["rl"]["total_steps"], spec["rl"]["seeds"], spec["rl"]["eval_episodes"]) == (100_000, 5, 20)
+        assert {"raw", "sale", "fdrl"} <= set(arms) and len(placeholders) == 3
+    else:
+        assert spec["rl"]["tasks"] == ["drawer-open-v3", "window-open-v3"] and spec["rl"]["seeds"] >= 10
+        assert spec["rl"]["eval_episodes"] >= 30 and spec["rl"]["eval_stop_at_success"] is True
+        assert {arms[n]["preset"] for n in ("fdrl-paper", "fedavg-paper", "raw-paper")} == {"paper"}
+        assert placeholders == ["fdrl-plus", "fedavg-plus"] and {"raw", "sale"} <= set(arms)
+    with pytest.raises(ConfigError, match="is a placeholder|method 'sale' has no training"):  # (sale: other branch)
+        load_study(name)

@@ -15,6 +15,7 @@ shares (tasks, steps, seeds, evaluation) and whose ``[study]`` table holds what 
     preset = "paper"           # optional: the arm starts from this preset instead of the defaults
     set = { "rl.actor_preactivation_penalty" = 0.0 }   # optional: the arm's own keys
     role = "the paper as written"
+    placeholder = false        # true: the lead fills in ``set`` before the study runs (it refuses to load until then)
 
     [[study.questions]]
     title = "Does F-DRL as written differ from FedAvg as written? (the paper's claim)"
@@ -134,10 +135,13 @@ def _arm(entry: Any, origin: str) -> Arm:
     if not isinstance(entry, dict) or "name" not in entry or "method" not in entry:
         raise ConfigError(f"{origin}: every [[study.arms]] needs name and method, e.g. name = \"raw\", "
                           f"method = \"raw\"")
-    unknown = set(entry) - {"name", "method", "preset", "set", "role"}
+    unknown = set(entry) - {"name", "method", "preset", "set", "role", "placeholder"}
     if unknown:
         raise ConfigError(f"{origin}: arm {entry['name']!r} has unknown field(s) {', '.join(sorted(unknown))}; "
-                          "an arm has name, method, preset, set and role")
+                          "an arm has name, method, preset, set, role and placeholder")
+    if entry.get("placeholder", False):
+        raise ConfigError(f"{origin}: arm {entry['name']!r} is a placeholder ({entry.get('role', '')}); fill in its "
+                          "set and delete `placeholder = true` before the study runs")
     name = str(entry["name"])
     if not ARM_NAME.match(name):
         raise ConfigError(f"{origin}: arm name {name!r} must be lower-case letters, digits, - and _ (it names "

@@ -243,6 +243,13 @@ def _question_lines(study: Study, curves: dict, tasks: list[str]) -> list[str]:
              "`fdrl.evaluation.study_questions` states the rule.", ""]
     if study.power:
         lines += [f"Power (fixed before the run): {study.power}", ""]
+    header, rows = study_questions.aggregate_rows(curves, [a.name for a in study.arms], tasks,
+                                                  rcfg.bootstrap_samples, seed)
+    if rows:
+        lines += ["### Every arm across tasks", "",
+                  "rliable's IQM of the per-seed AUCs over seeds and tasks (stratified bootstrap 95% CI) and the "
+                  "performance profile (the fraction of (seed, task) AUCs above each threshold); only tasks that "
+                  "every arm has enter.", "", tables.markdown_table((header, rows)), ""]
     for question in study.questions:
         answers = study_questions.question_answers(study, question, curves, tasks, rcfg.stability_window,
                                                    rcfg.std_ddof, rcfg.bootstrap_samples, seed)
