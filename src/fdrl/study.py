@@ -135,7 +135,6 @@ def seed_ranges(seeds: int, per_chunk: int) -> list[tuple[int, int] | None]:
 def plan(config: Config | Study) -> list[Chunk]:
     """Every chunk of the study ``config`` (a config: one arm per method), in the order they run."""
     study = as_study(config)
-    arm_of = {a.name: a for a in study.arms}
 
     def chunk(arm, task=None, seeds=None) -> Chunk:
         return Chunk(arm.method, task, arm.name if study.has_arms else "", seeds)
@@ -145,7 +144,7 @@ def plan(config: Config | Study) -> list[Chunk]:
     chunks = [chunk(a) for a in pretrained]
     ranges = seed_ranges(study.config.rl.seeds, study.seeds_per_chunk)
     for task in downstream_tasks(study.config):
-        chunks += [chunk(arm_of[a.name], task, r) for a in free + pretrained for r in ranges]
+        chunks += [chunk(a, task, r) for a in free + pretrained for r in ranges]
     return chunks
 
 
