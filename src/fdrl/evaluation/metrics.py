@@ -198,6 +198,11 @@ def relative_change(value: float, reference: float) -> float:
     return 100.0 * (value - reference) / abs(reference)
 
 
+def excludes_zero(low: float, high: float) -> bool:
+    """True when the finite interval [low, high] lies wholly above or below 0."""
+    return bool(np.isfinite(low) and np.isfinite(high) and (high < 0 or low > 0))
+
+
 STABILITY_STATISTICS = ("mean_seed_std", "std_of_auc")
 """The std metrics of Table 2 that ``change_interval`` bootstraps (``auc_of_std`` = window x mean_seed_std)."""
 
@@ -234,7 +239,7 @@ class ChangeInterval:
     @property
     def beyond_noise(self) -> bool:
         """True when the interval excludes 0: the change is more than seed-to-seed noise at this level."""
-        return bool(np.isfinite(self.low) and np.isfinite(self.high) and (self.high < 0 or self.low > 0))
+        return excludes_zero(self.low, self.high)
 
 
 def change_interval(ours: np.ndarray, reference: np.ndarray, statistic: str, window: float = 0.7, ddof: int = 0,

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fdrl.errors import DataError
-from fdrl.evaluation.metrics import window_length
+from fdrl.evaluation.metrics import excludes_zero, window_length
 
 LOG_STD_RATIO = "log_std_ratio"
 """log(mean seed std of A) - log(mean seed std of B), each floored at ``std_floor``: 0 = equally stable."""
@@ -187,7 +187,7 @@ class Interval:
 
     @property
     def excludes_zero(self) -> bool:
-        return bool(np.isfinite(self.low) and np.isfinite(self.high) and (self.high < 0 or self.low > 0))
+        return excludes_zero(self.low, self.high)
 
 
 def _resample(n: int, samples: int, rng: np.random.Generator, distinct: int) -> tuple[np.ndarray, int]:
