@@ -5,8 +5,9 @@ except of the modules that need an optional dependency (Flower's simulation engi
 from __future__ import annotations
 
 import ast
-
-from importlinter.cli import lint_imports
+import subprocess
+import sys
+from pathlib import Path
 
 from .conftest import REPO
 
@@ -17,9 +18,12 @@ DEFERRED_FOR_OPTIONAL_DEPENDENCIES = {"fdrl.federation.flower"}
 top, which only ``federation.engine = flower`` needs."""
 
 
-def test_import_linter_contracts_hold(capsys):
-    status = lint_imports(config_filename=str(REPO / "pyproject.toml"), no_cache=True, no_logo=True)
-    assert status == 0, capsys.readouterr().out[-6000:]
+def test_import_linter_contracts_hold():
+    """``lint-imports`` in a process of its own (in-process, its console writes to a stream pytest may have closed)."""
+    lint = Path(sys.executable).with_name("lint-imports")
+    done = subprocess.run([str(lint), str(REPO / "pyproject.toml"), "--no-cache"], cwd=REPO,
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, (done.stdout + done.stderr)[-6000:]
 
 
 def _deferred_imports(tree: ast.AST) -> list[tuple[int, str]]:

@@ -20,6 +20,7 @@ from fdrl.layout import open_run_dir
 from fdrl.pipeline import collect, diagnose, prepare_run_dir, report
 from fdrl.preflight import validate_run
 from fdrl.progress import RecordingProgress
+from fdrl.study_arms import arm_config, load_study
 from fdrl.tracking import TrackOptions, require_wandb, tracked
 
 DEFAULT_OUT = Path("runs/default")
@@ -343,7 +344,7 @@ def _study(args: argparse.Namespace, console) -> int:
     check_directory(results, "--results" if args.results else f"--results (default {results})")
     if args.config is not None:
         check_input_file(args.config, "--config")
-    config = load_config(args.preset, list(args.overrides), file=args.config)
+    config = load_study(args.preset, list(args.overrides), file=args.config)  # a config, or a study with arms
     chunks = study.select(plan(config), args.only)
     if args.list:
         table = Table(title=f"study {name}: {results}", title_justify="left")
@@ -355,8 +356,9 @@ def _study(args: argparse.Namespace, console) -> int:
             table.add_row(chunk.id, status, progress or "-", ", ".join(chunk.depends) or "-")
         console.print(table)
         return 0
-    validate_run(config, "run")
-    _set_threads(config.run.torch_threads)
+    for arm in config.arms:
+        validate_run(arm_config(config, arm), "run")
+    _set_threads(config.config.run.torch_threads)
 
     def committed(chunk) -> None:
         if args.commit:

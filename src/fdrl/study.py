@@ -1,21 +1,29 @@
 """A study in chunks: each chunk short enough to finish between failures of the machine, each in its own run
 directory, each exported into a committed results tree as soon as it finishes (issue 13, Table 2).
 
+A study is a set of arms (``fdrl.study_arms``): an arm is a method with its own settings (a preset and keys);
+a config without a ``[study]`` table has one arm per ``run.methods`` entry, named after the method (Table 2).
 Chunks (``fdrl.chunks.plan``), in the order a study runs them:
 
-- ``pretrain/<method>``: every pretraining seed of fdrl, fedavg or centralized (one batched job);
-- ``train/<method>/<task>``: the ``rl.seeds`` agents of one method on one downstream task (``rl.tasks``),
-  raw and local first per task (they need nothing), then the pretrained methods, which need their
-  ``pretrain/<method>`` chunk committed first.
+- ``pretrain/<arm>``: every pretraining seed of an arm whose method is fdrl, fedavg or centralized (one
+  batched job);
+- ``train/<arm>/<task>``: the ``rl.seeds`` agents of one arm on one downstream task (``rl.tasks``), the arms
+  that need nothing (raw, local, sale) first per task, then the pretrained arms, which need their
+  ``pretrain/<arm>`` chunk committed first. With ``study.seeds_per_chunk = k`` an arm's seeds are split over
+  chunks ``train/<arm>/<task>/seeds<a>-<b>`` of k seeds (``seed<a>`` for one), so that a chunk ends in about
+  90 minutes (the config header says the rate behind k); a split chunk runs ``rl.seeds = b - a + 1`` agents
+  from ``FIRST_SEED_KEY = a``.
 
 ```
-OUT/chunks/<chunk-id>/       the chunk's run directory: the study config with run.methods = [method] (and
+OUT/chunks/<chunk-id>/       the chunk's run directory: the arm's config with run.methods = [method] (and
                              rl.tasks = [task]); everything a resume needs lives here (datasets, state.npz,
-                             checkpoints with buffers, Flower client files) and is never exported
+                             checkpoints with buffers, Flower client files) and is never exported; inside
+                             it the arm's files sit under its method's name (pretrain/<method>, rl/<method>)
 RESULTS/                     committed, laid out as a run directory (fdrl.evaluation reads it):
-  config.toml                the study config
-  pretrain/<m>/seed<k>/      rounds/round_XXXX.json, encoders/<task>.safetensors, final_fit.json
-  rl/<m>/<task>/seed<k>/     results.csv
+  config.toml                the study config (with arms: the protocol they share)
+  study.toml                 with arms: the study file's bytes (its arms and questions)
+  pretrain/<arm>/seed<k>/    rounds/round_XXXX.json, encoders/<task>.safetensors, final_fit.json
+  rl/<arm>/<task>/seed<k>/   results.csv
   chunks/<chunk-id>.json     the chunk's manifest, written last: a chunk is committed when it exists
   README.md, figures/        regenerated from the files above (``fdrl.evaluation.study_report``)
   explanations.md            written by people; the README includes it, nothing here writes it
@@ -64,6 +72,7 @@ from fdrl.pipeline import collect, prepare_run_dir
 from fdrl.progress import NULL_PROGRESS, Progress
 from fdrl.rl.stage import checkpoint_path, make_agents, needs_offline_data
 from fdrl.rl.train import checkpoint_state
+from fdrl.study_arms import STUDY_FILE, Study, as_study
 from fdrl.workers import cpu_seconds, machine
 
 REPO = Path(__file__).resolve().parents[2]
@@ -101,7 +110,7 @@ def chunk_status(out: Path, results: Path, chunk: Chunk) -> str:
     return "to run"
 
 
-def chunk_progress(out: Path, config: Config, chunk: Chunk) -> str:
+def chunk_progress(out: Path, config: Config | Study, chunk: Chunk) -> str:
     """How far a started chunk's run directory got, for ``fdrl study --list``; "" if it has not started.
 
     Pretrain: the federated rounds logged by its slowest seed. Train: the TD3 step its slowest agent was last
@@ -110,11 +119,12 @@ def chunk_progress(out: Path, config: Config, chunk: Chunk) -> str:
     layout = RunLayout(chunk_dir(out, chunk))
     if not layout.config.is_file():
         return ""
+    config = chunk_config(config, chunk)
     if chunk.kind == "pretrain":
         rounds = min(len(list(layout.rounds(chunk.method, k).glob("round_*.json"))) for k in pretrain_seeds(config))
         return f"round {rounds} of {config.federation.rounds}"
     evaluated = []
-    for seed in range(config.rl.seeds):
+    for seed in _seed_indices(config, chunk):
         path = layout.rl(chunk.method, chunk.task, seed) / "results.csv"
         rows = read_results_csv(path) if path.is_file() else []
         evaluated.append(rows[-1]["step"] if rows else 0)
@@ -169,10 +179,16 @@ class ChunkRun:
     manifest: Path | None = None
 
 
-def copy_pretraining(results: RunLayout, layout: RunLayout, method: str) -> int:
-    """Copy ``method``'s committed pretraining outputs (encoders, round logs, final fit) into a train chunk's
-    run directory; files already there are kept. Returns how many files were copied."""
-    source = results.pretrain_method(method)
+def _seed_indices(config: Config, chunk: Chunk) -> range:
+    """The RL seed indices a train chunk trains (its split range, or every seed of ``config``)."""
+    return range(*chunk.seeds) if chunk.seeds is not None else range(config.rl.seeds)
+
+
+def copy_pretraining(results: RunLayout, layout: RunLayout, method: str, arm: str = "") -> int:
+    """Copy the committed pretraining outputs (encoders, round logs, final fit) of ``arm`` (default: the method's
+    own) into a train chunk's run directory, under ``method``; files already there are kept. Returns how many
+    files were copied."""
+    source = results.pretrain_method(arm or method)
     copied = 0
     for pattern in PRETRAIN_EXPORTS:
         for path in sorted(source.glob(pattern)):
@@ -188,9 +204,16 @@ def _copy(source: Path, target: Path) -> None:
         shutil.copyfile(source, tmp)
 
 
+def _results_path(rel: Path, chunk: Chunk) -> Path:
+    """Where a chunk's file (relative to its run directory: ``pretrain/<method>/...``, ``rl/<method>/...``) goes in
+    RESULTS: under the arm's name (the same path in a study without arms)."""
+    parts = rel.parts
+    return Path(parts[0], chunk.name, *parts[2:]) if parts[1] == chunk.method else rel
+
+
 def _exports(config: Config, layout: RunLayout, chunk: Chunk) -> list[Path]:
-    """The files of a finished chunk that go into RESULTS (relative to the run directory); a missing one is a
-    ``DataError``: the chunk is not complete."""
+    """The files of a finished chunk that go into RESULTS (relative to the run directory; ``_results_path`` says
+    where); a missing one is a ``DataError``: the chunk is not complete."""
     root = layout.root
     if chunk.kind == "pretrain":
         base = layout.pretrain_method(chunk.method)
@@ -204,7 +227,7 @@ def _exports(config: Config, layout: RunLayout, chunk: Chunk) -> list[Path]:
                                 f"stage does not write pretraining seed {seed} (is per-seed pretraining in this "
                                 f"version?)")
     else:
-        files = [layout.rl(chunk.method, chunk.task, k) / "results.csv" for k in range(config.rl.seeds)]
+        files = [layout.rl(chunk.method, chunk.task, k) / "results.csv" for k in _seed_indices(config, chunk)]
         missing = [p for p in [*files, layout.stage_marker(f"train-{chunk.method}")] if not p.is_file()]
         if missing:
             raise DataError(f"chunk {chunk.id} finished without {missing[0].relative_to(root)}")
@@ -219,7 +242,7 @@ def run_chunk(config: Config, layout: RunLayout, chunk: Chunk, results: RunLayou
         run_pretraining(config, layout, chunk.method, progress)
         return
     if chunk.method in PRETRAIN_METHODS:
-        copy_pretraining(results, layout, chunk.method)
+        copy_pretraining(results, layout, chunk.method, chunk.arm)
     if needs_offline_data(config, chunk.method):  # (local: its own task's dataset, the rows pretraining saw)
         collect(config, layout, progress, tasks=[chunk.task])
 
@@ -236,7 +259,7 @@ def export_chunk(config: Config, layout: RunLayout, chunk: Chunk, results: RunLa
     chunk is committed). Returns the manifest's path."""
     files = _exports(config, layout, chunk)
     for rel in files:
-        _copy(layout.root / rel, results.root / rel)
+        _copy(layout.root / rel, results.root / _results_path(rel, chunk))
     _copy(layout.config, chunk_config_path(results.root, chunk))  # what it ran with (the report compares it)
     timing_path = layout.root / "stages" / "timing.json"
     manifest = {
@@ -244,8 +267,10 @@ def export_chunk(config: Config, layout: RunLayout, chunk: Chunk, results: RunLa
         "depends": list(chunk.depends), "overrides": chunk.overrides(),
         "config_sha256": config_sha256(config), "study_config_sha256": study_sha256,
         "rl_seeds": config.rl.seeds, "pretrain_seeds": pretrain_seeds(config) if chunk.kind == "pretrain" else [],
-        "files": {rel.as_posix(): {"bytes": (layout.root / rel).stat().st_size, "sha256": _sha256(layout.root / rel)}
-                  for rel in files},
+        **({"arm": chunk.arm} if chunk.arm else {}),
+        **({"seeds": list(range(*chunk.seeds))} if chunk.seeds is not None else {}),
+        "files": {_results_path(rel, chunk).as_posix(): {"bytes": (layout.root / rel).stat().st_size,
+                                                         "sha256": _sha256(layout.root / rel)} for rel in files},
         "stage_timing_s": read_json(timing_path) if timing_path.is_file() else {},
         **provenance,
     }
@@ -262,23 +287,41 @@ def _attempts(layout: RunLayout) -> list[str]:
 # ----------------------------------------------------------------------------- the study
 
 
-def run_study(config: Config, out: Path, results: Path, only: Sequence[str] | None = None,
+def run_study(config: Config | Study, out: Path, results: Path, only: Sequence[str] | None = None,
               progress: Progress = NULL_PROGRESS, on_chunk: Callable[[ChunkRun], None] | None = None,
               after_export: Callable[[Chunk], None] | None = None) -> list[ChunkRun]:
     """Run the study's chunks that RESULTS does not hold yet (of those ``only`` selects), in plan order, exporting
     each as soon as it finishes. ``after_export(chunk)`` runs while the results lock is held (the README and a
     commit go there); ``on_chunk`` gets every chunk's outcome. A killed chunk resumes in its run directory."""
     out, results = Path(out), Path(results)
-    results_layout = prepare_run_dir(config, results)  # the study config; refuses another study's tree
-    study_sha = config_sha256(config)
-    chunks = select(plan(config), only)
+    study = as_study(config)
+    results_layout = prepare_run_dir(study.config, results)  # the study config; refuses another study's
+    _keep_study_file(study, results)
+    study_sha = config_sha256(study)
+    chunks = select(plan(study), only)
     outcomes = []
     for chunk in chunks:
-        outcome = _run_one(config, out, results_layout, chunk, study_sha, progress, write_study_readme, after_export)
+        outcome = _run_one(study, out, results_layout, chunk, study_sha, progress, write_study_readme, after_export)
         outcomes.append(outcome)
         if on_chunk is not None:
             on_chunk(outcome)
     return outcomes
+
+
+def _keep_study_file(study: Study, results: Path) -> None:
+    """Keep a study's file (its arms) as RESULTS/study.toml; a tree that holds another study's is refused."""
+    path = results / STUDY_FILE
+    if study.text is None:
+        if path.is_file():
+            raise ConfigError(f"{results} holds a study with arms ({STUDY_FILE}); run it with its study file, or "
+                              "choose another --results")
+        return
+    if path.is_file() and path.read_bytes() != study.text:
+        raise ConfigError(f"{results} holds another study ({STUDY_FILE} differs from the study file); rerun with "
+                          "the same file to continue it, or choose another --results")
+    if not path.is_file():
+        with atomic_path(path) as tmp:
+            tmp.write_bytes(study.text)
 
 
 def _run_one(config, out, results_layout, chunk, study_sha, progress, write_readme, after_export) -> ChunkRun:
