@@ -198,7 +198,7 @@ def slice_(args) -> None:
     try:
         while trainer.step < total:
             t, c = time.perf_counter(), time.process_time()
-            trainer.train_step(total)  # (rl.overlap_env_update: the next env step may start before this update)
+            trainer.step_and_update(total)  # (rl.overlap_env_update: the next env step may start before this update)
             sync()
             phase = "warmup" if trainer.step <= cfg.rl.learning_starts else "train"
             phases[phase] += time.perf_counter() - t

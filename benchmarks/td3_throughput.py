@@ -16,7 +16,7 @@ ratios to one SB3 process measured in the same run.
 stepping, buffer add) and of the update. ``--size demo`` uses the demo preset's networks, batch and episodes
 (2x128, batch 128, 200-step episodes) instead of the paper's (2x256, batch 256, 500 steps).
 
-``--overlap off,on`` times the trainer's own loop (``BatchedTrainer.train_step``) instead, with
+``--overlap off,on`` times the trainer's own loop (``BatchedTrainer.step_and_update``) instead, with
 ``rl.overlap_env_update`` off and on, interleaved (the next step's acting and environment step start before the
 updates that leave the actor alone, so env workers step while this process updates):
 
@@ -164,13 +164,13 @@ def time_ours(trainer, steps: int) -> Sample:
 
 
 def time_loop(trainer, steps: int, overlap: bool) -> Sample:
-    """``steps`` steps of the trainer's own loop (``BatchedTrainer.train_step``) with ``rl.overlap_env_update`` =
+    """``steps`` steps of the trainer's own loop (``BatchedTrainer.step_and_update``) with ``rl.overlap_env_update`` =
     ``overlap``; CPU time is this process's (env workers' not counted), the env/update split is not measured."""
     trainer.cfg = dataclasses.replace(trainer.cfg, overlap_env_update=overlap)
     start, cpu = time.perf_counter(), time.process_time()
     end = trainer.step + steps
     while trainer.step < end:
-        trainer.train_step(end)
+        trainer.step_and_update(end)
     wall, cpu = time.perf_counter() - start, time.process_time() - cpu
     agents, nan = len(trainer.agents), float("nan")
     return Sample(agents * steps / wall, agents * steps / cpu, nan, nan, nan)

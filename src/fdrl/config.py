@@ -41,8 +41,12 @@ TASKS: tuple[str, ...] = (
 PRETRAIN_METHODS: tuple[str, ...] = ("fdrl", "fedavg", "centralized")
 """Methods with a federated/pooled representation pretraining stage (section 4.2)."""
 
-METHODS: tuple[str, ...] = (*PRETRAIN_METHODS, "local", "raw")
-"""All five compared methods: three pretrained encoders, local end-to-end, raw states."""
+PAPER_METHODS: tuple[str, ...] = (*PRETRAIN_METHODS, "local", "raw")
+"""The paper's five compared methods: three pretrained encoders, local end-to-end, raw states (section 4.2)."""
+
+METHODS: tuple[str, ...] = (*PAPER_METHODS, "sale")
+"""Every method: the paper's five and ``sale`` (TD3 + TD7's SALE, Fujimoto et al. 2023; no pretraining stage,
+``fdrl.rl.sale``)."""
 
 CONFIG_DIR = Path(__file__).resolve().parent / "presets"  # package data; `configs/` in the repository links here
 
@@ -102,7 +106,7 @@ class RunSection:
 
     tasks: list[str] = param(list(TASKS), "MetaWorld v3 tasks, one federated client each (section 4.1: N = 7)",
                              source="paper")
-    methods: list[str] = param(list(METHODS), "methods compared downstream: ours and the four baselines of "
+    methods: list[str] = param(list(PAPER_METHODS), "methods compared downstream: ours and the four baselines of "
                                "section 4.2", source="paper")
     seed: int = param(0, "master seed: datasets, pretraining and the first RL seed derive from it", min=0)
     device: str = param("auto", "torch device for training: auto (cuda if available), cpu or cuda",
@@ -331,11 +335,13 @@ class RLSection:
     eval_episodes: int = param(10, "episodes of the deterministic policy per evaluation", min=1)
     checkpoint_every: int = param(20_000, "steps between checkpoints of agents, optimisers, buffers and RNGs", min=1,
                                   effect="execution")
-    precision: str = param("fp32", "matmul precision of TD3 updates: fp32 or bf16 (autocast, weights cast once per "
-                           "step; acting and evaluation stay fp32); bf16 is cheaper per update on CPUs with bf16 "
-                           "units and not yet shown to learn as fp32 does (docs/experiments/rl-throughput.md, "
-                           "rl-learning-checks.md)",
-                           choices=("fp32", "bf16"))
+    precision: str = param("fp32", "matmul precision of TD3 updates: fp32, bf16 (torch.autocast; acting and "
+                           "evaluation stay fp32) or auto (bf16 only where a one-time probe matmul shows it faster "
+                           "on the run's device, fdrl.devices.resolve_precision); bf16 where the probe shows it "
+                           "slower runs with a one-line warning in the run's log (about 20x slower on a CPU without "
+                           "bf16 instructions); bf16 is not yet shown to learn as fp32 does "
+                           "(docs/experiments/rl-throughput.md, rl-learning-checks.md)",
+                           choices=("fp32", "bf16", "auto"))
     update_graph: str = param(
         "off", "how the TD3 update runs (fdrl.rl.graph): off = the networks' modules, eagerly; compile = the update as "
         "one function of fixed tensors (static shapes, Adam and Polyak inside) under torch.compile (inductor; on a GPU "
@@ -366,6 +372,29 @@ class RLSection:
         "state's scale; off = the embeddings as the encoder outputs them (Algorithm 2), which sit far from the origin "
         "(docs/experiments/embedding-scale-2026-12-21.md); needs F_phi's paper form (representation.dynamics_form)",
         paper=False)
+    input_layout: str = param(
+        "concat", "what TD3's networks read beside a representation: concat = Algorithm 2's [s, z(s)] (actor) and "
+        "[s, a, z(s), z(s, a)] (critics); sale = TD7's layout (Fujimoto et al. 2023, sfujim/TD7): a learned linear "
+        "projection of the raw input normalised by AvgL1Norm beside z, actor [AvgL1Norm(W s), z(s)], critics "
+        "[AvgL1Norm(W [s, a]), z(s, a), z(s)] (W of width rl.hidden[0]); for methods with a representation "
+        "(the sale method always reads sale, raw reads s)", choices=("concat", "sale"), paper="concat")
+    eval_stop_at_success: bool = param(
+        False, "end each evaluation episode at its first success: the success metric (success at any step) is "
+        "unchanged, evaluation is cheaper; the return column then sums the rewards up to and including that step, "
+        "so it is not comparable with runs that evaluate full episodes", paper=False)
+    encoder_refresh_every: int = param(
+        250, "sale: updates between refreshes of the fixed encoder copies that actor and critics read "
+        "(fixed target <- fixed <- current; TD7's target_update_rate)", source="literature", min=1)
+    sale_latent_dim: int = param(256, "sale: dimension of z_s and z_sa (TD7's zs_dim)", source="literature", min=1)
+    sale_encoder_hidden: list[int] = param([256, 256], "sale: hidden layers of the encoders f and g (TD7's enc_hdim, "
+                                           "two hidden layers each)", source="literature")
+    sale_encoder_activation: str = param("elu", "sale: hidden activation of f and g (TD7's enc_activ)",
+                                         source="literature", choices=("elu", "relu"))
+    sale_critic_activation: str = param("elu", "sale: hidden activation of the critics (TD7's critic_activ; the "
+                                        "actor keeps ReLU, TD7's actor_activ)", source="literature",
+                                        choices=("elu", "relu"))
+    sale_learning_rate: float = param(3e-4, "sale: Adam learning rate of the encoders (TD7's encoder_lr)",
+                                      source="literature", min=0.0)
     local_replay_fraction: float = param(
         0.0, "local baseline only: fraction of its representation minibatch (representation.batch_size rows for eq "
         "1-8) drawn from the agent's replay buffer instead of its task's offline dataset; 0 = every row offline, as "

@@ -46,8 +46,9 @@ def words(keys: torch.Tensor, counter: torch.Tensor, stream: int, n: int) -> tor
     return mix32(mix32(base[:, None] ^ j) ^ base[:, None])
 
 
-def minibatch_indices(keys: torch.Tensor, counter: torch.Tensor, size: torch.Tensor, batch: int) -> torch.Tensor:
-    """Each agent's ``batch`` row indices ``[K, batch]`` uniform on ``[0, size)`` (``size``: a 0-d int64 tensor)."""
+def indices_with_replacement(keys: torch.Tensor, counter: torch.Tensor, size: torch.Tensor, batch: int) -> torch.Tensor:
+    """Each agent's ``batch`` row indices ``[K, batch]``, drawn uniformly on ``[0, size)`` with replacement
+    (``size``: a 0-d int64 tensor)."""
     w = words(keys, counter, INDEX_STREAM, 2 * batch)
     value = (w[:, :batch] << 21) | (w[:, batch:] >> 11)  # 53 random bits
     return value % size
@@ -67,5 +68,5 @@ def draws(keys: torch.Tensor, counter: torch.Tensor, size: torch.Tensor, batch: 
           ) -> tuple[torch.Tensor, torch.Tensor]:
     """One update's minibatch indices ``[K, batch]`` and target smoothing noise ``[K, batch, action_dim]`` with
     standard deviation ``std`` (unclipped), as the host path's ``BatchedTrainer.sample_minibatch`` draws them."""
-    return (minibatch_indices(keys, counter, size, batch),
+    return (indices_with_replacement(keys, counter, size, batch),
             standard_normal(keys, counter, (batch, action_dim)) * std)

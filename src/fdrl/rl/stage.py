@@ -95,8 +95,8 @@ def build_td3(config: Config, layout: RunLayout | None, method: str, agents: lis
     loading ``offline`` if not given.
     """
     seeds = [a.seed for a in agents]
-    if method == "raw":
-        return BatchedTD3(seeds, config.rl, None, device)
+    if method in ("raw", "sale"):  # sale: TD7's encoders train on the replay buffer (fdrl.rl.sale)
+        return BatchedTD3(seeds, config.rl, None, device, sale=method == "sale")
     if method == "local":
         offline = offline_data(config, layout, agents, device) if offline is None else offline
         rep = StackedRepresentation(agent_generators(seeds, 4), config.representation)

@@ -5,6 +5,14 @@ gamma 0.99, tau 0.005, policy delay 2, batch 256, target smoothing noise 0.2 cli
 network is stacked over agents (``fdrl.rl.networks``); the losses below are each agent's mean over its
 minibatch, summed over agents, so agent k's gradients (and Adam steps) are exactly those of agent k alone.
 
+``BatchedTD3.update_step`` is the one update, read top to bottom as CleanRL's ``td3_continuous_action.py``: the
+smoothed target action, the clipped double-Q target, the critic loss and step, and every ``policy_delay``-th
+update the actor loss and step and Polyak averaging of the targets (one lerp per tensor). It is made fast the
+way LeanRL does it (pytorch-labs/LeanRL ``td3_continuous_action_torchcompile.py``): ``torch.optim.Adam``
+(``fdrl.rl.optim``: fused eagerly, capturable in a graph) and, with ``rl.update_graph``, that same function
+under ``torch.compile`` or recorded into a CUDA graph (``fdrl.rl.graph``). ``rl.precision = bf16`` is
+``torch.autocast`` around the losses (the parameters and Adam stay fp32).
+
 Per update, z(s) and z(s') are computed once. The critic target uses z(s', a~) with the smoothed target
 action a~ (Algorithm 2 line 17); the actor loss uses z(s, pi(s)) (line 20), so the actor's gradient flows
 through the frozen F_phi into the action while F_phi's own parameters stay constant. The actor loss adds
@@ -13,7 +21,9 @@ written), which keeps tanh from saturating (docs/rl.md; docs/experiments/rl-lear
 
 The ``local`` baseline trains its representation end to end (``fdrl.rl.local``): its own Adam at
 ``representation.learning_rate`` steps E_theta and F_phi with the gradient of the TD loss plus eq 1-8 on
-offline rows; the critic Adam steps the critics only.
+offline rows; the critic Adam steps the critics only. The ``sale`` method (``fdrl.rl.sale``) trains its encoders
+on their own loss first in every update, and the networks read its fixed copies (s: ``representation``, s':
+``target_representation``).
 """
 
 from __future__ import annotations
@@ -21,19 +31,19 @@ from __future__ import annotations
 import contextlib
 import copy
 from collections.abc import Sequence
-from typing import NamedTuple
 
 import torch
 
 from fdrl.config import RepresentationSection, RLSection
+from fdrl.devices import resolve_precision
 from fdrl.envs import ACTION_DIM, OBS_DIM
 from fdrl.errors import DataError
-from fdrl.nn.stacked import StackedMLP, gradients
 from fdrl.rl.buffer import Batch
 from fdrl.rl.embeddings import StackedRepresentation
 from fdrl.rl.local import RepresentationBatch, representation_loss
-from fdrl.rl.networks import TwinCritic, agent_generators
-from fdrl.rl.optim import Adam
+from fdrl.rl.networks import Actor, TwinCritic, agent_generators
+from fdrl.rl.optim import adam_state, load_adam_state, make_adam
+from fdrl.rl.sale import SALE
 
 
 def smoothed_target_action(next_action: torch.Tensor, noise: torch.Tensor, noise_clip: float) -> torch.Tensor:
@@ -52,8 +62,9 @@ def td3_target(rewards: torch.Tensor, dones: torch.Tensor, q1_next: torch.Tensor
 
 @torch.no_grad()
 def polyak_update(params: Sequence[torch.Tensor], target_params: Sequence[torch.Tensor], tau: float) -> None:
-    """theta' <- tau theta + (1 - tau) theta' for every pair (line 21)."""
-    torch._foreach_lerp_(list(target_params), list(params), tau)
+    """theta' <- theta' + tau (theta - theta') = tau theta + (1 - tau) theta' for every pair (line 21)."""
+    for target, param in zip(target_params, params, strict=True):
+        target.lerp_(param, tau)
 
 
 def per_agent_mse(prediction: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -61,77 +72,74 @@ def per_agent_mse(prediction: torch.Tensor, target: torch.Tensor) -> torch.Tenso
     return (prediction - target).pow(2).mean(dim=1)
 
 
-class Weights(NamedTuple):
-    """The tensors an update computes with, in place of the modules' own (``fdrl.rl.graph``'s functional update):
-    each a list in ``parameters()`` order, already in the compute dtype."""
-
-    actor: list[torch.Tensor]
-    critic: list[torch.Tensor]
-    actor_target: list[torch.Tensor]
-    critic_target: list[torch.Tensor]
-
-
-NO_WEIGHTS = Weights(None, None, None, None)
-"""The modules' own weights (``StackedMLP.weights()``): the eager update."""
-
-
 class BatchedTD3:
     """K TD3 agents; agent k is initialised from ``seeds[k]`` exactly as it would be alone.
 
     ``representation`` is None for raw states (the ``raw`` method). It is frozen for pretrained
     encoders; with ``train_representation`` (the representation section: losses, learning rate) it is trained
-    end to end by the TD loss plus eq 1-8 (``local``).
+    end to end by the TD loss plus eq 1-8 (``local``). ``sale``: TD7's SALE encoders (``fdrl.rl.sale``; then
+    ``representation`` is None). ``graphed``: the update will run compiled or as a CUDA graph (``rl.update_graph``;
+    the optimisers are then capturable).
     """
 
     def __init__(self, seeds: Sequence[int], cfg: RLSection, representation: StackedRepresentation | None,
-                 device: torch.device | str, train_representation: RepresentationSection | None = None) -> None:
+                 device: torch.device | str, train_representation: RepresentationSection | None = None,
+                 sale: bool = False) -> None:
         self.cfg, self.device, self.agents = cfg, torch.device(device), len(seeds)
+        self.precision, self.precision_note = resolve_precision(cfg.precision, self.device)
+        graphed = cfg.update_graph != "off" and train_representation is None
+        self.sale = SALE(seeds, cfg, self.device, graphed) if sale else None
+        if self.sale is not None:  # the networks read the fixed copies (s) and the fixed target copies (s')
+            representation = self.sale.fixed
         self.representation = representation
+        self.target_representation = self.sale.fixed_target if self.sale is not None else representation
         self.representation_cfg = None if representation is None else train_representation
+        # sale reads TD7's layout; a pretrained (or local) representation reads rl.input_layout's
+        self.layout = "sale" if sale else ("concat" if representation is None else cfg.input_layout)
         D = representation.latent_dim if representation is not None else 0
-        # rl.precision = bf16: each network computes with a bf16 copy of its weights, recast after each change
-        dtype = torch.bfloat16 if cfg.precision == "bf16" else None
-        self.actor = StackedMLP.seeded(agent_generators(seeds, 1), [OBS_DIM + D, *cfg.hidden, ACTION_DIM], "tanh",
-                                       dtype)
-        self.critic = TwinCritic(agent_generators(seeds, 2), agent_generators(seeds, 3),
-                                 OBS_DIM + ACTION_DIM + 2 * D, cfg.hidden, dtype)
+        projected = self.layout == "sale" and representation is not None
+        width = cfg.hidden[0]
+        self.actor = Actor(agent_generators(seeds, 1), OBS_DIM, D, cfg.hidden, ACTION_DIM,
+                           width if projected else None)
+        critic_in = (width if projected else OBS_DIM + ACTION_DIM) + 2 * D
+        self.critic = TwinCritic(agent_generators(seeds, 2), agent_generators(seeds, 3), critic_in, cfg.hidden,
+                                 cfg.sale_critic_activation if sale else "relu",
+                                 (OBS_DIM + ACTION_DIM, width) if projected else None)
         self.actor.to(self.device)
         self.critic.to(self.device)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.actor_params = list(self.actor.parameters())
         self.critic_params = list(self.critic.parameters())
-        self.actor_optimizer = Adam(self.actor_params, lr=cfg.learning_rate)
-        self.critic_optimizer = Adam(self.critic_params, lr=cfg.learning_rate)
+        self.actor_optimizer = make_adam(self.actor_params, cfg.learning_rate, graphed)
+        self.critic_optimizer = make_adam(self.critic_params, cfg.learning_rate, graphed)
         self.trained_representation: list[torch.Tensor] = []
-        self.representation_optimizer: Adam | None = None
+        self.representation_optimizer: torch.optim.Adam | None = None
         if self.representation_cfg is not None:  # local: E_theta and F_phi with pretraining's optimiser settings
             self.trained_representation = [p for p in representation.parameters() if p.requires_grad]
-            self.representation_optimizer = Adam(self.trained_representation,
-                                                 lr=self.representation_cfg.learning_rate)
+            self.representation_optimizer = make_adam(self.trained_representation,
+                                                      self.representation_cfg.learning_rate)
         self.updates = 0
-        self.recording = False  # fdrl.rl.graph: a CUDA graph of the update is being recorded
 
     # ------------------------------------------------------------------ inputs of the networks
 
-    def _autocast(self):
-        if self.cfg.precision == "bf16":
-            # no cast cache while a CUDA graph records (torch.cuda.graph's rule for autocast; results are the same)
-            return torch.autocast(self.device.type, dtype=torch.bfloat16, cache_enabled=not self.recording)
+    def autocast(self) -> contextlib.AbstractContextManager:
+        """bf16 autocast for ``precision`` bf16 (no cast cache: every weight is cast once per use anyway, and a
+        cache may not live across a CUDA graph's capture), else nothing."""
+        if self.precision == "bf16":
+            return torch.autocast(self.device.type, dtype=torch.bfloat16, cache_enabled=False)
         return contextlib.nullcontext()
 
-    def actor_input(self, s: torch.Tensor, z: torch.Tensor | None) -> torch.Tensor:
-        """[s, z(s)] (or s for raw states)."""
-        return s if z is None else torch.cat([s, z], dim=-1)
-
-    def critic_input(self, s: torch.Tensor, a: torch.Tensor, z: torch.Tensor | None) -> torch.Tensor:
-        """[s, a, z(s), z(s, a)] (or [s, a] for raw states)."""
-        if z is None:
-            return torch.cat([s, a], dim=-1)
-        return torch.cat([s, a, z, self.representation.z_sa(z, a)], dim=-1)
-
     def embed(self, s: torch.Tensor) -> torch.Tensor | None:
+        """z(s) (None for raw states)."""
         return None if self.representation is None else self.representation.z(s)
+
+    def critic_embeddings(self, representation, z: torch.Tensor | None, a: torch.Tensor) -> list[torch.Tensor]:
+        """What the critics read beside [s, a]: [z(s), z(s, a)] (Algorithm 2), [z(s, a), z(s)] (TD7's order)."""
+        if z is None:
+            return []
+        z_sa = representation.z_sa(z, a)
+        return [z_sa, z] if self.layout == "sale" else [z, z_sa]
 
     @torch.no_grad()
     def act(self, observations: torch.Tensor) -> torch.Tensor:
@@ -140,7 +148,7 @@ class BatchedTD3:
         Always fp32 (``rl.precision`` is the precision of the updates): one row per agent is too small for
         bf16 to pay for its casts.
         """
-        return self.actor(self.actor_input(observations, self.embed(observations)), self.actor_params)
+        return self.actor.policy(observations, self.embed(observations))
 
     # ------------------------------------------------------------------ one TD3 update of every agent
 
@@ -149,72 +157,88 @@ class BatchedTD3:
         """Whether E_theta and F_phi learn during RL (``local``); then ``update`` needs offline rows."""
         return self.representation_optimizer is not None
 
+    def next_update_has_actor(self) -> bool:
+        """Whether the next update is a ``policy_delay``-th one (actor and targets too)."""
+        return (self.updates + 1) % self.cfg.policy_delay == 0
+
     def update(self, batch: Batch, target_noise: torch.Tensor,
                representation_batch: RepresentationBatch | None = None) -> dict[str, torch.Tensor]:
-        """One critic update, and every ``policy_delay``-th call an actor and target update (lines 12-22).
+        """``update_step`` of the next update, then ``finish_update``; the per-agent losses ``[K]``."""
+        if self.trains_representation and representation_batch is None:
+            raise ValueError("a BatchedTD3 that trains its representation needs a representation_batch")
+        losses = self.update_step(batch, target_noise, self.next_update_has_actor(), representation_batch)
+        self.finish_update()
+        return losses
 
-        ``target_noise [K, B, 4]`` is each agent's unclipped N(0, target_noise^2) draw. ``local`` also takes
-        ``representation_batch`` (offline rows for eq 1-8) and steps E_theta and F_phi with the gradient of
-        TD loss + representation loss. Returns the per-agent losses ``[K]`` (``actor_loss`` only on delayed
-        updates; ``representation_*`` terms for ``local``).
+    def update_step(self, batch: Batch, target_noise: torch.Tensor, with_actor: bool,
+                    representation_batch: RepresentationBatch | None = None) -> dict[str, torch.Tensor]:
+        """One TD3 update of every agent (Algorithm 2 lines 12-22), in place; the per-agent losses ``[K]``.
+
+        ``target_noise [K, B, 4]`` is each agent's unclipped N(0, target_noise^2) draw. ``with_actor``: also the
+        actor and the targets (a ``policy_delay``-th update). ``local`` also takes ``representation_batch``
+        (offline rows for eq 1-8) and steps E_theta and F_phi with the gradient of TD loss + eq 1-8. Returns
+        ``critic_loss`` (and ``actor_loss`` with its terms on delayed updates; ``representation_*`` for ``local``,
+        ``encoder_loss`` for ``sale``).
         """
+        cfg = self.cfg
+        losses = {}
+        if self.sale is not None:  # TD7: the encoders' own step first, on the same minibatch
+            losses["encoder_loss"] = self.sale.step(batch)
         critic_loss, z = self.critic_loss(batch, target_noise)
-        losses = {"critic_loss": critic_loss.detach()}
-        if not self.trains_representation:
-            self.critic_optimizer.step(gradients(critic_loss, [self.critic]))
-        else:
-            if representation_batch is None:
-                raise ValueError("a BatchedTD3 that trains its representation needs a representation_batch")
+        losses["critic_loss"] = critic_loss.detach()
+        total = critic_loss.sum()
+        if self.trains_representation:  # local: eq 1-8 on offline rows, for E_theta and F_phi only
             rep_loss, rep_terms = representation_loss(self.representation, self.representation_cfg,
                                                       representation_batch)
-            critic_grads, rep_grads = self.end_to_end_gradients(critic_loss + rep_loss)
-            self.critic_optimizer.step(critic_grads)  # the critics: TD loss only (eq 1-8 do not reach them)
-            self.representation_optimizer.step(rep_grads)  # E_theta, F_phi: TD loss + eq 1-8
+            total = total + rep_loss.sum()
             losses |= rep_terms
+            self.representation_optimizer.zero_grad()
+        self.critic_optimizer.zero_grad()
+        total.backward(inputs=self.critic_params + self.trained_representation)
+        self.critic_optimizer.step()
+        if self.trains_representation:
+            self.representation_optimizer.step()
 
-        self.updates += 1
-        if self.updates % self.cfg.policy_delay == 0:
+        if with_actor:
             actor_loss, actor_terms = self.actor_loss(batch.observations, z)
+            self.actor_optimizer.zero_grad()
             # gradients for the actor only: the critics' (and F_phi's) weight gradients are never computed
-            self.actor_optimizer.step(gradients(actor_loss, [self.actor]))
-            self.update_targets()
+            actor_loss.sum().backward(inputs=self.actor_params)
+            self.actor_optimizer.step()
+            polyak_update(self.actor_params, list(self.actor_target.parameters()), cfg.tau)
+            polyak_update(self.critic_params, list(self.critic_target.parameters()), cfg.tau)
             losses["actor_loss"] = actor_loss.detach()
             losses |= actor_terms
         return losses
 
-    def critic_loss(self, batch: Batch, target_noise: torch.Tensor, weights: Weights = NO_WEIGHTS
-                    ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """(critic loss [K], z(s)), lines 13-18.
+    def finish_update(self) -> None:
+        """Count the update; ``sale`` refreshes its fixed encoder copies on schedule (``rl.encoder_refresh_every``)."""
+        self.updates += 1
+        if self.sale is not None:
+            self.sale.maybe_refresh(self.updates)
+
+    def critic_loss(self, batch: Batch, target_noise: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(critic loss [K], z(s)), lines 13-18: a~ from the target actor, y from the target critics' minimum,
+        both critics' squared error to y.
 
         z(s) and z(s') are computed once per update; with a frozen representation no graph is built for them.
         For ``local`` z(s) keeps its graph (the TD loss reaches E_theta and F_phi); the target's z(s') does not.
-        ``weights``: tensors in place of the networks' own (``Weights``).
         """
-        cfg = self.cfg
         s, a, r, s_next, done = batch
-        with self._autocast():
+        with self.autocast():
             with torch.set_grad_enabled(self.trains_representation):
                 z = self.embed(s)
             with torch.no_grad():
-                z_next = self.embed(s_next)
-                a_next = smoothed_target_action(self.actor_target(self.actor_input(s_next, z_next),
-                                                                  weights.actor_target),
-                                                target_noise, cfg.target_noise_clip)
-                q1_next, q2_next = self.critic_target(self.critic_input(s_next, a_next, z_next), weights.critic_target)
-                y = td3_target(r, done, q1_next.float(), q2_next.float(), cfg.gamma)
+                z_next = None if self.target_representation is None else self.target_representation.z(s_next)
+                a_next = smoothed_target_action(self.actor_target.policy(s_next, z_next), target_noise,
+                                                self.cfg.target_noise_clip)
+                next_embeddings = self.critic_embeddings(self.target_representation, z_next, a_next)
+                q1_next, q2_next = self.critic_target(s_next, a_next, next_embeddings)
+                y = td3_target(r, done, q1_next.float(), q2_next.float(), self.cfg.gamma)
+            q1, q2 = self.critic(s, a, self.critic_embeddings(self.representation, z, a))
+            return per_agent_mse(q1.float(), y) + per_agent_mse(q2.float(), y), z
 
-            q1, q2 = self.critic(self.critic_input(s, a, z), weights.critic)
-            critic_loss = per_agent_mse(q1.float(), y) + per_agent_mse(q2.float(), y)
-        return critic_loss, z
-
-    def end_to_end_gradients(self, loss: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
-        """``local``: the gradients of ``loss`` (TD loss + eq 1-8) for the critics and for E_theta and F_phi."""
-        grads = gradients(loss, [self.critic], self.trained_representation)
-        n = len(self.critic_params)
-        return grads[:n], grads[n:]
-
-    def actor_loss(self, s: torch.Tensor, z: torch.Tensor | None, weights: Weights = NO_WEIGHTS
-                   ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    def actor_loss(self, s: torch.Tensor, z: torch.Tensor | None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Per-agent actor loss [K] and its terms: -Q1(s, pi(s)) (line 20) + lambda mean(u^2).
 
         Q1 sees [s, pi(s), z(s), z(s, pi(s))] with z(s) detached. ``u`` is the actor's pre-tanh output
@@ -223,30 +247,25 @@ class BatchedTD3:
         until tanh'(u) vanishes and that action dimension stops learning; the penalty pulls it back. The
         terms (detached) are ``actor_q_loss`` and ``actor_preactivation`` = mean(u^2), logged either way.
         """
-        with self._autocast():
-            z_actor = None if z is None else z.detach()
-            u = self.actor.pre_activation(self.actor_input(s, z_actor), weights.actor)
-            q_loss = -self.critic.q1(self.critic_input(s, torch.tanh(u), z_actor), weights.critic)
-            q_loss = q_loss.float().mean(dim=1)
+        with self.autocast():
+            z = None if z is None else z.detach()
+            u = self.actor.policy_pre_activation(s, z)
+            pi = torch.tanh(u)
+            q_loss = -self.critic.q1(s, pi, self.critic_embeddings(self.representation, z, pi)).float().mean(dim=1)
         preactivation = u.float().pow(2).mean(dim=(1, 2))
         penalty = self.cfg.actor_preactivation_penalty
         loss = q_loss + penalty * preactivation if penalty > 0 else q_loss
         return loss, {"actor_q_loss": q_loss.detach(), "actor_preactivation": preactivation.detach()}
-
-    def update_targets(self) -> None:
-        """Polyak averaging of both target networks (line 21)."""
-        polyak_update(self.actor_params, list(self.actor_target.parameters()), self.cfg.tau)
-        polyak_update(list(self.critic.parameters()), list(self.critic_target.parameters()), self.cfg.tau)
 
     # ------------------------------------------------------------------ checkpoints
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         """Every tensor of the agents: networks, targets, representation, Adam moments and steps."""
         state = {}
-        for name, module in self._modules().items():
+        for name, module in self.networks().items():
             state.update({f"{name}.{k}": v for k, v in module.state_dict().items()})
-        for name, opt in self._optimizers().items():
-            state.update({f"{name}.{k}": v for k, v in opt.state_dict().items()})
+        for name, opt in self.optimizers().items():
+            state.update({f"{name}.{k}": v for k, v in adam_state(opt).items()})
         state["updates"] = torch.tensor([self.updates], dtype=torch.int64)
         return state
 
@@ -254,26 +273,33 @@ class BatchedTD3:
         if "actor.layers.0.weight" in state:
             raise DataError("the checkpoint stores its networks in the old [K, in, out] layout (actor.layers.*), "
                             "from before fdrl.nn.stacked; delete the run's rl checkpoint.safetensors to start over")
-        for name, module in self._modules().items():
+        for name, module in self.networks().items():
             prefix = f"{name}."
             module.load_state_dict({k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)})
         if self.trains_representation and "representation_optimizer.0.exp_avg" not in state:
             raise DataError("the checkpoint holds no representation_optimizer (it predates local's own representation "
                             "optimiser); delete rl/local/checkpoint.safetensors to start over")
-        for name, opt in self._optimizers().items():
+        for name, opt in self.optimizers().items():
             prefix = f"{name}."
-            opt.load_state_dict({k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)})
+            load_adam_state(opt, {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)})
         self.updates = int(state["updates"][0])
 
-    def _optimizers(self) -> dict[str, Adam]:
+    def optimizers(self) -> dict[str, torch.optim.Adam]:
+        """Every optimiser by checkpoint prefix."""
         optimizers = {"actor_optimizer": self.actor_optimizer, "critic_optimizer": self.critic_optimizer}
         if self.representation_optimizer is not None:
             optimizers["representation_optimizer"] = self.representation_optimizer
+        if self.sale is not None:
+            optimizers["sale_optimizer"] = self.sale.optimizer
         return optimizers
 
-    def _modules(self) -> dict[str, torch.nn.Module]:
+    def networks(self) -> dict[str, torch.nn.Module]:
+        """Every module whose tensors a checkpoint holds, by checkpoint prefix."""
         modules = {"actor": self.actor, "critic": self.critic, "actor_target": self.actor_target,
                    "critic_target": self.critic_target}
-        if self.representation is not None:
+        if self.sale is not None:
+            modules |= {"sale_encoders": self.sale.encoders, "sale_fixed": self.sale.fixed,
+                        "sale_fixed_target": self.sale.fixed_target}
+        elif self.representation is not None:
             modules["representation"] = self.representation
         return modules

@@ -132,7 +132,7 @@ class BatchedTrainer:
         self.rngs = [np.random.default_rng(a.seed) for a in agents]
         # rl.device_sampling: minibatch indices and target noise from counter-based streams on the device
         self.keys = agent_keys([a.seed for a in agents], td3.device) if cfg.device_sampling else None
-        # rl.update_graph: the update as one function of fixed tensors, compiled or recorded (local stays eager)
+        # rl.update_graph: the update compiled or recorded into CUDA graphs (local stays eager)
         self.graphed = (GraphedUpdate(td3, self.buffer, cfg.update_graph, cfg.device_sampling, [a.seed for a in agents])
                         if cfg.update_graph != "off" and not td3.trains_representation else None)
         specs = {"train": [(a.task, a.env_seed) for a in agents], "eval": [(a.task, a.eval_seed) for a in agents]}
@@ -263,7 +263,8 @@ class BatchedTrainer:
         (its own seed, separate from the training environment; stepped where the training ones are).
 
         Returns success rate in percent and mean return per agent. An episode succeeds when
-        ``info['success']`` is true at any step; it runs to truncation (or termination).
+        ``info['success']`` is true at any step; it runs to truncation (or termination), or with
+        ``rl.eval_stop_at_success`` to its first success (the return then sums the rewards up to that step).
         """
         K, episodes = len(self.agents), self.cfg.eval_episodes
         self.evaluations += 1
@@ -279,6 +280,8 @@ class BatchedTrainer:
                 returns[running, e] += step.reward[running]
                 successes[running, e] = np.maximum(successes[running, e], step.success[running])
                 running &= ~(step.terminated | step.truncated)
+                if self.cfg.eval_stop_at_success:
+                    running &= ~step.success.astype(bool)
                 if not running.any():
                     break
         return 100.0 * successes.mean(axis=1), returns.mean(axis=1)
@@ -309,7 +312,7 @@ class BatchedTrainer:
 
     # ------------------------------------------------------------------ the loop
 
-    def train_step(self, end: int) -> None:
+    def step_and_update(self, end: int) -> None:
         """One step of every agent: the environment step (lines 7-10), then, after the warm-up, the update
         (lines 11-22), which starts the next environment step first where ``overlaps_next_step(end)``."""
         if self._stepping is None:  # (else the previous update started this step: rl.overlap_env_update)
@@ -325,10 +328,12 @@ class BatchedTrainer:
         checkpoint, as a killed run would (for tests of resumption)."""
         cfg = self.cfg
         end = cfg.total_steps if stop_at is None else min(stop_at, cfg.total_steps)
+        if self.td3.precision_note is not None:  # e.g. bf16 where a probe shows it slower (fdrl.devices)
+            progress.info(f"{name}: {self.td3.precision_note}")
         progress.start(name, cfg.total_steps)
         progress.advance(name, self.step)
         while self.step < end:
-            self.train_step(end)
+            self.step_and_update(end)
             if self.step % cfg.eval_every == 0:
                 self.record_evaluation()
             if self.checkpoint_path is not None and (self.step % cfg.checkpoint_every == 0
