@@ -9,7 +9,7 @@ import torch
 
 from fdrl.config import RepresentationSection, RLSection
 from fdrl.errors import DataError
-from fdrl.nn.stacked import StackedMLP, gradients
+from fdrl.nn.stacked import StackedMLP
 from fdrl.rl.buffer import Batch
 from fdrl.rl.embeddings import load_frozen
 from fdrl.rl.networks import TwinCritic, agent_generators
@@ -78,11 +78,12 @@ def test_fused_twin_critic_equals_two_separate_critics():
     critic = TwinCritic(agent_generators([1, 2], 2), agent_generators([1, 2], 3), 6, [8, 8])
     q1_alone = StackedMLP.seeded(agent_generators([1, 2], 2), [6, 8, 8, 1])
     q2_alone = StackedMLP.seeded(agent_generators([1, 2], 3), [6, 8, 8, 1])
-    x = torch.randn(2, 5, 6)
-    q1, q2 = critic(x)
+    s, a = torch.randn(2, 5, 4), torch.randn(2, 5, 2)
+    x = torch.cat([s, a], dim=-1)
+    q1, q2 = critic(s, a)
     assert torch.allclose(q1, q1_alone(x).squeeze(-1), atol=1e-6)
     assert torch.allclose(q2, q2_alone(x).squeeze(-1), atol=1e-6)
-    assert torch.allclose(critic.q1(x), q1, atol=1e-6)
+    assert torch.allclose(critic.q1(s, a), q1, atol=1e-6)
 
 
 def test_policy_delay_updates_actor_and_targets_every_second_call():
@@ -149,116 +150,70 @@ def test_frozen_encoders_unchanged_while_actor_gradient_flows_through_dynamics(e
     with torch.no_grad():
         td3.critic.net.linears[0].weight[:, :, 39:43].zero_()  # rows of the raw action a in [s, a, z, z_sa]
     z = rep.z(s)
-    pi = td3.actor(td3.actor_input(s, z))
-    loss = -td3.critic.q1(td3.critic_input(s, pi, z)).mean(dim=1).sum()
+    pi = td3.actor.policy(s, z)
+    loss = -td3.critic.q1(s, pi, td3.critic_embeddings(rep, z, pi)).mean(dim=1).sum()
     grads = torch.autograd.grad(loss, list(td3.actor.parameters()))
     assert all(torch.count_nonzero(g) > 0 for g in grads)
 
 
-def test_lean_adam_equals_torch_adam_and_restores_its_state():
-    from fdrl.rl.optim import Adam
+def test_adam_checkpoint_holds_every_key_from_the_start_and_a_restored_copy_continues_identically():
+    from fdrl.rl.optim import adam_state, load_adam_state, make_adam
 
     g = torch.Generator().manual_seed(0)
-    params = [torch.randn(3, 5, generator=g), torch.randn(1, 5, generator=g)]
-    ours, theirs = [p.clone() for p in params], [p.clone().requires_grad_() for p in params]
-    adam, reference = Adam(ours, lr=1e-2), torch.optim.Adam(theirs, lr=1e-2, fused=True)
-    for _ in range(3):
-        grads = [torch.randn(p.shape, generator=g) for p in params]
-        adam.step(grads)
-        for p, grad in zip(theirs, grads, strict=True):
+    params = [torch.randn(3, 5, generator=g).requires_grad_(), torch.randn(1, 5, generator=g).requires_grad_()]
+    adam = make_adam(params, lr=1e-2)
+    assert set(adam_state(adam)) == {f"{i}.{k}" for i in range(2) for k in ("exp_avg", "exp_avg_sq", "step")}
+    assert all(float(v.abs().sum()) == 0 for v in adam_state(adam).values())  # zeros, step 0: before any step
+
+    def step(optimizer, tensors, grads):
+        for p, grad in zip(tensors, grads, strict=True):
             p.grad = grad.clone()
-        reference.step()
-    assert all(torch.equal(a, b.detach()) for a, b in zip(ours, theirs, strict=True))
-    assert all(not torch.equal(a, b) for a, b in zip(ours, params, strict=True))
-    # torch.optim.Adam's checkpoint names, and a restored copy continues identically
-    assert adam.state_dict()["1.step"] == 3 and set(adam.state_dict()) == {f"{i}.{k}" for i in range(2) for k in
-                                                                            ("exp_avg", "exp_avg_sq", "step")}
-    copy_params = [p.clone() for p in ours]
-    restored = Adam(copy_params, lr=1e-2)
-    restored.load_state_dict({k: v.clone() for k, v in adam.state_dict().items()})
+        optimizer.step()
+
+    for _ in range(3):
+        step(adam, params, [torch.randn(p.shape, generator=g) for p in params])
+    assert float(adam_state(adam)["1.step"]) == 3
+    copies = [p.detach().clone().requires_grad_() for p in params]
+    restored = make_adam(copies, lr=1e-2)
+    load_adam_state(restored, {k: v.clone() for k, v in adam_state(adam).items()})  # what a checkpoint gives back
     grads = [torch.randn(p.shape, generator=g) for p in params]
-    adam.step(grads)
-    restored.step(grads)
-    assert all(torch.equal(a, b) for a, b in zip(ours, copy_params, strict=True))
+    step(adam, params, grads)
+    step(restored, copies, grads)
+    assert all(torch.equal(a, b) for a, b in zip(params, copies, strict=True))
 
 
-def test_lean_adam_takes_non_contiguous_gradients():
-    """autograd's gradient of a weight used as W^T is a transposed view; the fused kernel must not mis-pair it."""
-    from fdrl.rl.optim import Adam
-
-    grad = torch.tensor([[1.0, -1.0], [-1.0, 1.0], [1.0, 1.0]]).t()  # [2, 3], strides (1, 2)
-    ours, theirs = torch.zeros(2, 3), torch.zeros(2, 3, requires_grad=True)
-    Adam([ours], lr=1.0).step([grad])
-    reference = torch.optim.Adam([theirs], lr=1.0, fused=True)
-    theirs.grad = grad.contiguous()
-    reference.step()
-    assert torch.equal(ours, theirs.detach()) and torch.allclose(ours, -grad.sign())
-
-
-def test_lean_adam_on_transposed_parameters_restores_its_moments_in_their_strides():
-    """fdrl.nn.stacked keeps weights as transposed views; a checkpoint's moments come back contiguous. A restored
-    optimiser must continue exactly like the original (the fused kernel pairs elements by memory position)."""
-    from fdrl.rl.optim import Adam
-
-    g = torch.Generator().manual_seed(1)
-
-    def transposed() -> torch.Tensor:
-        return torch.randn(3, 2, generator=g).t()  # [2, 3] with strides (1, 2), like a stacked weight
-
-    weight = transposed()
-    adam = Adam([weight], lr=1e-2)
-    for _ in range(2):
-        adam.step([transposed()])
-    saved = {k: v.contiguous().clone() for k, v in adam.state_dict().items()}  # what safetensors gives back
-    copy = weight.clone().t().contiguous().t()  # the same values in the same (transposed) strides
-    restored = Adam([copy], lr=1e-2)
-    restored.load_state_dict(saved)
-    grad = transposed()
-    adam.step([grad])
-    restored.step([grad])
-    assert torch.equal(weight, copy)
-
-
-def test_bf16_weight_cache_recasts_only_after_an_in_place_change_and_gives_fp32_gradients():
-    mlp = StackedMLP([(torch.tensor([[[1.0, 2.0 + 2**-10]]]), torch.zeros(1, 1))], compute_dtype=torch.bfloat16)
-    with torch.no_grad():
-        first = mlp.weights()[0]
-        assert first.dtype == torch.bfloat16 and first.tolist() == [[[1.0, 2.0]]]
-        assert mlp.weights()[0] is first  # nothing changed: no recast
-        mlp.linears[0].weight.mul_(3.0)
-        assert mlp.weights()[0].tolist() == [[[3.0, 6.0]]]
-    grad = gradients(mlp(torch.ones(1, 1, 2)).float(), [mlp])[0]
-    assert grad.dtype == torch.float32 and grad.tolist() == [[[1.0, 1.0]]]
-
-
-def test_bf16_copies_give_autocasts_gradients_and_follow_every_update():
+def test_bf16_is_autocast_over_fp32_parameters_and_adam():
+    """rl.precision = bf16: the parameters, their gradients and Adam's moments stay fp32; the losses are computed
+    by bf16 matmuls (they differ from fp32's, by bf16 rounding only)."""
     cfg = RLSection(hidden=[16, 16], batch_size=8, learning_rate=1e-2, precision="bf16")
-    td3 = BatchedTD3([0, 1], cfg, None, "cpu")
-    batch, noise = _batch(2), torch.zeros(2, 8, 4)
+    bf16, fp32 = BatchedTD3([0, 1], cfg, None, "cpu"), BatchedTD3([0, 1], SMALL, None, "cpu")
+    assert bf16.precision == "bf16"
     for i in range(3):  # past an actor and target update
-        td3.update(_batch(2, seed=10 + i), noise)
-    for name in ("actor", "critic", "actor_target", "critic_target"):
-        module = getattr(td3, name)
-        stack = module.net if isinstance(module, TwinCritic) else module
-        with torch.no_grad():
-            copies = stack.weights()
-        assert all(torch.equal(c, p.detach().bfloat16()) for c, p in zip(copies, stack.parameters(), strict=True))
-    critic_loss, _ = td3.critic_loss(batch, noise)
-    ours = gradients(critic_loss, [td3.critic])
-    fp32 = {name: list(getattr(td3, name).parameters()) for name in ("actor_target", "critic", "critic_target")}
-    with torch.autocast("cpu", dtype=torch.bfloat16):  # the reference: autocast casting the fp32 parameters
-        s, a, r, s_next, done = batch
-        with torch.no_grad():
-            a_next = smoothed_target_action(td3.actor_target(s_next, fp32["actor_target"]), noise,
-                                            cfg.target_noise_clip)
-            q_next = td3.critic_target.net(td3.critic_input(s_next, a_next, None).repeat(2, 1, 1),
-                                           fp32["critic_target"]).squeeze(-1).float()
-            y = td3_target(r, done, q_next[:2], q_next[2:], cfg.gamma)
-        q = td3.critic.net(td3.critic_input(s, a, None).repeat(2, 1, 1), fp32["critic"]).squeeze(-1).float()
-        loss = ((q[:2] - y) ** 2).mean(dim=1) + ((q[2:] - y) ** 2).mean(dim=1)
-    reference = torch.autograd.grad(loss.sum(), fp32["critic"])
-    assert all(g.dtype == torch.float32 for g in ours)
-    assert all(torch.allclose(g, h, rtol=1e-5, atol=1e-7) for g, h in zip(ours, reference, strict=True))
+        want, got = fp32.update(_batch(2, seed=10 + i), torch.zeros(2, 8, 4)), bf16.update(_batch(2, seed=10 + i),
+                                                                                            torch.zeros(2, 8, 4))
+        assert not torch.equal(want["critic_loss"], got["critic_loss"])
+        assert torch.allclose(want["critic_loss"], got["critic_loss"], rtol=0.05)
+    assert all(v.dtype == torch.float32 for k, v in bf16.state_dict().items() if k != "updates")
+
+
+def test_precision_auto_follows_the_probe_and_bf16_where_slower_says_so(monkeypatch):
+    from fdrl import devices
+
+    for speedup, want in ((0.05, "fp32"), (2.3, "bf16")):
+        monkeypatch.setattr(devices, "bf16_speedup", lambda device_type, s=speedup: s)
+        assert devices.resolve_precision("auto", torch.device("cpu")) == (want, None)
+        assert devices.resolve_precision("fp32", torch.device("cpu")) == ("fp32", None)
+    monkeypatch.setattr(devices, "bf16_speedup", lambda device_type: 0.05)
+    precision, note = devices.resolve_precision("bf16", torch.device("cpu"))
+    assert precision == "bf16" and note.startswith("rl.precision = bf16 is 20.0x slower than fp32 on this cpu")
+    assert "\n" not in note and note.endswith("set rl.precision=fp32 or auto")
+
+
+def test_the_bf16_probe_runs_once_per_process():
+    from fdrl.devices import bf16_speedup
+
+    first = bf16_speedup("cpu")
+    assert first > 0 and bf16_speedup("cpu") == first and bf16_speedup.cache_info().hits >= 1
 
 
 def test_actor_preactivation_penalty_adds_lambda_mean_u_squared_and_pulls_u_back():
@@ -267,8 +222,8 @@ def test_actor_preactivation_penalty_adds_lambda_mean_u_squared_and_pulls_u_back
                                          actor_preactivation_penalty=0.0), None, "cpu")  # TD3 as written
     penalised = BatchedTD3([0, 1], RLSection(hidden=[16, 16], batch_size=8, learning_rate=1e-2,
                                              actor_preactivation_penalty=0.5), None, "cpu")
-    u = plain.actor.pre_activation(s).detach()
-    assert torch.allclose(torch.tanh(u), plain.actor(s))
+    u = plain.actor.policy_pre_activation(s, None).detach()
+    assert torch.allclose(torch.tanh(u), plain.actor.policy(s, None))
     by_hand = (u ** 2).mean(dim=(1, 2))  # [K]: mean over the batch and the 4 action dimensions
 
     loss, terms = plain.actor_loss(s, None)
@@ -282,8 +237,10 @@ def test_actor_preactivation_penalty_adds_lambda_mean_u_squared_and_pulls_u_back
     before = u.abs().mean()
     for _ in range(20):
         loss, _ = penalised.actor_loss(s, None)
-        penalised.actor_optimizer.step(gradients(loss, [penalised.actor]))
-    assert penalised.actor.pre_activation(s).abs().mean() < 0.5 * before
+        penalised.actor_optimizer.zero_grad()
+        loss.sum().backward(inputs=penalised.actor_params)
+        penalised.actor_optimizer.step()
+    assert penalised.actor.policy_pre_activation(s, None).abs().mean() < 0.5 * before
 
 
 # ----------------------------------------------------------------------------- local: end-to-end representation
@@ -316,7 +273,8 @@ def _local(K: int = 2):
 def test_local_td_loss_gradient_reaches_encoder_and_dynamics():
     td3, _ = _local()
     critic_loss, _ = td3.critic_loss(_batch(2), torch.zeros(2, 8, 4))
-    critic_grads, rep_grads = td3.end_to_end_gradients(critic_loss)  # the TD loss alone
+    grads = torch.autograd.grad(critic_loss.sum(), td3.critic_params + td3.trained_representation)  # TD loss alone
+    critic_grads, rep_grads = grads[: len(td3.critic_params)], grads[len(td3.critic_params) :]
     names = [n for n, p in td3.representation.named_parameters() if p.requires_grad]
     assert len(rep_grads) == len(names) and any(n.startswith("encoder.") for n in names)
     assert any(n.startswith("dynamics.") for n in names)
@@ -330,11 +288,17 @@ def test_local_representation_has_its_own_adam_at_the_representation_learning_ra
     representation.learning_rate = 1e-4 on TD loss + eq 1-8 (Adam's first step moves each weight by ~lr)."""
     td3, offline_batch = _local()
     assert offline_batch.first.observations.shape == (2, 128, 39)  # representation.batch_size rows
-    assert td3.representation_optimizer.lr == RepresentationSection().learning_rate == 1e-4
-    assert td3.critic_optimizer.lr == SMALL.learning_rate
+    def lr(optimizer):
+        return optimizer.param_groups[0]["lr"]
+
+    def params(optimizer):
+        return {id(p) for p in optimizer.param_groups[0]["params"]}
+
+    assert lr(td3.representation_optimizer) == RepresentationSection().learning_rate == 1e-4
+    assert lr(td3.critic_optimizer) == SMALL.learning_rate
     rep_ids = {id(p) for p in td3.representation.parameters()}
-    assert not rep_ids & {id(p) for p in td3.critic_optimizer.params}
-    assert rep_ids == {id(p) for p in td3.representation_optimizer.params}
+    assert not rep_ids & params(td3.critic_optimizer)
+    assert rep_ids == params(td3.representation_optimizer)
 
     rep_before, critic_before = _params(td3.representation), _params(td3.critic)
     losses = td3.update(_batch(2), torch.zeros(2, 8, 4), offline_batch)
@@ -344,7 +308,7 @@ def test_local_representation_has_its_own_adam_at_the_representation_learning_ra
     assert rep_step == pytest.approx(1e-4, rel=1e-3) and critic_step == pytest.approx(SMALL.learning_rate, rel=1e-3)
     assert set(losses) >= {"critic_loss", "representation_loss", "representation_state_total",
                            "representation_state_action_total"}
-    assert float(td3.representation_optimizer.steps[0]) == 1.0
+    assert float(td3.representation_optimizer.state_dict()["state"][0]["step"]) == 1.0
     with pytest.raises(ValueError, match="representation_batch"):
         td3.update(_batch(2), torch.zeros(2, 8, 4))
 

@@ -15,7 +15,7 @@ from fdrl.errors import ConfigError
 from fdrl.representation.step import has_cpp_compiler
 from fdrl.rl.buffer import StackedReplayBuffer
 from fdrl.rl.embeddings import StackedRepresentation
-from fdrl.rl.graph import GraphedUpdate
+from fdrl.rl.graph import Draws, GraphedUpdate, step
 from fdrl.rl.networks import agent_generators
 from fdrl.rl.sampling import agent_keys, draws, mix32
 from fdrl.rl.td3 import BatchedTD3
@@ -73,9 +73,29 @@ def random_buffer(agents: int, rows: int, device: str | torch.device, seed: int 
     return buffer
 
 
+class EagerGraphFunction:
+    """``fdrl.rl.graph.step`` (the function ``rl.update_graph`` compiles or records) run eagerly, called as a
+    ``GraphedUpdate``: the host draws copied into fixed tensors, the update gathered and run inside."""
+
+    def __init__(self, td3: BatchedTD3, buffer: StackedReplayBuffer, seeds) -> None:
+        K, B = td3.agents, td3.cfg.batch_size
+        self.td3, self.buffer = td3, buffer
+        self.draws = Draws(torch.zeros(K, B, dtype=torch.int64), torch.zeros(K, B, 4), agent_keys(seeds, "cpu"),
+                           torch.zeros((), dtype=torch.int64), torch.zeros((), dtype=torch.int64))
+
+    def __call__(self, indices, noise):
+        self.draws.indices.copy_(torch.as_tensor(indices))
+        self.draws.noise.copy_(noise)
+        out = step(self.td3, self.buffer, self.draws, False, self.td3.next_update_has_actor())
+        self.td3.finish_update()
+        return out
+
+
 def updaters(seeds, precision: str, device, representation: bool, mode: str):
-    """(BatchedTD3 with its update, the same agents with a ``GraphedUpdate`` in ``mode``) on equal random buffers."""
+    """(BatchedTD3 with its update, the same agents with a ``GraphedUpdate`` in ``mode``, or ``eager``: the graphed
+    function run eagerly) on equal random buffers."""
     cfg = load_config(None, ["rl.hidden=32,32", "rl.batch_size=16", f"rl.precision={precision}",
+                             f"rl.update_graph={'off' if mode == 'eager' else mode}",
                              "representation.encoder_hidden=16,", "representation.dynamics_hidden=16,",
                              "representation.latent_dim=8"])
     pair = []
@@ -84,7 +104,9 @@ def updaters(seeds, precision: str, device, representation: bool, mode: str):
                if representation else None)
         pair.append((BatchedTD3(seeds, cfg.rl, rep, device), random_buffer(len(seeds), 40, device)))
     (td3, buffer), (other, other_buffer) = pair
-    return td3, buffer, other, GraphedUpdate(other, other_buffer, mode, False, seeds)
+    graphed = (EagerGraphFunction(other, other_buffer, seeds) if mode == "eager"
+               else GraphedUpdate(other, other_buffer, mode, False, seeds))
+    return td3, buffer, other, graphed
 
 
 def run_updates(td3, buffer, graphed, updates: int, tolerance: tuple[float, float] = (1e-4, 1e-6)) -> None:

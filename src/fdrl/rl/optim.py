@@ -1,8 +1,7 @@
 """TD3's optimiser: ``torch.optim.Adam`` (Kingma & Ba 2015), with checkpoint keys that hold every state from the start.
 
-``make_adam`` builds it for the way the update runs (``rl.update_graph``): ``fused=True`` eagerly (one kernel per
-step), ``capturable=True`` inside a compiled or recorded update (its step counters are tensors on the device, so
-the step can sit in a graph). Every tensor's state exists from construction (zeros, step 0: what Adam's first step
+``make_adam`` builds it fused (one kernel per step, eager or compiled), and also ``capturable`` where the update runs
+in a CUDA graph (``rl.update_graph`` on a GPU: the step counters and learning-rate arithmetic stay on the device). Every tensor's state exists from construction (zeros, step 0: what Adam's first step
 creates), so a checkpoint written before the first update holds every key. The checkpoint keys are
 ``torch.optim.Adam``'s per-parameter state flattened: ``<i>.exp_avg``, ``<i>.exp_avg_sq``, ``<i>.step`` (the keys
 of earlier fdrl checkpoints too).
@@ -18,10 +17,11 @@ KEYS = ("exp_avg", "exp_avg_sq", "step")
 
 
 def make_adam(params: Iterable[torch.Tensor], lr: float, graphed: bool = False) -> torch.optim.Adam:
-    """Adam at ``lr`` (betas 0.9, 0.999, eps 1e-8, no weight decay): fused, or capturable when ``graphed``."""
+    """Adam at ``lr`` (betas 0.9, 0.999, eps 1e-8, no weight decay), fused; capturable too when ``graphed`` and the
+    parameters are on a GPU."""
     params = list(params)
-    options = {"capturable": True} if graphed else {"fused": True}
-    optimizer = torch.optim.Adam(params, lr=lr, **options)
+    capturable = graphed and params[0].device.type == "cuda"
+    optimizer = torch.optim.Adam(params, lr=lr, fused=True, capturable=capturable)
     load_adam_state(optimizer, {f"{i}.{k}": torch.zeros_like(p) if k != "step" else torch.zeros(())
                                 for i, p in enumerate(params) for k in KEYS})
     return optimizer

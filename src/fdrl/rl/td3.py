@@ -78,8 +78,7 @@ class BatchedTD3:
     ``representation`` is None for raw states (the ``raw`` method). It is frozen for pretrained
     encoders; with ``train_representation`` (the representation section: losses, learning rate) it is trained
     end to end by the TD loss plus eq 1-8 (``local``). ``sale``: TD7's SALE encoders (``fdrl.rl.sale``; then
-    ``representation`` is None). ``graphed``: the update will run compiled or as a CUDA graph (``rl.update_graph``;
-    the optimisers are then capturable).
+    ``representation`` is None). With ``rl.update_graph = cudagraph`` the optimisers are capturable (``fdrl.rl.optim``).
     """
 
     def __init__(self, seeds: Sequence[int], cfg: RLSection, representation: StackedRepresentation | None,
@@ -87,7 +86,7 @@ class BatchedTD3:
                  sale: bool = False) -> None:
         self.cfg, self.device, self.agents = cfg, torch.device(device), len(seeds)
         self.precision, self.precision_note = resolve_precision(cfg.precision, self.device)
-        graphed = cfg.update_graph != "off" and train_representation is None
+        graphed = cfg.update_graph == "cudagraph" and train_representation is None
         self.sale = SALE(seeds, cfg, self.device, graphed) if sale else None
         if self.sale is not None:  # the networks read the fixed copies (s) and the fixed target copies (s')
             representation = self.sale.fixed
