@@ -36,11 +36,16 @@ def _config(steps: int, *extra: str):
                               f"rl.checkpoint_every={steps}", *TINY, *extra])
 
 
-def _trainer(cfg, agents, checkpoint=None, offline: OfflineData | None = None, prefill=None) -> BatchedTrainer:
-    """A raw trainer, or with ``offline`` (the agents' offline tables) a local one; ``prefill``: rl.replay_offline's
-    tables, one per agent."""
+SALE_SMALL = ("rl.sale_latent_dim=16", "rl.sale_encoder_hidden=16,16", "rl.encoder_refresh_every=25")
+"""sale at test size: its encoders 16 wide, refreshed every 25 updates (several refreshes in a 200-step run)."""
+
+
+def _trainer(cfg, agents, checkpoint=None, offline: OfflineData | None = None, prefill=None,
+             sale: bool = False) -> BatchedTrainer:
+    """A raw (or ``sale``) trainer, or with ``offline`` (the agents' offline tables) a local one; ``prefill``:
+    rl.replay_offline's tables, one per agent."""
     if offline is None:
-        td3 = BatchedTD3([a.seed for a in agents], cfg.rl, None, "cpu")
+        td3 = BatchedTD3([a.seed for a in agents], cfg.rl, None, "cpu", sale=sale)
     else:
         td3 = stage.build_td3(cfg, None, "local", agents, torch.device("cpu"), offline)
     return BatchedTrainer(agents, cfg.rl, td3, cfg.run.episode_steps, checkpoint, offline=offline, prefill=prefill)
@@ -74,16 +79,17 @@ def _agents(tmp_path, tasks=TASKS) -> list[AgentSpec]:
     return [AgentSpec("raw", t, 0, 11 + i, tmp_path / t) for i, t in enumerate(tasks)]
 
 
-@pytest.mark.parametrize("method", ["raw", "local"])
+@pytest.mark.parametrize("method", ["raw", "local", "sale"])
 def test_two_batched_agents_equal_two_single_runs(tmp_path, offline_tables, method):
     """Local's agents have offline tables of different lengths (300 and 170 rows): padding changes nothing."""
-    cfg = _config(200)
+    cfg = _config(200, *(SALE_SMALL if method == "sale" else ()))
     agents = _agents(tmp_path)
-    local = method == "local"
-    batched = _trainer(cfg, agents, offline=_offline(cfg, offline_tables, agents) if local else None)
+    local, sale = method == "local", method == "sale"
+    batched = _trainer(cfg, agents, offline=_offline(cfg, offline_tables, agents) if local else None, sale=sale)
     batched.run()
     for k, agent in enumerate(agents):
-        single = _trainer(cfg, [agent], offline=_offline(cfg, offline_tables, [agent]) if local else None)
+        single = _trainer(cfg, [agent], offline=_offline(cfg, offline_tables, [agent]) if local else None,
+                          sale=sale)
         single.run()
         for pb, ps in zip(batched.td3.actor.parameters(), single.td3.actor.parameters(), strict=True):
             assert torch.allclose(pb[k], ps[0], rtol=1e-4, atol=1e-5)
@@ -95,23 +101,29 @@ def test_two_batched_agents_equal_two_single_runs(tmp_path, offline_tables, meth
                 assert torch.allclose(pb[k], ps[0], rtol=1e-4, atol=1e-5)
             assert torch.allclose(batched.last_losses["representation_loss"][k],
                                   single.last_losses["representation_loss"][0], rtol=1e-4)
+        if sale:  # the encoders and both fixed copies
+            for module in ("encoders", "fixed", "fixed_target"):
+                for pb, ps in zip(getattr(batched.td3.sale, module).parameters(),
+                                  getattr(single.td3.sale, module).parameters(), strict=True):
+                    assert torch.allclose(pb[k], ps[0], rtol=1e-4, atol=1e-5), module
         assert np.allclose(batched.buffer.data["actions"][k].numpy(), single.buffer.data["actions"][0].numpy(),
                            atol=1e-4)
         assert [r[0] for r in batched.results[k]] == [100, 200]
         assert np.allclose(np.array(batched.results[k]), np.array(single.results[0]), atol=1e-3)
 
 
-@pytest.mark.parametrize("method", ["raw", "local", "raw-replay-offline"])
+@pytest.mark.parametrize("method", ["raw", "local", "raw-replay-offline", "sale"])
 def test_resume_after_interruption_gives_the_same_results(tmp_path, offline_tables, method):
     """raw-replay-offline: the buffer starts with 170 offline rows (rl.replay_offline), so step t is row 170 + t
-    and the environments are rebuilt from rows shifted by 170."""
-    cfg = _config(200, "rl.checkpoint_every=80")
+    and the environments are rebuilt from rows shifted by 170. sale: the checkpoint (update 20) falls between its
+    refreshes (every 25 updates), so the fixed copies and the encoders' Adam come back from it."""
+    cfg = _config(200, "rl.checkpoint_every=80", *(SALE_SMALL if method == "sale" else ()))
     prefill = [offline_tables[TASKS[1]]] if method == "raw-replay-offline" else None
 
     def trainer(directory, checkpoint=None):
         agents = _agents(directory, TASKS[1:])
         return _trainer(cfg, agents, checkpoint, _offline(cfg, offline_tables, agents) if method == "local" else None,
-                        prefill)
+                        prefill, sale=method == "sale")
 
     uninterrupted = trainer(tmp_path / "a")
     uninterrupted.run()
@@ -126,7 +138,7 @@ def test_resume_after_interruption_gives_the_same_results(tmp_path, offline_tabl
     if method == "local":  # local's representation optimiser (its Adam moments and steps) is in the checkpoint
         saved = load_tensors(checkpoint)
         assert float(saved["representation_optimizer.0.step"]) == 80 - 60
-        moments = resumed.td3.representation_optimizer.exp_avgs[0]
+        moments = resumed.td3.representation_optimizer.state_dict()["state"][0]["exp_avg"]
         assert moments.abs().sum() > 0 and torch.equal(moments, saved["representation_optimizer.0.exp_avg"])
     if prefill is not None:  # the checkpoint names its offline rows: a trainer without them refuses it
         assert resumed.buffer.size == 170 + 80
@@ -262,8 +274,8 @@ def _local_trainer(cfg, tmp_path, small_datasets) -> BatchedTrainer:
 def test_local_draws_its_representation_rows_from_the_offline_dataset(tmp_path, small_datasets):
     cfg = _config(70)  # 10 updates
     trainer = _local_trainer(cfg, tmp_path, small_datasets)
-    assert trainer.td3.representation_optimizer.lr == cfg.representation.learning_rate == 1e-4
-    assert trainer.td3.critic_optimizer.lr == cfg.rl.learning_rate == 3e-4
+    assert trainer.td3.representation_optimizer.param_groups[0]["lr"] == cfg.representation.learning_rate == 1e-4
+    assert trainer.td3.critic_optimizer.param_groups[0]["lr"] == cfg.rl.learning_rate == 3e-4
     tables = [load_client_data(small_datasets[0].dataset(a.task), a.task).train for a in trainer.agents]
     seen = []
     update = trainer.td3.update
