@@ -542,6 +542,41 @@ def test_terminate_on_success_ends_the_episode_at_its_first_success_and_rewards_
     assert np.array_equal(after, buffer.data["next_observations"][0, first].numpy()) != terminate
 
 
+def test_eval_stop_at_success_ends_each_evaluation_episode_at_its_first_success(tmp_path):
+    """The reach expert acts in evaluation: the success rate is the same either way; with rl.eval_stop_at_success
+    the episode stops at its first success and the return sums the rewards up to and including that step."""
+    from metaworld.policies import ENV_POLICY_MAP
+
+    outcomes = {}
+    for stop in (False, True):
+        cfg = _config(100, "run.tasks=reach-v3", "run.episode_steps=150",
+                      f"rl.eval_stop_at_success={str(stop).lower()}")
+        agents = _agents(tmp_path / str(stop), ["reach-v3"])
+        trainer = BatchedTrainer(agents, cfg.rl, BatchedTD3([a.seed for a in agents], cfg.rl, None, "cpu"),
+                                 cfg.run.episode_steps, None)
+        expert, env = ENV_POLICY_MAP["reach-v3"](), trainer.envs._group("eval", [0])[0]  # in-process: the real env
+        seen: list[tuple[float, bool]] = []
+        real_step = env.step
+
+        def step(action, real_step=real_step, seen=seen):
+            out = real_step(action)
+            seen.append((float(out[1]), bool(out[4].get("success", 0.0))))
+            return out
+
+        env.step = step
+        trainer.td3.act = lambda obs, expert=expert: torch.as_tensor(
+            np.clip(expert.get_action(obs[0, 0].numpy()), -1, 1)[None, None], dtype=torch.float32)
+        success, returns = trainer.evaluate()
+        trainer.close()
+        outcomes[stop] = (float(success[0]), float(returns[0]), seen)
+    (full_success, full_return, full), (stop_success, stop_return, stopped) = outcomes[False], outcomes[True]
+    first = [s for _, s in full].index(True)
+    assert full_success == stop_success == 100.0 and len(full) == 150 and len(stopped) == first + 1
+    assert stopped == full[: first + 1]  # the same episode (same seed), cut after its first success
+    assert stop_return == pytest.approx(sum(r for r, _ in full[: first + 1]), rel=1e-6)
+    assert full_return == pytest.approx(sum(r for r, _ in full), rel=1e-6) and full_return > stop_return
+
+
 def test_loss_window_means_by_hand():
     from fdrl.live import LossWindow
 

@@ -318,3 +318,27 @@ def test_a_checkpoint_of_the_old_layout_is_refused_with_what_to_do():
     old = {k.replace(".net.", ".layers."): v for k, v in td3.state_dict().items()}
     with pytest.raises(DataError, match="old \\[K, in, out\\] layout.*delete"):
         td3.load_state_dict(old)
+
+
+def test_input_layout_sale_puts_the_normalised_projected_state_beside_frozen_z(encoder_files):
+    """rl.input_layout = sale for a pretrained method: actor [AvgL1Norm(W s), z(s)], critics [AvgL1Norm(W [s, a]),
+    z(s, a), z(s)]; the paper's concat layout has no projection. The frozen encoders stay frozen."""
+    from fdrl.rl.networks import avg_l1_norm
+
+    rep = load_frozen(encoder_files)
+    before = copy.deepcopy(rep.state_dict())
+    concat = BatchedTD3([0, 1], SMALL, rep, "cpu")
+    assert concat.actor.projection is None and concat.critic.projection is None
+    td3 = BatchedTD3([0, 1], RLSection(hidden=[16, 16], batch_size=8, learning_rate=1e-2, input_layout="sale"), rep,
+                     "cpu")
+    assert td3.actor.linears[0].weight.shape == (2, 16, 16 + 4)  # [W s (16), z (4)]
+    assert td3.critic.net.linears[0].weight.shape == (4, 16, 16 + 8)  # [W [s, a] (16), z_sa (4), z (4)]
+    s = _batch(2).observations
+    with torch.no_grad():
+        w, b = td3.actor.projection.parameters()
+        x = torch.cat([avg_l1_norm(torch.baddbmm(b.unsqueeze(1), s, w.transpose(1, 2))), rep.z(s)], dim=-1)
+        assert torch.allclose(td3.actor.policy(s, rep.z(s)), td3.actor(x))
+    for i in range(4):
+        td3.update(_batch(2, seed=i), torch.zeros(2, 8, 4))
+    assert all(torch.equal(before[k], v) for k, v in rep.state_dict().items())
+    assert "actor.projection.net.0.weight" in td3.state_dict()

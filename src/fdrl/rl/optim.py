@@ -1,10 +1,11 @@
 """TD3's optimiser: ``torch.optim.Adam`` (Kingma & Ba 2015), with checkpoint keys that hold every state from the start.
 
-``make_adam`` builds it fused (one kernel per step, eager or compiled), and also ``capturable`` where the update runs
-in a CUDA graph (``rl.update_graph`` on a GPU: the step counters and learning-rate arithmetic stay on the device). Every tensor's state exists from construction (zeros, step 0: what Adam's first step
-creates), so a checkpoint written before the first update holds every key. The checkpoint keys are
-``torch.optim.Adam``'s per-parameter state flattened: ``<i>.exp_avg``, ``<i>.exp_avg_sq``, ``<i>.step`` (the keys
-of earlier fdrl checkpoints too).
+``make_adam`` builds it fused (one kernel per step, eager or compiled), and also ``capturable`` where the update
+runs in a CUDA graph (``rl.update_graph`` on a GPU: the step counters and learning-rate arithmetic stay on the
+device). Every tensor's state exists from construction (zeros, step 0: what Adam's first step creates), so a
+checkpoint written before the first update holds every key. The checkpoint keys are ``torch.optim.Adam``'s
+per-parameter state flattened: ``<i>.exp_avg``, ``<i>.exp_avg_sq``, ``<i>.step`` (the keys of earlier fdrl
+checkpoints too).
 """
 
 from __future__ import annotations

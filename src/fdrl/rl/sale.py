@@ -38,7 +38,7 @@ from fdrl.rl.optim import make_adam
 
 
 class SaleEncoders(nn.Module):
-    """K agents' SALE encoders: ``z(s [K,B,39]) -> [K,B,D]`` = AvgL1Norm(f(s)); ``z_sa(z, a) -> [K,B,D]`` = g([z, a])."""
+    """K agents' SALE encoders: ``z(s [K,B,39]) -> [K,B,D]`` = AvgL1Norm(f(s)); ``z_sa(z, a)`` = g([z, a])."""
 
     def __init__(self, generators: Sequence[torch.Generator], cfg: RLSection) -> None:
         super().__init__()
