@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from fdrl.config import (
-    METHODS,
+    PAPER_METHODS,
     TASKS,
     Config,
     deviations,
@@ -23,7 +23,7 @@ from .conftest import REPO
 def test_paper_values_are_the_defaults():
     c = Config()
     assert len(c.run.tasks) == 7 and tuple(c.run.tasks) == TASKS
-    assert tuple(c.run.methods) == METHODS
+    assert tuple(c.run.methods) == PAPER_METHODS
     assert c.run.episode_steps == 500
     assert (c.federation.rounds, c.representation.local_epochs) == (100, 20)
     assert c.representation.encoder_hidden == [64, 64] and c.representation.latent_dim == 16
@@ -46,7 +46,7 @@ def test_presets_load(preset):
 PAPER_VALUES = [  # (key, value, the paper's words): every value the paper states
     ("run.tasks", list(TASKS), "4.1: button-press-topdown, door-open, drawer-open, drawer-close, reach, "
      "window-open, and window-close; N = 7 clients"),
-    ("run.methods", list(METHODS), "4.2: Centralized, FedAvg, Local End-to-End, Raw States Only (and ours)"),
+    ("run.methods", list(PAPER_METHODS), "4.2: Centralized, FedAvg, Local End-to-End, Raw States Only (and ours)"),
     ("run.episode_steps", 500, "4.1: Each episode is capped at 500 environment steps"),
     ("representation.latent_dim", 16, "4.1: a latent embedding of dimensionality D = 16"),
     ("representation.encoder_hidden", [64, 64], "4.1: E_theta ... two hidden layers of 64 units and ReLU"),

@@ -338,8 +338,8 @@ class RLSection:
     precision: str = param("fp32", "matmul precision of TD3 updates: fp32, bf16 (torch.autocast; acting and "
                            "evaluation stay fp32) or auto (bf16 only where a one-time probe matmul shows it faster "
                            "on the run's device, fdrl.devices.resolve_precision); bf16 where the probe shows it "
-                           "slower runs with a one-line warning in the run's log (about 20x slower on a CPU without "
-                           "bf16 instructions); bf16 is not yet shown to learn as fp32 does "
+                           "slower runs with a one-line warning in the run's log (much slower on a CPU without bf16 "
+                           "instructions); bf16 is not yet shown to learn as fp32 does "
                            "(docs/experiments/rl-throughput.md, rl-learning-checks.md)",
                            choices=("fp32", "bf16", "auto"))
     update_graph: str = param(
