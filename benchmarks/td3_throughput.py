@@ -25,8 +25,9 @@ updates that leave the actor alone, so env workers step while this process updat
 ``--updates-only`` times the TD3 update alone (no environments: a replay table of random rows) along each of the
 ``--update-paths``: ``today`` (each agent's numpy generator draws its indices and noise on the host, then
 ``BatchedTD3.update``), ``device-sampling`` (the draws on the device, ``rl.device_sampling``, then the same update),
-``compile`` and ``cudagraph`` (``rl.update_graph``, with device draws inside the graph). Compiling or recording
-happens in the untimed first calls and is reported as setup seconds.
+``compile`` and ``cudagraph`` (``rl.update_graph``, with device draws inside the graph), ``sale`` (the sale method's
+whole update, host draws) and ``sale-encoder`` (its extra encoder step alone, on the same host-drawn minibatch).
+Compiling or recording happens in the untimed first calls and is reported as setup seconds.
 
     python benchmarks/td3_throughput.py --updates-only --agents 21 --update-paths today,device-sampling,compile
 
@@ -178,7 +179,7 @@ def time_loop(trainer, steps: int, overlap: bool) -> Sample:
 
 # ---------------------------------------------------------------------- --updates-only: the update's paths
 
-UPDATE_PATHS = ("today", "device-sampling", "compile", "cudagraph")
+UPDATE_PATHS = ("today", "device-sampling", "compile", "cudagraph", "sale", "sale-encoder")
 
 
 def updater(agents: int, path: str, device: str = "cpu", precision: str = "fp32", size: str = "paper",
@@ -191,19 +192,24 @@ def updater(agents: int, path: str, device: str = "cpu", precision: str = "fp32"
     from fdrl.rl.sampling import agent_keys, draws
     from fdrl.rl.td3 import BatchedTD3
 
-    cfg = load_config(None, [f"rl.precision={precision}", *SIZES[size][0]]).rl
+    graph = path if path in ("compile", "cudagraph") else "off"
+    cfg = load_config(None, [f"rl.precision={precision}", f"rl.update_graph={graph}", *SIZES[size][0]]).rl
     seeds, B = list(range(agents)), cfg.batch_size
-    td3 = BatchedTD3(seeds, cfg, None, device)
+    td3 = BatchedTD3(seeds, cfg, None, device, sale=path.startswith("sale"))
     buffer = StackedReplayBuffer(agents, rows, 39, 4, device)
     buffer.table.normal_()
     buffer.size = buffer.position = rows
-    if path == "today":
+    if path in ("today", "sale", "sale-encoder"):
         rngs = [np.random.default_rng(s) for s in seeds]
 
         def step():
             indices = np.stack([rng.integers(0, buffer.size, B) for rng in rngs])
             noise = np.stack([rng.standard_normal((B, 4), dtype=np.float32) for rng in rngs])
-            td3.update(buffer.sample(indices), torch.as_tensor(noise * np.float32(cfg.target_noise), device=device))
+            batch = buffer.sample(indices)
+            if path == "sale-encoder":  # sale's extra step alone (its encoders' Adam step on the minibatch)
+                td3.sale.step(batch)
+                return
+            td3.update(batch, torch.as_tensor(noise * np.float32(cfg.target_noise), device=device))
     elif path == "device-sampling":
         keys, size_t = agent_keys(seeds, device), torch.tensor(rows, device=device)
 
@@ -289,15 +295,13 @@ def matmul_floor_ms(agents: int, dtype: torch.dtype, repeats: int = 5) -> tuple[
 
 
 def set_precision(td3, precision: str) -> None:
-    """Switch a trainer's ``rl.precision`` in place: the config and its networks' compute dtype."""
-    td3.cfg.precision = precision
-    for module in (td3.actor, td3.critic.net, td3.actor_target, td3.critic_target.net):
-        module.compute_dtype = torch.bfloat16 if precision == "bf16" else None
+    """Switch a trainer's ``rl.precision`` in place (fp32 or bf16: the autocast of its updates)."""
+    td3.cfg.precision = td3.precision = precision
 
 
 def step_phases(trainer) -> dict[str, float]:
-    """CPU seconds of each phase of one training-loop step (env step + the phases of ``BatchedTD3.update``)."""
-    from fdrl.nn.stacked import gradients
+    """CPU seconds of each phase of one training-loop step (env step + the phases of ``BatchedTD3.update_step``)."""
+    from fdrl.rl.td3 import polyak_update
 
     td3, times = trainer.td3, {}
     start = time.process_time()
@@ -314,19 +318,22 @@ def step_phases(trainer) -> dict[str, float]:
     lap("minibatch + noise draw")
     critic_loss, z = td3.critic_loss(batch, noise)
     lap("critic fwd (target + online)")
-    grads = gradients(critic_loss, [td3.critic])
+    td3.critic_optimizer.zero_grad()
+    critic_loss.sum().backward(inputs=td3.critic_params)
     lap("critic bwd")
-    td3.critic_optimizer.step(grads)
+    td3.critic_optimizer.step()
     lap("Adam")
     td3.updates += 1
     if td3.updates % td3.cfg.policy_delay == 0:
         actor_loss, _ = td3.actor_loss(batch.observations, z)
         lap("actor fwd")
-        grads = gradients(actor_loss, [td3.actor])
+        td3.actor_optimizer.zero_grad()
+        actor_loss.sum().backward(inputs=td3.actor_params)
         lap("actor bwd")
-        td3.actor_optimizer.step(grads)
+        td3.actor_optimizer.step()
         lap("Adam")
-        td3.update_targets()
+        polyak_update(td3.actor_params, list(td3.actor_target.parameters()), td3.cfg.tau)
+        polyak_update(td3.critic_params, list(td3.critic_target.parameters()), td3.cfg.tau)
         lap("Polyak")
     return times
 
@@ -361,20 +368,22 @@ def replaced_alternatives(trainer, repeats: int) -> dict[str, float]:
 
     td3, buffer, out = trainer.td3, trainer.buffer, {}
     grads = [torch.randn_like(p) * 1e-3 for p in td3.critic_params]
-    params = [p.detach().clone().requires_grad_() for p in td3.critic_params]
-    reference = torch.optim.Adam(params, lr=td3.cfg.learning_rate, fused=True)
-    ours = type(td3.critic_optimizer)([p.detach().clone() for p in params], lr=td3.cfg.learning_rate)
+    adams = {}
+    for option in ("fused", "foreach"):
+        params = [p.detach().clone().requires_grad_() for p in td3.critic_params]
+        adams[option] = (params, torch.optim.Adam(params, lr=td3.cfg.learning_rate, **{option: True}))
 
-    def torch_adam():
+    def torch_adam(option: str) -> None:
+        params, adam = adams[option]
         for p, g in zip(params, grads, strict=True):
             p.grad = g
-        reference.step()
+        adam.step()
 
     indices = np.stack([rng.integers(0, buffer.size, trainer.cfg.batch_size) for rng in trainer.rngs])
     rows = torch.arange(len(trainer.agents))[:, None]
     idx = torch.as_tensor(indices)
-    candidates = {"critic Adam: torch.optim.Adam(fused=True).step": torch_adam,
-                  "critic Adam: fdrl.rl.optim.Adam.step (used)": lambda: ours.step(grads),
+    candidates = {"critic Adam: torch.optim.Adam(foreach=True).step": lambda: torch_adam("foreach"),
+                  "critic Adam: torch.optim.Adam(fused=True).step (used)": lambda: torch_adam("fused"),
                   "minibatch: one gather per field": lambda: Batch(*(buffer.data[k][rows, idx] for k in FIELDS)),
                   "minibatch: one index_select of the table (used)": lambda: buffer.sample(indices)}
     for name, fn in candidates.items():
