@@ -40,8 +40,8 @@ def run_ours(cfg, tasks, seed_index: int, reward_scales: list[float], out: Path,
     agents = [AgentSpec("raw", t, seed_index, agent_seed(cfg.run.seed, t, seed_index), out / "ours" / f"rs{rs:g}" / t)
               for t, rs in variants]
     td3 = BatchedTD3([a.seed for a in agents], cfg.rl, None, "cpu")
-    td3.actor_optimizer.lr = actor_lr or cfg.rl.learning_rate
-    td3.critic_optimizer.lr = critic_lr or cfg.rl.learning_rate
+    td3.actor_optimizer.param_groups[0]["lr"] = actor_lr or cfg.rl.learning_rate
+    td3.critic_optimizer.param_groups[0]["lr"] = critic_lr or cfg.rl.learning_rate
     checkpoint = out / "ours" / "checkpoint.safetensors"
     with BatchedTrainer(agents, cfg.rl, td3, cfg.run.episode_steps, checkpoint, cfg.rl.terminate_on_success) as trainer:
         trainer.reward_scale[:] = [rs for _, rs in variants]
