@@ -577,6 +577,20 @@ def test_eval_stop_at_success_ends_each_evaluation_episode_at_its_first_success(
     assert full_return == pytest.approx(sum(r for r, _ in full), rel=1e-6) and full_return > stop_return
 
 
+def test_bf16_where_the_probe_shows_it_slower_is_one_line_in_the_runs_log(tmp_path, monkeypatch):
+    """The library never prints: the note goes to the run's progress (the CLI shows it), once, before the steps."""
+    from fdrl import devices
+    from fdrl.progress import RecordingProgress
+
+    monkeypatch.setattr(devices, "bf16_speedup", lambda device_type: 0.05)
+    cfg = _config(2, "run.tasks=reach-v3", "rl.precision=bf16")
+    progress = RecordingProgress()
+    with _trainer(cfg, _agents(tmp_path, ["reach-v3"])) as trainer:
+        trainer.run(progress, name="train raw")
+    assert progress.messages == ["train raw: rl.precision = bf16 is 20.0x slower than fp32 on this cpu (a probe "
+                                 "matmul; no native bf16); set rl.precision=fp32 or auto"]
+
+
 def test_loss_window_means_by_hand():
     from fdrl.live import LossWindow
 
