@@ -23,7 +23,7 @@ from fdrl.evaluation.paper import PAPER_TABLE, read_paper_table
 from fdrl.evaluation.results import load_curves
 from fdrl.evaluation.statistics import smallest_p_value
 from fdrl.io import read_json
-from fdrl.pipeline import open_run_dir
+from fdrl.layout import open_run_dir
 
 SEEDS = (5, 10, 20)
 EPISODES = (10, 30)

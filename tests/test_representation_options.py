@@ -16,7 +16,7 @@ import torch
 from fdrl.config import CollectSection, RepresentationSection, load_config
 from fdrl.data import collect_episodes, episodes_to_transitions
 from fdrl.errors import ConfigError, DataError
-from fdrl.federation.stage import pretrain
+from fdrl.federation.stage import pretrain_encoders
 from fdrl.io import load_metadata, read_json
 from fdrl.representation.dynamics import state_action_losses, wrong_action_chance, wrong_action_infonce
 from fdrl.representation.local_training import ClientStack, cycle_powers, derangement, epoch_plan
@@ -304,11 +304,11 @@ OPTIONS = ["representation.output_norm=avg_l1", "representation.dynamics_target=
 
 def test_a_federated_run_with_every_option_resumes_to_the_uninterrupted_result(data_dir, tmp_path):  # noqa: F811
     config, whole = make_run(data_dir, tmp_path / "whole", *OPTIONS)
-    assert pretrain(config, whole, "fdrl")
+    assert pretrain_encoders(config, whole, "fdrl")
     config, killed = make_run(data_dir, tmp_path / "killed", *OPTIONS)
     with pytest.raises(KeyboardInterrupt):
-        pretrain(config, killed, "fdrl", StopAfter(1))
-    assert pretrain(config, killed, "fdrl")
+        pretrain_encoders(config, killed, "fdrl", StopAfter(1))
+    assert pretrain_encoders(config, killed, "fdrl")
     assert round_files(killed, "fdrl") == round_files(whole, "fdrl")
     assert encoder_files(killed, "fdrl") == encoder_files(whole, "fdrl")
     log = read_json(whole.rounds("fdrl") / "round_0002.json")

@@ -35,11 +35,16 @@ def _config(steps: int, *extra: str):
                               f"rl.checkpoint_every={steps}", *TINY, *extra])
 
 
-def _trainer(cfg, agents, checkpoint=None, offline: OfflineData | None = None, prefill=None) -> BatchedTrainer:
-    """A raw trainer, or with ``offline`` (the agents' offline tables) a local one; ``prefill``: rl.replay_offline's
-    tables, one per agent."""
+SALE_SMALL = ("rl.sale_latent_dim=16", "rl.sale_encoder_hidden=16,16", "rl.encoder_refresh_every=25")
+"""sale at test size: its encoders 16 wide, refreshed every 25 updates (several refreshes in a 200-step run)."""
+
+
+def _trainer(cfg, agents, checkpoint=None, offline: OfflineData | None = None, prefill=None,
+             sale: bool = False) -> BatchedTrainer:
+    """A raw (or ``sale``) trainer, or with ``offline`` (the agents' offline tables) a local one; ``prefill``:
+    rl.replay_offline's tables, one per agent."""
     if offline is None:
-        td3 = BatchedTD3([a.seed for a in agents], cfg.rl, None, "cpu")
+        td3 = BatchedTD3([a.seed for a in agents], cfg.rl, None, "cpu", sale=sale)
     else:
         td3 = stage.build_td3(cfg, None, "local", agents, torch.device("cpu"), offline)
     return BatchedTrainer(agents, cfg.rl, td3, cfg.run.episode_steps, checkpoint, offline=offline, prefill=prefill)
@@ -73,16 +78,17 @@ def _agents(tmp_path, tasks=TASKS) -> list[AgentSpec]:
     return [AgentSpec("raw", t, 0, 11 + i, tmp_path / t) for i, t in enumerate(tasks)]
 
 
-@pytest.mark.parametrize("method", ["raw", "local"])
+@pytest.mark.parametrize("method", ["raw", "local", "sale"])
 def test_two_batched_agents_equal_two_single_runs(tmp_path, offline_tables, method):
     """Local's agents have offline tables of different lengths (300 and 170 rows): padding changes nothing."""
-    cfg = _config(200)
+    cfg = _config(200, *(SALE_SMALL if method == "sale" else ()))
     agents = _agents(tmp_path)
-    local = method == "local"
-    batched = _trainer(cfg, agents, offline=_offline(cfg, offline_tables, agents) if local else None)
+    local, sale = method == "local", method == "sale"
+    batched = _trainer(cfg, agents, offline=_offline(cfg, offline_tables, agents) if local else None, sale=sale)
     batched.run()
     for k, agent in enumerate(agents):
-        single = _trainer(cfg, [agent], offline=_offline(cfg, offline_tables, [agent]) if local else None)
+        single = _trainer(cfg, [agent], offline=_offline(cfg, offline_tables, [agent]) if local else None,
+                          sale=sale)
         single.run()
         for pb, ps in zip(batched.td3.actor.parameters(), single.td3.actor.parameters(), strict=True):
             assert torch.allclose(pb[k], ps[0], rtol=1e-4, atol=1e-5)
@@ -94,23 +100,29 @@ def test_two_batched_agents_equal_two_single_runs(tmp_path, offline_tables, meth
                 assert torch.allclose(pb[k], ps[0], rtol=1e-4, atol=1e-5)
             assert torch.allclose(batched.last_losses["representation_loss"][k],
                                   single.last_losses["representation_loss"][0], rtol=1e-4)
+        if sale:  # the encoders and both fixed copies
+            for module in ("encoders", "fixed", "fixed_target"):
+                for pb, ps in zip(getattr(batched.td3.sale, module).parameters(),
+                                  getattr(single.td3.sale, module).parameters(), strict=True):
+                    assert torch.allclose(pb[k], ps[0], rtol=1e-4, atol=1e-5), module
         assert np.allclose(batched.buffer.data["actions"][k].numpy(), single.buffer.data["actions"][0].numpy(),
                            atol=1e-4)
         assert [r[0] for r in batched.results[k]] == [100, 200]
         assert np.allclose(np.array(batched.results[k]), np.array(single.results[0]), atol=1e-3)
 
 
-@pytest.mark.parametrize("method", ["raw", "local", "raw-replay-offline"])
+@pytest.mark.parametrize("method", ["raw", "local", "raw-replay-offline", "sale"])
 def test_resume_after_interruption_gives_the_same_results(tmp_path, offline_tables, method):
     """raw-replay-offline: the buffer starts with 170 offline rows (rl.replay_offline), so step t is row 170 + t
-    and the environments are rebuilt from rows shifted by 170."""
-    cfg = _config(200, "rl.checkpoint_every=80")
+    and the environments are rebuilt from rows shifted by 170. sale: the checkpoint (update 20) falls between its
+    refreshes (every 25 updates), so the fixed copies and the encoders' Adam come back from it."""
+    cfg = _config(200, "rl.checkpoint_every=80", *(SALE_SMALL if method == "sale" else ()))
     prefill = [offline_tables[TASKS[1]]] if method == "raw-replay-offline" else None
 
     def trainer(directory, checkpoint=None):
         agents = _agents(directory, TASKS[1:])
         return _trainer(cfg, agents, checkpoint, _offline(cfg, offline_tables, agents) if method == "local" else None,
-                        prefill)
+                        prefill, sale=method == "sale")
 
     uninterrupted = trainer(tmp_path / "a")
     uninterrupted.run()
@@ -125,7 +137,7 @@ def test_resume_after_interruption_gives_the_same_results(tmp_path, offline_tabl
     if method == "local":  # local's representation optimiser (its Adam moments and steps) is in the checkpoint
         saved = load_tensors(checkpoint)
         assert float(saved["representation_optimizer.0.step"]) == 80 - 60
-        moments = resumed.td3.representation_optimizer.exp_avgs[0]
+        moments = resumed.td3.representation_optimizer.state_dict()["state"][0]["exp_avg"]
         assert moments.abs().sum() > 0 and torch.equal(moments, saved["representation_optimizer.0.exp_avg"])
     if prefill is not None:  # the checkpoint names its offline rows: a trainer without them refuses it
         assert resumed.buffer.size == 170 + 80
@@ -260,8 +272,8 @@ def _local_trainer(cfg, tmp_path, small_datasets) -> BatchedTrainer:
 def test_local_draws_its_representation_rows_from_the_offline_dataset(tmp_path, small_datasets):
     cfg = _config(70)  # 10 updates
     trainer = _local_trainer(cfg, tmp_path, small_datasets)
-    assert trainer.td3.representation_optimizer.lr == cfg.representation.learning_rate == 1e-4
-    assert trainer.td3.critic_optimizer.lr == cfg.rl.learning_rate == 3e-4
+    assert trainer.td3.representation_optimizer.param_groups[0]["lr"] == cfg.representation.learning_rate == 1e-4
+    assert trainer.td3.critic_optimizer.param_groups[0]["lr"] == cfg.rl.learning_rate == 3e-4
     tables = [load_client_data(small_datasets[0].dataset(a.task), a.task).train for a in trainer.agents]
     seen = []
     update = trainer.td3.update
@@ -527,6 +539,55 @@ def test_terminate_on_success_ends_the_episode_at_its_first_success_and_rewards_
     assert trainer.resets[0] == (2 if terminate else 1)  # a new episode began right after the first success
     after = buffer.data["observations"][0, first + 1].numpy()
     assert np.array_equal(after, buffer.data["next_observations"][0, first].numpy()) != terminate
+
+
+def test_eval_stop_at_success_ends_each_evaluation_episode_at_its_first_success(tmp_path):
+    """The reach expert acts in evaluation: the success rate is the same either way; with rl.eval_stop_at_success
+    the episode stops at its first success and the return sums the rewards up to and including that step."""
+    from metaworld.policies import ENV_POLICY_MAP
+
+    outcomes = {}
+    for stop in (False, True):
+        cfg = _config(100, "run.tasks=reach-v3", "run.episode_steps=150",
+                      f"rl.eval_stop_at_success={str(stop).lower()}")
+        agents = _agents(tmp_path / str(stop), ["reach-v3"])
+        trainer = BatchedTrainer(agents, cfg.rl, BatchedTD3([a.seed for a in agents], cfg.rl, None, "cpu"),
+                                 cfg.run.episode_steps, None)
+        expert, env = ENV_POLICY_MAP["reach-v3"](), trainer.envs._group("eval", [0])[0]  # in-process: the real env
+        seen: list[tuple[float, bool]] = []
+        real_step = env.step
+
+        def step(action, real_step=real_step, seen=seen):
+            out = real_step(action)
+            seen.append((float(out[1]), bool(out[4].get("success", 0.0))))
+            return out
+
+        env.step = step
+        trainer.td3.act = lambda obs, expert=expert: torch.as_tensor(
+            np.clip(expert.get_action(obs[0, 0].numpy()), -1, 1)[None, None], dtype=torch.float32)
+        success, returns = trainer.evaluate()
+        trainer.close()
+        outcomes[stop] = (float(success[0]), float(returns[0]), seen)
+    (full_success, full_return, full), (stop_success, stop_return, stopped) = outcomes[False], outcomes[True]
+    first = [s for _, s in full].index(True)
+    assert full_success == stop_success == 100.0 and len(full) == 150 and len(stopped) == first + 1
+    assert stopped == full[: first + 1]  # the same episode (same seed), cut after its first success
+    assert stop_return == pytest.approx(sum(r for r, _ in full[: first + 1]), rel=1e-6)
+    assert full_return == pytest.approx(sum(r for r, _ in full), rel=1e-6) and full_return > stop_return
+
+
+def test_bf16_where_the_probe_shows_it_slower_is_one_line_in_the_runs_log(tmp_path, monkeypatch):
+    """The library never prints: the note goes to the run's progress (the CLI shows it), once, before the steps."""
+    from fdrl import devices
+    from fdrl.progress import RecordingProgress
+
+    monkeypatch.setattr(devices, "bf16_speedup", lambda device_type: 0.05)
+    cfg = _config(2, "run.tasks=reach-v3", "rl.precision=bf16")
+    progress = RecordingProgress()
+    with _trainer(cfg, _agents(tmp_path, ["reach-v3"])) as trainer:
+        trainer.run(progress, name="train raw")
+    assert progress.messages == ["train raw: rl.precision = bf16 is 20.0x slower than fp32 on this cpu (a probe "
+                                 "matmul; no native bf16); set rl.precision=fp32 or auto"]
 
 
 def test_loss_window_means_by_hand():

@@ -34,8 +34,12 @@ TASKS: tuple[str, ...] = (
 PRETRAIN_METHODS: tuple[str, ...] = ("fdrl", "fedavg", "centralized")
 """Methods with a federated/pooled representation pretraining stage (section 4.2)."""
 
-METHODS: tuple[str, ...] = (*PRETRAIN_METHODS, "local", "raw")
-"""All five compared methods: three pretrained encoders, local end-to-end, raw states."""
+PAPER_METHODS: tuple[str, ...] = (*PRETRAIN_METHODS, "local", "raw")
+"""The paper's five compared methods: three pretrained encoders, local end-to-end, raw states (section 4.2)."""
+
+METHODS: tuple[str, ...] = (*PAPER_METHODS, "sale")
+"""Every method: the paper's five and ``sale`` (TD3 + TD7's SALE, Fujimoto et al. 2023; no pretraining stage,
+``fdrl.rl.sale``)."""
 
 INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
 """Integer config keys reach numpy and torch as 64-bit integers: a value outside is refused when it is set."""
@@ -191,7 +195,7 @@ class RunSection:
 
     tasks: list[str] = param(list(TASKS), "MetaWorld v3 tasks, one federated client each (section 4.1: N = 7)",
                              source="paper")
-    methods: list[str] = param(list(METHODS), "methods compared downstream: ours and the four baselines of "
+    methods: list[str] = param(list(PAPER_METHODS), "methods compared downstream: ours and the four baselines of "
                                "section 4.2", source="paper")
     seed: int = param(0, "master seed: datasets, pretraining and the first RL seed derive from it", min=0)
     device: str = param("auto", "torch device for training: auto (cuda if available), cpu or cuda",
@@ -459,11 +463,13 @@ class RLSection:
     eval_episodes: int = param(10, "episodes of the deterministic policy per evaluation", min=1)
     checkpoint_every: int = param(20_000, "steps between checkpoints of agents, optimisers, buffers and RNGs", min=1,
                                   effect="execution")
-    precision: str = param("fp32", "matmul precision of TD3 updates: fp32 or bf16 (acting and evaluation stay fp32)",
-                           details="bf16: autocast, weights cast once per step; cheaper per update on CPUs with bf16 "
-                           "units and not yet shown to learn as fp32 does (docs/experiments/rl-throughput.md, "
-                           "rl-learning-checks.md).",
-                           choices=("fp32", "bf16"))
+    precision: str = param("fp32", "matmul precision of TD3 updates: fp32, bf16 (torch.autocast) or auto (bf16 only "
+                           "where a one-time probe shows it faster)", choices=("fp32", "bf16", "auto"),
+                           details="Acting and evaluation stay fp32. auto: a probe matmul on the run's device "
+                           "(fdrl.devices.resolve_precision); bf16 where the probe shows it slower runs with a "
+                           "one-line warning in the run's log (much slower on a CPU without bf16 instructions); bf16 "
+                           "is not yet shown to learn as fp32 does (docs/experiments/rl-throughput.md, "
+                           "rl-learning-checks.md).")
     update_graph: str = param(
         "off", "how the TD3 update runs (fdrl.rl.graph): off = eagerly; compile = under torch.compile; cudagraph = "
         "replayed CUDA graphs (GPU only)", choices=("off", "compile", "cudagraph"),
@@ -497,6 +503,31 @@ class RLSection:
         "E_theta's and F_phi's weights, so TD3's extra inputs are on the state's scale; off = the embeddings as the "
         "encoder outputs them (Algorithm 2), which sit far from the origin "
         "(docs/experiments/embedding-scale-2026-12-21.md). Needs F_phi's paper form (representation.dynamics_form).")
+    input_layout: str = param(
+        "concat", "what TD3 reads beside a representation: concat = Algorithm 2's [s, z]; sale = TD7's normalised "
+        "raw projection beside z", choices=("concat", "sale"), paper="concat",
+        details="concat: actor [s, z(s)], critics [s, a, z(s), z(s, a)]. sale: TD7's layout (Fujimoto et al. 2023, "
+        "sfujim/TD7), a learned linear projection of the raw input normalised by AvgL1Norm beside z: actor "
+        "[AvgL1Norm(W s), z(s)], critics [AvgL1Norm(W [s, a]), z(s, a), z(s)] (W of width rl.hidden[0]). For methods "
+        "with a representation; the sale method always reads sale's layout, raw reads s.")
+    eval_stop_at_success: bool = param(
+        False, "end each evaluation episode at its first success (the success metric is unchanged; evaluation is "
+        "cheaper)", paper=False,
+        details="Success counts at any step, so success rates are the same; the return column then sums the rewards "
+        "up to and including that step, so it is not comparable with runs that evaluate full episodes.")
+    encoder_refresh_every: int = param(
+        250, "sale: updates between refreshes of the fixed encoder copies that actor and critics read (TD7's "
+        "target_update_rate)", source="literature", min=1, details="fixed target <- fixed <- current.")
+    sale_latent_dim: int = param(256, "sale: dimension of z_s and z_sa (TD7's zs_dim)", source="literature", min=1)
+    sale_encoder_hidden: list[int] = param([256, 256], "sale: hidden layers of the encoders f and g (TD7's enc_hdim, "
+                                           "two hidden layers each)", source="literature", min=1)
+    sale_encoder_activation: str = param("elu", "sale: hidden activation of f and g (TD7's enc_activ)",
+                                         source="literature", choices=("elu", "relu"))
+    sale_critic_activation: str = param("elu", "sale: hidden activation of the critics (TD7's critic_activ; the "
+                                        "actor keeps ReLU, TD7's actor_activ)", source="literature",
+                                        choices=("elu", "relu"))
+    sale_learning_rate: float = param(3e-4, "sale: Adam learning rate of the encoders (TD7's encoder_lr)",
+                                      source="literature", min=0.0)
     local_replay_fraction: float = param(
         0.0, "local baseline only: fraction of its representation minibatch drawn from the agent's replay buffer "
         "instead of the offline dataset", min=0.0, max=1.0,
