@@ -157,7 +157,7 @@ def test_wrong_type_and_range():
 def test_unknown_task_lists_valid_ones():
     message = _message(["run.tasks=reach-v3,drawer-opn-v3"])
     assert "unknown task 'drawer-opn-v3'" in message and "did you mean drawer-open-v3" in message
-    assert all(task in message for task in TASKS)
+    assert "paper7, mt10, mt50" in message and "\n" not in message
 
 
 def test_downstream_tasks_must_be_clients():

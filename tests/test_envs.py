@@ -6,15 +6,16 @@ import numpy as np
 import pytest
 
 from fdrl.config import TASKS
-from fdrl.envs import ACTION_DIM, OBS_DIM, check_task, evaluate_success, expert_policy, make_env
+from fdrl.envs import ACTION_DIM, OBS_DIM, TASK_SETS, check_task, evaluate_success, expert_policy, make_env
 from fdrl.errors import ConfigError
 
 
-def test_unknown_task_is_one_line_with_valid_names():
+def test_unknown_task_is_one_line_with_the_nearest_valid_name():
     with pytest.raises(ConfigError) as info:
         check_task("drawer-opne-v3")
     assert "did you mean drawer-open-v3" in str(info.value) and "\n" not in str(info.value)
-    assert all(t in str(info.value) for t in TASKS)
+    assert all(name in str(info.value) for name in TASK_SETS)  # names the sets it may choose instead
+    assert check_task("push-v3") == "push-v3"  # any v3 task, not only the paper's seven
 
 
 def test_spaces_and_seeding():

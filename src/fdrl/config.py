@@ -25,18 +25,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from fdrl.envs import PAPER_TASKS, TASK_SETS, resolve_tasks
 from fdrl.errors import ConfigError
 
-TASKS: tuple[str, ...] = (
-    "button-press-topdown-v3",
-    "door-open-v3",
-    "drawer-open-v3",
-    "drawer-close-v3",
-    "reach-v3",
-    "window-open-v3",
-    "window-close-v3",
-)
-"""The paper's seven MetaWorld v3 tasks (section 4.1), one federated client each."""
+TASKS: tuple[str, ...] = PAPER_TASKS
+"""The paper's seven MetaWorld v3 tasks (section 4.1), one federated client each (``run.tasks``' default)."""
 
 PRETRAIN_METHODS: tuple[str, ...] = ("fdrl", "fedavg", "centralized")
 """Methods with a federated/pooled representation pretraining stage (section 4.2)."""
@@ -100,7 +93,9 @@ def param(
 class RunSection:
     """What to run: tasks, methods, seeds, device."""
 
-    tasks: list[str] = param(list(TASKS), "MetaWorld v3 tasks, one federated client each (section 4.1: N = 7)",
+    tasks: list[str] = param(list(TASKS), "MetaWorld v3 tasks, one federated client each (section 4.1: N = 7, the "
+                             "paper7 set); names of any of the 50 v3 tasks and sets paper7, mt10, mt50 (MetaWorld's "
+                             "own MT10/MT50 lists), expanded in order when the config loads",
                              source="paper")
     methods: list[str] = param(list(METHODS), "methods compared downstream: ours and the four baselines of "
                                "section 4.2", source="paper")
@@ -278,7 +273,8 @@ class FederationSection:
 class RLSection:
     """Downstream TD3 with frozen embeddings (section 3.5, 4.1, Algorithm 2)."""
 
-    tasks: list[str] = param([], "tasks that train TD3 downstream, each one of run.tasks (every client still "
+    tasks: list[str] = param([], "tasks that train TD3 downstream, each one of run.tasks (task or set names, "
+                             "as run.tasks; every client still "
                              "pretrains); empty = all of run.tasks (the paper trains every client's task, section 4.3)",
                              paper=[])
     total_steps: int = param(200_000, "environment steps per (method, task, seed) (section 4.1)", source="paper", min=1)
@@ -609,15 +605,10 @@ def _apply_mapping(config: Config, mapping: dict[str, Any], origin: str) -> None
 
 
 def _check_consistency(config: Config) -> None:
-    for task in config.run.tasks:
-        if task not in TASKS:
-            nearest = difflib.get_close_matches(task, TASKS, n=1)
-            hint = f" (did you mean {nearest[0]}?)" if nearest else ""
-            raise ConfigError(f"unknown task {task!r}{hint}; valid tasks: {', '.join(TASKS)}")
+    config.run.tasks = resolve_tasks(config.run.tasks, "run.tasks")  # set names -> their tasks; names checked
+    config.rl.tasks = resolve_tasks(config.rl.tasks, "rl.tasks")
     if not config.run.tasks:
-        raise ConfigError("run.tasks is empty; choose at least one of: " + ", ".join(TASKS))
-    if len(set(config.run.tasks)) != len(config.run.tasks):
-        raise ConfigError("run.tasks lists a task twice; each task is one client")
+        raise ConfigError(f"run.tasks is empty; choose a set ({', '.join(TASK_SETS)}) or MetaWorld v3 task names")
     for method in config.run.methods:
         if method not in METHODS:
             nearest = difflib.get_close_matches(method, METHODS, n=1)
@@ -627,8 +618,6 @@ def _check_consistency(config: Config) -> None:
         if task not in config.run.tasks:
             raise ConfigError(f"rl.tasks lists {task!r}, which is not a client (run.tasks: "
                               f"{', '.join(config.run.tasks)}); every downstream task must be a client")
-    if len(set(config.rl.tasks)) != len(config.rl.tasks):
-        raise ConfigError("rl.tasks lists a task twice; list each downstream task once")
     if config.collect.random_episodes + config.collect.expert_episodes < 2:
         raise ConfigError("collect.random_episodes + collect.expert_episodes must be at least 2 "
                           "(one training and one validation episode)")

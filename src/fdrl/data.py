@@ -238,6 +238,7 @@ def write_client_dataset(task: str, episodes: list[Episode], cfg: CollectSection
                        for k, v in splits.items()},
             "expert_episodes_ids": [i for i, e in enumerate(episodes) if e.expert],
             "success_rate": {"random": rate(False), "expert": rate(True)},
+            "expert_warning": expert_warning(task, episodes),
             "observation_shape": [OBS_DIM], "action_shape": [ACTION_DIM], "format": "minari-arrow",
             "versions": _package_versions(),
         }
@@ -328,11 +329,28 @@ def load_client_data(directory: Path, task: str) -> ClientData:
                               for split in SPLITS))
 
 
+def expert_warning(task: str, episodes: list[Episode]) -> str | None:
+    """A one-line warning when ``task``'s scripted expert failed in some of its collected (noisy) expert episodes,
+    naming its success rate; None when every expert episode succeeded or none was collected. A task whose expert
+    never succeeds gives a dataset without successful behaviour: its pretraining and downstream results say less."""
+    expert = [e.success for e in episodes if e.expert]
+    if not expert or all(expert):
+        return None
+    wins = int(sum(expert))
+    return (f"warning: {task}'s scripted expert succeeded in {wins} of {len(expert)} collected expert episodes "
+            f"({100.0 * wins / len(expert):.0f}%); its dataset is kept, with this rate in its manifest "
+            f"(expert_warning)" + ("; it has no successful expert behaviour" if wins == 0 else ""))
+
+
 def collect_client(task: str, cfg: CollectSection, seed: int, directory: Path, episode_steps: int = EPISODE_STEPS,
                    progress: Progress = NULL_PROGRESS, env=None) -> dict:
-    """Collect and write one client's dataset; returns its manifest."""
+    """Collect and write one client's dataset; returns its manifest. An expert that did not succeed in every
+    collected expert episode is reported through ``progress.info`` (``expert_warning``) and in the manifest."""
     episodes = collect_episodes(task, cfg, seed, episode_steps, progress, env)
-    return write_client_dataset(task, episodes, cfg, seed, directory)
+    manifest = write_client_dataset(task, episodes, cfg, seed, directory)
+    if manifest["expert_warning"]:
+        progress.info(manifest["expert_warning"])
+    return manifest
 
 
 def episodes_to_transitions(episodes: list[Episode], ids: list[int] | None = None) -> Transitions:
@@ -352,7 +370,7 @@ def episodes_to_transitions(episodes: list[Episode], ids: list[int] | None = Non
 # ----------------------------------------------------------------------------- batching
 
 
-def minibatch_indices(n: int, batch_size: int, rng: np.random.Generator) -> list[np.ndarray]:
+def permutation_batches(n: int, batch_size: int, rng: np.random.Generator) -> list[np.ndarray]:
     """One epoch: a random permutation of ``range(n)`` cut into batches (the last one dropped if short)."""
     order = rng.permutation(n)
     count = max(n // batch_size, 1)

@@ -43,13 +43,38 @@ def _grid(n: int, ncols: int) -> tuple[int, int]:
     return math.ceil(n / ncols), ncols
 
 
+def panel_letter(index: int) -> str:
+    """Panel labels a, b, ..., z, aa, ab, ... (MT50 has 50 panels)."""
+    letters = ""
+    index += 1
+    while index:
+        index, rest = divmod(index - 1, 26)
+        letters = chr(ord("a") + rest) + letters
+    return letters
+
+
+def client_colors(n: int) -> list:
+    """``n`` distinguishable line colours: tab10 up to 10 clients, tab20 up to 20, then evenly spaced on turbo."""
+    if n <= 20:
+        palette = plt.get_cmap("tab10" if n <= 10 else "tab20")
+        return [palette(i) for i in range(n)]
+    return [plt.get_cmap("turbo")(x) for x in np.linspace(0.03, 0.97, n)]
+
+
+def _legend_columns(n: int) -> int:
+    """Columns of a figure legend of ``n`` clients: 4 up to 8 entries, then enough for at most ~8 rows."""
+    return 4 if n <= 8 else min(8, math.ceil(n / 8))
+
+
 def learning_curves(curves: dict[tuple[str, str], Curves], methods: list[str], tasks: list[str],
                     ci_method: str = "t", bootstrap_samples: int = 2000) -> Figure:
     """Fig. 4 analogue: one panel per task, success (%) vs environment steps, seed mean and 95% CI band."""
     shown = [t for t in tasks if any((m, t) in curves for m in methods)] or list(tasks)
-    nrows, ncols = _grid(len(shown), 4)
-    fig, axes = plt.subplots(nrows, ncols, figsize=(3.6 * ncols, 2.9 * nrows), squeeze=False, sharey=True)
-    for ax, (letter, task) in zip(axes.flat, zip("abcdefghijklmnop", shown, strict=False), strict=False):
+    many = len(shown) > 16  # MT50-sized: small multiples, five to a row
+    nrows, ncols = _grid(len(shown), 5 if many else 4)
+    fig, axes = plt.subplots(nrows, ncols, figsize=((3.0, 2.4) if many else (3.6, 2.9)) * np.array([ncols, nrows]),
+                             squeeze=False, sharey=True)
+    for ax, (letter, task) in zip(axes.flat, ((panel_letter(i), t) for i, t in enumerate(shown)), strict=False):
         for method in methods:
             c = curves.get((method, task))
             if c is None:
@@ -92,8 +117,11 @@ def weight_heatmap(rounds: list[Rounds]) -> Figure:
     """Fig. 5 analogue: W (rows = clients sorted by mean weight, columns = rounds, each round sums to 1) per
     method and pretraining seed, beside the effective number of clients 1/sum(w^2) and the spread of sim_i per round."""
     rounds = [r for r in rounds if r.weights is not None]
-    fig, axes = plt.subplots(max(len(rounds), 1), 2, figsize=(11, 0.45 * 7 + 1.6) if len(rounds) < 2
-                             else (11, 2.9 * len(rounds)), squeeze=False, gridspec_kw={"width_ratios": [3, 2]})
+    clients = max((len(r.clients) for r in rounds), default=7)
+    row_height = max(2.9, 0.16 * clients + 1.2) if len(rounds) > 1 else max(0.45 * 7, 0.16 * clients) + 1.6
+    label_size = 7 if clients <= 20 else 5
+    fig, axes = plt.subplots(max(len(rounds), 1), 2, figsize=(11, row_height * max(len(rounds), 1)), squeeze=False,
+                             gridspec_kw={"width_ratios": [3, 2]})
     if not rounds:
         axes[0, 0].text(0.5, 0.5, "no aggregation rounds logged yet", ha="center", va="center")
         for ax in axes.flat:
@@ -105,8 +133,8 @@ def weight_heatmap(rounds: list[Rounds]) -> Figure:
         n = len(r.clients)
         image = ax_w.imshow(W, aspect="auto", cmap="viridis", vmin=0.0, vmax=vmax, interpolation="nearest",
                             extent=(r.rounds[0] - 0.5, r.rounds[-1] + 0.5, n - 0.5, -0.5))
-        ax_w.set_yticks(range(n), rows, fontsize=7)
-        if len(r.rounds) <= 12:  # few cells: print each weight, so near-uniform rounds are readable too
+        ax_w.set_yticks(range(n), rows, fontsize=label_size)
+        if len(r.rounds) <= 12 and n <= 12:  # few cells: print each weight, so near-uniform rounds are readable too
             for i in range(n):
                 for j, round_number in enumerate(r.rounds):
                     ax_w.text(round_number, i, f"{W[i, j]:.2f}", ha="center", va="center", fontsize=6,
@@ -145,15 +173,15 @@ def pretraining_losses(rounds: Rounds) -> Figure:
     terms = sorted({t for per_client in rounds.losses.values() for t in per_client})
     nrows, ncols = _grid(max(len(terms), 1), 4)
     fig, axes = plt.subplots(nrows, ncols, figsize=(3.4 * ncols, 2.6 * nrows), squeeze=False)
-    palette = plt.get_cmap("tab10")
     clients = list(rounds.losses)
+    palette = client_colors(len(clients))
     for ax, term in zip(axes.flat, terms, strict=False):
         values = []
         for i, client in enumerate(clients):
             y = rounds.losses[client].get(term)
             if y is None:
                 continue
-            ax.plot(rounds.rounds[: y.size], y, color=palette(i % 10), lw=1.3, label=client)
+            ax.plot(rounds.rounds[: y.size], y, color=palette[i], lw=1.3 if len(clients) <= 10 else 0.9, label=client)
             values.append(y)
         finite = np.concatenate([v[np.isfinite(v)] for v in values]) if values else np.array([])
         if finite.size and finite.min() > 0 and finite.max() > 10 * finite.min():
@@ -168,13 +196,18 @@ def pretraining_losses(rounds: Rounds) -> Figure:
         ax.axis("off")
     if not terms:
         axes[0, 0].text(0.5, 0.5, "no losses logged yet", ha="center", va="center")
-    handles, labels = axes[0, 0].get_legend_handles_labels()
-    if handles:
-        fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 4), fontsize=7, frameon=False,
-                   bbox_to_anchor=(0.5, -0.04))
+    _client_legend(fig, axes[0, 0])
     fig.suptitle(f"{rounds_title(rounds)}: pretraining losses per client", fontsize=10)
     fig.tight_layout(rect=(0, 0.05, 1, 0.96))
     return fig
+
+
+def _client_legend(fig: Figure, ax) -> None:
+    """One legend of ``ax``'s client lines under the figure, in as many columns as ``_legend_columns`` says."""
+    handles, labels = ax.get_legend_handles_labels()
+    if handles:
+        fig.legend(handles, labels, loc="upper center", ncol=_legend_columns(len(labels)), fontsize=7,
+                   frameon=False, bbox_to_anchor=(0.5, 0.0))
 
 
 DIAGNOSTIC_PANELS = (("val_mse_ratio", "held-out MSE of F_phi / trivial z(s') ~ z(s)", 1.0),
@@ -188,12 +221,12 @@ def representation_diagnostics(rounds: list[Rounds]) -> Figure:
     rounds = [r for r in rounds if r.diagnostics] or rounds[:1]
     fig, axes = plt.subplots(max(len(rounds), 1), len(DIAGNOSTIC_PANELS), figsize=(10, 2.8 * max(len(rounds), 1)),
                              squeeze=False)
-    palette = plt.get_cmap("tab10")
     for row, r in zip(axes, rounds, strict=False):
+        palette = client_colors(len(r.diagnostics))
         for ax, (key, title, reference) in zip(row, DIAGNOSTIC_PANELS, strict=True):
             for i, (client, values) in enumerate(r.diagnostics.items()):
                 if key in values:
-                    ax.plot(r.rounds, values[key], color=palette(i % 10), lw=1.3, marker="o" if len(r.rounds) < 12
+                    ax.plot(r.rounds, values[key], color=palette[i], lw=1.3, marker="o" if len(r.rounds) < 12
                             else None, ms=2.5, label=client)
             ax.axhline(reference, color="k", lw=0.8, ls=":")
             ax.set_title(f"{rounds_title(r)}: {title}", fontsize=8)
@@ -203,9 +236,6 @@ def representation_diagnostics(rounds: list[Rounds]) -> Figure:
             ax.grid(alpha=0.3)
     if not any(r.diagnostics for r in rounds):
         axes[0, 0].text(0.5, 0.5, "no diagnostics logged yet", ha="center", va="center", transform=axes[0, 0].transAxes)
-    handles, labels = axes[0, 0].get_legend_handles_labels()
-    if handles:
-        fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 4), fontsize=7, frameon=False,
-                   bbox_to_anchor=(0.5, -0.04))
+    _client_legend(fig, axes[0, 0])
     fig.tight_layout(rect=(0, 0.05, 1, 1))
     return fig

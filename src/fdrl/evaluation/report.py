@@ -282,7 +282,10 @@ def _table2_section(config: Config, data: ReportData) -> Section:
         f"stable). Tasks where every method reached {rcfg.saturation_threshold:.0f}% within the first quarter of "
         f"checkpoints are marked saturated ({n_sat} here): the paper omits those, variance is not informative; "
         f"so is it where no method succeeded at any checkpoint (marked no success, {n_none} here).")
-    table2.table(tables.stability_cells(rows) if rows else (["Status"], [["no RL results yet"]]))
+    if len({r["task"] for r in rows}) > tables.WIDE_TABLE_TASKS:
+        table2.text("One row per task here (final success / mean seed std per method); every metric of every "
+                    "(task, method) is in `tables/stability.md`.")
+    table2.table(tables.table2_cells(rows) if rows else (["Status"], [["no RL results yet"]]))
     noise = tables.noise_cells(rows)
     table2.text(tables.noise_note(rcfg.bootstrap_samples, config.run.seed))
     table2.table(noise if noise[1] else (["Status"], [["no task has both F-DRL and FedAvg results yet"]]))

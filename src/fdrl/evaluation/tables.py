@@ -165,6 +165,38 @@ def stability_cells(rows: list[dict]) -> Cells:
     return header, body
 
 
+WIDE_TABLE_TASKS = 7
+"""Up to this many downstream tasks (the paper's seven) the report shows Table 2's long form (a block of methods
+per task); beyond it, ``task_summary_cells``' one row per task (the long form stays in ``tables/stability.md``)."""
+
+
+def table2_cells(rows: list[dict]) -> Cells:
+    """The report's Table 2: ``stability_cells`` up to ``WIDE_TABLE_TASKS`` tasks, else ``task_summary_cells``."""
+    return stability_cells(rows) if len({r["task"] for r in rows}) <= WIDE_TABLE_TASKS else task_summary_cells(rows)
+
+
+def task_summary_cells(rows: list[dict]) -> Cells:
+    """Table 2 at 10+ tasks: one row per task, one column per method, each cell ``final success / mean seed std``
+    (F-DRL's with its relative change in mean seed std against FedAvg), so fifty tasks are fifty rows."""
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    header = ["Task", *(f"{label(m)}: final % / mean seed std" for m in methods)]
+    by_task: dict[str, dict[str, dict]] = {}
+    for r in rows:
+        by_task.setdefault(r["task"], {})[r["method"]] = r
+    body = []
+    for task, cells in by_task.items():
+        first = next(iter(cells.values()))
+        flag = " (saturated)" if first["saturated"] else " (no success)" if first["no_success"] else ""
+        body.append([task + flag, *(_summary_cell(cells[m]) if m in cells else "–" for m in methods)])
+    return header, body
+
+
+def _summary_cell(row: dict) -> str:
+    spread = _num(row["mean_seed_std"], 1) + _delta(row.get("d_mean_seed_std_vs_fedavg")) if row["seeds"] > 1 \
+        else "n/a (1 seed)"
+    return f"{_num(row['final_success'], 1)} / {spread}"
+
+
 def _delta(value: float | None) -> str:
     if value is None or math.isnan(value):
         return ""

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from fdrl.config import RepresentationSection
-from fdrl.data import Transitions, minibatch_indices
+from fdrl.data import Transitions, permutation_batches
 from fdrl.errors import check_finite
 from fdrl.representation.dynamics import state_action_losses
 from fdrl.representation.local_training import derangement
@@ -43,7 +43,7 @@ def fit_dynamics(encoder: StateEncoder, dynamics: DynamicsModule, train: Transit
     history = []
     for epoch in range(epochs):
         total, steps = 0.0, 0
-        for rows in minibatch_indices(len(train), cfg.batch_size, rng):
+        for rows in permutation_batches(len(train), cfg.batch_size, rng):
             index = torch.as_tensor(rows, device=device)
             a = actions[index]
             wrong = a[torch.as_tensor(derangement(len(rows), rng), device=device)]

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from fdrl.config import RepresentationSection
-from fdrl.data import Transitions, minibatch_indices
+from fdrl.data import Transitions, permutation_batches
 from fdrl.envs import OBS_DIM
 from fdrl.errors import DataError, check_finite
 from fdrl.nn.stacked import StackedMLP
@@ -69,9 +69,9 @@ def epoch_plan(n: int, batch_size: int, rng: np.random.Generator, pair_sampling:
     if n < batch_size:
         raise DataError(f"a client has {n} training transitions, fewer than representation.batch_size="
                         f"{batch_size}; collect more episodes or lower representation.batch_size")
-    first = np.stack(minibatch_indices(n, batch_size, rng))
+    first = np.stack(permutation_batches(n, batch_size, rng))
     if pair_sampling == "independent":
-        second = np.stack(minibatch_indices(n, batch_size, rng))
+        second = np.stack(permutation_batches(n, batch_size, rng))
     else:
         second = np.stack([row[derangement(batch_size, rng)] for row in first])
     wrong = np.stack([derangement(batch_size, rng) for _ in range(len(first))])
