@@ -22,7 +22,7 @@ from pathlib import Path
 
 from fdrl.config import load_config
 from fdrl.data import client_seed
-from fdrl.envs import evaluate_success, expert_policy, make_env, task_set
+from fdrl.envs import evaluate_success, expert_policy, make_env
 from fdrl.io import read_json
 from fdrl.pipeline import collect, prepare_run_dir
 from fdrl.progress import RecordingProgress

@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fdrl.config import TASKS
 from fdrl.envs import ACTION_DIM, OBS_DIM, TASK_SETS, check_task, evaluate_success, expert_policy, make_env
 from fdrl.errors import ConfigError
 
