@@ -36,17 +36,19 @@ from fdrl.progress import NullProgress
 
 
 class RoundClock(NullProgress):
-    """Wall time at the start and at each completed round."""
+    """Wall and this process's CPU time at the start and at each completed round."""
 
     def __init__(self) -> None:
         self.stamps: list[float] = []
+        self.cpu: list[float] = []
 
     def start(self, name: str, total: int | None) -> None:
-        self.stamps = [time.perf_counter()]
+        self.stamps, self.cpu = [time.perf_counter()], [time.process_time()]
 
     def advance(self, name: str, n: int = 1) -> None:
         if n:
             self.stamps.append(time.perf_counter())
+            self.cpu.append(time.process_time())
 
 
 def server_seconds(config, clients: int, repeats: int = 20) -> tuple[float, float]:
@@ -81,9 +83,11 @@ def one_set(task_set: str, data: Path, rounds: int, compile_mode: str) -> dict:
         rows = statistics.mean(json.loads((layout.dataset(t) / "manifest.json").read_text())["splits"]["train"]
                                ["transitions"] for t in config.run.tasks)
     seconds = [b - a for a, b in zip(clock.stamps, clock.stamps[1:], strict=False)]
+    cpu = [b - a for a, b in zip(clock.cpu, clock.cpu[1:], strict=False)]
     sim, avg = server_seconds(config, len(config.run.tasks))
     return {"set": task_set, "clients": len(config.run.tasks), "train_rows": rows, "round_s": seconds,
-            "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "similarity_s": sim,
+            "round_cpu_s": cpu, "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "similarity_s": sim,
             "average_s": avg, "epochs": config.representation.local_epochs,
             "batch": config.representation.batch_size, "latent_dim": config.representation.latent_dim}
 
@@ -109,14 +113,17 @@ def main() -> int:
     base = results[0]
     print(f"\nembedded F-DRL, {base['epochs']} local epochs, batch {base['batch']}, ~{base['train_rows']:.0f} train "
           f"rows per client, 1 torch thread, 1 process, compile {args.compile}; rounds timed: {args.rounds}")
-    print("| set | clients | round 1 (s) | last round (s) | per client (s) | vs first set | peak RSS (MiB) | "
-          "eq 9-12 weights (ms) | eq 13 average (ms) | 100 rounds, extrapolated (min) |\n"
+    print("CPU: this process's CPU time (one thread: the wall time on an otherwise idle core); the ratio and the "
+          "extrapolation use the last round's CPU time")
+    print("| set | clients | round 1 wall / CPU (s) | last round wall / CPU (s) | CPU per client (s) | vs first set | "
+          "peak RSS (MiB) | eq 9-12 weights (ms) | eq 13 average (ms) | 100 rounds from CPU (min) |\n"
           "|---|---|---|---|---|---|---|---|---|---|")
     for r in results:
-        last = r["round_s"][-1]
-        print(f"| {r['set']} | {r['clients']} | {r['round_s'][0]:.1f} | {last:.1f} | {last / r['clients']:.2f} | "
-              f"{last / base['round_s'][-1]:.2f}x | {r['peak_rss_mib']:.0f} | {1e3 * r['similarity_s']:.3f} | "
-              f"{1e3 * r['average_s']:.2f} | {100 * last / 60:.0f} |")
+        cpu = r["round_cpu_s"][-1]
+        print(f"| {r['set']} | {r['clients']} | {r['round_s'][0]:.1f} / {r['round_cpu_s'][0]:.1f} | "
+              f"{r['round_s'][-1]:.1f} / {cpu:.1f} | {cpu / r['clients']:.2f} | "
+              f"{cpu / base['round_cpu_s'][-1]:.2f}x | {r['peak_rss_mib']:.0f} | {1e3 * r['similarity_s']:.3f} | "
+              f"{1e3 * r['average_s']:.2f} | {100 * cpu / 60:.0f} |")
     return 0
 
 
