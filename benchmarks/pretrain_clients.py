@@ -26,29 +26,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from pretrain_speed import Clock  # benchmarks/ is on the path of a script run from it
 
 from fdrl.config import load_config
 from fdrl.federation.aggregation import similarity_weights, weighted_average
 from fdrl.federation.client import initial_global
 from fdrl.federation.inprocess import run_embedded
 from fdrl.pipeline import prepare_run_dir
-from fdrl.progress import NullProgress
-
-
-class RoundClock(NullProgress):
-    """Wall and this process's CPU time at the start and at each completed round."""
-
-    def __init__(self) -> None:
-        self.stamps: list[float] = []
-        self.cpu: list[float] = []
-
-    def start(self, name: str, total: int | None) -> None:
-        self.stamps, self.cpu = [time.perf_counter()], [time.process_time()]
-
-    def advance(self, name: str, n: int = 1) -> None:
-        if n:
-            self.stamps.append(time.perf_counter())
-            self.cpu.append(time.process_time())
 
 
 def server_seconds(config, clients: int, repeats: int = 20) -> tuple[float, float]:
@@ -78,12 +62,11 @@ def one_set(task_set: str, data: Path, rounds: int, compile_mode: str) -> dict:
         layout = prepare_run_dir(config, Path(tmp) / "run")
         for task in config.run.tasks:
             shutil.copytree(data / task, layout.dataset(task))
-        clock = RoundClock()
+        clock = Clock()
         run_embedded(config, layout, "fdrl", "cpu", clock)
         rows = statistics.mean(json.loads((layout.dataset(t) / "manifest.json").read_text())["splits"]["train"]
                                ["transitions"] for t in config.run.tasks)
-    seconds = [b - a for a, b in zip(clock.stamps, clock.stamps[1:], strict=False)]
-    cpu = [b - a for a, b in zip(clock.cpu, clock.cpu[1:], strict=False)]
+    seconds, cpu = clock.rounds(), clock.rounds(clock.cpu)
     sim, avg = server_seconds(config, len(config.run.tasks))
     return {"set": task_set, "clients": len(config.run.tasks), "train_rows": rows, "round_s": seconds,
             "round_cpu_s": cpu, "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
