@@ -107,3 +107,19 @@ def test_mt10_smoke_run_pretrains_all_ten_clients_and_trains_two_tasks(tmp_path)
     aggregation = json.loads((out / "report" / "summary.json").read_text())["aggregation"]
     assert [a["clients"] for a in aggregation] == [10]
     assert (out / "report" / "figures" / "aggregation_weights.png").stat().st_size > 0
+
+
+def test_fig4_draws_every_task_past_sixteen_panels():
+    """Before task sets, Fig. 4's panel letters stopped at p: tasks past the sixteenth were left as empty panels."""
+    import numpy as np
+
+    from fdrl.evaluation.plots import learning_curves
+    from fdrl.evaluation.results import Curves
+
+    tasks = list(task_set("mt50"))[:20]
+    steps = np.array([1000, 2000])
+    curves = {("fdrl", t): Curves("fdrl", t, [0], steps, np.array([[0.0, 100.0]]), np.zeros((1, 2))) for t in tasks}
+    fig = learning_curves(curves, ["fdrl"], tasks)
+    titles = [ax.get_title() for ax in fig.axes if ax.get_title()]
+    assert titles == [f"({panel_letter(i)}) {t}" for i, t in enumerate(tasks)]
+    assert sum(ax.axison for ax in fig.axes) == 20  # 4 rows of 5 panels, none blank
