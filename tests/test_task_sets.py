@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 
+import numpy as np
 import pytest
 from metaworld.env_dict import MT10_V3, MT50_V3
 
@@ -13,7 +14,8 @@ from fdrl.config import TASKS, downstream_tasks, load_config
 from fdrl.data import Episode, expert_warning
 from fdrl.envs import PAPER_TASKS, TASK_SETS, resolve_tasks, task_set
 from fdrl.errors import ConfigError
-from fdrl.evaluation.plots import panel_letter
+from fdrl.evaluation.plots import learning_curves, panel_letter
+from fdrl.evaluation.results import Curves
 from fdrl.evaluation.tables import WIDE_TABLE_TASKS, table2_cells
 
 
@@ -111,11 +113,6 @@ def test_mt10_smoke_run_pretrains_all_ten_clients_and_trains_two_tasks(tmp_path)
 
 def test_fig4_draws_every_task_past_sixteen_panels():
     """Before task sets, Fig. 4's panel letters stopped at p: tasks past the sixteenth were left as empty panels."""
-    import numpy as np
-
-    from fdrl.evaluation.plots import learning_curves
-    from fdrl.evaluation.results import Curves
-
     tasks = list(task_set("mt50"))[:20]
     steps = np.array([1000, 2000])
     curves = {("fdrl", t): Curves("fdrl", t, [0], steps, np.array([[0.0, 100.0]]), np.zeros((1, 2))) for t in tasks}
