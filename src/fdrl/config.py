@@ -18,18 +18,11 @@ from pydantic import AfterValidator, BeforeValidator, ConfigDict, Field, TypeAda
 from pydantic.dataclasses import dataclass as model
 from pydantic_core import PydanticCustomError
 
+from fdrl.envs import PAPER_TASKS, TASK_SETS, resolve_tasks
 from fdrl.errors import ConfigError
 
-TASKS: tuple[str, ...] = (
-    "button-press-topdown-v3",
-    "door-open-v3",
-    "drawer-open-v3",
-    "drawer-close-v3",
-    "reach-v3",
-    "window-open-v3",
-    "window-close-v3",
-)
-"""The paper's seven MetaWorld v3 tasks (section 4.1), one federated client each."""
+TASKS: tuple[str, ...] = PAPER_TASKS
+"""The paper's seven MetaWorld v3 tasks (section 4.1), one federated client each (``run.tasks``' default)."""
 
 PRETRAIN_METHODS: tuple[str, ...] = ("fdrl", "fedavg", "centralized")
 """Methods with a federated/pooled representation pretraining stage (section 4.2)."""
@@ -193,8 +186,10 @@ section = model(config=ConfigDict(extra="forbid", validate_assignment=True))
 class RunSection:
     """What to run: tasks, methods, seeds, device."""
 
-    tasks: list[str] = param(list(TASKS), "MetaWorld v3 tasks, one federated client each (section 4.1: N = 7)",
-                             source="paper")
+    tasks: list[str] = param(list(TASKS), "MetaWorld v3 tasks, one federated client each: any of the 50 v3 task names "
+                             "and the sets paper7, mt10, mt50", source="paper",
+                             details="Section 4.1: N = 7, the paper7 set. mt10 and mt50 are MetaWorld's own MT10/MT50 "
+                             "lists (fdrl.envs.task_set); set names expand in order when the config loads.")
     methods: list[str] = param(list(PAPER_METHODS), "methods compared downstream: ours and the four baselines of "
                                "section 4.2", source="paper")
     seed: int = param(0, "master seed: datasets, pretraining and the first RL seed derive from it", min=0)
@@ -408,9 +403,10 @@ class FederationSection:
 class RLSection:
     """Downstream TD3 with frozen embeddings (section 3.5, 4.1, Algorithm 2)."""
 
-    tasks: list[str] = param([], "tasks that train TD3 downstream, each one of run.tasks (every client still "
-                             "pretrains); empty = all of run.tasks", paper=[],
-                             details="The paper trains every client's task (section 4.3).")
+    tasks: list[str] = param([], "tasks that train TD3 downstream, each one of run.tasks (task or set names, as "
+                             "run.tasks); empty = all of run.tasks", paper=[],
+                             details="Every client still pretrains. The paper trains every client's task (section "
+                             "4.3).")
     total_steps: int = param(200_000, "environment steps per (method, task, seed) (section 4.1)", source="paper", min=1)
     seeds: int = param(3, "independent RL seeds per (method, task) (section 4.1: \"three independent random seeds\")",
                        source="paper", min=1)
@@ -749,16 +745,10 @@ def _merge(data: dict[str, dict[str, Any]], mapping: dict[str, Any], origin: str
 
 
 def _check_consistency(config: Config) -> None:
-    for task in config.run.tasks:
-        if task not in TASKS:
-            nearest = difflib.get_close_matches(task, TASKS, n=1)
-            hint = f" (did you mean {nearest[0]}?)" if nearest else ""
-            raise ConfigError(f"run.tasks lists unknown task {_shown(task)}{hint}; valid tasks: {', '.join(TASKS)}")
+    config.run.tasks = resolve_tasks(config.run.tasks, "run.tasks")  # set names -> their tasks; names checked
+    config.rl.tasks = resolve_tasks(config.rl.tasks, "rl.tasks")
     if not config.run.tasks:
-        raise ConfigError("run.tasks is empty; choose at least one of: " + ", ".join(TASKS))
-    if len(set(config.run.tasks)) != len(config.run.tasks):
-        twice = next(t for t in config.run.tasks if config.run.tasks.count(t) > 1)
-        raise ConfigError(f"run.tasks lists {_shown(twice)} twice; list each task once (each task is one client)")
+        raise ConfigError(f"run.tasks is empty; choose a set ({', '.join(TASK_SETS)}) or MetaWorld v3 task names")
     if not config.run.methods:
         raise ConfigError("run.methods is empty; choose at least one of: " + ", ".join(METHODS))
     if len(set(config.run.methods)) != len(config.run.methods):
@@ -773,8 +763,6 @@ def _check_consistency(config: Config) -> None:
         if task not in config.run.tasks:
             raise ConfigError(f"rl.tasks lists {_shown(task)}, which is not a client (run.tasks: "
                               f"{', '.join(config.run.tasks)}); every downstream task must be a client")
-    if len(set(config.rl.tasks)) != len(config.rl.tasks):
-        raise ConfigError("rl.tasks lists a task twice; list each downstream task once")
     rep = config.representation
     if rep.wrong_action_form == "infonce" and rep.wrong_action_count >= rep.batch_size:
         raise ConfigError(f"representation.wrong_action_count={rep.wrong_action_count} needs fewer wrong actions than "
