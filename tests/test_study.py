@@ -19,7 +19,9 @@ from fdrl.config import load_config, set_value, to_toml
 from fdrl.errors import ConfigError
 from fdrl.evaluation.study_report import explained_ids, study_readme, write_study_readme
 from fdrl.io import read_json, write_json
+from fdrl.layout import RunLayout
 from fdrl.pipeline import collect, prepare_run_dir, train_stage
+from fdrl.rl.stage import make_agents
 from fdrl.study import chunk_dir, chunk_progress, chunk_status, run_study, select
 
 from .conftest import REPO
@@ -313,14 +315,17 @@ def test_a_study_of_arms_plans_chunks_per_arm_and_resolves_each_arms_config(tmp_
     cfg = chunk_config(study, chunk)
     assert cfg.federation.global_mix == 0.5 and cfg.run.methods == ["fedavg"] and cfg.rl.tasks == ["reach-v3"]
 
-    # split seeds: one chunk per seed; running one needs the RL stage's first-seed key
+    # split seeds: one chunk per seed, each running its own global seed index (rl.first_seed)
     _, split = arms_study(tmp_path, split=1)
     ids = [c.id for c in plan(split)]
     assert ids[1:3] == ["train/raw-paper/reach-v3/seed0", "train/raw-paper/reach-v3/seed1"] and len(ids) == 7
     assert plan(split)[2].overrides() == {"run.methods": ["raw"], "rl.tasks": ["reach-v3"], "rl.first_seed": 1,
                                           "rl.seeds": 1}
-    with pytest.raises(ConfigError, match="needs the config key rl.first_seed"):
-        chunk_config(split, plan(split)[2])
+    alone = chunk_config(split, plan(split)[2])
+    assert (alone.rl.first_seed, alone.rl.seeds) == (1, 1)
+    whole = arm_config(split, split.arm("raw-paper"))
+    layout = RunLayout(tmp_path / "agents")
+    assert make_agents(alone, layout, "raw") == make_agents(whole, layout, "raw")[1:]  # seed 1 is seed 1
 
 
 @pytest.mark.parametrize(("change", "message"), [

@@ -11,13 +11,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from fdrl.config import PRETRAIN_METHODS, Config, config_changes, downstream_tasks, set_value, to_toml
-from fdrl.errors import ConfigError
 from fdrl.study_arms import Study, arm_config, as_study, study_sha256
 
 FIRST_SEED_KEY = "rl.first_seed"
 """The key a split train chunk sets to its first RL seed index (agents ``first_seed .. first_seed + rl.seeds - 1``,
-each with the seeds and encoders of that global index). Not in this version's config: a study that splits seeds
-(``study.seeds_per_chunk``) runs once the RL stage has it."""
+each with the seeds and encoders of that global index, ``fdrl.layout.rl_seeds``)."""
 
 
 @dataclass(frozen=True)
@@ -95,13 +93,7 @@ def chunk_config(config: Config | Study, chunk: Chunk) -> Config:
     study = as_study(config)
     out = arm_config(study, study.arm(chunk.name))
     for key, value in chunk.overrides().items():
-        try:
-            set_value(out, key, value)
-        except ConfigError:
-            if key != FIRST_SEED_KEY:
-                raise
-            raise ConfigError(f"chunk {chunk.id} splits the seeds (study.seeds_per_chunk), which needs the config "
-                              f"key {FIRST_SEED_KEY}; this version has none: set study.seeds_per_chunk = 0") from None
+        set_value(out, key, value)
     return out
 
 

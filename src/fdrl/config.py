@@ -414,6 +414,11 @@ class RLSection:
     total_steps: int = param(200_000, "environment steps per (method, task, seed) (section 4.1)", source="paper", min=1)
     seeds: int = param(3, "independent RL seeds per (method, task) (section 4.1: \"three independent random seeds\")",
                        source="paper", min=1)
+    first_seed: int = param(
+        0, "index of the first RL seed: agents first_seed .. first_seed + rl.seeds - 1 (a study's split chunk)",
+        min=0, effect="execution", details="Agent k's seeds and encoders depend only on its index k "
+        "(fdrl.rl.train.agent_seed, fdrl.layout.encoder_seed), so seeds 3-4 run alone equal seeds 3-4 of a 5-seed run "
+        "bit for bit; `fdrl study` sets it on the chunks of study.seeds_per_chunk.")
     hidden: list[int] = param([256, 256], "hidden layers of the actor (section 4.1: two of 256) and of each critic",
                               source="paper", min=1, details="Critics \"following the TD3 formulation\": 2x256 as in "
                               "Fujimoto's reference implementation sfujim/TD3; the 2018 paper had 400-300.")

@@ -38,8 +38,14 @@ from fdrl.errors import DataError
 
 
 def pretrain_seeds(config: Config) -> list[int]:
-    """The pretraining seed indices of the run (``pretrain/<method>/seed<k>/``): one per RL seed, or just 0."""
-    return list(range(config.rl.seeds)) if config.federation.pretrain_per_seed else [0]
+    """The pretraining seed indices of the run (``pretrain/<method>/seed<k>/``): one per RL seed (``rl_seeds``), or
+    just 0."""
+    return list(rl_seeds(config)) if config.federation.pretrain_per_seed else [0]
+
+
+def rl_seeds(config: Config) -> range:
+    """The RL seed indices of the run: ``rl.first_seed`` .. ``rl.first_seed + rl.seeds - 1``."""
+    return range(config.rl.first_seed, config.rl.first_seed + config.rl.seeds)
 
 
 def encoder_seed(config: Config, rl_seed_index: int) -> int:

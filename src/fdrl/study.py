@@ -67,7 +67,7 @@ from fdrl.evaluation.results import read_results_csv
 from fdrl.evaluation.study_report import write_study_readme
 from fdrl.execution import run_pretraining, run_training
 from fdrl.io import atomic_path, exclusive_lock, read_json, write_json
-from fdrl.layout import RunLayout, pretrain_seeds
+from fdrl.layout import RunLayout, pretrain_seeds, rl_seeds
 from fdrl.pipeline import collect, prepare_run_dir
 from fdrl.progress import NULL_PROGRESS, Progress
 from fdrl.rl.stage import checkpoint_path, make_agents, needs_offline_data
@@ -181,7 +181,7 @@ class ChunkRun:
 
 def _seed_indices(config: Config, chunk: Chunk) -> range:
     """The RL seed indices a train chunk trains (its split range, or every seed of ``config``)."""
-    return range(*chunk.seeds) if chunk.seeds is not None else range(config.rl.seeds)
+    return range(*chunk.seeds) if chunk.seeds is not None else rl_seeds(config)
 
 
 def copy_pretraining(results: RunLayout, layout: RunLayout, method: str, arm: str = "") -> int:

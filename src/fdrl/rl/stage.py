@@ -17,7 +17,7 @@ from fdrl.data import Transitions
 from fdrl.devices import resolve_device
 from fdrl.errors import ConfigError, DataError
 from fdrl.io import write_text
-from fdrl.layout import RunLayout, encoder_seed
+from fdrl.layout import RunLayout, encoder_seed, rl_seeds
 from fdrl.live import log_hyperparameters
 from fdrl.progress import NULL_PROGRESS, Progress
 from fdrl.rl.embeddings import StackedRepresentation, load_frozen, standardise_embeddings
@@ -28,11 +28,11 @@ from fdrl.rl.train import AgentSpec, BatchedTrainer, agent_seed
 
 
 def make_agents(config: Config, layout: RunLayout, method: str) -> list[AgentSpec]:
-    """The agents of ``method``: every downstream task (``rl.tasks``, default all of ``run.tasks``) times
-    ``rl.seeds`` seeds."""
+    """The agents of ``method``: every downstream task (``rl.tasks``, default all of ``run.tasks``) times its RL
+    seeds (``fdrl.layout.rl_seeds``: ``rl.seeds`` of them from ``rl.first_seed``)."""
     return [AgentSpec(method, task, k, agent_seed(config.run.seed, task, k), layout.rl(method, task, k),
                       layout.tensorboard / "rl" / f"{method}/{task}/seed{k}")
-            for task in downstream_tasks(config) for k in range(config.rl.seeds)]
+            for task in downstream_tasks(config) for k in rl_seeds(config)]
 
 
 def offline_readers(config: Config, method: str) -> list[str]:
