@@ -317,7 +317,7 @@ def _flower_node(run_dir: Path):
                    state=RecordDict(), run_config={})
 
 
-@pytest.mark.parametrize("handler", ["train", "export"])
+@pytest.mark.parametrize("handler", ["local_round", "export"])
 def test_flower_clients_build_their_stack_on_the_resolved_device(no_cuda, monkeypatch, tmp_path, handler):
     """A Flower client's round and its export run on ``run.device`` resolved on its node (auto = cuda where the node
     has a GPU); cuda on a node without one is the one-line error before the client reads anything."""

@@ -16,9 +16,9 @@ from fdrl.diagnose.files import summary_rows
 from fdrl.errors import ConfigError, DataError, FdrlError
 from fdrl.evaluation.study_report import PAPER_TABLE, write_study_readme
 from fdrl.execution import run_all, run_pretraining, run_training
-from fdrl.layout import open_run_dir
+from fdrl.layout import RunLayout, open_run_dir
 from fdrl.pipeline import collect, diagnose, prepare_run_dir, report
-from fdrl.preflight import validate_run
+from fdrl.preflight import datasets_collected, validate_run
 from fdrl.progress import RecordingProgress
 from fdrl.study_arms import arm_config, load_study
 from fdrl.tracking import TrackOptions, require_wandb, tracked
@@ -243,14 +243,15 @@ def _resolve(args: argparse.Namespace, warn) -> tuple:
     existing = (out / "config.toml").is_file()
     if args.preset is None and args.config is None and not extra and existing:
         config, layout = open_run_dir(out)
-        validate_run(config, args.command, methods)
+        validate_run(config, args.command, methods, collected=datasets_collected(config, layout))
         return config, layout
     if args.command == "train" and args.preset is None and args.config is None and not existing:
         raise DataError(f"{out} is not a run directory (no config.toml); check --out, or create it with "
                         f"`fdrl pretrain` / `fdrl run` (or pass --preset to train raw/local from scratch)")
     on_stored = args.preset is None and args.config is None and existing
     config = load_config(args.preset, extra, file=out / "config.toml" if on_stored else args.config)
-    validate_run(config, args.command, methods)  # every check the config allows, before anything is written
+    validate_run(config, args.command, methods,  # every check the config allows, before anything is written
+                 collected=datasets_collected(config, RunLayout(out)))
     recorder = RecordingProgress()
     layout = prepare_run_dir(config, out, recorder)
     for message in recorder.messages:

@@ -19,7 +19,7 @@ from fdrl.devices import resolve_device
 from fdrl.evaluation.report import report_is_current
 from fdrl.layout import RunLayout
 from fdrl.pipeline import collect, diagnose, diagnose_is_current, pretrain_stage, report, train_stage
-from fdrl.preflight import validate_run
+from fdrl.preflight import datasets_collected, validate_run
 from fdrl.progress import NULL_PROGRESS, Progress
 from fdrl.ray_executor import ray_session, run_stages
 from fdrl.rl.parallel import train_methods
@@ -90,7 +90,8 @@ def run_all(config: Config, layout: RunLayout, progress: Progress = NULL_PROGRES
     what is complete, resumes what was interrupted (each stage resumes from its own files), and rewrites the report
     only if an input changed since it was written. With ``run.executor = ray`` the pretrain and train stages are Ray
     tasks (``fdrl.ray_executor``), reported in the order they finish; collect, diagnose and report run here."""
-    validate_run(config, "run")  # e.g. cuda without a GPU: one ConfigError before anything is collected
+    # e.g. cuda without a GPU: one ConfigError before anything is collected
+    validate_run(config, "run", collected=datasets_collected(config, layout))
     steps: list[tuple[str, Callable[[], bool]]] = [("collect", lambda: bool(collect(config, layout, progress)))]
     steps += [(f"pretrain/{m}", partial(run_pretraining, config, layout, m, progress))
               for m in config.run.methods if m in PRETRAIN_METHODS]

@@ -13,10 +13,11 @@ from collections.abc import Sequence
 from types import SimpleNamespace
 
 from fdrl.config import METHODS, PRETRAIN_METHODS, Config, check_method, downstream_tasks
-from fdrl.data import split_episodes
+from fdrl.data import dataset_complete, split_episodes
 from fdrl.devices import resolve_device
 from fdrl.envs import ACTION_DIM, OBS_DIM
 from fdrl.errors import ConfigError, DataError
+from fdrl.layout import RunLayout
 from fdrl.ray_executor import check_address, parse_address
 from fdrl.representation.step import has_cpp_compiler
 from fdrl.storage import check_uri_form, open_storage
@@ -25,7 +26,14 @@ COMMANDS = ("collect", "pretrain", "train", "run")
 """The commands that run stages (``validate_run``'s ``command``)."""
 
 
-def validate_run(config: Config, command: str = "run", methods: Sequence[str] | None = None) -> None:
+def datasets_collected(config: Config, layout: RunLayout) -> bool:
+    """Whether every client's dataset is already in the run directory (``validate_run``'s ``collected``: then the
+    stages check the rows those datasets hold)."""
+    return all(dataset_complete(layout.dataset(task)) for task in config.run.tasks)
+
+
+def validate_run(config: Config, command: str = "run", methods: Sequence[str] | None = None,
+                 collected: bool = False) -> None:
     """Every check that can be made from ``config`` and the command alone, before any stage starts: a one-line
     ``ConfigError`` naming the key and the fix, so that nothing is collected (or written) for a run that would fail
     later. ``methods``: the methods the command pretrains or trains (default ``run.methods``; ``pretrain`` passes
@@ -47,7 +55,8 @@ def validate_run(config: Config, command: str = "run", methods: Sequence[str] | 
                      "pretraining" if command == "pretrain" else "training")
     pretrained = [m for m in methods if m in PRETRAIN_METHODS]
     _check_syntax_of_cluster_keys(config)
-    _check_offline_rows(config, pretrained, methods)
+    if not collected:  # datasets already there may hold other counts: their stage checks the rows it reads
+        _check_offline_rows(config, pretrained, methods)
     if command == "collect":
         return
     device = resolve_device(config.run.device)

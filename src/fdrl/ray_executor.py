@@ -75,7 +75,8 @@ def check_address(address: str, timeout_s: float = 5.0) -> None:
             pass
     except (OSError, ValueError) as exc:  # ValueError: a host name IDNA cannot encode (UnicodeError), a NUL
         reason = getattr(exc, "strerror", None) or type(exc).__name__
-        raise ConfigError(f"no Ray cluster answers at run.address {address!r} ({reason}); start one with `ray start "
+        shown = address if address.isprintable() else repr(address)
+        raise ConfigError(f"no Ray cluster answers at run.address {shown} ({reason}); start one with `ray start "
                           f"--head --port {target[1]}` on that host, or check --address") from None
 
 
