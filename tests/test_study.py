@@ -377,7 +377,7 @@ def test_a_placeholder_arm_refuses_to_load_until_filled_in(tmp_path):
 
 
 @pytest.mark.parametrize("name", ["screening", "powered"])
-def test_the_protocol_configs_are_fixed_and_refuse_to_run_until_their_placeholders_are_filled(name):
+def test_the_protocol_configs_are_fixed_and_load_only_once_their_placeholders_are_filled(name):
     import tomllib
 
     from fdrl.study_arms import load_study
@@ -394,11 +394,18 @@ def test_the_protocol_configs_are_fixed_and_refuse_to_run_until_their_placeholde
     if name == "screening":
         assert spec["rl"]["tasks"] == ["drawer-close-v3", "reach-v3"]  # not Table 2's tasks
         assert (spec["rl"]["total_steps"], spec["rl"]["seeds"], spec["rl"]["eval_episodes"]) == (100_000, 5, 20)
-        assert {"raw", "sale", "fdrl"} <= set(arms) and len(placeholders) == 3
+        assert {"raw", "sale", "fdrl"} <= set(arms) and not placeholders  # filled: screening-selection-2026-12-22
+        assert all(arms[n]["set"] for n in ("fdrl-plus-a", "fdrl-plus-b", "fdrl-plus-c"))
     else:
         assert spec["rl"]["tasks"] == ["drawer-open-v3", "window-open-v3"] and spec["rl"]["seeds"] >= 10
         assert spec["rl"]["eval_episodes"] >= 30 and spec["rl"]["eval_stop_at_success"] is True
         assert {arms[n]["preset"] for n in ("fdrl-paper", "fedavg-paper", "raw-paper")} == {"paper"}
         assert placeholders == ["fdrl-plus", "fedavg-plus"] and {"raw", "sale"} <= set(arms)
+    if name == "screening":  # its placeholders are filled: it loads once `sale` (another branch) has training
+        try:
+            load_study(name)
+        except ConfigError as error:
+            assert "method 'sale' has no training" in str(error)
+        return
     with pytest.raises(ConfigError, match="is a placeholder|method 'sale' has no training"):  # (sale: other branch)
         load_study(name)
