@@ -406,11 +406,9 @@ def test_the_protocol_configs_are_fixed_and_load_only_once_their_placeholders_ar
         assert spec["rl"]["eval_episodes"] >= 30 and spec["rl"]["eval_stop_at_success"] is True
         assert {arms[n]["preset"] for n in ("fdrl-paper", "fedavg-paper", "raw-paper")} == {"paper"}
         assert placeholders == ["fdrl-plus", "fedavg-plus"] and {"raw", "sale"} <= set(arms)
-    if name == "screening":  # its placeholders are filled: it loads once `sale` (another branch) has training
-        try:
-            load_study(name)
-        except ConfigError as error:
-            assert "method 'sale' has no training" in str(error)
+    if name == "screening":  # its placeholders are filled: it loads, and every arm's chunks are planned
+        study = load_study(name)
+        assert {c.name for c in plan(study)} == set(arms)
         return
-    with pytest.raises(ConfigError, match="is a placeholder|method 'sale' has no training"):  # (sale: other branch)
+    with pytest.raises(ConfigError, match="is a placeholder"):
         load_study(name)
