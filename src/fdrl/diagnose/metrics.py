@@ -12,7 +12,7 @@ from collections.abc import Mapping, Sequence
 
 import torch
 
-from fdrl.representation.dynamics import cosine, wrong_action_loss, wrong_action_margin
+from fdrl.representation.dynamics import wrong_action_infonce, wrong_action_loss, wrong_action_margin
 
 WRONG_ACTION_FORMS = ("paper", "infonce")
 """``representation.wrong_action_form``: eq 7 with one wrong action, or InfoNCE over K wrong actions."""
@@ -58,16 +58,6 @@ def wrong_action_chance(form: str, count: int = 1, eps: float = 0.0) -> float:
     raise ValueError(f"wrong-action form {form!r}, expected one of {', '.join(WRONG_ACTION_FORMS)}")
 
 
-def infonce_wrong_action_loss(z_pred: torch.Tensor, z_pred_wrong: torch.Tensor, z_next: torch.Tensor,
-                              temperature: float, origin: torch.Tensor | None = None) -> torch.Tensor:
-    """Eq 7 as InfoNCE: E[-log softmax_0(cos(z_pred, z') / T, cos(z_pred_wrong_k, z') / T for k = 1..K)] with
-    ``z_pred_wrong`` [K, B, D] (each vector minus ``origin`` if given, as eq 7's displacement form)."""
-    if origin is not None:
-        z_pred, z_pred_wrong, z_next = z_pred - origin, z_pred_wrong - origin, z_next - origin
-    logits = torch.cat([cosine(z_pred, z_next)[None], cosine(z_pred_wrong, z_next[None])]) / temperature
-    return -torch.log_softmax(logits, dim=0)[0].mean()
-
-
 def wrong_action_heldout(z_pred: torch.Tensor, z_pred_wrong: torch.Tensor, z_next: torch.Tensor, form: str,
                          temperature: float, eps: float, origin: torch.Tensor | None = None) -> dict[str, float]:
     """The wrong-action loss on held-out rows, with ``z_pred_wrong`` [K, B, D] the predictions under K wrong
@@ -82,7 +72,7 @@ def wrong_action_heldout(z_pred: torch.Tensor, z_pred_wrong: torch.Tensor, z_nex
             raise ValueError(f"eq 7 as written takes one wrong action per row, got {z_pred_wrong.shape[0]}")
         loss = float(wrong_action_loss(z_pred, z_pred_wrong[0], z_next, temperature, eps, origin))
     else:
-        loss = float(infonce_wrong_action_loss(z_pred, z_pred_wrong, z_next, temperature, origin))
+        loss = float(wrong_action_infonce(z_pred, list(z_pred_wrong), z_next, temperature, origin))
     margin = wrong_action_margin(z_pred[None], z_pred_wrong, z_next[None], None if origin is None else origin[None])
     tied = margin == 0
     untied = margin[~tied]

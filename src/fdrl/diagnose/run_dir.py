@@ -28,6 +28,7 @@ from fdrl.evaluation.results import Rounds, load_rounds
 from fdrl.io import read_json
 from fdrl.layout import RunLayout
 from fdrl.progress import NULL_PROGRESS, Progress
+from fdrl.representation.dynamics import wrong_action_count
 from fdrl.representation.local_training import derangement
 
 DATA_CHECK_TOLERANCE = 1e-4
@@ -69,11 +70,8 @@ def _tensor(x: np.ndarray) -> torch.Tensor:
 
 
 def wrong_action_settings(config: Config) -> tuple[str, int]:
-    """``representation.wrong_action_form`` and ``wrong_action_count`` (K): eq 7 as written with one wrong action
-    where the config has no such keys."""
-    cfg = config.representation
-    form = getattr(cfg, "wrong_action_form", "paper")
-    return form, (int(getattr(cfg, "wrong_action_count", 1)) if form != "paper" else 1)
+    """``representation.wrong_action_form`` and its number of wrong actions per sample (K; 1 for eq 7)."""
+    return config.representation.wrong_action_form, wrong_action_count(config.representation)
 
 
 @torch.no_grad()
