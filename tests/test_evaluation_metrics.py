@@ -175,8 +175,8 @@ def test_change_interval_of_identical_methods_contains_zero(statistic):
 
     curves = np.random.default_rng(1).uniform(0, 100, size=(5, 40))
     ci = change_interval(curves, curves.copy(), statistic, samples=2000, seed=0)
-    assert ci.change == pytest.approx(0.0)
-    assert ci.low < 0 < ci.high and not ci.beyond_noise
+    assert ci.estimate == pytest.approx(0.0)
+    assert ci.low < 0 < ci.high and not ci.excludes_zero
     assert ci.samples == 2000
 
 
@@ -188,9 +188,9 @@ def test_change_interval_of_a_noiseless_method_against_a_noisy_one_is_negative(s
     steady = np.tile(ramp, (3, 1))  # 0 std at every checkpoint
     noisy = np.clip(ramp + np.array([[-20.0], [0.0], [25.0]]), 0, 100)  # seeds differ everywhere
     ci = change_interval(steady, noisy, statistic, samples=1000, seed=3)
-    assert ci.change == pytest.approx(-100.0)
-    assert ci.high < 0 and ci.beyond_noise
-    assert 0 < ci.undefined < ci.samples  # resamples drawing one noisy seed 3 times have std 0: left out
+    assert ci.estimate == pytest.approx(-100.0)
+    assert ci.high < 0 and ci.excludes_zero
+    assert 0 < ci.left_out < ci.samples  # resamples drawing one noisy seed 3 times have std 0: left out
     again = change_interval(steady, noisy, statistic, samples=1000, seed=3)
     assert (again.low, again.high) == (ci.low, ci.high)  # seeded
 
@@ -199,4 +199,4 @@ def test_change_interval_needs_two_seeds():
     from fdrl.evaluation.metrics import change_interval
 
     ci = change_interval(np.ones((1, 10)), np.ones((3, 10)), "mean_seed_std")
-    assert math.isnan(ci.low) and math.isnan(ci.high) and not ci.beyond_noise
+    assert math.isnan(ci.low) and math.isnan(ci.high) and not ci.excludes_zero

@@ -84,7 +84,7 @@ def test_the_std_ratio_interval_is_not_pinned_at_minus_100_percent():
     a, b = np.array([[0.0], [4.0]]), np.array([[1.0], [2.0]])
     point = bootstrap_log_std_ratio(a, b, window=1.0, samples=200)
     assert (point.estimate, point.low, point.high) == pytest.approx((300.0, 300.0, 300.0))
-    assert point.redrawn > 0  # about half of the resamples of 2 seeds repeat one
+    assert point.left_out > 0  # about half of the resamples of 2 seeds repeat one
     # three similar seeds per arm: the old bootstrap put -100% in the interval for any data; here it stays off it
     rng = np.random.default_rng(0)
     a3 = rng.normal(50, 10, (3, 28))

@@ -4,7 +4,7 @@
 - ``mean_ci``: mean learning curve over seeds with a 95% confidence interval (Fig. 4's bands).
 - ``aggregate_across_tasks``: interquartile mean (IQM) and mean across tasks with ``rliable``'s
   stratified-bootstrap intervals (Agarwal et al. 2021), an addition the paper does not have.
-- ``change_interval``: a bootstrap interval over seeds of F-DRL's relative change against FedAvg in a std
+- ``change_interval``: a bootstrap ``Interval`` over seeds of F-DRL's relative change against FedAvg in a std
   metric of Table 2: is the difference more than noise?
 - ``weight_matrix``, ``effective_clients_per_round``, ``similarity_spread``: the aggregation weight analysis of
   section 4.5 (Fig. 5).
@@ -15,6 +15,8 @@ Success rates are in percent. Curves are arrays ``[seeds, checkpoints]``.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,11 +47,35 @@ def window_length(n_checkpoints: int, window: float) -> int:
     return int(min(max(np.floor(window * n_checkpoints + 1e-9), 1), n_checkpoints))
 
 
-def _as_curves(success: np.ndarray) -> np.ndarray:
+def as_curves(success: np.ndarray, name: str = "") -> np.ndarray:
+    """``success`` as float64 ``[seeds, checkpoints]`` (at least one of each), else a one-line ``DataError``."""
     curves = np.asarray(success, dtype=np.float64)
     if curves.ndim != 2 or curves.shape[0] < 1 or curves.shape[1] < 1:
-        raise DataError(f"success curves must be [seeds, checkpoints], got shape {curves.shape}")
+        owner = f"{name}'s " if name else ""
+        raise DataError(f"{owner}success curves must be [seeds, checkpoints], got shape {curves.shape}")
     return curves
+
+
+def mean_seed_std(head: np.ndarray, ddof: int) -> np.ndarray:
+    """Mean over checkpoints of the std across seeds, for ``head`` [..., seeds, checkpoints]."""
+    return head.std(axis=-2, ddof=ddof).mean(axis=-1)
+
+
+def percentile_interval(values: np.ndarray, confidence: float, axis: int | None = None) -> np.ndarray:
+    """The central ``confidence`` percentile interval ``[low, high]`` of ``values`` (along ``axis``)."""
+    tail = (1 - confidence) / 2 * 100
+    return np.percentile(values, [tail, 100 - tail], axis=axis)
+
+
+@contextmanager
+def seeded_global_rng(seed: int) -> Iterator[None]:
+    """rliable draws from numpy's global RNG: seed it for the block, then restore its state."""
+    state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        yield
+    finally:
+        np.random.set_state(state)
 
 
 def stability(success: np.ndarray, window: float = 0.7, ddof: int = 0) -> Stability:
@@ -63,7 +89,7 @@ def stability(success: np.ndarray, window: float = 0.7, ddof: int = 0) -> Stabil
     text defines. ``final_success`` is the seed mean at the last checkpoint of the whole curve.
     With one seed every std is 0 (ddof=0) or NaN (ddof=1).
     """
-    curves = _as_curves(success)
+    curves = as_curves(success)
     n = window_length(curves.shape[1], window)
     head = curves[:, :n]
     per_checkpoint_std = _std(head, ddof)
@@ -99,7 +125,7 @@ def mean_ci(
     """
     from scipy import stats
 
-    curves = _as_curves(success)
+    curves = as_curves(success)
     n = curves.shape[0]
     mean = curves.mean(axis=0)
     if n < 2:
@@ -111,9 +137,7 @@ def mean_ci(
     if method == "bootstrap":
         rng = np.random.default_rng(seed)
         idx = rng.integers(0, n, size=(bootstrap_samples, n))
-        means = curves[idx].mean(axis=1)
-        tail = (1 - confidence) / 2 * 100
-        low, high = np.percentile(means, [tail, 100 - tail], axis=0)
+        low, high = percentile_interval(curves[idx].mean(axis=1), confidence, axis=0)
         return mean, np.minimum(low, mean), np.maximum(high, mean)
     raise DataError(f"unknown CI method {method!r}; set report.ci_method to t or bootstrap")
 
@@ -138,7 +162,7 @@ def aggregate_across_tasks(
     """IQM and mean across tasks per method with ``rliable``'s stratified bootstrap (Agarwal et al. 2021).
 
     ``scores[method]`` is ``[runs, tasks]`` (e.g. final success per seed and task). The bootstrap resamples
-    runs within each task. rliable draws from numpy's global RNG, so it is seeded here and restored.
+    runs within each task (``seeded_global_rng``).
     """
     from rliable import library, metrics
 
@@ -146,13 +170,9 @@ def aggregate_across_tasks(
         return np.array([metrics.aggregate_iqm(x), metrics.aggregate_mean(x)])
 
     clean = {m: np.asarray(s, dtype=np.float64) for m, s in scores.items() if np.asarray(s).size}
-    state = np.random.get_state()
-    try:
-        np.random.seed(seed)
+    with seeded_global_rng(seed):
         points, intervals = library.get_interval_estimates(clean, both, reps=reps,
                                                            confidence_interval_size=confidence)
-    finally:
-        np.random.set_state(state)
     out = {}
     for m, s in clean.items():
         p, ci = points[m], intervals[m]
@@ -207,12 +227,33 @@ STABILITY_STATISTICS = ("mean_seed_std", "std_of_auc")
 """The std metrics of Table 2 that ``change_interval`` bootstraps (``auc_of_std`` = window x mean_seed_std)."""
 
 
+@dataclass(frozen=True)
+class Interval:
+    """A percentile-bootstrap interval of an effect of one arm (ours) against another (the reference)."""
+
+    estimate: float
+    """the effect of the observed seeds."""
+    low: float
+    high: float
+    samples: int
+    """resamples drawn."""
+    left_out: int = 0
+    """resamples redrawn or left out: ``change_interval``'s where the reference's statistic is 0 (the change is
+    undefined), ``statistics.bootstrap_log_std_ratio``'s where an arm had fewer than two distinct seeds."""
+    unit: str = "%"
+
+    @property
+    def excludes_zero(self) -> bool:
+        """True when the interval excludes 0: the effect is more than seed-to-seed noise at this level."""
+        return excludes_zero(self.low, self.high)
+
+
 def _resampled_statistic(curves: np.ndarray, statistic: str, window: float, ddof: int,
                          index: np.ndarray) -> np.ndarray:
     """``statistic`` of ``curves`` [seeds, checkpoints] for each row of seed indices ``index`` [B, seeds]."""
     head = curves[:, :window_length(curves.shape[1], window)][index]  # [B, seeds, window]
     if statistic == "mean_seed_std":
-        values = head.std(axis=1, ddof=ddof).mean(axis=1)
+        values = mean_seed_std(head, ddof)
     elif statistic == "std_of_auc":
         values = head.sum(axis=2).std(axis=1, ddof=ddof)
     else:
@@ -221,53 +262,29 @@ def _resampled_statistic(curves: np.ndarray, statistic: str, window: float, ddof
     return np.where(values < 1e-9 * scale, 0.0, values)  # identical seeds: float residue of the mean is 0
 
 
-
-
-@dataclass(frozen=True)
-class ChangeInterval:
-    """A percentile-bootstrap interval of the relative change (%) of a std metric, ours against a reference."""
-
-    change: float
-    """the relative change of the observed curves (%), as ``relative_change``."""
-    low: float
-    high: float
-    samples: int
-    """resamples drawn."""
-    undefined: int
-    """resamples left out because the reference's resampled statistic was 0 (relative change undefined)."""
-
-    @property
-    def beyond_noise(self) -> bool:
-        """True when the interval excludes 0: the change is more than seed-to-seed noise at this level."""
-        return excludes_zero(self.low, self.high)
-
-
 def change_interval(ours: np.ndarray, reference: np.ndarray, statistic: str, window: float = 0.7, ddof: int = 0,
-                    samples: int = 2000, seed: int = 0, confidence: float = 0.95) -> ChangeInterval:
+                    samples: int = 2000, seed: int = 0, confidence: float = 0.95) -> Interval:
     """Is ours' change in a Table 2 std metric against ``reference`` more than noise? (section 4.4)
 
-    ``statistic`` is ``mean_seed_std`` or ``std_of_auc`` of ``stability``. Bootstrap over seeds: each of
-    ``samples`` resamples draws, independently within each method, as many seeds as it has with replacement,
-    computes the statistic of both and the relative change 100 (ours - ref) / |ref|; the interval is the
-    percentile interval of those changes at ``confidence``. Resamples where the reference's statistic is 0 (all
-    its drawn seeds alike) are left out and counted in ``undefined``. Fewer than 2 seeds: NaN interval.
-    With 3 seeds a method has only 10 distinct resamples, so the interval is coarse.
+    ``statistic`` is ``mean_seed_std`` or ``std_of_auc`` of ``stability``. Each of ``samples`` resamples draws,
+    independently within each method, as many seeds as it has with replacement; the interval is the percentile
+    interval at ``confidence`` of the relative changes 100 (ours - ref) / |ref|. Resamples where the reference's
+    statistic is 0 (all its drawn seeds alike) are ``left_out``. Fewer than 2 seeds: NaN interval. With 3 seeds a
+    method has only 10 distinct resamples, so the interval is coarse.
     """
-    a, b = _as_curves(ours), _as_curves(reference)
+    a, b = as_curves(ours), as_curves(reference)
     observed = relative_change(getattr(stability(a, window, ddof), statistic),
                                getattr(stability(b, window, ddof), statistic))
     if min(a.shape[0], b.shape[0]) < 2:
-        return ChangeInterval(observed, math.nan, math.nan, 0, 0)
+        return Interval(observed, math.nan, math.nan, 0)
     rng = np.random.default_rng(seed)
     stat_a = _resampled_statistic(a, statistic, window, ddof, rng.integers(0, a.shape[0], (samples, a.shape[0])))
     stat_b = _resampled_statistic(b, statistic, window, ddof, rng.integers(0, b.shape[0], (samples, b.shape[0])))
     defined = stat_b > 0
-    changes = 100.0 * (stat_a[defined] - stat_b[defined]) / stat_b[defined]
-    if changes.size == 0:
-        return ChangeInterval(observed, math.nan, math.nan, samples, samples)
-    tail = (1 - confidence) / 2 * 100
-    low, high = np.percentile(changes, [tail, 100 - tail])
-    return ChangeInterval(observed, float(low), float(high), samples, int(samples - defined.sum()))
+    if not defined.any():
+        return Interval(observed, math.nan, math.nan, samples, samples)
+    low, high = percentile_interval(100.0 * (stat_a[defined] - stat_b[defined]) / stat_b[defined], confidence)
+    return Interval(observed, float(low), float(high), samples, int(samples - defined.sum()))
 
 
 def saturated(curves: dict[str, np.ndarray], threshold: float = 95.0, early: float = 0.25) -> bool:
@@ -276,7 +293,7 @@ def saturated(curves: dict[str, np.ndarray], threshold: float = 95.0, early: flo
     if not curves:
         return False
     for success in curves.values():
-        mean = _as_curves(success).mean(axis=0)
+        mean = as_curves(success).mean(axis=0)
         n = max(int(np.ceil(early * mean.size)), 1)
         if mean[:n].max() < threshold:
             return False

@@ -31,7 +31,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from fdrl.errors import DataError
-from fdrl.evaluation.metrics import excludes_zero, window_length
+from fdrl.evaluation.metrics import (
+    Interval,
+    as_curves,
+    mean_seed_std,
+    percentile_interval,
+    seeded_global_rng,
+    window_length,
+)
 
 LOG_STD_RATIO = "log_std_ratio"
 """log(mean seed std of A) - log(mean seed std of B), each floored at ``std_floor``: 0 = equally stable."""
@@ -50,15 +57,8 @@ EXACT_LIMIT = 20_000
 184,756)."""
 
 
-def _curves(x: np.ndarray, name: str) -> np.ndarray:
-    curves = np.asarray(x, dtype=np.float64)
-    if curves.ndim != 2 or curves.shape[0] < 1 or curves.shape[1] < 1:
-        raise DataError(f"{name}'s success curves must be [seeds, checkpoints], got shape {curves.shape}")
-    return curves
-
-
 def _pair(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    a, b = _curves(a, "arm A"), _curves(b, "arm B")
+    a, b = as_curves(a, "arm A"), as_curves(b, "arm B")
     if a.shape[1] != b.shape[1]:
         raise DataError(f"the two arms have {a.shape[1]} and {b.shape[1]} checkpoints; compare curves evaluated at "
                         "the same steps")
@@ -73,19 +73,14 @@ def window_head(curves: np.ndarray, window: float) -> np.ndarray:
 def seed_auc(curves: np.ndarray, window: float = 1.0) -> np.ndarray:
     """Each seed's normalised area under its success curve over the first ``window`` of the checkpoints: the mean
     success over those checkpoints (%), i.e. the area in units of the window's length (0-100)."""
-    return window_head(_curves(curves, "the arm"), window).mean(axis=-1)
-
-
-def _mean_seed_std(head: np.ndarray, ddof: int) -> np.ndarray:
-    """Mean over checkpoints of the std across seeds, for ``head`` [..., seeds, checkpoints]."""
-    return head.std(axis=-2, ddof=ddof).mean(axis=-1)
+    return window_head(as_curves(curves, "the arm"), window).mean(axis=-1)
 
 
 def _statistic(name: str, a: np.ndarray, b: np.ndarray, ddof: int, std_floor: float) -> np.ndarray:
     """``name`` for windowed groups ``a`` [..., n_a, W] and ``b`` [..., n_b, W] (batched over leading axes)."""
     if name == LOG_STD_RATIO:
-        return (np.log(np.maximum(_mean_seed_std(a, ddof), std_floor))
-                - np.log(np.maximum(_mean_seed_std(b, ddof), std_floor)))
+        return (np.log(np.maximum(mean_seed_std(a, ddof), std_floor))
+                - np.log(np.maximum(mean_seed_std(b, ddof), std_floor)))
     if name == AUC_DIFFERENCE:
         return a.mean(axis=(-2, -1)) - b.mean(axis=(-2, -1))
     raise DataError(f"unknown test statistic {name!r}; choose one of {', '.join(STATISTICS)}")
@@ -172,24 +167,6 @@ def permutation_test(a: np.ndarray, b: np.ndarray, statistic: str = LOG_STD_RATI
                            smallest_p_value(n_a, n_b, samples, exact_limit), splits, len(index), exact, (n_a, n_b))
 
 
-@dataclass(frozen=True)
-class Interval:
-    """A percentile-bootstrap interval of an effect of arm A against arm B."""
-
-    estimate: float
-    """the effect of the observed seeds."""
-    low: float
-    high: float
-    samples: int
-    redrawn: int
-    """resamples redrawn because an arm had fewer than two distinct seeds (``bootstrap_log_std_ratio``)."""
-    unit: str
-
-    @property
-    def excludes_zero(self) -> bool:
-        return excludes_zero(self.low, self.high)
-
-
 def _resample(n: int, samples: int, rng: np.random.Generator, distinct: int) -> tuple[np.ndarray, int]:
     """``samples`` resamples of ``n`` seeds with replacement, each holding at least ``distinct`` different seeds
     (the others are redrawn until they do); returns them and how many draws were redrawn."""
@@ -202,12 +179,6 @@ def _resample(n: int, samples: int, rng: np.random.Generator, distinct: int) -> 
         redrawn += int(bad.sum())
         index[bad] = rng.integers(0, n, (int(bad.sum()), n))
     raise DataError(f"could not draw resamples of {n} seeds with {distinct} distinct ones")
-
-
-def _percentiles(values: np.ndarray, confidence: float) -> tuple[float, float]:
-    tail = (1 - confidence) / 2 * 100
-    low, high = np.percentile(values, [tail, 100 - tail])
-    return float(low), float(high)
 
 
 def bootstrap_log_std_ratio(a: np.ndarray, b: np.ndarray, window: float = 0.7, ddof: int = 0,
@@ -231,12 +202,12 @@ def bootstrap_log_std_ratio(a: np.ndarray, b: np.ndarray, window: float = 0.7, d
     ha, hb = window_head(a, window), window_head(b, window)
     estimate = float(_statistic(LOG_STD_RATIO, ha, hb, ddof, std_floor))
     if min(a.shape[0], b.shape[0]) < 2:
-        return Interval(100 * math.expm1(estimate), math.nan, math.nan, 0, 0, "%")
+        return Interval(100 * math.expm1(estimate), math.nan, math.nan, 0)
     rng = np.random.default_rng(seed)
     ia, ra = _resample(a.shape[0], samples, rng, 2)
     ib, rb = _resample(b.shape[0], samples, rng, 2)
-    low, high = _percentiles(_statistic(LOG_STD_RATIO, ha[ia], hb[ib], ddof, std_floor), confidence)
-    return Interval(100 * math.expm1(estimate), 100 * math.expm1(low), 100 * math.expm1(high), samples, ra + rb, "%")
+    low, high = percentile_interval(_statistic(LOG_STD_RATIO, ha[ia], hb[ib], ddof, std_floor), confidence)
+    return Interval(100 * math.expm1(estimate), 100 * math.expm1(low), 100 * math.expm1(high), samples, ra + rb)
 
 
 def bootstrap_auc_difference(a: np.ndarray, b: np.ndarray, window: float = 1.0, samples: int = 4_000,
@@ -247,11 +218,11 @@ def bootstrap_auc_difference(a: np.ndarray, b: np.ndarray, window: float = 1.0, 
     auc_a, auc_b = seed_auc(a, window), seed_auc(b, window)
     estimate = float(auc_a.mean() - auc_b.mean())
     if min(a.shape[0], b.shape[0]) < 2:
-        return Interval(estimate, math.nan, math.nan, 0, 0, "points")
+        return Interval(estimate, math.nan, math.nan, 0, unit="points")
     rng = np.random.default_rng(seed)
     ia, ib = rng.integers(0, len(auc_a), (samples, len(auc_a))), rng.integers(0, len(auc_b), (samples, len(auc_b)))
-    low, high = _percentiles(auc_a[ia].mean(axis=1) - auc_b[ib].mean(axis=1), confidence)
-    return Interval(estimate, low, high, samples, 0, "points")
+    low, high = percentile_interval(auc_a[ia].mean(axis=1) - auc_b[ib].mean(axis=1), confidence)
+    return Interval(estimate, float(low), float(high), samples, unit="points")
 
 
 @dataclass(frozen=True)
@@ -268,17 +239,13 @@ def performance_profile(scores: dict[str, np.ndarray], taus: Sequence[float], re
                         confidence: float = 0.95) -> dict[str, Profile]:
     """Score distributions (Agarwal et al. 2021, rliable): for each arm, ``scores[arm]`` [runs, tasks], the mean
     over tasks of the fraction of runs scoring above each of ``taus``, with stratified-bootstrap bands (runs
-    resampled within tasks). rliable draws from numpy's global RNG: seeded here and restored."""
+    resampled within tasks; ``seeded_global_rng``)."""
     from rliable import library
 
     clean = {m: np.asarray(s, dtype=np.float64) for m, s in scores.items() if np.asarray(s).size}
     tau = np.asarray(list(taus), dtype=np.float64)
-    state = np.random.get_state()
-    try:
-        np.random.seed(seed)
+    with seeded_global_rng(seed):
         fractions, bands = library.create_performance_profile(clean, tau, reps=reps,
                                                               confidence_interval_size=confidence)
-    finally:
-        np.random.set_state(state)
     return {m: Profile(tau, np.asarray(fractions[m]), np.asarray(bands[m][0]), np.asarray(bands[m][1]))
             for m in clean}

@@ -22,18 +22,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fdrl.evaluation.metrics import aggregate_across_tasks, window_length
+from fdrl.evaluation.metrics import Interval, aggregate_across_tasks, mean_seed_std
 from fdrl.evaluation.results import Curves
 from fdrl.evaluation.statistics import (
     AUC_DIFFERENCE,
     LOG_STD_RATIO,
-    Interval,
     PermutationTest,
     bootstrap_auc_difference,
     bootstrap_log_std_ratio,
     performance_profile,
     permutation_test,
     seed_auc,
+    window_head,
 )
 from fdrl.study_arms import Question, Study
 
@@ -68,8 +68,7 @@ def answer(task: str, arm: str, against: str, a: Curves, b: Curves, window: floa
            permutations: int, bootstrap: int, seed: int) -> Answer:
     """The tests and intervals of ``a`` against ``b`` on ``task`` (module docstring)."""
     sa, sb = _aligned(a, b)
-    std = (float(sa[:, :_n(sa, window)].std(axis=0, ddof=ddof).mean()),
-           float(sb[:, :_n(sb, window)].std(axis=0, ddof=ddof).mean()))
+    std = (float(mean_seed_std(window_head(sa, window), ddof)), float(mean_seed_std(window_head(sb, window), ddof)))
     return Answer(
         task, arm, against, (sa.shape[0], sb.shape[0]), (float(sa[:, -1].mean()), float(sb[:, -1].mean())), std,
         bootstrap_log_std_ratio(sa, sb, window, ddof, samples=bootstrap, seed=seed),
@@ -77,10 +76,6 @@ def answer(task: str, arm: str, against: str, a: Curves, b: Curves, window: floa
         (float(seed_auc(sa).mean()), float(seed_auc(sb).mean())),
         bootstrap_auc_difference(sa, sb, samples=bootstrap, seed=seed),
         permutation_test(sa, sb, AUC_DIFFERENCE, 1.0, ddof, samples=permutations, seed=seed))
-
-
-def _n(curves: np.ndarray, window: float) -> int:
-    return window_length(curves.shape[1], window)
 
 
 def verdict(test: PermutationTest, alpha: float, lower: str, higher: str) -> str:
