@@ -9,11 +9,11 @@ orders the other way round from the paper (its claim: F-DRL's mean seed std is b
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 from fdrl.errors import DataError
 from fdrl.evaluation import tables
+from fdrl.evaluation.tables import number
 from fdrl.io import read_csv
 
 PAPER_TABLE = Path(__file__).resolve().parent / "paper_table2.csv"  # package data; results/paper/table2.csv links here
@@ -49,11 +49,6 @@ def read_paper_table(path: Path = PAPER_TABLE) -> dict[tuple[str, str], dict[str
         raise DataError(f"the paper's Table 2 file {path} does not exist") from None
     except ValueError as exc:
         raise DataError(f"{path} has a malformed number ({exc})") from None
-
-
-def number(value: float | None, digits: int = 2) -> str:
-    """``value`` with ``digits`` decimals; an en dash for none or NaN."""
-    return "–" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.{digits}f}"
 
 
 def differs(metric: str, ours: float, paper: float) -> bool:

@@ -11,6 +11,7 @@ import numpy as np
 from fdrl.config import ReportSection, format_value
 from fdrl.evaluation.metrics import (
     STABILITY_STATISTICS,
+    Interval,
     aggregate_across_tasks,
     change_interval,
     effective_clients_per_round,
@@ -30,6 +31,7 @@ TABLE2_COLUMNS = ("task", "method", "seeds", "checkpoints", "window", "final_suc
                   "d_std_of_auc_vs_fedavg_low", "d_std_of_auc_vs_fedavg_high", "bootstrap_samples", "saturated",
                   "no_success")
 """Columns of ``tables/stability.csv``; ``*_low``/``*_high``: 95% bootstrap interval of the change (fdrl rows)."""
+NO_INTERVAL = Interval(math.nan, math.nan, math.nan, 0)
 
 
 def label(method: str) -> str:
@@ -41,9 +43,9 @@ def stability_table(curves: dict[tuple[str, str], Curves], methods: list[str], t
     """One row per (task, method) with Table 2's metrics; ``fdrl`` rows carry the relative change (%) of each
     std metric against ``fedavg`` on the same task (negative = more stable) and, for mean seed std and std of AUC,
     its 95% bootstrap interval over seeds (``change_interval``, ``cfg.bootstrap_samples`` resamples seeded from
-    ``seed``); ``saturated`` flags tasks where
-    every method reached ``cfg.saturation_threshold`` early (section 4.4 omits those from Table 2), ``no_success``
-    tasks where no method succeeded at any checkpoint (their stds are 0 and say nothing either)."""
+    ``seed``); ``saturated`` flags tasks where every method reached ``cfg.saturation_threshold`` early (section 4.4
+    omits those from Table 2), ``no_success`` tasks where no method succeeded at any checkpoint (their stds are 0
+    and say nothing either)."""
     rows = []
     for task in tasks:
         present = [m for m in methods if (m, task) in curves]
@@ -59,24 +61,13 @@ def stability_table(curves: dict[tuple[str, str], Curves], methods: list[str], t
             ref = metrics.get("fedavg") if m == "fdrl" else None
             for key in ("mean_seed_std", "auc_of_std", "std_of_auc"):
                 row[f"d_{key}_vs_fedavg"] = relative_change(getattr(s, key), getattr(ref, key)) if ref else math.nan
-            row |= _change_intervals(c, curves[("fedavg", task)], cfg, seed) if ref else _no_intervals()
+            row["bootstrap_samples"] = cfg.bootstrap_samples if ref else 0
+            for k in STABILITY_STATISTICS:
+                ci = change_interval(c.success, curves[("fedavg", task)].success, k, cfg.stability_window,
+                                     cfg.std_ddof, cfg.bootstrap_samples, seed) if ref else NO_INTERVAL
+                row[f"d_{k}_vs_fedavg_low"], row[f"d_{k}_vs_fedavg_high"] = ci.low, ci.high
             rows.append(row)
     return rows
-
-
-def _no_intervals() -> dict:
-    return {f"d_{k}_vs_fedavg_{end}": math.nan for k in STABILITY_STATISTICS for end in ("low", "high")} | {
-        "bootstrap_samples": 0}
-
-
-def _change_intervals(ours: Curves, fedavg: Curves, cfg: ReportSection, seed: int) -> dict:
-    """The 95% bootstrap interval of ours' relative change against FedAvg in each bootstrapped std metric."""
-    out: dict = {"bootstrap_samples": cfg.bootstrap_samples}
-    for k in STABILITY_STATISTICS:
-        ci = change_interval(ours.success, fedavg.success, k, cfg.stability_window, cfg.std_ddof,
-                             cfg.bootstrap_samples, seed)
-        out[f"d_{k}_vs_fedavg_low"], out[f"d_{k}_vs_fedavg_high"] = ci.low, ci.high
-    return out
 
 
 def noise_note(bootstrap_samples: int, seed: int) -> str:
@@ -105,10 +96,11 @@ def noise_cells(rows: list[dict]) -> Cells:
 
 def _interval(row: dict, key: str) -> str:
     change, low, high = (row.get(f"d_{key}_vs_fedavg{end}", math.nan) for end in ("", "_low", "_high"))
+    shown = [number(v, 0, signed=True) for v in (change, low, high)]
     if math.isnan(low) or math.isnan(high):
-        return f"{_num(change, 0, signed=True)}% [–]"
+        return f"{shown[0]}% [–]"
     verdict = "lower, beyond noise" if high < 0 else "higher, beyond noise" if low > 0 else "within noise"
-    return f"{_num(change, 0, signed=True)}% [{_num(low, 0, signed=True)}, {_num(high, 0, signed=True)}] {verdict}"
+    return f"{shown[0]}% [{shown[1]}, {shown[2]}] {verdict}"
 
 
 def aggregate_table(curves: dict[tuple[str, str], Curves], methods: list[str], tasks: list[str],
@@ -143,10 +135,15 @@ def _plain(value: object) -> object:
     return value
 
 
-def _num(value: float, digits: int = 2, signed: bool = False) -> str:
+def number(value: float | None, digits: int = 2, signed: bool = False) -> str:
+    """``value`` with ``digits`` decimals (and a sign with ``signed``); an en dash for none or NaN."""
     if value is None or (isinstance(value, float) and math.isnan(value)):
         return "–"
     return f"{value:+.{digits}f}" if signed else f"{value:.{digits}f}"
+
+
+def _flag(row: dict) -> str:
+    return " (saturated)" if row["saturated"] else " (no success)" if row["no_success"] else ""
 
 
 Cells = tuple[list[str], list[list[str]]]
@@ -158,12 +155,11 @@ def stability_cells(rows: list[dict]) -> Cells:
     header = ["Task", "Method", "Seeds", "Final success (%)", "Mean seed std ↓", "AUC of std ↓", "Std of AUC ↓"]
     body, previous = [], None
     for r in rows:
-        flag = " (saturated)" if r["saturated"] else " (no success)" if r["no_success"] else ""
-        task = r["task"] + flag if r["task"] != previous else ""
+        task = r["task"] + _flag(r) if r["task"] != previous else ""
         previous = r["task"]
-        cells = [_num(r[k]) + _delta(r.get(f"d_{k}_vs_fedavg")) if r["seeds"] > 1 else "n/a (1 seed)"
+        cells = [number(r[k]) + _delta(r.get(f"d_{k}_vs_fedavg")) if r["seeds"] > 1 else "n/a (1 seed)"
                  for k in ("mean_seed_std", "auc_of_std", "std_of_auc")]
-        body.append([task, label(r["method"]), str(r["seeds"]), _num(r["final_success"]), *cells])
+        body.append([task, label(r["method"]), str(r["seeds"]), number(r["final_success"]), *cells])
     return header, body
 
 
@@ -187,29 +183,28 @@ def task_summary_cells(rows: list[dict]) -> Cells:
         by_task.setdefault(r["task"], {})[r["method"]] = r
     body = []
     for task, cells in by_task.items():
-        first = next(iter(cells.values()))
-        flag = " (saturated)" if first["saturated"] else " (no success)" if first["no_success"] else ""
-        body.append([task + flag, *(_summary_cell(cells[m]) if m in cells else "–" for m in methods)])
+        body.append([task + _flag(next(iter(cells.values()))),
+                     *(_summary_cell(cells[m]) if m in cells else "–" for m in methods)])
     return header, body
 
 
 def _summary_cell(row: dict) -> str:
-    spread = _num(row["mean_seed_std"], 1) + _delta(row.get("d_mean_seed_std_vs_fedavg")) if row["seeds"] > 1 \
+    spread = number(row["mean_seed_std"], 1) + _delta(row.get("d_mean_seed_std_vs_fedavg")) if row["seeds"] > 1 \
         else "n/a (1 seed)"
-    return f"{_num(row['final_success'], 1)} / {spread}"
+    return f"{number(row['final_success'], 1)} / {spread}"
 
 
 def _delta(value: float | None) -> str:
     if value is None or math.isnan(value):
         return ""
-    return f" ({_num(value, 0, signed=True)}% vs FedAvg)"
+    return f" ({number(value, 0, signed=True)}% vs FedAvg)"
 
 
 def aggregate_cells(rows: list[dict]) -> Cells:
     header = ["Method", "Tasks", "Runs per task", "IQM final success (%) [95% CI]", "Mean final success (%) [95% CI]"]
     body = [[label(r["method"]), str(r["tasks"]), str(r["runs"]),
-             f"{_num(r['iqm'], 1)} [{_num(r['iqm_low'], 1)}, {_num(r['iqm_high'], 1)}]",
-             f"{_num(r['mean'], 1)} [{_num(r['mean_low'], 1)}, {_num(r['mean_high'], 1)}]"] for r in rows]
+             f"{number(r['iqm'], 1)} [{number(r['iqm_low'], 1)}, {number(r['iqm_high'], 1)}]",
+             f"{number(r['mean'], 1)} [{number(r['mean_low'], 1)}, {number(r['mean_high'], 1)}]"] for r in rows]
     return header, body
 
 
@@ -240,8 +235,8 @@ def weights_cells(rows: list[dict]) -> Cells:
     header = ["Method", "Seed", "Rounds", "Clients", "Effective clients (mean / min)", "Weight range",
               "Mean sim spread"]
     body = [[label(r["method"]), str(r["seed"]), str(r["rounds"]), str(r["clients"]),
-             f"{_num(r['mean_effective_clients'])} / {_num(r['min_effective_clients'])}",
-             f"{_num(r['min_weight'], 3)} – {_num(r['max_weight'], 3)}", _num(r["mean_similarity_spread"], 4)]
+             f"{number(r['mean_effective_clients'])} / {number(r['min_effective_clients'])}",
+             f"{number(r['min_weight'], 3)} – {number(r['max_weight'], 3)}", number(r["mean_similarity_spread"], 4)]
             for r in rows]
     return header, body
 
@@ -263,9 +258,9 @@ def diagnostics_table(rounds: list) -> list[dict]:
 def diagnostics_cells(rows: list[dict]) -> Cells:
     header = ["Method", "Seed", "Client", "Round", "MSE ratio to trivial ↓", "Wrong-action accuracy ↑",
               "F_phi MSE", "Trivial MSE", "z std"]
-    body = [[label(r["method"]), str(r["seed"]), r["client"], str(r["round"]), _num(r["val_mse_ratio"], 3),
-             _num(r["val_wrong_action_accuracy"], 3), _num(r["val_dynamics"], 4), _num(r["val_trivial_dynamics"], 4),
-             _num(r["val_z_std"], 3)] for r in rows]
+    body = [[label(r["method"]), str(r["seed"]), r["client"], str(r["round"]), number(r["val_mse_ratio"], 3),
+             number(r["val_wrong_action_accuracy"], 3), number(r["val_dynamics"], 4),
+             number(r["val_trivial_dynamics"], 4), number(r["val_z_std"], 3)] for r in rows]
     return header, body
 
 
@@ -284,8 +279,8 @@ def final_fit_table(fits: list) -> list[dict]:
 def final_fit_cells(rows: list[dict]) -> Cells:
     header = ["Method", "Seed", "Client", "Epochs", "MSE ratio before → after ↓", "Wrong-action acc. before → after ↑"]
     body = [[label(r["method"]), str(r["seed"]), r["client"], str(r["epochs"]),
-             f"{_num(r['before_val_mse_ratio'], 3)} → {_num(r['after_val_mse_ratio'], 3)}",
-             f"{_num(r['before_val_wrong_action_accuracy'], 3)} → {_num(r['after_val_wrong_action_accuracy'], 3)}"]
+             f"{number(r['before_val_mse_ratio'], 3)} → {number(r['after_val_mse_ratio'], 3)}",
+             f"{number(r['before_val_wrong_action_accuracy'], 3)} → {number(r['after_val_wrong_action_accuracy'], 3)}"]
             for r in rows]
     return header, body
 
