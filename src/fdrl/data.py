@@ -13,7 +13,6 @@ import shutil
 import tempfile
 import warnings
 from dataclasses import dataclass, fields
-from importlib import metadata
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +20,15 @@ import numpy as np
 from fdrl.config import CollectSection
 from fdrl.envs import ACTION_DIM, EPISODE_STEPS, OBS_DIM, check_task, expert_policy, make_env
 from fdrl.errors import DataError
-from fdrl.io import fsync_directory, fsync_tree, normal_permissions, read_json, write_json
+from fdrl.io import (
+    environment,
+    fsync_directory,
+    fsync_tree,
+    installed_versions,
+    normal_permissions,
+    read_json,
+    write_json,
+)
 from fdrl.progress import NULL_PROGRESS, Progress
 
 SPLITS = ("train", "validation")
@@ -158,54 +165,30 @@ def split_episodes(episodes: list[Episode], validation_fraction: float, seed: in
 # ----------------------------------------------------------------------------- Minari storage
 
 
-def _spaces():
-    import gymnasium as gym
-
-    observation_space = gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float64)
-    action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
-    return observation_space, action_space
-
-
 def _write_minari(episodes: list[Episode], ids: list[int], dataset_name: str, destination: Path) -> None:
+    import gymnasium as gym
     import minari
     from minari.data_collector import EpisodeBuffer
 
-    observation_space, action_space = _spaces()
     buffers = [
         EpisodeBuffer(id=k, seed=episodes[i].seed, observations=list(episodes[i].observations),
                       actions=list(episodes[i].actions), rewards=list(episodes[i].rewards),
                       terminations=list(episodes[i].terminations), truncations=list(episodes[i].truncations))
         for k, i in enumerate(ids)
     ]
-    with tempfile.TemporaryDirectory(dir=destination.parent, prefix=".minari-") as tmp, warnings.catch_warnings():
+    with (tempfile.TemporaryDirectory(dir=destination.parent, prefix=".minari-") as tmp, warnings.catch_warnings(),
+          environment({"MINARI_DATASETS_PATH": tmp})):
         warnings.simplefilter("ignore")  # Minari's advice on optional metadata (permalink, e-mail, eval env)
-        previous = os.environ.get("MINARI_DATASETS_PATH")
-        os.environ["MINARI_DATASETS_PATH"] = tmp
-        try:
-            minari.create_dataset_from_buffers(
-                dataset_id=f"fdrl/{dataset_name}-v0", buffer=buffers, algorithm_name="random+noisy-expert",
-                observation_space=observation_space, action_space=action_space, data_format="arrow",
-                author="fdrl", description="F-DRL offline trajectories (random + noisy scripted expert)",
-            )
-        finally:
-            if previous is None:
-                os.environ.pop("MINARI_DATASETS_PATH", None)
-            else:
-                os.environ["MINARI_DATASETS_PATH"] = previous
+        minari.create_dataset_from_buffers(
+            dataset_id=f"fdrl/{dataset_name}-v0", buffer=buffers, algorithm_name="random+noisy-expert",
+            observation_space=gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float64),
+            action_space=gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32), data_format="arrow",
+            author="fdrl", description="F-DRL offline trajectories (random + noisy scripted expert)",
+        )
         created = Path(tmp) / "fdrl" / f"{dataset_name}-v0" / "data"
         if destination.exists():
             shutil.rmtree(destination)
         os.replace(created, destination)
-
-
-def _package_versions() -> dict[str, str]:
-    versions = {}
-    for name in ("fdrl", "metaworld", "mujoco", "gymnasium", "minari", "numpy", "torch"):
-        try:
-            versions[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            versions[name] = "not installed"
-    return versions
 
 
 def write_client_dataset(task: str, episodes: list[Episode], cfg: CollectSection, seed: int,
@@ -240,7 +223,7 @@ def write_client_dataset(task: str, episodes: list[Episode], cfg: CollectSection
             "success_rate": {"random": rate(False), "expert": rate(True)},
             "expert_warning": expert_warning(task, episodes),
             "observation_shape": [OBS_DIM], "action_shape": [ACTION_DIM], "format": "minari-arrow",
-            "versions": _package_versions(),
+            "versions": installed_versions(("fdrl", "metaworld", "mujoco", "gymnasium", "minari", "numpy", "torch")),
         }
         manifest["sha256"] = file_digests(staging)
         write_json(staging / "manifest.json", manifest)

@@ -10,8 +10,9 @@ import csv
 import json
 import os
 import tempfile
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from contextlib import contextmanager
+from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -215,3 +216,29 @@ def load_metadata(path: Path | str) -> dict[str, str]:
     path = Path(path)
     with _reading_safetensors(path), safe_open(str(path), framework="pt") as fh:
         return dict(fh.metadata() or {})
+
+
+def installed_versions(names: Iterable[str]) -> dict[str, str]:
+    """The installed version of each package of ``names`` ("not installed" where it is not), for manifests."""
+    versions = {}
+    for name in names:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = "not installed"
+    return versions
+
+
+@contextmanager
+def environment(values: Mapping[str, str]) -> Iterator[None]:
+    """Set the environment variables ``values`` for the block, then restore each one (unset where it was unset)."""
+    previous = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for key, value in previous.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value

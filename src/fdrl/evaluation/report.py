@@ -13,7 +13,6 @@ import html
 import platform
 import time
 from dataclasses import dataclass, field
-from importlib import metadata
 from pathlib import Path
 
 from fdrl.config import PRETRAIN_METHODS, Config, deviations, downstream_tasks, to_toml
@@ -21,7 +20,7 @@ from fdrl.errors import DataError
 from fdrl.evaluation import plots, tables
 from fdrl.evaluation.paper import CELL_NOTE, HEADER, PAPER_TABLE, comparison, read_paper_table, tolerance_text
 from fdrl.evaluation.results import FinalFit, Rounds, load_curves, load_final_fit, load_rounds
-from fdrl.io import read_csv, read_json, write_json, write_text
+from fdrl.io import installed_versions, read_csv, read_json, write_json, write_text
 from fdrl.layout import RunLayout, pretrain_seeds
 from fdrl.progress import NULL_PROGRESS, Progress
 
@@ -65,13 +64,8 @@ class Section:
 
 
 def package_versions() -> dict[str, str]:
-    versions = {"python": platform.python_version(), "platform": platform.platform()}
-    for name in PACKAGES:
-        try:
-            versions[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            versions[name] = "not installed"
-    return versions
+    """Python, the platform and the version of every package of ``PACKAGES`` (the report's and manifests')."""
+    return {"python": platform.python_version(), "platform": platform.platform()} | installed_versions(PACKAGES)
 
 
 def stage_status(layout: RunLayout) -> tuple[list[str], dict[str, float], dict[str, dict]]:

@@ -23,6 +23,7 @@ from fdrl.federation.flower.client_app import simulation_app
 from fdrl.federation.flower.server_app import make_server_app
 from fdrl.federation.methods import client_ids, encoder_path
 from fdrl.federation.records import load_state
+from fdrl.io import environment
 from fdrl.layout import RunLayout, pretrain_seeds
 from fdrl.progress import NULL_PROGRESS, Progress
 
@@ -33,20 +34,14 @@ def flower_environment(directory: Path):
     keys = {"FLWR_HOME": str(directory / "flwr"), "FLWR_TELEMETRY_ENABLED": "0",
             "FLWR_DISABLE_RUNTIME_DEPENDENCY_INSTALLATION": "1", "RAY_TMPDIR": str(directory),
             "RAY_DEDUP_LOGS": "0", "RAY_ACCEL_ENV_VAR_OVERRIDE_ON_ZERO": "0"}
-    previous = {k: os.environ.get(k) for k in keys}
-    os.environ.update(keys)
     flwr_logger = logging.getLogger("flwr")
     level = flwr_logger.level
     flwr_logger.setLevel(logging.ERROR)  # the CLI prints; Flower's INFO/WARNING lines would interleave
     try:
-        yield
+        with environment(keys):
+            yield
     finally:
         flwr_logger.setLevel(level)
-        for k, v in previous.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
 
 
 def run_simulation(config: Config, layout: RunLayout, method: str, progress: Progress = NULL_PROGRESS,
