@@ -58,6 +58,15 @@ class Transitions:
     def concatenate(parts: list[Transitions]) -> Transitions:
         return Transitions(**{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(Transitions)})
 
+    @staticmethod
+    def of_episode(observations: np.ndarray, actions: np.ndarray, rewards: np.ndarray, terminations: np.ndarray,
+                   truncations: np.ndarray, episode_id: int, expert: bool) -> Transitions:
+        """One episode's rows (``observations`` has one row more than ``actions``), as float32."""
+        obs, steps = np.asarray(observations, dtype=np.float32), len(actions)
+        return Transitions(obs[:-1], np.asarray(actions, dtype=np.float32), np.asarray(rewards, dtype=np.float32),
+                           obs[1:], np.asarray(terminations, dtype=bool), np.asarray(truncations, dtype=bool),
+                           np.full(steps, episode_id, dtype=np.int64), np.full(steps, expert))
+
 
 @dataclass
 class Episode:
@@ -277,13 +286,8 @@ def _read_split(path: Path, task: str, episode_ids: list[int], expert_ids: set[i
                     f"dataset {path} has observations of shape {obs.shape[1:]} and actions of shape "
                     f"{actions.shape[1:]}, but {task} needs ({OBS_DIM},) and ({ACTION_DIM},); "
                     f"delete it and rerun `fdrl collect`")
-            T = len(actions)
-            parts.append(Transitions(
-                observations=obs[:-1], actions=actions, rewards=np.asarray(episode.rewards, dtype=np.float32),
-                next_observations=obs[1:], terminations=np.asarray(episode.terminations, dtype=bool),
-                truncations=np.asarray(episode.truncations, dtype=bool),
-                episode_ids=np.full(T, episode_ids[k], dtype=np.int64),
-                expert=np.full(T, episode_ids[k] in expert_ids)))
+            parts.append(Transitions.of_episode(obs, actions, episode.rewards, episode.terminations,
+                                                episode.truncations, episode_ids[k], episode_ids[k] in expert_ids))
     except DataError:
         raise
     except Exception as exc:
@@ -341,12 +345,9 @@ def episodes_to_transitions(episodes: list[Episode], ids: list[int] | None = Non
     ids = list(range(len(episodes))) if ids is None else ids
     parts = []
     for i in ids:
-        ep = episodes[i]
-        T = len(ep.actions)
-        parts.append(Transitions(
-            ep.observations[:-1].astype(np.float32), ep.actions, ep.rewards.astype(np.float32),
-            ep.observations[1:].astype(np.float32), ep.terminations, ep.truncations,
-            np.full(T, i, dtype=np.int64), np.full(T, ep.expert)))
+        e = episodes[i]
+        parts.append(Transitions.of_episode(e.observations, e.actions, e.rewards, e.terminations, e.truncations, i,
+                                            e.expert))
     return Transitions.concatenate(parts)
 
 
