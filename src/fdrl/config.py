@@ -19,7 +19,7 @@ from pydantic.dataclasses import dataclass as model
 from pydantic_core import PydanticCustomError
 
 from fdrl.envs import PAPER_TASKS, TASK_SETS, resolve_tasks
-from fdrl.errors import ConfigError
+from fdrl.errors import ConfigError, did_you_mean
 
 TASKS: tuple[str, ...] = PAPER_TASKS
 """The paper's seven MetaWorld v3 tasks (section 4.1), one federated client each (``run.tasks``' default)."""
@@ -33,9 +33,6 @@ PAPER_METHODS: tuple[str, ...] = (*PRETRAIN_METHODS, "local", "raw")
 METHODS: tuple[str, ...] = (*PAPER_METHODS, "sale")
 """Every method: the paper's five and ``sale`` (TD3 + TD7's SALE, Fujimoto et al. 2023; no pretraining stage,
 ``fdrl.rl.sale``)."""
-
-INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
-"""Integer config keys reach numpy and torch as 64-bit integers: a value outside is refused when it is set."""
 
 CONFIG_DIR = Path(__file__).resolve().parent / "presets"  # package data; `configs/` in the repository links here
 
@@ -573,15 +570,10 @@ def _shown(value: Any, limit: int = 60) -> str:
     return text if len(text) <= limit else f"{text[:limit - 20]}...({len(text)} characters)"
 
 
-def _did_you_mean(word: str, options: Iterable[Any]) -> str:
-    nearest = difflib.get_close_matches(word, [str(o) for o in options], n=1)
-    return f" (did you mean {nearest[0]}?)" if nearest else ""
-
-
 def check_method(method: str, allowed: tuple[str, ...] = METHODS, stage: str = "training") -> str:
     """``method`` if ``stage`` knows it (``allowed``), else a one-line ``ConfigError`` naming the nearest valid one."""
     if method not in allowed:
-        hint = _did_you_mean(method, allowed)
+        hint = did_you_mean(method, allowed)
         raise ConfigError(f"method {method!r} has no {stage} stage{hint}; choose one of {', '.join(allowed)}")
     return method
 
@@ -719,7 +711,7 @@ def _config_error(exc: ValidationError, section_name: str = "") -> ConfigError:
     if kind == "finite_number":
         return ConfigError(f"{key} = {_shown(value)} is not a finite number; set {what} in [{spec.min}, {spec.max}]")
     if kind == "not_a_choice":
-        hint = _did_you_mean(str(value), spec.choices or ())
+        hint = did_you_mean(str(value), spec.choices or ())
         return ConfigError(f"{key} = {_shown(value)} is not one of {', '.join(map(str, spec.choices or ()))}{hint}")
     if is_list:
         return ConfigError(f"{key} must be a list of {item.__name__}, got {_shown(error['input'])}; write e.g. "
@@ -760,10 +752,8 @@ def _check_consistency(config: Config) -> None:
         raise ConfigError("run.methods lists a method twice; list each method once")
     for method in config.run.methods:
         if method not in METHODS:
-            nearest = difflib.get_close_matches(method, METHODS, n=1)
-            hint = f" (did you mean {nearest[0]}?)" if nearest else ""
-            raise ConfigError(f"run.methods lists unknown method {_shown(method)}{hint}; valid methods: "
-                              f"{', '.join(METHODS)}")
+            raise ConfigError(f"run.methods lists unknown method {_shown(method)}{did_you_mean(method, METHODS)}; "
+                              f"valid methods: {', '.join(METHODS)}")
     for task in config.rl.tasks:
         if task not in config.run.tasks:
             raise ConfigError(f"rl.tasks lists {_shown(task)}, which is not a client (run.tasks: "
@@ -798,7 +788,7 @@ def load_config(
         path = CONFIG_DIR / f"{preset}.toml"
         if not path.is_file():
             presets = available_presets()
-            raise ConfigError(f"unknown preset {preset!r}{_did_you_mean(preset, presets)}; valid presets: "
+            raise ConfigError(f"unknown preset {preset!r}{did_you_mean(preset, presets)}; valid presets: "
                               f"{', '.join(presets)}")
         file = path
     if file is not None:
@@ -832,12 +822,10 @@ def parse_override(item: str) -> tuple[str, Any]:
 def read_toml(path: Path) -> dict[str, Any]:
     """Read a TOML file, turning a syntax error into a one-line ``ConfigError``."""
     try:
-        with open(path, "rb") as fh:
-            return tomllib.load(fh)
+        text = Path(path).read_bytes().decode()  # as tomllib.load reads it
     except FileNotFoundError:
         raise ConfigError(f"config file {path} does not exist") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"config file {path} is not valid TOML ({exc}); fix the syntax") from None
+    return parse_toml(text, f"config file {path}")
 
 
 def parse_toml(text: str, origin: str) -> dict[str, Any]:

@@ -11,7 +11,6 @@ reset. An episode is 500 steps (then truncation); success = ``info['success']`` 
 
 from __future__ import annotations
 
-import difflib
 import functools
 import os
 import warnings
@@ -19,7 +18,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from fdrl.errors import ConfigError
+from fdrl.errors import ConfigError, did_you_mean
 
 PAPER_TASKS: tuple[str, ...] = (
     "button-press-topdown-v3",
@@ -73,9 +72,7 @@ def check_task(task: str) -> str:
     """Return ``task`` if it is a MetaWorld v3 task, else a one-line ``ConfigError`` with the nearest valid name."""
     if task in PAPER_TASKS or task in all_tasks():  # the paper's seven are checked without importing MetaWorld
         return task
-    names = [*all_tasks(), *TASK_SETS]
-    nearest = difflib.get_close_matches(task, names, n=1, cutoff=0.5)
-    hint = f" (did you mean {nearest[0]}?)" if nearest else ""
+    hint = did_you_mean(task, [*all_tasks(), *TASK_SETS], cutoff=0.5)
     raise ConfigError(f"unknown task {task!r}{hint}; valid: a MetaWorld v3 task name (e.g. {PAPER_TASKS[0]}) "
                       f"or a set: {', '.join(TASK_SETS)}")
 

@@ -6,6 +6,9 @@ Every error a user can cause (bad config, unknown task, corrupt file, NaN loss) 
 
 from __future__ import annotations
 
+import difflib
+from collections.abc import Iterable
+
 
 class FdrlError(Exception):
     """Base class: a user-facing error with a one-line message."""
@@ -38,6 +41,12 @@ class NonFiniteError(TrainingError):
 
     def __reduce__(self):  # picklable across worker processes with its fields
         return type(self), (str(self), self.what, self.value, self.where, self.epoch)
+
+
+def did_you_mean(word: str, options: Iterable[object], cutoff: float = 0.6) -> str:
+    """`` (did you mean X?)`` for the option nearest to ``word`` (``difflib``), or "" when none is near."""
+    nearest = difflib.get_close_matches(word, [str(o) for o in options], n=1, cutoff=cutoff)
+    return f" (did you mean {nearest[0]}?)" if nearest else ""
 
 
 def check_finite(value: float, *, what: str, where: str, epoch: int = -1) -> float:

@@ -46,7 +46,6 @@ pretraining is not committed yet is skipped, to be run by a later invocation.
 from __future__ import annotations
 
 import datetime
-import difflib
 import fnmatch
 import hashlib
 import shutil
@@ -61,7 +60,7 @@ import torch
 from fdrl.chunks import Chunk, chunk_config, chunk_config_path, config_sha256, manifest_path, plan
 from fdrl.config import PRETRAIN_METHODS, Config
 from fdrl.devices import resolve_device
-from fdrl.errors import ConfigError, DataError
+from fdrl.errors import ConfigError, DataError, did_you_mean
 from fdrl.evaluation.report import package_versions
 from fdrl.evaluation.results import read_results_csv
 from fdrl.evaluation.study_report import write_study_readme
@@ -90,10 +89,8 @@ def select(chunks: Sequence[Chunk], patterns: Sequence[str] | None) -> list[Chun
     ids = [c.id for c in chunks]
     for pattern in patterns:
         if not fnmatch.filter(ids, pattern):
-            nearest = difflib.get_close_matches(pattern, ids, n=1)
-            hint = f" (did you mean {nearest[0]}?)" if nearest else ""
-            raise ConfigError(f"--only {pattern!r} matches no chunk of this study{hint}; `fdrl study --list` "
-                              f"lists them")
+            raise ConfigError(f"--only {pattern!r} matches no chunk of this study{did_you_mean(pattern, ids)}; "
+                              "`fdrl study --list` lists them")
     return [c for c in chunks if any(fnmatch.fnmatchcase(c.id, p) for p in patterns)]
 
 
