@@ -15,6 +15,7 @@ from fdrl.config import METHODS, PRETRAIN_METHODS, check_method, deviations, for
 from fdrl.diagnose.files import summary_rows
 from fdrl.errors import ConfigError, DataError, FdrlError
 from fdrl.evaluation.study_report import PAPER_TABLE, write_study_readme
+from fdrl.evaluation.tables import Cells, deviation_cells
 from fdrl.execution import run_all, run_pretraining, run_training
 from fdrl.layout import RunLayout, open_run_dir
 from fdrl.pipeline import collect, diagnose, prepare_run_dir, report
@@ -68,7 +69,9 @@ def _add_config_options(parser: argparse.ArgumentParser, with_out: bool = True) 
         parser.add_argument("--out", type=Path, default=None, help=f"run directory (default {DEFAULT_OUT})")
 
 
-def _add_executor_options(parser: argparse.ArgumentParser) -> None:
+def _add_stage_options(parser: argparse.ArgumentParser) -> None:
+    """The options of the commands that pretrain or train: device, executor, tracking."""
+    parser.add_argument("--device", default=None, help="cpu, cuda or auto")
     parser.add_argument("--executor", choices=("local", "ray"), default=None,
                         help="local (this machine, default) or ray (one Ray task per method's stage; run.executor)")
     parser.add_argument("--address", default=None, metavar="auto|HOST:PORT",
@@ -76,9 +79,6 @@ def _add_executor_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--storage", default=None, metavar="URI",
                         help="where the Ray tasks keep the run's files, e.g. s3://bucket/runs/demo (default: the run "
                         "directory, on a filesystem every node shares; run.storage)")
-
-
-def _add_track_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--track", action="store_true", help="mirror the TensorBoard scalars and the config to "
                         "Weights & Biases (needs `pip install 'fdrl[track]'`)")
     parser.add_argument("--wandb-project", default="fdrl", help="W&B project (default fdrl)")
@@ -103,16 +103,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", default="fdrl", help="fdrl, fedavg or centralized")
     p.add_argument("--engine", choices=("embedded", "flower"), default=None,
                    help="embedded (in-process, default) or flower (Flower simulation engine)")
-    p.add_argument("--device", default=None, help="cpu, cuda or auto")
-    _add_executor_options(p)
-    _add_track_options(p)
+    _add_stage_options(p)
 
     p = sub.add_parser("train", help="downstream TD3 with frozen embeddings (Algorithm 2)")
     _add_config_options(p)
     p.add_argument("--method", default=None, help="one method (default: every method in run.methods)")
-    p.add_argument("--device", default=None, help="cpu, cuda or auto")
-    _add_executor_options(p)
-    _add_track_options(p)
+    _add_stage_options(p)
 
     p = sub.add_parser("report", help="Table 2, Fig. 4 and Fig. 5 from a run directory")
     p.add_argument("run_dir", type=Path, nargs="?", default=None)
@@ -145,9 +141,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("run", help="every stage for every method, skipping what is complete")
     _add_config_options(p)
-    p.add_argument("--device", default=None, help="cpu, cuda or auto")
-    _add_executor_options(p)
-    _add_track_options(p)
+    _add_stage_options(p)
     return parser
 
 
@@ -262,16 +256,14 @@ def _resolve(args: argparse.Namespace, warn) -> tuple:
 def _main(args: argparse.Namespace, console, error_console=None) -> int:
     if args.command == "study":
         return _study(args, console)
-    if args.command == "report":
-        _check_report_paths(args)
-    if args.command == "report" and args.study:
-        path = write_study_readme(args.run_dir or args.out or DEFAULT_OUT, args.paper or PAPER_TABLE)
-        console.print(f"study README written: {path}")
-        return 0
     if args.command == "diagnose":
         return _diagnose(args, console)
     if args.command == "report":
+        _check_report_paths(args)
         run_dir = args.run_dir or args.out or DEFAULT_OUT
+        if args.study:
+            console.print(f"study README written: {write_study_readme(run_dir, args.paper or PAPER_TABLE)}")
+            return 0
         config, layout = open_run_dir(run_dir)
         with RichProgress(console) as progress:
             path = report(config, layout, progress)
@@ -292,15 +284,13 @@ def _main(args: argparse.Namespace, console, error_console=None) -> int:
             done = collect(config, layout, progress)
             console.print(f"collected {len(done)} dataset(s) in {layout.data}" if done
                           else f"nothing to do: every dataset in {layout.data} is complete")
-        elif args.command == "pretrain":
-            check_method(args.method, PRETRAIN_METHODS, "pretraining")  # before any collection
+        elif args.command == "pretrain":  # (_resolve checked the method before any collection)
             collect(config, layout, progress)
             did = run_pretraining(config, layout, args.method, progress)
             console.print(f"pretrained {args.method} in {layout.pretrain_method(args.method)}" if did
                           else f"nothing to do: {args.method} pretraining is complete")
         elif args.command == "train":
-            methods = [check_method(args.method, METHODS, "training")] if args.method else config.run.methods
-            for method, did, _ in run_training(config, layout, methods, progress):
+            for method, did, _ in run_training(config, layout, _command_methods(args) or config.run.methods, progress):
                 console.print(f"trained {method}" if did else f"nothing to do: {method} training is complete")
         elif args.command == "run":
             _print_deviations(console, config)
@@ -334,8 +324,6 @@ def _tracking(args: argparse.Namespace, config, layout):
 
 def _study(args: argparse.Namespace, console) -> int:
     """`fdrl study`: list the chunks, or run those the results tree lacks (optionally committing each)."""
-    from rich.table import Table
-
     if args.preset is None and (args.out is None or args.results is None):
         raise ConfigError("fdrl study needs --preset (e.g. table2), or --out and --results with --config")
     name = args.preset or "study"
@@ -348,14 +336,12 @@ def _study(args: argparse.Namespace, console) -> int:
     config = load_study(args.preset, list(args.overrides), file=args.config)  # a config, or a study with arms
     chunks = study.select(plan(config), args.only)
     if args.list:
-        table = Table(title=f"study {name}: {results}", title_justify="left")
-        for column in ("chunk", "status", "progress here", "needs"):
-            table.add_column(column)
+        rows = []
         for chunk in chunks:
             status = study.chunk_status(out, results, chunk)
             progress = study.chunk_progress(out, config, chunk) if status == "started" else ""
-            table.add_row(chunk.id, status, progress or "-", ", ".join(chunk.depends) or "-")
-        console.print(table)
+            rows.append([chunk.id, status, progress or "-", ", ".join(chunk.depends) or "-"])
+        _print_table(console, f"study {name}: {results}", (["chunk", "status", "progress here", "needs"], rows))
         return 0
     for arm in config.arms:
         validate_run(arm_config(config, arm), "run")
@@ -385,49 +371,42 @@ def _study(args: argparse.Namespace, console) -> int:
 
 def _diagnose(args: argparse.Namespace, console) -> int:
     """`fdrl diagnose`: write RUN_DIR/diagnose (or --out) and print its verdict summary."""
-    from rich.table import Table
-
     config, layout = open_run_dir(args.run_dir)
     _set_threads(config.run.torch_threads)
     with RichProgress(console) as progress:
         diagnosis, paths = diagnose(config, layout, args.out, args.data_cache, progress)
-    table = Table(title=f"fdrl diagnose {layout.root}", title_justify="left")
-    for column in ("method", "check", "unhealthy", "verdicts (count)"):
-        table.add_column(column)
-    for r in summary_rows(diagnosis):
-        table.add_row(r["method"], r["check"], f"{r['unhealthy']} of {r['of']}", r["verdicts"])
-    console.print(table)
+    _print_table(console, f"fdrl diagnose {layout.root}", (
+        ["method", "check", "unhealthy", "verdicts (count)"],
+        [[r["method"], r["check"], f"{r['unhealthy']} of {r['of']}", r["verdicts"]] for r in summary_rows(diagnosis)]))
     console.print(f"{len(diagnosis.clients)} (method, seed, client) pairs in {diagnosis.seconds:.1f} s; written: "
                   f"{paths['markdown']} (and CSVs beside it)", soft_wrap=True)
     return 0
 
 
-def _print_summary(console, summary) -> None:
-    """The end-of-run table: every stage, whether it ran now or was already complete, its wall time."""
+def _print_table(console, title: str, cells: Cells, right: tuple[str, ...] = ()) -> None:
+    """``cells`` (header, rows) as a rich table; the columns named in ``right`` right-justified."""
     from rich.table import Table
 
-    table = Table(title="fdrl run", title_justify="left")
-    for column in ("stage", "status", "wall time (s)"):
-        table.add_column(column, justify="right" if column.startswith("wall") else "left")
-    for s in summary.stages:
-        table.add_row(s.stage, "ran" if s.ran else "already complete", f"{s.seconds:.1f}")
+    table = Table(title=title, title_justify="left")
+    for column in cells[0]:
+        table.add_column(column, justify="right" if column in right else "left")
+    for row in cells[1]:
+        table.add_row(*row)
     console.print(table)
+
+
+def _print_summary(console, summary) -> None:
+    """The end-of-run table: every stage, whether it ran now or was already complete, its wall time."""
+    rows = [[s.stage, "ran" if s.ran else "already complete", f"{s.seconds:.1f}"] for s in summary.stages]
+    _print_table(console, "fdrl run", (["stage", "status", "wall time (s)"], rows), right=("wall time (s)",))
     console.print(summary.message, soft_wrap=True)
 
 
 def _print_deviations(console, config) -> None:
     """What this run does that the paper does not say (``fdrl.config.deviations``), before it starts."""
-    from rich.table import Table
-
     d = deviations(config)
     if d.differs:
-        table = Table(title="deviations from the paper", title_justify="left")
-        for column in ("key", "value", "paper", "effect"):
-            table.add_column(column)
-        for s in d.differs:
-            table.add_row(s.key, format_value(s.value), format_value(s.paper),
-                          s.effect if s.of_the_method else f"{s.effect} (not a deviation of the method)")
-        console.print(table)
+        _print_table(console, "deviations from the paper", deviation_cells(d.differs, with_paper=True))
     else:
         console.print("deviations from the paper: none (every value the paper states is in force)")
     method_open = [s for s in d.open if s.of_the_method]
