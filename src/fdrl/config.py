@@ -201,10 +201,9 @@ class RunSection:
         "(docs/experiments/settings.md).")
     executor: str = param(
         "local", "where the pretrain and train stages run: local = this machine, ray = Ray tasks on the cluster at "
-        "run.address", choices=("local", "ray"), effect="execution",
-        details="local runs rl.parallel_methods worker processes; ray runs one Ray task per method's pretraining "
-        "and per method's training (fdrl.ray_executor; needs the ray extra); results are identical for either "
-        "(docs/scaling.md).")
+        "run.address", choices=("local", "ray"), effect="execution", details="local runs rl.parallel_methods worker "
+        "processes; ray runs one Ray task per method's pretraining and per method's training (fdrl.ray_executor; "
+        "needs the ray extra); results are identical for either (docs/scaling.md).")
     address: str = param(
         "", "the Ray cluster of run.executor = ray: empty = a local Ray, auto = this machine's `ray start` cluster, "
         "or HOST:PORT", effect="execution",
@@ -301,9 +300,9 @@ class RepresentationSection:
         "affine parameters (eps 1e-5; MR.Q, Fujimoto et al. 2025).")
     dynamics_target: str = param(
         "online", "encoder giving eq 6-8's target z(s'): online = current E_theta, stop-gradient (section 3.4.1); "
-        "ema = an EMA target encoder", source="paper", choices=("online", "ema"),
-        details="ema: a stop-gradient target encoder, an exponential moving average of E_theta at rate "
-        "target_ema_tau per step (MR.Q's target encoder); local client state, never sent or aggregated.")
+        "ema = an EMA target encoder", source="paper", choices=("online", "ema"), details="ema: a stop-gradient "
+        "target encoder, an exponential moving average of E_theta at rate target_ema_tau per step (MR.Q's target "
+        "encoder); local client state, never sent or aggregated.")
     target_ema_tau: float = param(
         0.01, "with dynamics_target = ema: target <- (1 - tau) target + tau E_theta after every optimiser step",
         min=0.0, max=1.0, details="0.01: a horizon of ~100 steps, a few per cent of a round; TD3's Polyak 0.005 is "
@@ -420,8 +419,8 @@ class RLSection:
     policy_delay: int = param(2, "critic updates per actor and target update", source="paper", min=1)
     batch_size: int = param(256, "TD3 minibatch size", source="paper", min=1)
     exploration_noise: float = param(0.2, "std of Gaussian exploration noise on actions", source="paper", min=0.0)
-    target_noise: float = param(0.2, "std of target policy smoothing noise (Fujimoto et al. 2018)",
-                                source="literature", min=0.0)
+    target_noise: float = param(0.2, "std of target policy smoothing noise (Fujimoto et al. 2018)", min=0.0,
+                                source="literature")
     target_noise_clip: float = param(0.5, "clip of the target smoothing noise (Fujimoto et al. 2018)",
                                      source="literature", min=0.0)
     learning_rate: float = param(3e-4, "Adam learning rate of actor and critics (Fujimoto's reference "
@@ -429,8 +428,8 @@ class RLSection:
                                  "1e-3)", source="literature", min=0.0)
     actor_preactivation_penalty: float = param(
         0.1, "lambda of lambda * mean(u^2) added to the actor loss, u = the actor's pre-tanh output (0 = TD3 as "
-        "written)", min=0.0,
-        paper=0.0, details="Keeps the actor's tanh from saturating, where that action dimension stops learning "
+        "written)", min=0.0, paper=0.0,
+        details="Keeps the actor's tanh from saturating, where that action dimension stops learning "
         "(docs/rl.md; learning checks: docs/experiments/rl-learning-checks.md).")
     learning_starts: int = param(5_000, "uniform-random warm-up steps before the policy acts and updates", min=0)
     buffer_size: int = param(1_000_000, "replay buffer capacity (Fujimoto et al. 2018)", source="literature", min=1)

@@ -53,19 +53,21 @@ def encoder_seed(config: Config, rl_seed_index: int) -> int:
     return rl_seed_index if config.federation.pretrain_per_seed else 0
 
 
+def _under_root(name: str, doc: str = "") -> property:
+    """A ``RunLayout`` property: the path ``name`` directly inside the run directory."""
+    return property(lambda layout: layout.root / name, doc=doc or f"``RUN_DIR/{name}``.")
+
+
 @dataclass(frozen=True)
 class RunLayout:
     """Paths inside one run directory."""
 
     root: Path
-
-    @property
-    def config(self) -> Path:
-        return self.root / "config.toml"
-
-    @property
-    def data(self) -> Path:
-        return self.root / "data"
+    config = _under_root("config.toml")
+    data = _under_root("data")
+    diagnose = _under_root("diagnose", "``fdrl diagnose``'s tables (``fdrl.diagnose.files``).")
+    report = _under_root("report")
+    tensorboard = _under_root("tensorboard")
 
     def dataset(self, task: str) -> Path:
         return self.data / task
@@ -91,19 +93,6 @@ class RunLayout:
 
     def rl(self, method: str, task: str, seed: int) -> Path:
         return self.root / "rl" / method / task / f"seed{seed}"
-
-    @property
-    def diagnose(self) -> Path:
-        """``fdrl diagnose``'s tables (``fdrl.diagnose.files``)."""
-        return self.root / "diagnose"
-
-    @property
-    def report(self) -> Path:
-        return self.root / "report"
-
-    @property
-    def tensorboard(self) -> Path:
-        return self.root / "tensorboard"
 
     def stage_marker(self, stage: str) -> Path:
         return self.root / "stages" / f"{stage}.done"
