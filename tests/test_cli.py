@@ -54,10 +54,10 @@ def test_errors_are_one_line_without_traceback(args, expected, tmp_path):
 
 
 def test_run_prints_the_deviations_from_the_paper(tmp_path, capsys, monkeypatch):
-    from fdrl import cli
+    from fdrl import commands
     from fdrl.execution import RunSummary
 
-    monkeypatch.setattr(cli, "run_all", lambda config, layout, progress: RunSummary())
+    monkeypatch.setattr(commands, "run_all", lambda config, layout, progress: RunSummary())
     assert main(["run", "--preset", "paper", "--out", str(tmp_path / "p")]) == 0
     out = capsys.readouterr().out
     assert "deviations from the paper: none" in out and "rl.eval_every=5000 (inferred)" in out

@@ -23,8 +23,9 @@ import pytest
 from hypothesis import example, given
 from hypothesis import strategies as st
 
-from fdrl.cli import check_directory, check_input_file, check_run_directory, main
+from fdrl.cli import main
 from fdrl.errors import ConfigError
+from fdrl.paths import check_directory, check_input_file, check_run_directory
 from fdrl.preflight import validate_run
 from tests.generated import TINY, assert_refusal, examples
 
