@@ -81,13 +81,6 @@ class StackedMLP(nn.Module):
         """Member k drawn from ``generators[k]`` with ``nn.Linear``'s default bounds (``seeded_layers``)."""
         return cls(seeded_layers(generators, sizes), output, activation)
 
-    @classmethod
-    def from_linears(cls, members: Sequence[Sequence[nn.Linear]], output: str = "linear") -> StackedMLP:
-        """The stack of ``members`` (one list of ``nn.Linear`` per member, all of one architecture); copies."""
-        layers = zip(*members, strict=True)
-        return cls([(torch.stack([lin.weight.detach() for lin in layer]),
-                     torch.stack([lin.bias.detach() for lin in layer])) for layer in layers], output)
-
     @property
     def linears(self) -> list[StackedLinear]:
         return [m for m in self.net if isinstance(m, StackedLinear)]
