@@ -1,25 +1,10 @@
 """The run directory's copy on a pyarrow filesystem (``run.storage``), for Ray tasks on nodes that share no disk.
 
-With ``run.storage = URI`` the Ray executor (``fdrl.ray_executor``) does not need every node to see the run
-directory:
-
-- the driver ``push``es the run directory (``config.toml``, ``data/``, ``stages/``, and ``pretrain/``, ``rl/`` of
-  an earlier invocation) to the storage before the first task;
-- each task (``ScratchStage``) downloads what its stage reads into a node-local scratch directory, runs the local
-  stage there, and uploads every file the moment ``fdrl.io.atomic_path`` puts it in place (``fdrl.io.on_written``):
-  each checkpoint, round log, results.csv and encoder reaches the storage as soon as it exists, in write order, so
-  a retried task resumes from the last checkpoint its dead predecessor wrote. TensorBoard event files (appended,
-  not written atomically) follow with each upload and at the end of the task;
-- the driver ``pull``s each finished stage's files back into the run directory, and at the end (also after a
-  failure) everything the tasks wrote, so ``fdrl report`` and a rerun with either executor work on it as usual.
-
-A file is transferred when the other side lacks it or holds another version (size or modification time; each
-transfer gives the local copy the storage copy's time, as rsync's quick check). On a resume the storage is the
-authority for what the tasks write, the run directory for what the driver writes (``config.toml``,
-``stages/invocations.json``) and for the stage times: every stage adds to ``stages/timing.json`` and
-``stages/cost.json``, so a task uploads its own entries as ``stages/tasks/<kind>-<method>.json`` instead and the
-driver merges them (``merge_times``). Object stores (S3, GCS, Azure) make an upload visible only when it is
-complete; on other filesystems (local, HDFS) an upload is written beside its target and renamed onto it.
+The driver ``push``es the run directory to the storage, each task (``ScratchStage``) runs its stage in a node-local
+scratch copy and uploads every file the moment ``fdrl.io.atomic_path`` puts it in place (``fdrl.io.on_written``),
+and the driver ``pull``s each finished stage's files back; a file moves when the other side lacks it or holds
+another version (size or mtime, rsync's quick check); task stage times come back through ``merge_times``. What
+moves when, who is the authority on a resume, and the cost: ``docs/scaling.md`` (a Ray cluster).
 """
 
 from __future__ import annotations

@@ -1,46 +1,12 @@
 """A study in chunks: each chunk short enough to finish between failures of the machine, each in its own run
 directory, each exported into a committed results tree as soon as it finishes (issue 13, Table 2).
 
-A study is a set of arms (``fdrl.study_arms``): an arm is a method with its own settings (a preset and keys);
-a config without a ``[study]`` table has one arm per ``run.methods`` entry, named after the method (Table 2).
-Chunks (``fdrl.chunks.plan``), in the order a study runs them:
-
-- ``pretrain/<arm>``: every pretraining seed of an arm whose method is fdrl, fedavg or centralized (one
-  batched job);
-- ``train/<arm>/<task>``: the ``rl.seeds`` agents of one arm on one downstream task (``rl.tasks``), the arms
-  that need nothing (raw, local, sale) first per task, then the pretrained arms, which need their
-  ``pretrain/<arm>`` chunk committed first. With ``study.seeds_per_chunk = k`` an arm's seeds are split over
-  chunks ``train/<arm>/<task>/seeds<a>-<b>`` of k seeds (``seed<a>`` for one), so that a chunk ends in about
-  90 minutes (the config header says the rate behind k); a split chunk runs ``rl.seeds = b - a + 1`` agents
-  from ``FIRST_SEED_KEY = a``.
-
-```
-OUT/chunks/<chunk-id>/       the chunk's run directory: the arm's config with run.methods = [method] (and
-                             rl.tasks = [task]); everything a resume needs lives here (datasets, state.npz,
-                             checkpoints with buffers, Flower client files) and is never exported; inside
-                             it the arm's files sit under its method's name (pretrain/<method>, rl/<method>)
-RESULTS/                     committed, laid out as a run directory (fdrl.evaluation reads it):
-  config.toml                the study config (with arms: the protocol they share)
-  study.toml                 with arms: the study file's bytes (its arms and questions)
-  pretrain/<arm>/seed<k>/    rounds/round_XXXX.json, encoders/<task>.safetensors, final_fit.json
-  rl/<arm>/<task>/seed<k>/   results.csv
-  chunks/<chunk-id>.json     the chunk's manifest, written last: a chunk is committed when it exists
-  README.md, figures/        regenerated from the files above (``fdrl.evaluation.study_report``)
-  explanations.md            written by people; the README includes it, nothing here writes it
-```
-
-Data: a pretrain chunk collects the offline datasets into its own run directory (deterministic from
-``run.seed``, and short next to a pretraining). A train chunk needs none (TD3 learns from the
-environment) except ``local``'s, which collects its own task's dataset (the rows its representation trains
-on, equal to that task's rows in a pretrain chunk: a dataset depends only on ``run.seed`` and the task); its
-encoders are copied from RESULTS, not from another chunk's directory, so a train chunk runs on any machine
-that has the committed tree. Agent results do not depend on which other agents train
-beside them, so a study's numbers equal one run directory's.
-
-Two ``fdrl study`` processes may share OUT and RESULTS (one per core, e.g. ``--only 'train/*/window-open-v3'``):
-a chunk runs in one process at a time (a lock per chunk) and exports, README and commits are serialised
-(``OUT/.results.lock``). Beyond running its chunks in order a process schedules nothing: a chunk whose
-pretraining is not committed yet is skipped, to be run by a later invocation.
+A study is a set of arms (``fdrl.study_arms``), a method with its own settings each; a config without a
+``[study]`` table has one arm per ``run.methods`` entry (Table 2). Its chunks (``fdrl.chunks.plan``):
+``pretrain/<arm>`` (every pretraining seed of a pretrained arm, one batched job) and ``train/<arm>/<task>`` (the
+arm's ``rl.seeds`` agents on one task; ``train/<arm>/<task>/seeds<a>-<b>`` with ``study.seeds_per_chunk``,
+running ``rl.seeds = b - a + 1`` agents from ``FIRST_SEED_KEY = a``), the arms that need nothing first per task.
+The layout of OUT and RESULTS, what a chunk collects and how two processes share them: ``docs/study.md``.
 """
 
 from __future__ import annotations

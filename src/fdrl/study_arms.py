@@ -1,31 +1,9 @@
 """A study's arms and the questions its report answers: the ``[study]`` table of a study config (issue 29).
 
-A study config is a config file (``configs/<name>.toml``) whose ordinary sections hold the protocol every arm
-shares (tasks, steps, seeds, evaluation) and whose ``[study]`` table holds what differs between arms::
-
-    [study]
-    seeds_per_chunk = 1        # split an arm's seeds over train chunks of this many (0 = all in one chunk)
-    alpha = 0.05               # level of the report's two-sided tests
-    permutations = 9999        # Monte Carlo splits where exact enumeration is too large
-    power = "..."              # the smallest detectable effect (docs/experiments/power-*.md), quoted by the report
-
-    [[study.arms]]
-    name = "fdrl-paper"        # the arm's directory under pretrain/ and rl/, and its chunk ids
-    method = "fdrl"            # one of fdrl.config.METHODS
-    preset = "paper"           # optional: the arm starts from this preset instead of the defaults
-    set = { "rl.actor_preactivation_penalty" = 0.0 }   # optional: the arm's own keys
-    role = "the paper as written"
-    placeholder = false        # true: the lead fills in ``set`` before the study runs (it refuses to load until then)
-
-    [[study.questions]]
-    title = "Does F-DRL as written differ from FedAvg as written? (the paper's claim)"
-    arm = "fdrl-paper"
-    against = ["fedavg-paper"]
-
-An arm's config: the defaults (or its ``preset``), then the shared sections, then its ``set``. A config without
-``[study]`` (``configs/table2.toml``) is a study of one arm per ``run.methods`` entry, named after the method: the
-layout and chunk ids the 3-seed study committed. The results tree keeps the study file's bytes as ``study.toml``
-beside ``config.toml`` (the shared protocol), so the report rebuilds every arm from the committed files.
+A study config is a config file whose ordinary sections hold the protocol every arm shares and whose ``[study]``
+table holds what differs between arms (its keys, with an example: ``docs/study.md``). An arm's config: the
+defaults (or its ``preset``), then the shared sections, then its ``set``. A config without ``[study]`` is one arm
+per ``run.methods`` entry, named after the method; the results tree keeps the study file as ``study.toml``.
 """
 
 from __future__ import annotations

@@ -12,14 +12,9 @@ Flower engine (one client per process) agree exactly. Clients with fewer minibat
 the trailing steps of the largest client (a mask on Adam). Adam moments persist across rounds (the
 paper is silent; our documented choice). ``centralized`` pretraining is a stack of 1 on pooled data.
 
-Speed: the networks are one ``model.StackedRepresentation`` (one ``baddbmm`` per layer over the stack), the loss
-is its ``losses`` (eq 1-8 assembled once), autograd computes the gradients and Adam is elementwise with a
-row mask (``step.client_stack_step``). On a shared machine use one torch thread (``run.torch_threads = 1``):
-OpenMP threads that wait for a busy core make every op many times slower.
-``benchmarks/representation_throughput.py`` measures it. The eager step is the reference;
-``compiled=True`` (``representation.compile``: on, or auto, the default, for long embedded runs) runs the
-same function under ``torch.compile``: less CPU per step, results equal to eager only to float rounding
-(still no operation mixes clients).
+Speed: one ``model.StackedRepresentation`` (one ``baddbmm`` per layer over the stack), its ``losses`` (eq 1-8),
+autograd and a row-masked Adam (``step.client_stack_step``); ``compiled=True`` (``representation.compile``) runs the
+same function under ``torch.compile``, equal to the eager reference to float rounding (no operation mixes clients).
 """
 
 from __future__ import annotations
