@@ -1,15 +1,9 @@
 """Evaluation metrics as pure numpy functions (section 4.3-4.5 of the paper).
 
-- ``stability``: Table 2's stability metrics over the first 70% of checkpoints (section 4.4).
-- ``mean_ci``: mean learning curve over seeds with a 95% confidence interval (Fig. 4's bands).
-- ``aggregate_across_tasks``: interquartile mean (IQM) and mean across tasks with ``rliable``'s
-  stratified-bootstrap intervals (Agarwal et al. 2021), an addition the paper does not have.
-- ``change_interval``: a bootstrap ``Interval`` over seeds of F-DRL's relative change against FedAvg in a std
-  metric of Table 2: is the difference more than noise?
-- ``weight_matrix``, ``effective_clients_per_round``, ``similarity_spread``: the aggregation weight analysis of
-  section 4.5 (Fig. 5).
-
-Success rates are in percent. Curves are arrays ``[seeds, checkpoints]``.
+``stability`` (Table 2, section 4.4), ``mean_ci`` (Fig. 4's bands), ``aggregate_across_tasks`` (rliable's IQM,
+Agarwal et al. 2021: an addition), ``change_interval`` (is F-DRL's change against FedAvg more than noise?) and
+the aggregation weight analysis of section 4.5 (Fig. 5). Success rates are in percent; curves are arrays
+``[seeds, checkpoints]``.
 """
 
 from __future__ import annotations

@@ -1,24 +1,11 @@
 """Tests and intervals that can answer either way at a study's seed count (issue 29), pure numpy/scipy.
 
-Table 2's stability claim (section 4.4) is about the *mean seed std*: the std across seeds of the success rate at
-each checkpoint of the first 70% of the curve, averaged over those checkpoints (``metrics.stability``). Its
-performance claims are about success, summarised per seed by the area under its success curve. Here:
-
-- ``permutation_test``: two-sided permutation tests of two arms' seeds, on the log ratio of their mean seed stds
-  (``LOG_STD_RATIO``) or on the difference of their mean per-seed AUCs (``AUC_DIFFERENCE``). Exact enumeration of
-  every split of the pooled seeds when there are at most ``exact_limit`` splits, Monte Carlo otherwise. Under the
-  null hypothesis that the two arms' seeds are exchangeable, P(p <= alpha) <= alpha for every alpha, at any seed
-  count: the error rate is calibrated by construction (exact: the observed split is one of the equally likely
-  splits; Monte Carlo: p = (1 + hits) / (1 + samples), Phipson & Smyth 2010). Each result states the smallest
-  p-value the design can reach (3 + 3 seeds: 20 splits, 2/20 = 0.1 > 0.05, so no verdict at 5% is possible).
-- ``bootstrap_log_std_ratio`` and ``bootstrap_auc_difference``: percentile-bootstrap intervals over seeds,
-  resampled independently within each arm. The std ratio's interval is on the log ratio with a floor, and
-  resamples with fewer than two distinct seeds in an arm are redrawn (see there why this is what keeps it off
-  -100%).
-- ``performance_profile``: rliable's score distributions across tasks (Agarwal et al. 2021), with stratified
-  bootstrap bands; rliable's IQM is ``metrics.aggregate_across_tasks``.
-
-Success rates are in percent; curves are arrays ``[seeds, checkpoints]``.
+Table 2's stability claim (section 4.4) is about the *mean seed std* (``metrics.stability``), its performance
+claims about success, summarised per seed by the area under its success curve (``seed_auc``). Here: two-sided
+``permutation_test``s of two arms' seeds (calibrated at any seed count; each states the smallest p-value its
+design can reach), percentile-bootstrap intervals over seeds (``bootstrap_log_std_ratio``,
+``bootstrap_auc_difference``) and rliable's ``performance_profile`` (Agarwal et al. 2021). Success rates are in
+percent; curves are arrays ``[seeds, checkpoints]`` (why, at 3 seeds: ``docs/study.md``).
 """
 
 from __future__ import annotations
@@ -187,16 +174,11 @@ def bootstrap_log_std_ratio(a: np.ndarray, b: np.ndarray, window: float = 0.7, d
     """A percentile-bootstrap interval of A's change in mean seed std against B's, in percent:
     100 (exp(log ratio) - 1), from the interval of the floored log ratio (``LOG_STD_RATIO``).
 
-    Why the interval is not pinned at -100% (the old ``metrics.change_interval`` was, at 3 seeds, for any data): a
-    resample that repeats one seed n times has seed std exactly 0, probability n / n^n (1/9 at 3 seeds), which put
-    changes of -100% (or undefined ones) into the tail whatever the seeds were. Here (1) resamples with fewer than
-    two distinct seeds in an arm are redrawn, i.e. the bootstrap is conditioned on each arm showing any spread at
-    all, which the observed arms do (a single-seed resample says nothing about a std); (2) the ratio is taken of
-    stds floored at ``std_floor`` and on the log scale, so an arm whose seeds agree everywhere (all at 0%) gives a
-    finite bound that reflects the evaluation's resolution, not -100% by construction; (3) resampled stds are
-    biased low (a resample of n seeds has about (n - 1)/n of the distinct seeds), by nearly the same factor in
-    both arms when they have the same seed count, so the bias cancels in the ratio. The interval can still reach
-    near -100% when the data say so (e.g. A's seeds agree and B's do not). Fewer than 2 seeds in an arm: NaN.
+    Not pinned at -100% as a naive bootstrap is at 3 seeds (a resample repeating one seed has std 0, probability
+    n / n^n): resamples with fewer than two distinct seeds in an arm are redrawn (the observed arms show spread),
+    the stds are floored at ``std_floor`` on the log scale (an arm whose seeds agree everywhere gives a finite bound
+    at the evaluation's resolution), and the resampling's low bias in std, the same factor in both arms at equal
+    seed counts, cancels in the ratio. It still reaches near -100% when the data say so. Fewer than 2 seeds: NaN.
     """
     a, b = _pair(a, b)
     ha, hb = window_head(a, window), window_head(b, window)

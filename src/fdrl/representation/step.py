@@ -8,10 +8,6 @@ i in a stack equals client i alone bit for bit), and ``torch.compile`` (``repres
 forward, backward and Adam into a few fused C++ loops around the matmuls. Compiled results equal eager ones to
 float rounding, not bit for bit (inductor fuses and reorders the arithmetic;
 ``tests/test_representation_compile.py`` measures the deviation).
-
-Compiled, this step costs about what the former hand-derived gradients did, so they were deleted (issue 15);
-eagerly it pays autograd's graph and allocations, as the Flower engine and short runs do (the measurements:
-docs/experiments/settings.md, ``benchmarks/representation_throughput.py``).
 """
 
 from __future__ import annotations
