@@ -5,7 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fdrl.envs import ACTION_DIM, OBS_DIM, TASK_SETS, check_task, evaluate_success, expert_policy, make_env
+from fdrl.config import CollectSection
+from fdrl.data import collect_episodes
+from fdrl.envs import ACTION_DIM, OBS_DIM, TASK_SETS, check_task, make_env
 from fdrl.errors import ConfigError
 
 
@@ -26,13 +28,14 @@ def test_spaces_and_seeding():
     assert make_env("reach-v3", 0).action_space.shape == (ACTION_DIM,)
 
 
-def test_evaluate_success_expert_vs_random():
-    env = make_env("reach-v3", seed=0, max_episode_steps=150)
-    expert_rate, expert_return = evaluate_success(env, expert_policy("reach-v3"), episodes=3, max_steps=150)
-    rng = np.random.default_rng(0)
-    random_rate, random_return = evaluate_success(env, lambda o: rng.uniform(-1, 1, ACTION_DIM), 3, max_steps=150)
-    assert expert_rate == 100.0
-    assert random_rate < expert_rate and expert_return > random_return
+def test_expert_episodes_succeed_and_random_ones_less():
+    """Success at any step (MetaWorld's convention), as collection and evaluation count it."""
+    cfg = CollectSection(random_episodes=3, expert_episodes=3, expert_action_noise=0.0)
+    episodes = collect_episodes("reach-v3", cfg, seed=0, episode_steps=150)
+    rate = [100.0 * np.mean([e.success for e in episodes if e.expert == kind]) for kind in (True, False)]
+    mean_return = [np.mean([e.rewards.sum() for e in episodes if e.expert == kind]) for kind in (True, False)]
+    assert rate[0] == 100.0
+    assert rate[1] < rate[0] and mean_return[0] > mean_return[1]
 
 
 def _to_handle(obs: np.ndarray, offset=(0.0, 0.0, 0.0), pull: bool = False) -> np.ndarray:

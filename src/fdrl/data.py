@@ -342,13 +342,10 @@ def collect_client(task: str, cfg: CollectSection, seed: int, directory: Path, e
 
 def episodes_to_transitions(episodes: list[Episode], ids: list[int] | None = None) -> Transitions:
     """Flatten episodes into one ``Transitions`` table (in memory, without Minari)."""
-    ids = list(range(len(episodes))) if ids is None else ids
-    parts = []
-    for i in ids:
-        e = episodes[i]
-        parts.append(Transitions.of_episode(e.observations, e.actions, e.rewards, e.terminations, e.truncations, i,
-                                            e.expert))
-    return Transitions.concatenate(parts)
+    ids = range(len(episodes)) if ids is None else ids
+    return Transitions.concatenate([Transitions.of_episode(e.observations, e.actions, e.rewards, e.terminations,
+                                                           e.truncations, i, e.expert)
+                                    for i, e in ((i, episodes[i]) for i in ids)])
 
 
 # ----------------------------------------------------------------------------- batching

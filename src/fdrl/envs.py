@@ -113,30 +113,3 @@ def expert_policy(task: str) -> Callable[[np.ndarray], np.ndarray]:
         return np.asarray(policy.get_action(obs), dtype=np.float32)
 
     return act
-
-
-def evaluate_success(
-    env,
-    act: Callable[[np.ndarray], np.ndarray],
-    episodes: int,
-    max_steps: int = EPISODE_STEPS,
-) -> tuple[float, float]:
-    """Run ``episodes`` episodes of the deterministic policy ``act``.
-
-    Returns ``(success_rate_percent, mean_return)``; an episode succeeds when ``info['success']``
-    is true at any step (MetaWorld convention). The episode runs to truncation even after success.
-    """
-    successes = 0
-    returns = []
-    for _ in range(episodes):
-        obs, _ = env.reset()
-        succeeded, episode_return = False, 0.0
-        for _ in range(max_steps):
-            obs, reward, terminated, truncated, info = env.step(np.clip(act(obs), -1.0, 1.0))
-            episode_return += float(reward)
-            succeeded = succeeded or bool(info.get("success", 0.0))
-            if terminated or truncated:
-                break
-        successes += succeeded
-        returns.append(episode_return)
-    return 100.0 * successes / episodes, float(np.mean(returns))
