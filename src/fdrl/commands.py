@@ -105,8 +105,7 @@ def _resolve(args: argparse.Namespace, warn) -> tuple:
 
 def report_command(args: argparse.Namespace, console, error_console) -> int:
     """`fdrl report`: a run directory's report, or (--study) a study results tree's README and figures."""
-    _check_report_paths(args)
-    run_dir = args.run_dir or args.out or DEFAULT_OUT
+    run_dir = _checked_report_dir(args)
     if args.study:
         console.print(f"study README written: {write_study_readme(run_dir, args.paper or PAPER_TABLE)}")
         return 0
@@ -148,8 +147,9 @@ def stage(args: argparse.Namespace, console, error_console) -> int:
     return 0
 
 
-def _check_report_paths(args: argparse.Namespace) -> None:
-    """`fdrl report`: RUN_DIR (or a study's results tree) a directory it can write its report in, --paper a file."""
+def _checked_report_dir(args: argparse.Namespace) -> Path:
+    """`fdrl report`'s RUN_DIR (or a study's results tree), checked to be a directory it can write its report in;
+    --paper checked to be a file."""
     run_dir = args.run_dir or args.out or DEFAULT_OUT
     flag = "RUN_DIR" if args.run_dir else "--out"
     if args.study:
@@ -158,6 +158,7 @@ def _check_report_paths(args: argparse.Namespace) -> None:
         check_run_directory(run_dir, flag, must_exist=True)
     if args.paper is not None:
         check_input_file(args.paper, "--paper")
+    return run_dir
 
 
 def _tracking(args: argparse.Namespace, config, layout):

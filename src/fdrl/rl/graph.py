@@ -30,9 +30,6 @@ from fdrl.rl import sampling
 from fdrl.rl.buffer import StackedReplayBuffer
 from fdrl.rl.td3 import BatchedTD3
 
-MODES = ("off", "compile", "cudagraph")
-"""``rl.update_graph``: off = ``BatchedTD3.update``, eagerly."""
-
 
 class Draws(NamedTuple):
     """Where an update's minibatch comes from: host indices ``[K, B]`` and noise ``[K, B, 4]`` (preallocated,
