@@ -7,7 +7,6 @@ seeds, success rates, package versions). In memory a split is a flat ``Transitio
 
 from __future__ import annotations
 
-import hashlib
 import os
 import shutil
 import tempfile
@@ -27,6 +26,7 @@ from fdrl.io import (
     installed_versions,
     normal_permissions,
     read_json,
+    sha256_file,
     write_json,
 )
 from fdrl.progress import NULL_PROGRESS, Progress
@@ -249,7 +249,7 @@ def write_client_dataset(task: str, episodes: list[Episode], cfg: CollectSection
 
 def file_digests(directory: Path) -> dict[str, str]:
     """sha256 of every file under ``directory`` but the manifest (relative path -> hex digest)."""
-    return {p.relative_to(directory).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+    return {p.relative_to(directory).as_posix(): sha256_file(p)
             for p in sorted(Path(directory).rglob("*")) if p.is_file() and p.name != "manifest.json"}
 
 
@@ -257,7 +257,7 @@ def _check_digests(directory: Path, digests: dict[str, str]) -> None:
     """Arrow files carry no checksum: a flipped byte would load as silently wrong numbers."""
     for name, digest in digests.items():
         path = directory / name
-        if not path.is_file() or hashlib.sha256(path.read_bytes()).hexdigest() != digest:
+        if not path.is_file() or sha256_file(path) != digest:
             raise DataError(f"dataset file {path} is missing or corrupt (its sha256 differs from the manifest); "
                             f"delete {directory} and rerun `fdrl collect`")
 

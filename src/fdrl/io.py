@@ -7,6 +7,7 @@ Nothing is ever unpickled: tensors go through safetensors, numpy arrays through 
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import os
 import tempfile
@@ -160,6 +161,15 @@ def read_csv(path: Path | str, columns: tuple[str, ...], fix: str = "") -> list[
         if missing:
             raise DataError(f"{path} lacks column(s) {', '.join(missing)}{fix}")
         return list(reader)
+
+
+def sha256_file(path: Path | str) -> str:
+    """The hex sha256 of the file at ``path``, read in 1 MiB blocks."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 def save_arrays(path: Path | str, arrays: dict[str, np.ndarray]) -> None:

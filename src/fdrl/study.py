@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import datetime
 import fnmatch
-import hashlib
 import shutil
 import subprocess
 import time
@@ -31,7 +30,7 @@ from fdrl.evaluation.report import package_versions
 from fdrl.evaluation.results import read_results_csv
 from fdrl.evaluation.study_report import write_study_readme
 from fdrl.execution import run_pretraining, run_training
-from fdrl.io import atomic_path, exclusive_lock, read_json, write_json
+from fdrl.io import atomic_path, exclusive_lock, read_json, sha256_file, write_json
 from fdrl.layout import RunLayout, pretrain_seeds, rl_seeds
 from fdrl.pipeline import collect, prepare_run_dir
 from fdrl.progress import NULL_PROGRESS, Progress
@@ -118,14 +117,6 @@ def git_state(repo: Path = REPO) -> dict:
 
 def _utc_now() -> str:
     return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 # ----------------------------------------------------------------------------- one chunk
@@ -233,7 +224,7 @@ def export_chunk(config: Config, layout: RunLayout, chunk: Chunk, results: RunLa
         **({"arm": chunk.arm} if chunk.arm else {}),
         **({"seeds": list(range(*chunk.seeds))} if chunk.seeds is not None else {}),
         "files": {_results_path(rel, chunk).as_posix(): {"bytes": (layout.root / rel).stat().st_size,
-                                                         "sha256": _sha256(layout.root / rel)} for rel in files},
+                                                         "sha256": sha256_file(layout.root / rel)} for rel in files},
         "stage_timing_s": read_json(timing_path) if timing_path.is_file() else {},
         **provenance,
     }
