@@ -19,7 +19,7 @@ from pydantic.dataclasses import dataclass as model
 from pydantic_core import PydanticCustomError
 
 from fdrl.envs import PAPER_TASKS, TASK_SETS, resolve_tasks
-from fdrl.errors import ConfigError
+from fdrl.errors import ConfigError, did_you_mean
 
 TASKS: tuple[str, ...] = PAPER_TASKS
 """The paper's seven MetaWorld v3 tasks (section 4.1), one federated client each (``run.tasks``' default)."""
@@ -33,9 +33,6 @@ PAPER_METHODS: tuple[str, ...] = (*PRETRAIN_METHODS, "local", "raw")
 METHODS: tuple[str, ...] = (*PAPER_METHODS, "sale")
 """Every method: the paper's five and ``sale`` (TD3 + TD7's SALE, Fujimoto et al. 2023; no pretraining stage,
 ``fdrl.rl.sale``)."""
-
-INT64_MIN, INT64_MAX = -(2**63), 2**63 - 1
-"""Integer config keys reach numpy and torch as 64-bit integers: a value outside is refused when it is set."""
 
 CONFIG_DIR = Path(__file__).resolve().parent / "presets"  # package data; `configs/` in the repository links here
 
@@ -204,10 +201,9 @@ class RunSection:
         "(docs/experiments/settings.md).")
     executor: str = param(
         "local", "where the pretrain and train stages run: local = this machine, ray = Ray tasks on the cluster at "
-        "run.address", choices=("local", "ray"), effect="execution",
-        details="local runs rl.parallel_methods worker processes; ray runs one Ray task per method's pretraining "
-        "and per method's training (fdrl.ray_executor; needs the ray extra); results are identical for either "
-        "(docs/scaling.md).")
+        "run.address", choices=("local", "ray"), effect="execution", details="local runs rl.parallel_methods worker "
+        "processes; ray runs one Ray task per method's pretraining and per method's training (fdrl.ray_executor; "
+        "needs the ray extra); results are identical for either (docs/scaling.md).")
     address: str = param(
         "", "the Ray cluster of run.executor = ray: empty = a local Ray, auto = this machine's `ray start` cluster, "
         "or HOST:PORT", effect="execution",
@@ -304,9 +300,9 @@ class RepresentationSection:
         "affine parameters (eps 1e-5; MR.Q, Fujimoto et al. 2025).")
     dynamics_target: str = param(
         "online", "encoder giving eq 6-8's target z(s'): online = current E_theta, stop-gradient (section 3.4.1); "
-        "ema = an EMA target encoder", source="paper", choices=("online", "ema"),
-        details="ema: a stop-gradient target encoder, an exponential moving average of E_theta at rate "
-        "target_ema_tau per step (MR.Q's target encoder); local client state, never sent or aggregated.")
+        "ema = an EMA target encoder", source="paper", choices=("online", "ema"), details="ema: a stop-gradient "
+        "target encoder, an exponential moving average of E_theta at rate target_ema_tau per step (MR.Q's target "
+        "encoder); local client state, never sent or aggregated.")
     target_ema_tau: float = param(
         0.01, "with dynamics_target = ema: target <- (1 - tau) target + tau E_theta after every optimiser step",
         min=0.0, max=1.0, details="0.01: a horizon of ~100 steps, a few per cent of a round; TD3's Polyak 0.005 is "
@@ -423,8 +419,8 @@ class RLSection:
     policy_delay: int = param(2, "critic updates per actor and target update", source="paper", min=1)
     batch_size: int = param(256, "TD3 minibatch size", source="paper", min=1)
     exploration_noise: float = param(0.2, "std of Gaussian exploration noise on actions", source="paper", min=0.0)
-    target_noise: float = param(0.2, "std of target policy smoothing noise (Fujimoto et al. 2018)",
-                                source="literature", min=0.0)
+    target_noise: float = param(0.2, "std of target policy smoothing noise (Fujimoto et al. 2018)", min=0.0,
+                                source="literature")
     target_noise_clip: float = param(0.5, "clip of the target smoothing noise (Fujimoto et al. 2018)",
                                      source="literature", min=0.0)
     learning_rate: float = param(3e-4, "Adam learning rate of actor and critics (Fujimoto's reference "
@@ -432,8 +428,8 @@ class RLSection:
                                  "1e-3)", source="literature", min=0.0)
     actor_preactivation_penalty: float = param(
         0.1, "lambda of lambda * mean(u^2) added to the actor loss, u = the actor's pre-tanh output (0 = TD3 as "
-        "written)", min=0.0,
-        paper=0.0, details="Keeps the actor's tanh from saturating, where that action dimension stops learning "
+        "written)", min=0.0, paper=0.0,
+        details="Keeps the actor's tanh from saturating, where that action dimension stops learning "
         "(docs/rl.md; learning checks: docs/experiments/rl-learning-checks.md).")
     learning_starts: int = param(5_000, "uniform-random warm-up steps before the policy acts and updates", min=0)
     buffer_size: int = param(1_000_000, "replay buffer capacity (Fujimoto et al. 2018)", source="literature", min=1)
@@ -573,15 +569,10 @@ def _shown(value: Any, limit: int = 60) -> str:
     return text if len(text) <= limit else f"{text[:limit - 20]}...({len(text)} characters)"
 
 
-def _did_you_mean(word: str, options: Iterable[Any]) -> str:
-    nearest = difflib.get_close_matches(word, [str(o) for o in options], n=1)
-    return f" (did you mean {nearest[0]}?)" if nearest else ""
-
-
 def check_method(method: str, allowed: tuple[str, ...] = METHODS, stage: str = "training") -> str:
     """``method`` if ``stage`` knows it (``allowed``), else a one-line ``ConfigError`` naming the nearest valid one."""
     if method not in allowed:
-        hint = _did_you_mean(method, allowed)
+        hint = did_you_mean(method, allowed)
         raise ConfigError(f"method {method!r} has no {stage} stage{hint}; choose one of {', '.join(allowed)}")
     return method
 
@@ -719,7 +710,7 @@ def _config_error(exc: ValidationError, section_name: str = "") -> ConfigError:
     if kind == "finite_number":
         return ConfigError(f"{key} = {_shown(value)} is not a finite number; set {what} in [{spec.min}, {spec.max}]")
     if kind == "not_a_choice":
-        hint = _did_you_mean(str(value), spec.choices or ())
+        hint = did_you_mean(str(value), spec.choices or ())
         return ConfigError(f"{key} = {_shown(value)} is not one of {', '.join(map(str, spec.choices or ()))}{hint}")
     if is_list:
         return ConfigError(f"{key} must be a list of {item.__name__}, got {_shown(error['input'])}; write e.g. "
@@ -760,10 +751,8 @@ def _check_consistency(config: Config) -> None:
         raise ConfigError("run.methods lists a method twice; list each method once")
     for method in config.run.methods:
         if method not in METHODS:
-            nearest = difflib.get_close_matches(method, METHODS, n=1)
-            hint = f" (did you mean {nearest[0]}?)" if nearest else ""
-            raise ConfigError(f"run.methods lists unknown method {_shown(method)}{hint}; valid methods: "
-                              f"{', '.join(METHODS)}")
+            raise ConfigError(f"run.methods lists unknown method {_shown(method)}{did_you_mean(method, METHODS)}; "
+                              f"valid methods: {', '.join(METHODS)}")
     for task in config.rl.tasks:
         if task not in config.run.tasks:
             raise ConfigError(f"rl.tasks lists {_shown(task)}, which is not a client (run.tasks: "
@@ -798,7 +787,7 @@ def load_config(
         path = CONFIG_DIR / f"{preset}.toml"
         if not path.is_file():
             presets = available_presets()
-            raise ConfigError(f"unknown preset {preset!r}{_did_you_mean(preset, presets)}; valid presets: "
+            raise ConfigError(f"unknown preset {preset!r}{did_you_mean(preset, presets)}; valid presets: "
                               f"{', '.join(presets)}")
         file = path
     if file is not None:
@@ -832,12 +821,10 @@ def parse_override(item: str) -> tuple[str, Any]:
 def read_toml(path: Path) -> dict[str, Any]:
     """Read a TOML file, turning a syntax error into a one-line ``ConfigError``."""
     try:
-        with open(path, "rb") as fh:
-            return tomllib.load(fh)
+        text = Path(path).read_bytes().decode()  # as tomllib.load reads it
     except FileNotFoundError:
         raise ConfigError(f"config file {path} does not exist") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"config file {path} is not valid TOML ({exc}); fix the syntax") from None
+    return parse_toml(text, f"config file {path}")
 
 
 def parse_toml(text: str, origin: str) -> dict[str, Any]:

@@ -7,13 +7,11 @@ seeds, success rates, package versions). In memory a split is a flat ``Transitio
 
 from __future__ import annotations
 
-import hashlib
 import os
 import shutil
 import tempfile
 import warnings
 from dataclasses import dataclass, fields
-from importlib import metadata
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +19,16 @@ import numpy as np
 from fdrl.config import CollectSection
 from fdrl.envs import ACTION_DIM, EPISODE_STEPS, OBS_DIM, check_task, expert_policy, make_env
 from fdrl.errors import DataError
-from fdrl.io import fsync_directory, fsync_tree, normal_permissions, read_json, write_json
+from fdrl.io import (
+    environment,
+    fsync_directory,
+    fsync_tree,
+    installed_versions,
+    normal_permissions,
+    read_json,
+    sha256_file,
+    write_json,
+)
 from fdrl.progress import NULL_PROGRESS, Progress
 
 SPLITS = ("train", "validation")
@@ -50,6 +57,15 @@ class Transitions:
     @staticmethod
     def concatenate(parts: list[Transitions]) -> Transitions:
         return Transitions(**{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(Transitions)})
+
+    @staticmethod
+    def of_episode(observations: np.ndarray, actions: np.ndarray, rewards: np.ndarray, terminations: np.ndarray,
+                   truncations: np.ndarray, episode_id: int, expert: bool) -> Transitions:
+        """One episode's rows (``observations`` has one row more than ``actions``), as float32."""
+        obs, steps = np.asarray(observations, dtype=np.float32), len(actions)
+        return Transitions(obs[:-1], np.asarray(actions, dtype=np.float32), np.asarray(rewards, dtype=np.float32),
+                           obs[1:], np.asarray(terminations, dtype=bool), np.asarray(truncations, dtype=bool),
+                           np.full(steps, episode_id, dtype=np.int64), np.full(steps, expert))
 
 
 @dataclass
@@ -158,54 +174,30 @@ def split_episodes(episodes: list[Episode], validation_fraction: float, seed: in
 # ----------------------------------------------------------------------------- Minari storage
 
 
-def _spaces():
-    import gymnasium as gym
-
-    observation_space = gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float64)
-    action_space = gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
-    return observation_space, action_space
-
-
 def _write_minari(episodes: list[Episode], ids: list[int], dataset_name: str, destination: Path) -> None:
+    import gymnasium as gym
     import minari
     from minari.data_collector import EpisodeBuffer
 
-    observation_space, action_space = _spaces()
     buffers = [
         EpisodeBuffer(id=k, seed=episodes[i].seed, observations=list(episodes[i].observations),
                       actions=list(episodes[i].actions), rewards=list(episodes[i].rewards),
                       terminations=list(episodes[i].terminations), truncations=list(episodes[i].truncations))
         for k, i in enumerate(ids)
     ]
-    with tempfile.TemporaryDirectory(dir=destination.parent, prefix=".minari-") as tmp, warnings.catch_warnings():
+    with (tempfile.TemporaryDirectory(dir=destination.parent, prefix=".minari-") as tmp, warnings.catch_warnings(),
+          environment({"MINARI_DATASETS_PATH": tmp})):
         warnings.simplefilter("ignore")  # Minari's advice on optional metadata (permalink, e-mail, eval env)
-        previous = os.environ.get("MINARI_DATASETS_PATH")
-        os.environ["MINARI_DATASETS_PATH"] = tmp
-        try:
-            minari.create_dataset_from_buffers(
-                dataset_id=f"fdrl/{dataset_name}-v0", buffer=buffers, algorithm_name="random+noisy-expert",
-                observation_space=observation_space, action_space=action_space, data_format="arrow",
-                author="fdrl", description="F-DRL offline trajectories (random + noisy scripted expert)",
-            )
-        finally:
-            if previous is None:
-                os.environ.pop("MINARI_DATASETS_PATH", None)
-            else:
-                os.environ["MINARI_DATASETS_PATH"] = previous
+        minari.create_dataset_from_buffers(
+            dataset_id=f"fdrl/{dataset_name}-v0", buffer=buffers, algorithm_name="random+noisy-expert",
+            observation_space=gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float64),
+            action_space=gym.spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32), data_format="arrow",
+            author="fdrl", description="F-DRL offline trajectories (random + noisy scripted expert)",
+        )
         created = Path(tmp) / "fdrl" / f"{dataset_name}-v0" / "data"
         if destination.exists():
             shutil.rmtree(destination)
         os.replace(created, destination)
-
-
-def _package_versions() -> dict[str, str]:
-    versions = {}
-    for name in ("fdrl", "metaworld", "mujoco", "gymnasium", "minari", "numpy", "torch"):
-        try:
-            versions[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            versions[name] = "not installed"
-    return versions
 
 
 def write_client_dataset(task: str, episodes: list[Episode], cfg: CollectSection, seed: int,
@@ -240,7 +232,7 @@ def write_client_dataset(task: str, episodes: list[Episode], cfg: CollectSection
             "success_rate": {"random": rate(False), "expert": rate(True)},
             "expert_warning": expert_warning(task, episodes),
             "observation_shape": [OBS_DIM], "action_shape": [ACTION_DIM], "format": "minari-arrow",
-            "versions": _package_versions(),
+            "versions": installed_versions(("fdrl", "metaworld", "mujoco", "gymnasium", "minari", "numpy", "torch")),
         }
         manifest["sha256"] = file_digests(staging)
         write_json(staging / "manifest.json", manifest)
@@ -257,7 +249,7 @@ def write_client_dataset(task: str, episodes: list[Episode], cfg: CollectSection
 
 def file_digests(directory: Path) -> dict[str, str]:
     """sha256 of every file under ``directory`` but the manifest (relative path -> hex digest)."""
-    return {p.relative_to(directory).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+    return {p.relative_to(directory).as_posix(): sha256_file(p)
             for p in sorted(Path(directory).rglob("*")) if p.is_file() and p.name != "manifest.json"}
 
 
@@ -265,7 +257,7 @@ def _check_digests(directory: Path, digests: dict[str, str]) -> None:
     """Arrow files carry no checksum: a flipped byte would load as silently wrong numbers."""
     for name, digest in digests.items():
         path = directory / name
-        if not path.is_file() or hashlib.sha256(path.read_bytes()).hexdigest() != digest:
+        if not path.is_file() or sha256_file(path) != digest:
             raise DataError(f"dataset file {path} is missing or corrupt (its sha256 differs from the manifest); "
                             f"delete {directory} and rerun `fdrl collect`")
 
@@ -294,13 +286,8 @@ def _read_split(path: Path, task: str, episode_ids: list[int], expert_ids: set[i
                     f"dataset {path} has observations of shape {obs.shape[1:]} and actions of shape "
                     f"{actions.shape[1:]}, but {task} needs ({OBS_DIM},) and ({ACTION_DIM},); "
                     f"delete it and rerun `fdrl collect`")
-            T = len(actions)
-            parts.append(Transitions(
-                observations=obs[:-1], actions=actions, rewards=np.asarray(episode.rewards, dtype=np.float32),
-                next_observations=obs[1:], terminations=np.asarray(episode.terminations, dtype=bool),
-                truncations=np.asarray(episode.truncations, dtype=bool),
-                episode_ids=np.full(T, episode_ids[k], dtype=np.int64),
-                expert=np.full(T, episode_ids[k] in expert_ids)))
+            parts.append(Transitions.of_episode(obs, actions, episode.rewards, episode.terminations,
+                                                episode.truncations, episode_ids[k], episode_ids[k] in expert_ids))
     except DataError:
         raise
     except Exception as exc:
@@ -355,16 +342,10 @@ def collect_client(task: str, cfg: CollectSection, seed: int, directory: Path, e
 
 def episodes_to_transitions(episodes: list[Episode], ids: list[int] | None = None) -> Transitions:
     """Flatten episodes into one ``Transitions`` table (in memory, without Minari)."""
-    ids = list(range(len(episodes))) if ids is None else ids
-    parts = []
-    for i in ids:
-        ep = episodes[i]
-        T = len(ep.actions)
-        parts.append(Transitions(
-            ep.observations[:-1].astype(np.float32), ep.actions, ep.rewards.astype(np.float32),
-            ep.observations[1:].astype(np.float32), ep.terminations, ep.truncations,
-            np.full(T, i, dtype=np.int64), np.full(T, ep.expert)))
-    return Transitions.concatenate(parts)
+    ids = range(len(episodes)) if ids is None else ids
+    return Transitions.concatenate([Transitions.of_episode(e.observations, e.actions, e.rewards, e.terminations,
+                                                           e.truncations, i, e.expert)
+                                    for i, e in ((i, episodes[i]) for i in ids)])
 
 
 # ----------------------------------------------------------------------------- batching

@@ -11,7 +11,6 @@ reset. An episode is 500 steps (then truncation); success = ``info['success']`` 
 
 from __future__ import annotations
 
-import difflib
 import functools
 import os
 import warnings
@@ -19,7 +18,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from fdrl.errors import ConfigError
+from fdrl.errors import ConfigError, did_you_mean
 
 PAPER_TASKS: tuple[str, ...] = (
     "button-press-topdown-v3",
@@ -73,9 +72,7 @@ def check_task(task: str) -> str:
     """Return ``task`` if it is a MetaWorld v3 task, else a one-line ``ConfigError`` with the nearest valid name."""
     if task in PAPER_TASKS or task in all_tasks():  # the paper's seven are checked without importing MetaWorld
         return task
-    names = [*all_tasks(), *TASK_SETS]
-    nearest = difflib.get_close_matches(task, names, n=1, cutoff=0.5)
-    hint = f" (did you mean {nearest[0]}?)" if nearest else ""
+    hint = did_you_mean(task, [*all_tasks(), *TASK_SETS], cutoff=0.5)
     raise ConfigError(f"unknown task {task!r}{hint}; valid: a MetaWorld v3 task name (e.g. {PAPER_TASKS[0]}) "
                       f"or a set: {', '.join(TASK_SETS)}")
 
@@ -116,30 +113,3 @@ def expert_policy(task: str) -> Callable[[np.ndarray], np.ndarray]:
         return np.asarray(policy.get_action(obs), dtype=np.float32)
 
     return act
-
-
-def evaluate_success(
-    env,
-    act: Callable[[np.ndarray], np.ndarray],
-    episodes: int,
-    max_steps: int = EPISODE_STEPS,
-) -> tuple[float, float]:
-    """Run ``episodes`` episodes of the deterministic policy ``act``.
-
-    Returns ``(success_rate_percent, mean_return)``; an episode succeeds when ``info['success']``
-    is true at any step (MetaWorld convention). The episode runs to truncation even after success.
-    """
-    successes = 0
-    returns = []
-    for _ in range(episodes):
-        obs, _ = env.reset()
-        succeeded, episode_return = False, 0.0
-        for _ in range(max_steps):
-            obs, reward, terminated, truncated, info = env.step(np.clip(act(obs), -1.0, 1.0))
-            episode_return += float(reward)
-            succeeded = succeeded or bool(info.get("success", 0.0))
-            if terminated or truncated:
-                break
-        successes += succeeded
-        returns.append(episode_return)
-    return 100.0 * successes / episodes, float(np.mean(returns))

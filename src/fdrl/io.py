@@ -7,11 +7,13 @@ Nothing is ever unpickled: tensors go through safetensors, numpy arrays through 
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import os
 import tempfile
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from contextlib import contextmanager
+from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -161,6 +163,15 @@ def read_csv(path: Path | str, columns: tuple[str, ...], fix: str = "") -> list[
         return list(reader)
 
 
+def sha256_file(path: Path | str) -> str:
+    """The hex sha256 of the file at ``path``, read in 1 MiB blocks."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
 def save_arrays(path: Path | str, arrays: dict[str, np.ndarray]) -> None:
     """Write named numpy arrays as ``.npz`` atomically (no pickled objects)."""
     with atomic_path(path) as tmp, open(tmp, "wb") as fh:
@@ -215,3 +226,29 @@ def load_metadata(path: Path | str) -> dict[str, str]:
     path = Path(path)
     with _reading_safetensors(path), safe_open(str(path), framework="pt") as fh:
         return dict(fh.metadata() or {})
+
+
+def installed_versions(names: Iterable[str]) -> dict[str, str]:
+    """The installed version of each package of ``names`` ("not installed" where it is not), for manifests."""
+    versions = {}
+    for name in names:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = "not installed"
+    return versions
+
+
+@contextmanager
+def environment(values: Mapping[str, str]) -> Iterator[None]:
+    """Set the environment variables ``values`` for the block, then restore each one (unset where it was unset)."""
+    previous = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for key, value in previous.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
