@@ -7,8 +7,9 @@ import torch
 
 from fdrl.config import load_config
 from fdrl.rl.buffer import Batch
+from fdrl.rl.encoder_training import refreshes_after
 from fdrl.rl.networks import avg_l1_norm
-from fdrl.rl.sale import SALE, SaleEncoders, refreshes_after, sale_loss
+from fdrl.rl.sale import SALE, SaleEncoders, sale_loss
 from fdrl.rl.td3 import BatchedTD3
 
 CFG = load_config(None, ["rl.hidden=16,16", "rl.batch_size=8", "rl.sale_latent_dim=6", "rl.sale_encoder_hidden=8,8",

@@ -516,9 +516,21 @@ class RLSection:
         "cheaper)", paper=False,
         details="Success counts at any step, so success rates are the same; the return column then sums the rewards "
         "up to and including that step, so it is not comparable with runs that evaluate full episodes.")
+    encoder_training: str = param(
+        "frozen", "pretrained methods' encoders during RL: frozen = Algorithm 2; decoupled = trained on the replay by "
+        "eq 1-8 only, TD3 reading fixed copies", source="paper", choices=("frozen", "decoupled"),
+        details="decoupled (issue 28 item 3c; TD7's decoupled design, Fujimoto et al. 2023, sfujim/TD7): the exported "
+        "E_theta and F_phi of fdrl, fedavg and centralized are the initialisation; before every TD3 update one Adam "
+        "step (representation.learning_rate) on L_state + L_SA (eq 1-8 with the representation section's settings, "
+        "as pretraining) of replay rows: the update's minibatch as (s, a, r, s'), a second batch for the pairs of eq "
+        "2-4 (representation.pair_sampling) and wrong actions from a derangement of the minibatch; no actor or "
+        "critic gradient reaches them. Actor and critics read fixed copies refreshed every rl.encoder_refresh_every "
+        "updates (the mechanism of sale, fdrl.rl.encoder_training); every loss term is logged. raw, local and sale "
+        "ignore the key (no encoder, end to end, its own encoders); the update stays eager under rl.update_graph.")
     encoder_refresh_every: int = param(
-        250, "sale: updates between refreshes of the fixed encoder copies that actor and critics read (TD7's "
-        "target_update_rate)", source="literature", min=1, details="fixed target <- fixed <- current.")
+        250, "sale and rl.encoder_training = decoupled: updates between refreshes of the fixed encoder copies that "
+        "actor and critics read (TD7's target_update_rate)", source="literature", min=1,
+        details="fixed target <- fixed <- current.")
     sale_latent_dim: int = param(256, "sale: dimension of z_s and z_sa (TD7's zs_dim)", source="literature", min=1)
     sale_encoder_hidden: list[int] = param([256, 256], "sale: hidden layers of the encoders f and g (TD7's enc_hdim, "
                                            "two hidden layers each)", source="literature", min=1)

@@ -133,18 +133,20 @@ def loss_batch(batch: RepresentationBatch, count: int = 1) -> LossBatch:
 
 
 def representation_loss(representation: StackedRepresentation, cfg: RepresentationSection,
-                        batch: RepresentationBatch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+                        batch: RepresentationBatch, fused: bool = False
+                        ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """L_state (eq 5: eq 1-4 + variance) + L_SA (eq 8: eq 6 + eq 7) of every agent ``[K]``, and each term (detached).
 
     ``StackedRepresentation.losses``: E_theta encodes the four state batches in one forward; F_phi sees z(s_t1)
     and z(s'_t1) detached (stop-gradient, unless ``dynamics_shapes_encoder``), so eq 6-8 train F_phi only and
     eq 1-5 train E_theta only. With ``dynamics_target = ema`` the target encoder first moves toward E_theta as
     it stands after the previous optimiser step (the same sequence as a move after each step, and the target is
-    in the representation's state_dict, so in the checkpoint).
+    in the representation's state_dict, so in the checkpoint). ``fused``: F_phi's forwards as one
+    (``StackedRepresentation.state_action_losses``; ``local`` keeps one per block, the rounding of its results).
     """
     if cfg.dynamics_target == "ema":
         representation.update_target(cfg.target_ema_tau)
-    terms = representation.losses(loss_batch(batch, wrong_action_count(cfg)), cfg, fused=False)
+    terms = representation.losses(loss_batch(batch, wrong_action_count(cfg)), cfg, fused=fused)
     total = terms["state_total"] + terms["state_action_total"]
     return total, {f"representation_{name}": value.detach() for name, value in terms.items()} | {
         "representation_loss": total.detach()}

@@ -11,7 +11,8 @@ As published (``TD7.Encoder``, ``Agent.train``), per agent:
   critic gradient reaches f or g.
 - Actor and critics read a fixed copy of the encoders (``fixed``) for s, and a second, older one
   (``fixed_target``) for s' in the TD target; every ``rl.encoder_refresh_every`` = 250 updates
-  fixed_target <- fixed <- the current encoders (TD7's ``target_update_rate``).
+  fixed_target <- fixed <- the current encoders (TD7's ``target_update_rate``): the mechanism
+  ``fdrl.rl.encoder_training.DecoupledEncoders``, which ``rl.encoder_training = decoupled`` shares.
 - Inputs (``fdrl.rl.networks``, ``rl.input_layout = sale``): critics [AvgL1Norm(W [s, a]), z_sa, z_s] with ELU
   hidden layers (``rl.sale_critic_activation``), actor [AvgL1Norm(W s), z_s] with ReLU.
 
@@ -23,7 +24,6 @@ batch, policy delay, the actor pre-activation penalty) are the run's, as for eve
 
 from __future__ import annotations
 
-import copy
 from collections.abc import Sequence
 
 import torch
@@ -33,8 +33,8 @@ from fdrl.config import RLSection
 from fdrl.envs import ACTION_DIM, OBS_DIM
 from fdrl.nn.stacked import StackedMLP
 from fdrl.rl.buffer import Batch
+from fdrl.rl.encoder_training import DecoupledEncoders
 from fdrl.rl.networks import agent_generators, avg_l1_norm
-from fdrl.rl.optim import make_adam
 
 
 class SaleEncoders(nn.Module):
@@ -63,36 +63,16 @@ def sale_loss(encoders: SaleEncoders, batch: Batch) -> torch.Tensor:
     return (prediction - target).pow(2).mean(dim=(1, 2))
 
 
-def refreshes_after(update: int, every: int) -> bool:
-    """Whether the fixed copies are refreshed after update number ``update`` (counted from 1): every ``every``-th."""
-    return update % every == 0
-
-
-class SALE:
-    """The encoders, their Adam and the two fixed copies that TD3 reads (``BatchedTD3(sale=True)``)."""
+class SALE(DecoupledEncoders):
+    """The encoders, their Adam and the two fixed copies that TD3 reads (``BatchedTD3(sale=True)``; the fixed copies
+    and their refresh: ``fdrl.rl.encoder_training.DecoupledEncoders``)."""
 
     def __init__(self, seeds: Sequence[int], cfg: RLSection, device: torch.device, graphed: bool = False) -> None:
-        self.every = cfg.encoder_refresh_every
-        self.encoders = SaleEncoders(agent_generators(seeds, 5), cfg).to(device)
-        self.fixed = copy.deepcopy(self.encoders).requires_grad_(False)
-        self.fixed_target = copy.deepcopy(self.encoders).requires_grad_(False)
-        self.params = list(self.encoders.parameters())
-        self.optimizer = make_adam(self.params, cfg.sale_learning_rate, graphed)
+        super().__init__(SaleEncoders(agent_generators(seeds, 5), cfg).to(device), cfg.encoder_refresh_every,
+                         cfg.sale_learning_rate, "sale", graphed)
 
     def step(self, batch: Batch) -> torch.Tensor:
         """One Adam step of the encoders on ``sale_loss``; the per-agent loss ``[K]`` (detached)."""
         loss = sale_loss(self.encoders, batch)
-        self.optimizer.zero_grad()
-        loss.sum().backward(inputs=self.params)
-        self.optimizer.step()
+        self.take_step(loss)
         return loss.detach()
-
-    @torch.no_grad()
-    def maybe_refresh(self, update: int) -> None:
-        """After update ``update``: fixed_target <- fixed <- encoders when ``refreshes_after(update, every)``
-        (in place, so a recorded graph keeps reading them)."""
-        if refreshes_after(update, self.every):
-            for target, fixed, current in zip(self.fixed_target.parameters(), self.fixed.parameters(), self.params,
-                                              strict=True):
-                target.copy_(fixed)
-                fixed.copy_(current)

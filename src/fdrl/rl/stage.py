@@ -82,7 +82,8 @@ def offline_data(config: Config, layout: RunLayout, agents: list[AgentSpec], dev
 def build_td3(config: Config, layout: RunLayout | None, method: str, agents: list[AgentSpec],
               device: torch.device, offline: OfflineData | None = None,
               tables: list[Transitions] | None = None) -> BatchedTD3:
-    """The batched TD3 of ``method``: frozen pretrained encoders, a trainable local one, or raw states.
+    """The batched TD3 of ``method``: pretrained encoders (frozen, or with ``rl.encoder_training = decoupled`` the
+    initialisation of encoders trained on the replay by eq 1-8), a trainable local one, sale's, or raw states.
 
     RL seed k of a pretrained method loads ``layout.encoder(method, task, encoder_seed(config, k))``; with
     ``rl.standardise_embeddings`` its embeddings are standardised over its task's offline train split
@@ -108,7 +109,8 @@ def build_td3(config: Config, layout: RunLayout | None, method: str, agents: lis
         if config.rl.standardise_embeddings:
             tables = offline_splits(config, layout, method, agents) if tables is None else tables
             standardise_embeddings(representation, tables)
-        return BatchedTD3(seeds, config.rl, representation, device)
+        decoupled = config.representation if config.rl.encoder_training == "decoupled" else None
+        return BatchedTD3(seeds, config.rl, representation, device, decoupled=decoupled)
     raise ConfigError(f"unknown method {method!r}; valid methods: {', '.join(METHODS)}")
 
 

@@ -23,7 +23,8 @@ The ``local`` baseline trains its representation end to end (``fdrl.rl.local``):
 ``representation.learning_rate`` steps E_theta and F_phi with the gradient of the TD loss plus eq 1-8 on
 offline rows; the critic Adam steps the critics only. The ``sale`` method (``fdrl.rl.sale``) trains its encoders
 on their own loss first in every update, and the networks read its fixed copies (s: ``representation``, s':
-``target_representation``).
+``target_representation``). With ``rl.encoder_training = decoupled`` (``fdrl.rl.encoder_training``) a pretrained
+representation trains the same way: its own step on eq 1-8 of replay rows first, fixed copies for the networks.
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ from fdrl.envs import ACTION_DIM, OBS_DIM
 from fdrl.errors import DataError
 from fdrl.rl.buffer import Batch
 from fdrl.rl.embeddings import StackedRepresentation
+from fdrl.rl.encoder_training import DecoupledEncoders, ReplayRepresentation
 from fdrl.rl.local import RepresentationBatch, representation_loss
 from fdrl.rl.networks import Actor, TwinCritic, agent_generators
 from fdrl.rl.optim import adam_state, load_adam_state, make_adam
@@ -78,20 +80,28 @@ class BatchedTD3:
     ``representation`` is None for raw states (the ``raw`` method). It is frozen for pretrained
     encoders; with ``train_representation`` (the representation section: losses, learning rate) it is trained
     end to end by the TD loss plus eq 1-8 (``local``). ``sale``: TD7's SALE encoders (``fdrl.rl.sale``; then
-    ``representation`` is None). With ``rl.update_graph = cudagraph`` the optimisers are capturable (``fdrl.rl.optim``).
+    ``representation`` is None). ``decoupled`` (``rl.encoder_training = decoupled``: the representation section
+    whose eq 1-8 it trains on): the pretrained ``representation`` keeps training on replay rows, decoupled from the
+    TD loss (``fdrl.rl.encoder_training.ReplayRepresentation``; it is modified). With ``rl.update_graph =
+    cudagraph`` the optimisers are capturable (``fdrl.rl.optim``).
     """
 
     def __init__(self, seeds: Sequence[int], cfg: RLSection, representation: StackedRepresentation | None,
                  device: torch.device | str, train_representation: RepresentationSection | None = None,
-                 sale: bool = False) -> None:
+                 sale: bool = False, decoupled: RepresentationSection | None = None) -> None:
+        if decoupled is not None and (sale or train_representation is not None):
+            raise ValueError("decoupled trains a pretrained representation; sale and local train their own")
         self.cfg, self.device, self.agents = cfg, torch.device(device), len(seeds)
         self.precision, self.precision_note = resolve_precision(cfg.precision, self.device)
-        graphed = cfg.update_graph == "cudagraph" and train_representation is None
+        graphed = cfg.update_graph == "cudagraph" and train_representation is None and decoupled is None
         self.sale = SALE(seeds, cfg, self.device, graphed) if sale else None
-        if self.sale is not None:  # the networks read the fixed copies (s) and the fixed target copies (s')
-            representation = self.sale.fixed
+        self.decoupled = (None if decoupled is None or representation is None
+                          else ReplayRepresentation(representation, decoupled, cfg.encoder_refresh_every))
+        if self.own_encoders is not None:  # the networks read the fixed copies (s) and the fixed target copies (s')
+            representation = self.own_encoders.fixed
         self.representation = representation
-        self.target_representation = self.sale.fixed_target if self.sale is not None else representation
+        self.target_representation = (representation if self.own_encoders is None
+                                      else self.own_encoders.fixed_target)
         self.representation_cfg = None if representation is None else train_representation
         # sale reads TD7's layout; a pretrained (or local) representation reads rl.input_layout's
         self.layout = "sale" if sale else ("concat" if representation is None else cfg.input_layout)
@@ -152,9 +162,29 @@ class BatchedTD3:
     # ------------------------------------------------------------------ one TD3 update of every agent
 
     @property
+    def own_encoders(self) -> DecoupledEncoders | None:
+        """The encoders trained on their own loss that the networks read through fixed copies (``sale``,
+        ``rl.encoder_training = decoupled``), or None."""
+        return self.sale if self.sale is not None else self.decoupled
+
+    @property
     def trains_representation(self) -> bool:
         """Whether E_theta and F_phi learn during RL (``local``); then ``update`` needs offline rows."""
         return self.representation_optimizer is not None
+
+    @property
+    def needs_representation_batch(self) -> bool:
+        """Whether ``update`` takes a ``representation_batch``: ``local``'s offline rows, or for ``rl.encoder_training
+        = decoupled`` the replay rows of its encoder step (``fdrl.rl.encoder_training.replay_representation_batch``,
+        the update's minibatch as its first batch)."""
+        return self.trains_representation or self.decoupled is not None
+
+    def next_update_changes_acting(self) -> bool:
+        """Whether the next update changes what acting reads: the actor (a ``policy_delay``-th update), ``local``'s
+        representation (every update) or the fixed encoder copies (a refresh)."""
+        own = self.own_encoders
+        return (self.next_update_has_actor() or self.trains_representation
+                or (own is not None and own.refreshes_after(self.updates + 1)))
 
     def next_update_has_actor(self) -> bool:
         """Whether the next update is a ``policy_delay``-th one (actor and targets too)."""
@@ -163,7 +193,7 @@ class BatchedTD3:
     def update(self, batch: Batch, target_noise: torch.Tensor,
                representation_batch: RepresentationBatch | None = None) -> dict[str, torch.Tensor]:
         """``update_step`` of the next update, then ``finish_update``; the per-agent losses ``[K]``."""
-        if self.trains_representation and representation_batch is None:
+        if self.needs_representation_batch and representation_batch is None:
             raise ValueError("a BatchedTD3 that trains its representation needs a representation_batch")
         losses = self.update_step(batch, target_noise, self.next_update_has_actor(), representation_batch)
         self.finish_update()
@@ -176,13 +206,16 @@ class BatchedTD3:
         ``target_noise [K, B, 4]`` is each agent's unclipped N(0, target_noise^2) draw. ``with_actor``: also the
         actor and the targets (a ``policy_delay``-th update). ``local`` also takes ``representation_batch``
         (offline rows for eq 1-8) and steps E_theta and F_phi with the gradient of TD loss + eq 1-8. Returns
-        ``critic_loss`` (and ``actor_loss`` with its terms on delayed updates; ``representation_*`` for ``local``,
-        ``encoder_loss`` for ``sale``).
+        ``critic_loss`` (and ``actor_loss`` with its terms on delayed updates; ``representation_*`` for ``local``
+        and ``rl.encoder_training = decoupled``, ``encoder_loss`` for ``sale``). ``decoupled`` steps its encoder on
+        eq 1-8 of ``representation_batch`` (replay rows, the first batch ``batch``) before the TD update.
         """
         cfg = self.cfg
         losses = {}
         if self.sale is not None:  # TD7: the encoders' own step first, on the same minibatch
             losses["encoder_loss"] = self.sale.step(batch)
+        elif self.decoupled is not None:  # the same design: eq 1-8 on replay rows, before the TD update
+            losses |= self.decoupled.step(representation_batch)
         critic_loss, z = self.critic_loss(batch, target_noise)
         losses["critic_loss"] = critic_loss.detach()
         total = critic_loss.sum()
@@ -211,10 +244,11 @@ class BatchedTD3:
         return losses
 
     def finish_update(self) -> None:
-        """Count the update; ``sale`` refreshes its fixed encoder copies on schedule (``rl.encoder_refresh_every``)."""
+        """Count the update; ``sale`` and ``rl.encoder_training = decoupled`` refresh their fixed encoder copies on
+        schedule (``rl.encoder_refresh_every``)."""
         self.updates += 1
-        if self.sale is not None:
-            self.sale.maybe_refresh(self.updates)
+        if self.own_encoders is not None:
+            self.own_encoders.maybe_refresh(self.updates)
 
     def critic_loss(self, batch: Batch, target_noise: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """(critic loss [K], z(s)), lines 13-18: a~ from the target actor, y from the target critics' minimum,
@@ -274,7 +308,11 @@ class BatchedTD3:
                             "from before fdrl.nn.stacked; delete the run's rl checkpoint.safetensors to start over")
         for name, module in self.networks().items():
             prefix = f"{name}."
-            module.load_state_dict({k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)})
+            tensors = {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
+            if not tensors:
+                raise DataError(f"the checkpoint holds no {name} tensors: another method or rl.encoder_training "
+                                f"wrote it; delete the run's rl checkpoint.safetensors to start over")
+            module.load_state_dict(tensors)
         if self.trains_representation and "representation_optimizer.0.exp_avg" not in state:
             raise DataError("the checkpoint holds no representation_optimizer (it predates local's own representation "
                             "optimiser); delete rl/local/checkpoint.safetensors to start over")
@@ -288,17 +326,16 @@ class BatchedTD3:
         optimizers = {"actor_optimizer": self.actor_optimizer, "critic_optimizer": self.critic_optimizer}
         if self.representation_optimizer is not None:
             optimizers["representation_optimizer"] = self.representation_optimizer
-        if self.sale is not None:
-            optimizers["sale_optimizer"] = self.sale.optimizer
+        if self.own_encoders is not None:
+            optimizers |= self.own_encoders.optimizers()
         return optimizers
 
     def networks(self) -> dict[str, torch.nn.Module]:
         """Every module whose tensors a checkpoint holds, by checkpoint prefix."""
         modules = {"actor": self.actor, "critic": self.critic, "actor_target": self.actor_target,
                    "critic_target": self.critic_target}
-        if self.sale is not None:
-            modules |= {"sale_encoders": self.sale.encoders, "sale_fixed": self.sale.fixed,
-                        "sale_fixed_target": self.sale.fixed_target}
+        if self.own_encoders is not None:
+            modules |= self.own_encoders.networks()
         elif self.representation is not None:
             modules["representation"] = self.representation
         return modules

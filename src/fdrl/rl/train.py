@@ -36,6 +36,7 @@ from fdrl.io import atomic_path, load_metadata, load_tensors, write_text
 from fdrl.live import LossWindow, log_scalars
 from fdrl.progress import NULL_PROGRESS, Progress
 from fdrl.rl.buffer import Batch, StackedReplayBuffer
+from fdrl.rl.encoder_training import replay_representation_batch
 from fdrl.rl.graph import GraphedUpdate
 from fdrl.rl.local import OfflineData, RepresentationBatch
 from fdrl.rl.sampling import agent_keys, draws
@@ -132,9 +133,9 @@ class BatchedTrainer:
         self.rngs = [np.random.default_rng(a.seed) for a in agents]
         # rl.device_sampling: minibatch indices and target noise from counter-based streams on the device
         self.keys = agent_keys([a.seed for a in agents], td3.device) if cfg.device_sampling else None
-        # rl.update_graph: the update compiled or recorded into CUDA graphs (local stays eager)
+        # rl.update_graph: the update compiled or recorded into CUDA graphs (local and decoupled stay eager)
         self.graphed = (GraphedUpdate(td3, self.buffer, cfg.update_graph, cfg.device_sampling, [a.seed for a in agents])
-                        if cfg.update_graph != "off" and not td3.trains_representation else None)
+                        if cfg.update_graph != "off" and not td3.needs_representation_batch else None)
         specs = {"train": [(a.task, a.env_seed) for a in agents], "eval": [(a.task, a.eval_seed) for a in agents]}
         self.envs = make_envs(specs, episode_steps, env_workers(cfg.env_workers, K, td3.device))
         self.step = 0
@@ -229,6 +230,15 @@ class BatchedTrainer:
         draws = [self.offline.draw(k, rng, self.buffer.size) for k, rng in enumerate(self.rngs)]
         return self.offline.gather(draws, self.buffer)
 
+    def representation_rows(self, batch: Batch) -> RepresentationBatch | None:
+        """The rows of the update's representation step: ``local``'s offline rows; for ``rl.encoder_training =
+        decoupled`` replay pairs beside the minibatch ``batch`` (``replay_representation_batch``); else None."""
+        if self.offline is not None:
+            return self.sample_representation_batch()
+        if self.td3.decoupled is not None:
+            return replay_representation_batch(self.buffer, batch, self.rngs, self.td3.decoupled.cfg.pair_sampling)
+        return None
+
     def gradient_step(self, meanwhile: Callable[[], None] | None = None) -> None:
         """One batched TD3 update of every agent on its own minibatch (and, for ``local``, its offline rows).
 
@@ -241,7 +251,7 @@ class BatchedTrainer:
             self.last_losses = self.graphed(indices, noise)
         else:
             batch, noise = self.sample_minibatch()
-            representation_batch = None if self.offline is None else self.sample_representation_batch()
+            representation_batch = self.representation_rows(batch)
             if meanwhile is not None:
                 meanwhile()
             self.last_losses = self.td3.update(batch, noise, representation_batch)
@@ -249,11 +259,11 @@ class BatchedTrainer:
 
     def overlaps_next_step(self, end: int) -> bool:
         """Whether the next environment step may start before this step's update (``rl.overlap_env_update``): the
-        update leaves the actor alone (not a ``policy_delay``-th update; ``local`` trains its encoder every
-        update), and no evaluation, checkpoint or end of the run comes between the two."""
+        update leaves what acting reads alone (``BatchedTD3.next_update_changes_acting``: not a ``policy_delay``-th
+        update, not ``local``, which trains its encoder every update, no refresh of fixed encoder copies), and no
+        evaluation, checkpoint or end of the run comes between the two."""
         cfg = self.cfg
-        return (cfg.overlap_env_update and not self.td3.trains_representation
-                and (self.td3.updates + 1) % cfg.policy_delay != 0 and self.step < end
+        return (cfg.overlap_env_update and not self.td3.next_update_changes_acting() and self.step < end
                 and self.step % cfg.eval_every != 0 and self.step % cfg.checkpoint_every != 0)
 
     # ------------------------------------------------------------------ evaluation
