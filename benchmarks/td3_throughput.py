@@ -26,10 +26,16 @@ updates that leave the actor alone, so env workers step while this process updat
 ``--update-paths``: ``today`` (each agent's numpy generator draws its indices and noise on the host, then
 ``BatchedTD3.update``), ``device-sampling`` (the draws on the device, ``rl.device_sampling``, then the same update),
 ``compile`` and ``cudagraph`` (``rl.update_graph``, with device draws inside the graph), ``sale`` (the sale method's
-whole update, host draws) and ``sale-encoder`` (its extra encoder step alone, on the same host-drawn minibatch).
+whole update, host draws) and ``sale-encoder`` (its extra encoder step alone, on the same host-drawn minibatch),
+``frozen`` (a pretrained method's update: TD3 reading frozen encoders, theta^0 at the representation section's
+sizes, Algorithm 2), ``decoupled`` (``rl.encoder_training = decoupled``: the same agents' whole update, host draws)
+and ``decoupled-encoder`` (its extra encoder step alone: one Adam step on eq 1-8 of the minibatch and its replay
+pairs).
 Compiling or recording happens in the untimed first calls and is reported as setup seconds.
 
     python benchmarks/td3_throughput.py --updates-only --agents 21 --update-paths today,device-sampling,compile
+    python benchmarks/td3_throughput.py --updates-only --agents 5 --update-paths \
+        today,sale-encoder,sale,frozen,decoupled-encoder,decoupled --threads 1
 
 ``--breakdown`` splits one step's CPU time (``time.process_time``, so other processes on a shared machine
 do not count) into the environment step, the minibatch draw and the phases of ``BatchedTD3.update``, and
@@ -179,37 +185,52 @@ def time_loop(trainer, steps: int, overlap: bool) -> Sample:
 
 # ---------------------------------------------------------------------- --updates-only: the update's paths
 
-UPDATE_PATHS = ("today", "device-sampling", "compile", "cudagraph", "sale", "sale-encoder")
+UPDATE_PATHS = ("today", "device-sampling", "compile", "cudagraph", "sale", "sale-encoder", "frozen", "decoupled",
+                "decoupled-encoder")
+HOST_DRAWN = ("today", "sale", "sale-encoder", "frozen", "decoupled", "decoupled-encoder")
+"""The paths whose indices and noise each agent's numpy generator draws on the host."""
 
 
 def updater(agents: int, path: str, device: str = "cpu", precision: str = "fp32", size: str = "paper",
             rows: int = 5000):
-    """A callable doing one TD3 update of ``agents`` raw agents along ``path`` (``UPDATE_PATHS``) on a replay table
-    of ``rows`` random transitions per agent."""
+    """A callable doing one TD3 update of ``agents`` agents along ``path`` (``UPDATE_PATHS``) on a replay table
+    of ``rows`` random transitions per agent: raw agents, sale's, or (``frozen``, ``decoupled*``) pretrained ones
+    reading theta^0 of the representation section."""
     from fdrl.config import load_config
+    from fdrl.representation.model import StackedRepresentation
     from fdrl.rl.buffer import StackedReplayBuffer
+    from fdrl.rl.encoder_training import replay_representation_batch
     from fdrl.rl.graph import GraphedUpdate
     from fdrl.rl.sampling import agent_keys, draws
     from fdrl.rl.td3 import BatchedTD3
 
     graph = path if path in ("compile", "cudagraph") else "off"
-    cfg = load_config(None, [f"rl.precision={precision}", f"rl.update_graph={graph}", *SIZES[size][0]]).rl
-    seeds, B = list(range(agents)), cfg.batch_size
-    td3 = BatchedTD3(seeds, cfg, None, device, sale=path.startswith("sale"))
+    config = load_config(None, [f"rl.precision={precision}", f"rl.update_graph={graph}", *SIZES[size][0]])
+    cfg, seeds = config.rl, list(range(agents))
+    B, decoupled = cfg.batch_size, path.startswith("decoupled")
+    representation = (StackedRepresentation.from_seeds(seeds, config.representation).freeze().to(device)
+                      if path == "frozen" or decoupled else None)
+    td3 = BatchedTD3(seeds, cfg, representation, device, sale=path.startswith("sale"),
+                     decoupled=config.representation if decoupled else None)
     buffer = StackedReplayBuffer(agents, rows, 39, 4, device)
     buffer.table.normal_()
     buffer.size = buffer.position = rows
-    if path in ("today", "sale", "sale-encoder"):
+    if path in HOST_DRAWN:
         rngs = [np.random.default_rng(s) for s in seeds]
 
         def step():
             indices = np.stack([rng.integers(0, buffer.size, B) for rng in rngs])
             noise = np.stack([rng.standard_normal((B, 4), dtype=np.float32) for rng in rngs])
             batch = buffer.sample(indices)
+            pairs = (replay_representation_batch(buffer, batch, rngs, config.representation.pair_sampling)
+                     if decoupled else None)
             if path == "sale-encoder":  # sale's extra step alone (its encoders' Adam step on the minibatch)
                 td3.sale.step(batch)
                 return
-            td3.update(batch, torch.as_tensor(noise * np.float32(cfg.target_noise), device=device))
+            if path == "decoupled-encoder":  # decoupled's extra step alone (eq 1-8 on the minibatch and its pairs)
+                td3.decoupled.step(pairs)
+                return
+            td3.update(batch, torch.as_tensor(noise * np.float32(cfg.target_noise), device=device), pairs)
     elif path == "device-sampling":
         keys, size_t = agent_keys(seeds, device), torch.tensor(rows, device=device)
 

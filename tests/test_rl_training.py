@@ -37,14 +37,22 @@ def _config(steps: int, *extra: str):
 
 SALE_SMALL = ("rl.sale_latent_dim=16", "rl.sale_encoder_hidden=16,16", "rl.encoder_refresh_every=25")
 """sale at test size: its encoders 16 wide, refreshed every 25 updates (several refreshes in a 200-step run)."""
+DECOUPLED_SMALL = ("rl.encoder_training=decoupled", "representation.encoder_hidden=16,16",
+                   "representation.dynamics_hidden=16,16", "rl.encoder_refresh_every=25")
+"""rl.encoder_training = decoupled at test size: E_theta and F_phi 16 wide, refreshed every 25 updates."""
+SMALL = {"sale": SALE_SMALL, "decoupled": DECOUPLED_SMALL}
 
 
 def _trainer(cfg, agents, checkpoint=None, offline: OfflineData | None = None, prefill=None,
-             sale: bool = False) -> BatchedTrainer:
-    """A raw (or ``sale``) trainer, or with ``offline`` (the agents' offline tables) a local one; ``prefill``:
+             sale: bool = False, decoupled: bool = False) -> BatchedTrainer:
+    """A raw (or ``sale``) trainer, with ``decoupled`` a pretrained one (theta^0 of each agent's seed, trained by
+    rl.encoder_training = decoupled), or with ``offline`` (the agents' offline tables) a local one; ``prefill``:
     rl.replay_offline's tables, one per agent."""
     if offline is None:
-        td3 = BatchedTD3([a.seed for a in agents], cfg.rl, None, "cpu", sale=sale)
+        seeds = [a.seed for a in agents]
+        representation = StackedRepresentation.from_seeds(seeds, cfg.representation).freeze() if decoupled else None
+        td3 = BatchedTD3(seeds, cfg.rl, representation, "cpu", sale=sale,
+                         decoupled=cfg.representation if decoupled else None)
     else:
         td3 = stage.build_td3(cfg, None, "local", agents, torch.device("cpu"), offline)
     return BatchedTrainer(agents, cfg.rl, td3, cfg.run.episode_steps, checkpoint, offline=offline, prefill=prefill)
@@ -78,17 +86,18 @@ def _agents(tmp_path, tasks=TASKS) -> list[AgentSpec]:
     return [AgentSpec("raw", t, 0, 11 + i, tmp_path / t) for i, t in enumerate(tasks)]
 
 
-@pytest.mark.parametrize("method", ["raw", "local", "sale"])
+@pytest.mark.parametrize("method", ["raw", "local", "sale", "decoupled"])
 def test_two_batched_agents_equal_two_single_runs(tmp_path, offline_tables, method):
     """Local's agents have offline tables of different lengths (300 and 170 rows): padding changes nothing."""
-    cfg = _config(200, *(SALE_SMALL if method == "sale" else ()))
+    cfg = _config(200, *SMALL.get(method, ()))
     agents = _agents(tmp_path)
-    local, sale = method == "local", method == "sale"
-    batched = _trainer(cfg, agents, offline=_offline(cfg, offline_tables, agents) if local else None, sale=sale)
+    local, sale, decoupled = method == "local", method == "sale", method == "decoupled"
+    batched = _trainer(cfg, agents, offline=_offline(cfg, offline_tables, agents) if local else None, sale=sale,
+                       decoupled=decoupled)
     batched.run()
     for k, agent in enumerate(agents):
         single = _trainer(cfg, [agent], offline=_offline(cfg, offline_tables, [agent]) if local else None,
-                          sale=sale)
+                          sale=sale, decoupled=decoupled)
         single.run()
         for pb, ps in zip(batched.td3.actor.parameters(), single.td3.actor.parameters(), strict=True):
             assert torch.allclose(pb[k], ps[0], rtol=1e-4, atol=1e-5)
@@ -100,10 +109,10 @@ def test_two_batched_agents_equal_two_single_runs(tmp_path, offline_tables, meth
                 assert torch.allclose(pb[k], ps[0], rtol=1e-4, atol=1e-5)
             assert torch.allclose(batched.last_losses["representation_loss"][k],
                                   single.last_losses["representation_loss"][0], rtol=1e-4)
-        if sale:  # the encoders and both fixed copies
+        if sale or decoupled:  # the encoders and both fixed copies
             for module in ("encoders", "fixed", "fixed_target"):
-                for pb, ps in zip(getattr(batched.td3.sale, module).parameters(),
-                                  getattr(single.td3.sale, module).parameters(), strict=True):
+                for pb, ps in zip(getattr(batched.td3.own_encoders, module).parameters(),
+                                  getattr(single.td3.own_encoders, module).parameters(), strict=True):
                     assert torch.allclose(pb[k], ps[0], rtol=1e-4, atol=1e-5), module
         assert np.allclose(batched.buffer.data["actions"][k].numpy(), single.buffer.data["actions"][0].numpy(),
                            atol=1e-4)
@@ -111,18 +120,19 @@ def test_two_batched_agents_equal_two_single_runs(tmp_path, offline_tables, meth
         assert np.allclose(np.array(batched.results[k]), np.array(single.results[0]), atol=1e-3)
 
 
-@pytest.mark.parametrize("method", ["raw", "local", "raw-replay-offline", "sale"])
+@pytest.mark.parametrize("method", ["raw", "local", "raw-replay-offline", "sale", "decoupled"])
 def test_resume_after_interruption_gives_the_same_results(tmp_path, offline_tables, method):
     """raw-replay-offline: the buffer starts with 170 offline rows (rl.replay_offline), so step t is row 170 + t
-    and the environments are rebuilt from rows shifted by 170. sale: the checkpoint (update 20) falls between its
-    refreshes (every 25 updates), so the fixed copies and the encoders' Adam come back from it."""
-    cfg = _config(200, "rl.checkpoint_every=80", *(SALE_SMALL if method == "sale" else ()))
+    and the environments are rebuilt from rows shifted by 170. sale and decoupled: the checkpoint (update 20) falls
+    between their refreshes (every 25 updates), so the fixed copies and the encoders' Adam come back from it (and
+    decoupled's second replay batches are drawn as before the kill)."""
+    cfg = _config(200, "rl.checkpoint_every=80", *SMALL.get(method, ()))
     prefill = [offline_tables[TASKS[1]]] if method == "raw-replay-offline" else None
 
     def trainer(directory, checkpoint=None):
         agents = _agents(directory, TASKS[1:])
         return _trainer(cfg, agents, checkpoint, _offline(cfg, offline_tables, agents) if method == "local" else None,
-                        prefill, sale=method == "sale")
+                        prefill, sale=method == "sale", decoupled=method == "decoupled")
 
     uninterrupted = trainer(tmp_path / "a")
     uninterrupted.run()
@@ -139,6 +149,13 @@ def test_resume_after_interruption_gives_the_same_results(tmp_path, offline_tabl
         assert float(saved["representation_optimizer.0.step"]) == 80 - 60
         moments = resumed.td3.representation_optimizer.state_dict()["state"][0]["exp_avg"]
         assert moments.abs().sum() > 0 and torch.equal(moments, saved["representation_optimizer.0.exp_avg"])
+    if method == "decoupled":  # the encoders moved from theta^0 and their Adam state is the checkpoint's
+        saved = load_tensors(checkpoint)
+        assert float(saved["decoupled_optimizer.0.step"]) == 80 - 60
+        initial = StackedRepresentation.from_seeds([resumed.agents[0].seed], cfg.representation).state_dict()
+        name = "encoder.net.0.weight"
+        assert not torch.equal(resumed.td3.decoupled.encoders.state_dict()[name], initial[name])
+        assert torch.equal(resumed.td3.decoupled.fixed.state_dict()[name], initial[name])  # no refresh before 25
     if prefill is not None:  # the checkpoint names its offline rows: a trainer without them refuses it
         assert resumed.buffer.size == 170 + 80
         with pytest.raises(DataError, match="rl.replay_offline differs"):

@@ -518,7 +518,8 @@ class RLSection:
         "up to and including that step, so it is not comparable with runs that evaluate full episodes.")
     encoder_training: str = param(
         "frozen", "pretrained methods' encoders during RL: frozen = Algorithm 2; decoupled = trained on the replay by "
-        "eq 1-8 only, TD3 reading fixed copies", source="paper", choices=("frozen", "decoupled"),
+        "eq 1-8 only, TD3 reading fixed copies", source="paper", paper="frozen", effect="result",
+        choices=("frozen", "decoupled"),
         details="decoupled (issue 28 item 3c; TD7's decoupled design, Fujimoto et al. 2023, sfujim/TD7): the exported "
         "E_theta and F_phi of fdrl, fedavg and centralized are the initialisation; before every TD3 update one Adam "
         "step (representation.learning_rate) on L_state + L_SA (eq 1-8 with the representation section's settings, "
@@ -526,7 +527,10 @@ class RLSection:
         "2-4 (representation.pair_sampling) and wrong actions from a derangement of the minibatch; no actor or "
         "critic gradient reaches them. Actor and critics read fixed copies refreshed every rl.encoder_refresh_every "
         "updates (the mechanism of sale, fdrl.rl.encoder_training); every loss term is logged. raw, local and sale "
-        "ignore the key (no encoder, end to end, its own encoders); the update stays eager under rl.update_graph.")
+        "ignore the key (no encoder, end to end, its own encoders); the update stays eager under rl.update_graph. "
+        "Cost per update: the encoder step (E_theta on four state batches, F_phi, their backward and Adam, a second "
+        "replay batch drawn); the networks read the fixed copies as a frozen run reads its encoder (docs/rl.md; "
+        "timings in docs/experiments/rl-throughput.md).")
     encoder_refresh_every: int = param(
         250, "sale and rl.encoder_training = decoupled: updates between refreshes of the fixed encoder copies that "
         "actor and critics read (TD7's target_update_rate)", source="literature", min=1,
