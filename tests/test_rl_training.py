@@ -88,8 +88,13 @@ def _agents(tmp_path, tasks=TASKS) -> list[AgentSpec]:
 
 @pytest.mark.parametrize("method", ["raw", "local", "sale", "decoupled"])
 def test_two_batched_agents_equal_two_single_runs(tmp_path, offline_tables, method):
-    """Local's agents have offline tables of different lengths (300 and 170 rows): padding changes nothing."""
-    cfg = _config(200, *SMALL.get(method, ()))
+    """Local's agents have offline tables of different lengths (300 and 170 rows): padding changes nothing.
+    decoupled with representation.output_norm = avg_l1: without a norm E_theta's output bias has a true gradient
+    of 0 (eq 1-5 see z through differences and its variance, eq 6-8 not at all), so its gradient is rounding that
+    Adam turns into steps of the learning rate, and the acting's float rounding (batched != single in the last
+    bits) grows to 1e-3 in the encoders within 100 updates; with AvgL1Norm the bias has a gradient."""
+    norm = ("representation.output_norm=avg_l1",) if method == "decoupled" else ()
+    cfg = _config(200, *SMALL.get(method, ()), *norm)
     agents = _agents(tmp_path)
     local, sale, decoupled = method == "local", method == "sale", method == "decoupled"
     batched = _trainer(cfg, agents, offline=_offline(cfg, offline_tables, agents) if local else None, sale=sale,
