@@ -14,9 +14,10 @@ import pytest
 import torch
 
 from fdrl.config import load_config
+from fdrl.errors import TrainingError
 from fdrl.rl.td3 import BatchedTD3
 from fdrl.rl.train import AgentSpec, BatchedTrainer
-from fdrl.rl.vecenv import EnvWorkerError, InProcessEnvs, WorkerEnvs, env_workers
+from fdrl.rl.vecenv import AgentEnvs, env_workers
 
 torch.set_num_threads(1)
 
@@ -58,7 +59,7 @@ def in_process(tmp_path_factory):
     agents = [AgentSpec("raw", t, 0, 11 + i, directory / t) for i, t in enumerate(TASKS)]
     with BatchedTrainer(agents, cfg.rl, BatchedTD3([a.seed for a in agents], cfg.rl, None, "cpu"),
                         cfg.run.episode_steps, None) as trainer:
-        assert isinstance(trainer.envs, InProcessEnvs)
+        assert trainer.envs.workers == 1 and trainer.envs.pids == []
         trainer.run()
         assert trainer.overlapped_steps == 0
     return trainer.results, trainer.td3.state_dict(), {k: v.clone() for k, v in trainer.buffer.data.items()}
@@ -75,7 +76,7 @@ def _assert_same(trainer: BatchedTrainer, reference) -> None:
 def test_env_workers_give_the_same_transitions_and_results_as_in_process(tmp_path, trainers, in_process):
     """Three agents in two workers (an uneven split): every stored transition, network and evaluation identical."""
     trainer = trainers(tmp_path, 2)
-    assert isinstance(trainer.envs, WorkerEnvs) and [len(s) for s in trainer.envs.slices] == [2, 1]
+    assert len(trainer.envs.pids) == 2 and [len(s) for s in trainer.envs.slices] == [2, 1]
     trainer.run()
     _assert_same(trainer, in_process)
     assert [r[0] for r in trainer.results[0]] == [100, 200]
@@ -104,7 +105,7 @@ def test_a_killed_env_worker_stops_with_one_line_and_the_rerun_resumes_to_the_sa
     victim = killed.envs.processes[1]
     os.kill(victim.pid, signal.SIGKILL)
     victim.join(timeout=10)
-    with pytest.raises(EnvWorkerError) as error:
+    with pytest.raises(TrainingError) as error:
         killed.run()
     message = str(error.value)
     assert "\n" not in message and "killed by signal 9" in message and "resume from the last checkpoint" in message
@@ -124,8 +125,9 @@ def test_a_killed_env_worker_stops_with_one_line_and_the_rerun_resumes_to_the_sa
 
 def test_a_failing_worker_raises_its_error_and_every_worker_is_reaped():
     specs = {"train": [("reach-v3", 1), ("no-such-task-v3", 2)], "eval": [("reach-v3", 3), ("no-such-task-v3", 4)]}
-    with pytest.raises(EnvWorkerError, match="unknown task 'no-such-task-v3'"):
-        WorkerEnvs(specs, 50, 2)
+    with pytest.raises(TrainingError, match="unknown task 'no-such-task-v3'") as error:
+        AgentEnvs(specs, 50, 2)
+    assert "\n" not in str(error.value)
     assert multiprocessing.active_children() == []
 
 

@@ -40,7 +40,7 @@ from fdrl.rl.graph import GraphedUpdate
 from fdrl.rl.local import OfflineData, RepresentationBatch
 from fdrl.rl.sampling import agent_keys, draws
 from fdrl.rl.td3 import BatchedTD3
-from fdrl.rl.vecenv import env_workers, make_envs
+from fdrl.rl.vecenv import AgentEnvs, env_workers
 
 RESULT_COLUMNS = ("method", "task", "seed", "step", "success", "return")
 
@@ -136,7 +136,7 @@ class BatchedTrainer:
         self.graphed = (GraphedUpdate(td3, self.buffer, cfg.update_graph, cfg.device_sampling, [a.seed for a in agents])
                         if cfg.update_graph != "off" and not td3.trains_representation else None)
         specs = {"train": [(a.task, a.env_seed) for a in agents], "eval": [(a.task, a.eval_seed) for a in agents]}
-        self.envs = make_envs(specs, episode_steps, env_workers(cfg.env_workers, K, td3.device))
+        self.envs = AgentEnvs(specs, episode_steps, env_workers(cfg.env_workers, K, td3.device))
         self.step = 0
         self._stepping: np.ndarray | None = None  # the actions of a step handed to the environments, not yet done
         self.overlapped_steps = 0  # steps started before the previous update ran (rl.overlap_env_update)
