@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from fdrl.config import load_config
+from fdrl.envs import make_env
 from fdrl.errors import TrainingError
 from fdrl.rl.td3 import BatchedTD3
 from fdrl.rl.train import AgentSpec, BatchedTrainer
@@ -141,3 +142,27 @@ def test_env_workers_auto_is_in_process_on_the_cpu_and_one_per_spare_core_on_a_g
     monkeypatch.setattr(vecenv, "usable_cores", lambda: 2)
     assert env_workers(0, 21, "cuda") == 1  # one spare core: a worker would only add a hop
     assert np.all([env_workers(w, 1, "cpu") == 1 for w in range(4)])
+
+
+def test_the_active_mask_and_partial_resets_reach_exactly_the_named_environments_in_workers_as_in_process():
+    """The evaluation's ``active`` mask and the trainer's resets of some agents, checked against each agent's own
+    environment made alone: an inactive environment is not stepped (its next step is its first after the reset),
+    a reset touches only the agents named (agent 2's second reset draws its second goal)."""
+    specs = {"train": [(t, 30 + i) for i, t in enumerate(TASKS)], "eval": [(t, 40 + i) for i, t in enumerate(TASKS)]}
+    a = np.random.default_rng(0).uniform(-1.0, 1.0, (2, 3, 4)).astype(np.float32)
+    alone = [make_env(task, seed, 50) for task, seed in specs["eval"]]
+    first = [env.reset()[0] for env in alone]
+    expected = {"s1_0": alone[0].step(a[0, 0])[0], "s1_2": alone[2].step(a[0, 2])[0], "r_2": alone[2].reset()[0],
+                "s2_1": alone[1].step(a[1, 1])[0], "s2_2": alone[2].step(a[1, 2])[0]}
+    for workers in (1, 2):
+        envs = AgentEnvs(specs, 50, workers)
+        try:
+            assert np.array_equal(envs.reset("eval", [0, 1, 2]), np.asarray(first, np.float32))
+            s1 = envs.step("eval", a[0], np.array([True, False, True]))
+            r = envs.reset("eval", [2])
+            s2 = envs.step("eval", a[1], np.array([False, True, True]))
+        finally:
+            envs.close()
+        got = {"s1_0": s1.obs[0], "s1_2": s1.obs[2], "r_2": r[0], "s2_1": s2.obs[1], "s2_2": s2.obs[2]}
+        assert [k for k in expected if not np.array_equal(np.float32(expected[k]), got[k])] == [], workers
+        assert s1.reward[1] == 0.0 and s2.reward[0] == 0.0 and s1.reward[0] != 0.0

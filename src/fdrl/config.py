@@ -444,9 +444,9 @@ class RLSection:
     env_workers: int = param(
         0, "processes that step the agents' training and evaluation environments; 1 = in the trainer's own process; "
         "0 = auto",
-        min=0, effect="execution", details="Shared-memory actions and observations (fdrl.rl.vecenv). auto: 1 on the "
-        "CPU, where rl.parallel_methods already gives each core a trainer (docs/scaling.md), one per usable core but "
-        "the trainer's on a GPU. Results are identical for any value.")
+        min=0, effect="execution", details="gymnasium's AsyncVectorEnv, observations in shared memory "
+        "(fdrl.rl.vecenv). auto: 1 on the CPU, where rl.parallel_methods already gives each core a trainer "
+        "(docs/scaling.md), one per usable core but the trainer's on a GPU. Results are identical for any value.")
     overlap_env_update: bool = param(
         True, "step the environments while a TD3 update that leaves the actor unchanged runs; results identical to "
         "off", effect="execution", details="On policy_delay - 1 of every policy_delay updates, act and start the "
