@@ -515,7 +515,7 @@ def test_terminate_on_success_ends_the_episode_at_its_first_success_and_rewards_
     td3 = BatchedTD3([a.seed for a in agents], cfg.rl, None, "cpu")
     trainer = BatchedTrainer(agents, cfg.rl, td3, cfg.run.episode_steps, None,
                              terminate_on_success=cfg.rl.terminate_on_success)
-    expert, env = ENV_POLICY_MAP["reach-v3"](), trainer.envs.envs["train"][0]  # in-process: the real env object
+    expert, env = ENV_POLICY_MAP["reach-v3"](), trainer.envs.vec.env.envs["train"][0]  # in-process: the real env
     seen: list[tuple[float, bool]] = []
     real_step = env.step
 
@@ -553,7 +553,7 @@ def test_eval_stop_at_success_ends_each_evaluation_episode_at_its_first_success(
         agents = _agents(tmp_path / str(stop), ["reach-v3"])
         trainer = BatchedTrainer(agents, cfg.rl, BatchedTD3([a.seed for a in agents], cfg.rl, None, "cpu"),
                                  cfg.run.episode_steps, None)
-        expert, env = ENV_POLICY_MAP["reach-v3"](), trainer.envs._group("eval", [0])[0]  # in-process: the real env
+        expert, env = ENV_POLICY_MAP["reach-v3"](), trainer.envs.vec.env._group("eval")[0]  # in-process: the real env
         seen: list[tuple[float, bool]] = []
         real_step = env.step
 
