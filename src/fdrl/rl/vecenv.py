@@ -4,8 +4,9 @@ Each agent owns two environments: its training environment (seed ``AgentSpec.env
 environment (``AgentSpec.eval_seed``, made on first use: ``make_env`` costs seconds). The agents are split into W
 contiguous slices; an ``AgentSlice`` holds one slice's environments as one gymnasium environment, and
 ``AgentEnvs`` steps the W slices: in this process for W = 1 (``rl.env_workers``), else as the sub-environments of
-an ``AsyncVectorEnv`` (one spawned process each, observations in shared memory). Every agent's environment
-sees the same resets and actions either way and MuJoCo is deterministic, so W changes speed, never results.
+an ``AsyncVectorEnv`` (one spawned process each; a step's results come back in shared memory, only the actions go
+through the pipes). Every agent's environment sees the same resets and actions either way and MuJoCo is
+deterministic, so W changes speed, never results.
 
 The vector env never resets by itself (``AutoresetMode.DISABLED``): the trainer resets finished episodes, and
 counts the resets for resuming from a checkpoint (``replay``); gymnasium's default ``NEXT_STEP`` would spend the
@@ -72,16 +73,18 @@ class AgentSlice(gymnasium.Env):
     """The training and evaluation environments of agents ``indices`` as one gymnasium environment of ``width``
     rows (a slice shorter than ``width`` leaves its last rows unused, so that all slices share one space).
 
-    An action is a dict: the group (an index into ``GROUPS``), every row's action and which rows step; ``reset``
-    takes the group and the agents to reset as options; the observation is every row's latest one in that group.
+    An action is one float32 array [width, ACTION_DIM + 2]: per row its action, then 1 where the row steps, then
+    the group (an index into ``GROUPS``, the same in every row). ``reset`` takes the group and the agents to reset
+    as options. The observation holds the whole step, one float64 row per agent (float32 observations are exact
+    in it): its latest observation in that group, then the step's reward, terminated, truncated and
+    info['success'] (0 in rows that did not step), so that in workers all of it travels in shared memory.
     """
 
     def __init__(self, specs: dict[str, list[tuple[str, int]]], indices: list[int], width: int,
                  episode_steps: int) -> None:
-        self.specs, self.indices, self.episode_steps = specs, indices, episode_steps
-        self.observation_space = spaces.Box(-np.inf, np.inf, (width, OBS_DIM), np.float32)
-        self.action_space = spaces.Dict({"group": spaces.Discrete(len(GROUPS)), "active": spaces.MultiBinary(width),
-                                         "actions": spaces.Box(-1.0, 1.0, (width, ACTION_DIM), np.float32)})
+        self.specs, self.indices, self.episode_steps, self.width = specs, indices, episode_steps, width
+        self.observation_space = spaces.Box(-np.inf, np.inf, (width, OBS_DIM + 4), np.float64)
+        self.action_space = spaces.Box(-np.inf, np.inf, (width, ACTION_DIM + 2), np.float32)
         self.envs: dict[str, list | None] = dict.fromkeys(GROUPS)
         self.obs = {group: np.zeros((width, OBS_DIM), np.float32) for group in GROUPS}
 
@@ -101,18 +104,18 @@ class AgentSlice(gymnasium.Env):
         for row, k in enumerate(self.indices):
             if k in agents:
                 obs[row] = _obs(envs[row].reset()[0])
-        return obs.copy(), {}
+        return np.concatenate([obs, np.zeros((self.width, 4))], axis=1), {}
 
-    def step(self, action: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
         """Step the active rows of the action's group; the others' reward and flags are 0 and their obs as it was."""
-        group = GROUPS[int(action["group"])]
+        group = GROUPS[int(action[0, -1])]
         envs, obs = self._group(group), self.obs[group]
-        reward, flags = np.zeros(len(obs)), np.zeros((3, len(obs)), bool)
-        for row in np.flatnonzero(action["active"][:len(envs)]):
-            o, reward[row], terminated, truncated, info = envs[row].step(action["actions"][row])
+        out = np.zeros((self.width, 4))
+        for row in np.flatnonzero(action[:len(envs), ACTION_DIM]):
+            o, reward, terminated, truncated, info = envs[row].step(action[row, :ACTION_DIM])
             obs[row] = _obs(o)
-            flags[:, row] = bool(terminated), bool(truncated), bool(info.get("success", 0.0))
-        return obs.copy(), reward, flags[0], flags[1], {"success": flags[2]}
+            out[row] = reward, bool(terminated), bool(truncated), bool(info.get("success", 0.0))
+        return np.concatenate([obs, out], axis=1), 0.0, False, False, {}
 
     def replay(self, group: str, resets: list[int], actions: list[np.ndarray | None]) -> np.ndarray:
         """``resets[k]`` more resets of agent k's environment, then the steps ``actions[k]`` [n, 4]; the last
@@ -150,12 +153,11 @@ class _InProcess:
         options.pop("reset_mask")
         return self.env.reset(options=options)[0][None], {}
 
-    def step_async(self, action: dict) -> None:
-        self._action = {key: value[0] for key, value in action.items()}  # stepped by step_wait: no one to hand it to
+    def step_async(self, action: np.ndarray) -> None:
+        self._action = action[0]  # stepped by step_wait: this process has no one to hand it to
 
     def step_wait(self) -> tuple:
-        obs, reward, terminated, truncated, info = self.env.step(self._action)
-        return obs[None], reward[None], terminated[None], truncated[None], {"success": info["success"][None]}
+        return self.env.step(self._action)[0][None], None, None, None, {}
 
     def call(self, name: str, *args) -> tuple:
         return (getattr(self.env, name)(*args),)
@@ -252,8 +254,8 @@ class AgentEnvs:
         if not mask.any():
             return np.empty((0, OBS_DIM), np.float32)
         with self._guard(f"a reset of the {group} environments"):
-            obs, _ = self.vec.reset(options={"reset_mask": mask, "group": group, "agents": {int(k) for k in indices}})
-        return obs.reshape(-1, OBS_DIM)[rows]
+            out, _ = self.vec.reset(options={"reset_mask": mask, "group": group, "agents": {int(k) for k in indices}})
+        return out.reshape(-1, OBS_DIM + 4)[rows, :OBS_DIM].astype(np.float32)
 
     def step(self, group: str, actions: np.ndarray, active: np.ndarray | None = None) -> Step:
         """Step the ``active`` environments of ``group`` (all if None) with ``actions`` [K, ACTION_DIM] float32."""
@@ -262,24 +264,22 @@ class AgentEnvs:
 
     def step_async(self, group: str, actions: np.ndarray, active: np.ndarray | None = None) -> None:
         """Hand a step of ``group`` to the workers and return at once (``step_wait`` collects it)."""
-        n = self.workers * self.width
-        padded, on = np.zeros((n, ACTION_DIM), np.float32), np.zeros(n, np.int8)
-        padded[self.rows], on[self.rows] = actions, True if active is None else active
-        action = {"group": np.full(self.workers, GROUPS.index(group)), "active": on.reshape(self.workers, -1),
-                  "actions": padded.reshape(self.workers, self.width, ACTION_DIM)}
+        action = np.zeros((self.workers * self.width, ACTION_DIM + 2), np.float32)
+        action[self.rows, :ACTION_DIM], action[self.rows, ACTION_DIM] = actions, True if active is None else active
+        action[:, -1] = GROUPS.index(group)
         with self._guard(f"a step of the {group} environments"):
-            self.vec.step_async(action)
+            self.vec.step_async(action.reshape(self.workers, self.width, -1))
         self._pending = group
 
     def step_wait(self) -> Step:
         """The step ``step_async`` started."""
         group = self._pending
         with self._guard(f"a step of the {group} environments"):
-            obs, reward, terminated, truncated, info = self.vec.step_wait()
+            out = self.vec.step_wait()[0]  # the rest is empty: the step is in the observation (AgentSlice)
         self._pending = None  # (not on an error: close then kills the workers rather than wait for them)
-        rows = self.rows
-        return Step(obs.reshape(-1, OBS_DIM)[rows], reward.reshape(-1)[rows], terminated.reshape(-1)[rows],
-                    truncated.reshape(-1)[rows], info["success"].reshape(-1)[rows])
+        out = out.reshape(-1, OBS_DIM + 4)[self.rows]
+        flags = out[:, OBS_DIM + 1:] != 0
+        return Step(out[:, :OBS_DIM].astype(np.float32), out[:, OBS_DIM].copy(), *flags.T.copy())
 
     def replay(self, group: str, resets: list[int], actions: list[np.ndarray | None]) -> np.ndarray:
         """Bring environments back to a saved state: ``resets[k]`` more resets, then ``actions[k]`` [n, 4] steps.
