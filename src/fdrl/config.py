@@ -444,7 +444,7 @@ class RLSection:
     env_workers: int = param(
         0, "processes that step the agents' training and evaluation environments; 1 = in the trainer's own process; "
         "0 = auto",
-        min=0, effect="execution", details="gymnasium's AsyncVectorEnv, observations in shared memory "
+        min=0, effect="execution", details="gymnasium's AsyncVectorEnv, each step's results in shared memory "
         "(fdrl.rl.vecenv). auto: 1 on the CPU, where rl.parallel_methods already gives each core a trainer "
         "(docs/scaling.md), one per usable core but the trainer's on a GPU. Results are identical for any value.")
     overlap_env_update: bool = param(
