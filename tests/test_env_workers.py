@@ -14,9 +14,11 @@ import pytest
 import torch
 
 from fdrl.config import load_config
+from fdrl.envs import make_env
+from fdrl.errors import TrainingError
 from fdrl.rl.td3 import BatchedTD3
 from fdrl.rl.train import AgentSpec, BatchedTrainer
-from fdrl.rl.vecenv import EnvWorkerError, InProcessEnvs, WorkerEnvs, env_workers
+from fdrl.rl.vecenv import AgentEnvs, env_workers
 
 torch.set_num_threads(1)
 
@@ -58,7 +60,7 @@ def in_process(tmp_path_factory):
     agents = [AgentSpec("raw", t, 0, 11 + i, directory / t) for i, t in enumerate(TASKS)]
     with BatchedTrainer(agents, cfg.rl, BatchedTD3([a.seed for a in agents], cfg.rl, None, "cpu"),
                         cfg.run.episode_steps, None) as trainer:
-        assert isinstance(trainer.envs, InProcessEnvs)
+        assert trainer.envs.workers == 1 and trainer.envs.pids == []
         trainer.run()
         assert trainer.overlapped_steps == 0
     return trainer.results, trainer.td3.state_dict(), {k: v.clone() for k, v in trainer.buffer.data.items()}
@@ -75,7 +77,7 @@ def _assert_same(trainer: BatchedTrainer, reference) -> None:
 def test_env_workers_give_the_same_transitions_and_results_as_in_process(tmp_path, trainers, in_process):
     """Three agents in two workers (an uneven split): every stored transition, network and evaluation identical."""
     trainer = trainers(tmp_path, 2)
-    assert isinstance(trainer.envs, WorkerEnvs) and [len(s) for s in trainer.envs.slices] == [2, 1]
+    assert len(trainer.envs.pids) == 2 and [len(s) for s in trainer.envs.slices] == [2, 1]
     trainer.run()
     _assert_same(trainer, in_process)
     assert [r[0] for r in trainer.results[0]] == [100, 200]
@@ -104,7 +106,7 @@ def test_a_killed_env_worker_stops_with_one_line_and_the_rerun_resumes_to_the_sa
     victim = killed.envs.processes[1]
     os.kill(victim.pid, signal.SIGKILL)
     victim.join(timeout=10)
-    with pytest.raises(EnvWorkerError) as error:
+    with pytest.raises(TrainingError) as error:
         killed.run()
     message = str(error.value)
     assert "\n" not in message and "killed by signal 9" in message and "resume from the last checkpoint" in message
@@ -124,8 +126,9 @@ def test_a_killed_env_worker_stops_with_one_line_and_the_rerun_resumes_to_the_sa
 
 def test_a_failing_worker_raises_its_error_and_every_worker_is_reaped():
     specs = {"train": [("reach-v3", 1), ("no-such-task-v3", 2)], "eval": [("reach-v3", 3), ("no-such-task-v3", 4)]}
-    with pytest.raises(EnvWorkerError, match="unknown task 'no-such-task-v3'"):
-        WorkerEnvs(specs, 50, 2)
+    with pytest.raises(TrainingError, match="unknown task 'no-such-task-v3'") as error:
+        AgentEnvs(specs, 50, 2)
+    assert "\n" not in str(error.value)
     assert multiprocessing.active_children() == []
 
 
@@ -139,3 +142,27 @@ def test_env_workers_auto_is_in_process_on_the_cpu_and_one_per_spare_core_on_a_g
     monkeypatch.setattr(vecenv, "usable_cores", lambda: 2)
     assert env_workers(0, 21, "cuda") == 1  # one spare core: a worker would only add a hop
     assert np.all([env_workers(w, 1, "cpu") == 1 for w in range(4)])
+
+
+def test_the_active_mask_and_partial_resets_reach_exactly_the_named_environments_in_workers_as_in_process():
+    """The evaluation's ``active`` mask and the trainer's resets of some agents, checked against each agent's own
+    environment made alone: an inactive environment is not stepped (its next step is its first after the reset),
+    a reset touches only the agents named (agent 2's second reset draws its second goal)."""
+    specs = {"train": [(t, 30 + i) for i, t in enumerate(TASKS)], "eval": [(t, 40 + i) for i, t in enumerate(TASKS)]}
+    a = np.random.default_rng(0).uniform(-1.0, 1.0, (2, 3, 4)).astype(np.float32)
+    alone = [make_env(task, seed, 50) for task, seed in specs["eval"]]
+    first = [env.reset()[0] for env in alone]
+    expected = {"s1_0": alone[0].step(a[0, 0])[0], "s1_2": alone[2].step(a[0, 2])[0], "r_2": alone[2].reset()[0],
+                "s2_1": alone[1].step(a[1, 1])[0], "s2_2": alone[2].step(a[1, 2])[0]}
+    for workers in (1, 2):
+        envs = AgentEnvs(specs, 50, workers)
+        try:
+            assert np.array_equal(envs.reset("eval", [0, 1, 2]), np.asarray(first, np.float32))
+            s1 = envs.step("eval", a[0], np.array([True, False, True]))
+            r = envs.reset("eval", [2])
+            s2 = envs.step("eval", a[1], np.array([False, True, True]))
+        finally:
+            envs.close()
+        got = {"s1_0": s1.obs[0], "s1_2": s1.obs[2], "r_2": r[0], "s2_1": s2.obs[1], "s2_2": s2.obs[2]}
+        assert [k for k in expected if not np.array_equal(np.float32(expected[k]), got[k])] == [], workers
+        assert s1.reward[1] == 0.0 and s2.reward[0] == 0.0 and s1.reward[0] != 0.0
