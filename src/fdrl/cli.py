@@ -13,6 +13,7 @@ from fdrl import study
 from fdrl.chunks import plan
 from fdrl.config import METHODS, PRETRAIN_METHODS, check_method, deviations, format_value, load_config, parse_override
 from fdrl.diagnose.files import summary_rows
+from fdrl.diagnose.study_tree import diagnose_study, is_study
 from fdrl.errors import ConfigError, DataError, FdrlError
 from fdrl.evaluation.study_report import PAPER_TABLE, write_study_readme
 from fdrl.execution import run_all, run_pretraining, run_training
@@ -387,18 +388,27 @@ def _diagnose(args: argparse.Namespace, console) -> int:
     """`fdrl diagnose`: write RUN_DIR/diagnose (or --out) and print its verdict summary."""
     from rich.table import Table
 
-    config, layout = open_run_dir(args.run_dir)
-    _set_threads(config.run.torch_threads)
-    with RichProgress(console) as progress:
-        diagnosis, paths = diagnose(config, layout, args.out, args.data_cache, progress)
-    table = Table(title=f"fdrl diagnose {layout.root}", title_justify="left")
+    if is_study(args.run_dir):  # a study's results tree or work directory: every pretrained arm, diagnose/<arm>/
+        with RichProgress(console) as progress:
+            done, waiting = diagnose_study(args.run_dir, args.out, args.data_cache, progress)
+        found = [(d.diagnosis, d.paths) for d in done]
+    else:
+        config, layout = open_run_dir(args.run_dir)
+        _set_threads(config.run.torch_threads)
+        with RichProgress(console) as progress:
+            found, waiting = [diagnose(config, layout, args.out, args.data_cache, progress)], []
+    table = Table(title=f"fdrl diagnose {args.run_dir}", title_justify="left")
     for column in ("method", "check", "unhealthy", "verdicts (count)"):
         table.add_column(column)
-    for r in summary_rows(diagnosis):
-        table.add_row(r["method"], r["check"], f"{r['unhealthy']} of {r['of']}", r["verdicts"])
+    for diagnosis, _ in found:
+        for r in summary_rows(diagnosis):
+            table.add_row(r["method"], r["check"], f"{r['unhealthy']} of {r['of']}", r["verdicts"])
     console.print(table)
-    console.print(f"{len(diagnosis.clients)} (method, seed, client) pairs in {diagnosis.seconds:.1f} s; written: "
-                  f"{paths['markdown']} (and CSVs beside it)", soft_wrap=True)
+    for diagnosis, paths in found:
+        console.print(f"{len(diagnosis.clients)} (method, seed, client) pairs in {diagnosis.seconds:.1f} s; written: "
+                      f"{paths['markdown']} (and CSVs beside it)", soft_wrap=True)
+    for arm, reason in waiting:
+        console.print(f"not diagnosed yet: {arm} ({reason})", soft_wrap=True)
     return 0
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 import re
 import time
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -53,16 +54,17 @@ class Diagnosis:
     data_seconds: float = 0.0
 
 
-def pretrained(layout: RunLayout) -> dict[tuple[str, int], list[str]]:
-    """Every (method, seed) whose encoders directory holds encoder files, with the tasks they serve."""
+def pretrained(layout: RunLayout, names: Sequence[str] = PRETRAIN_METHODS) -> dict[tuple[str, int], list[str]]:
+    """Every (name, seed) whose ``pretrain/<name>/seed<k>/encoders`` holds encoder files, with the tasks they serve;
+    ``names``: the directories to look in (the pretraining methods of a run directory, or a study's arms)."""
     found = {}
-    for method in PRETRAIN_METHODS:
-        for directory in layout.pretrain_method(method).glob("seed*"):
+    for name in names:
+        for directory in layout.pretrain_method(name).glob("seed*"):
             match = re.fullmatch(r"seed(\d+)", directory.name)
             tasks = sorted(p.stem for p in (directory / "encoders").glob("*.safetensors"))
             if match and tasks:
-                found[(method, int(match.group(1)))] = tasks
-    return dict(sorted(found.items(), key=lambda kv: (PRETRAIN_METHODS.index(kv[0][0]), kv[0][1])))
+                found[(name, int(match.group(1)))] = tasks
+    return dict(sorted(found.items(), key=lambda kv: (list(names).index(kv[0][0]), kv[0][1])))
 
 
 def _tensor(x: np.ndarray) -> torch.Tensor:
@@ -172,29 +174,34 @@ def _seed_row(config: Config, method: str, rounds: Rounds, differences: list[dic
                                           row["effective_clients_min"])]
 
 
-def _diagnose_seed(config: Config, layout: RunLayout, method: str, seed: int, tasks: list[str],
+def _diagnose_seed(config: Config, layout: RunLayout, name: str, method: str, seed: int, tasks: list[str],
                    splits: dict[str, Transitions], diagnosis: Diagnosis) -> None:
-    ctx = _seed_context(config, layout, method, seed)
-    pairs = {task: load_embeddings(layout, method, seed, task) for task in tasks}
+    """One (name, seed): ``name`` is the directory under pretrain/ (and the rows' method column), ``method`` the
+    pretraining method behind it (the verdicts of centralized and fedavg differ)."""
+    ctx = _seed_context(config, layout, name, seed)
+    pairs = {task: load_embeddings(layout, name, seed, task) for task in tasks}
     differences = metrics.encoder_differences([p.encoder_params for p in pairs.values()])
     for task, difference in zip(tasks, differences, strict=True):
         row, found = _client_row(config, ctx, task, pairs[task], splits[task])
-        diagnosis.clients.append({"method": method, "seed": seed, **row,
+        diagnosis.clients.append({"method": name, "seed": seed, **row,
                                   **{f"encoder_{k}": v for k, v in difference.items()}})
         for verdict in found:
-            _add(diagnosis, method, seed, task, verdict)
+            _add(diagnosis, name, seed, task, verdict)
     row, found = _seed_row(config, method, ctx.rounds, differences)
-    diagnosis.seeds.append({"method": method, "seed": seed, **row})
+    diagnosis.seeds.append({"method": name, "seed": seed, **row})
     for verdict in found:
-        _add(diagnosis, method, seed, "all", verdict)
+        _add(diagnosis, name, seed, "all", verdict)
 
 
-def diagnose(config: Config, layout: RunLayout, cache: Path | None = None,
-             progress: Progress = NULL_PROGRESS) -> Diagnosis:
+def diagnose(config: Config, layout: RunLayout, cache: Path | None = None, progress: Progress = NULL_PROGRESS,
+             names: Mapping[str, str] | None = None) -> Diagnosis:
     """Diagnose every pretrained (method, seed, client) of the run directory; a one-line ``DataError`` if it has
-    no exported encoders. Held-out data: ``fdrl.diagnose.loading.held_out`` (``cache`` for collected datasets)."""
+    no exported encoders. Held-out data: ``fdrl.diagnose.loading.held_out`` (``cache`` for collected datasets).
+    ``names``: directory under pretrain/ -> its method (default: each pretraining method under its own name; a
+    study's arm: ``{arm: method}``, its rows named after the arm)."""
     start = time.perf_counter()
-    found = pretrained(layout)
+    names = dict(names) if names is not None else {m: m for m in PRETRAIN_METHODS}
+    found = pretrained(layout, list(names))
     if not found:
         raise DataError(f"{layout.root} has no pretrained encoders (no pretrain/<method>/seed<k>/encoders/"
                         f"*.safetensors); run `fdrl pretrain --out {layout.root}` (or `fdrl run`) first")
@@ -204,8 +211,8 @@ def diagnose(config: Config, layout: RunLayout, cache: Path | None = None,
     splits, source = held_out(config, layout, tasks, cache, progress)
     diagnosis = Diagnosis(data_source=source, data_seconds=time.perf_counter() - start)
     progress.start("diagnose", len(found))
-    for (method, seed), method_tasks in found.items():
-        _diagnose_seed(config, layout, method, seed, method_tasks, splits, diagnosis)
+    for (name, seed), name_tasks in found.items():
+        _diagnose_seed(config, layout, name, names[name], seed, name_tasks, splits, diagnosis)
         progress.advance("diagnose")
     diagnosis.seconds = time.perf_counter() - start
     return diagnosis
