@@ -66,25 +66,72 @@ def _legend_columns(n: int) -> int:
     return 4 if n <= 8 else min(8, math.ceil(n / 8))
 
 
+ARM_PALETTE = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22",
+               "#17becf")
+"""tab10: the colours of a study's arms that are not named after a method."""
+
+
+def arm_colors(arms: list[str]) -> dict[str, str]:
+    """One colour per arm, the same in every figure of a study: an arm named after a method keeps the method's
+    colour (``METHOD_COLORS``); the others take tab10's colours in arm order, skipping those already taken."""
+    taken = {a: METHOD_COLORS[a] for a in arms if a in METHOD_COLORS}
+    free = iter([c for c in ARM_PALETTE if c not in taken.values()] + list(client_colors(20)))
+    return {a: taken[a] if a in taken else next(free) for a in arms}
+
+
+def curve_band(curves: Curves, ci_method: str = "t", bootstrap_samples: int = 2000
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What a Fig. 4 line shows: the mean success over seeds per checkpoint and its 95% CI (``metrics.mean_ci``:
+    ``t``, mean +- t_{0.975, n-1} s / sqrt(n), or ``bootstrap``); NaN bounds with one seed."""
+    return mean_ci(curves.success, ci_method, bootstrap_samples=bootstrap_samples)
+
+
+CURVE_COLUMNS = ("method", "task", "step", "seeds", "mean_success", "ci_low", "ci_high")
+
+
+def curve_rows(curves: dict[tuple[str, str], Curves], methods: list[str], tasks: list[str], ci_method: str = "t",
+               bootstrap_samples: int = 2000) -> list[dict]:
+    """The numbers behind ``learning_curves`` (``CURVE_COLUMNS``), one row per (method, task, checkpoint), the CI
+    unclipped (the figure clips its band to 0-100)."""
+    rows = []
+    for method in methods:
+        for task in tasks:
+            c = curves.get((method, task))
+            if c is None:
+                continue
+            mean, low, high = curve_band(c, ci_method, bootstrap_samples)
+            rows += [{"method": method, "task": task, "step": int(step), "seeds": len(c.seeds),
+                      "mean_success": float(m), "ci_low": float(lo), "ci_high": float(hi)}
+                     for step, m, lo, hi in zip(c.steps, mean, low, high, strict=True)]
+    return rows
+
+
 def learning_curves(curves: dict[tuple[str, str], Curves], methods: list[str], tasks: list[str],
-                    ci_method: str = "t", bootstrap_samples: int = 2000) -> Figure:
-    """Fig. 4 analogue: one panel per task, success (%) vs environment steps, seed mean and 95% CI band."""
+                    ci_method: str = "t", bootstrap_samples: int = 2000, labels: dict[str, str] | None = None,
+                    colors: dict[str, str] | None = None) -> Figure:
+    """Fig. 4 analogue: one panel per task, success (%) vs environment steps, seed mean and 95% CI band
+    (``curve_band``), one line per method (or study arm). ``labels``/``colors``: the legend's text and the line
+    colour per method (default ``tables.label`` and ``color``; a study passes its arms', with seed counts)."""
+    labels, colors = labels or {}, colors or {}
     shown = [t for t in tasks if any((m, t) in curves for m in methods)] or list(tasks)
     many = len(shown) > 16  # MT50-sized: small multiples, five to a row
     nrows, ncols = _grid(len(shown), 5 if many else 4)
     fig, axes = plt.subplots(nrows, ncols, figsize=((3.0, 2.4) if many else (3.6, 2.9)) * np.array([ncols, nrows]),
                              squeeze=False, sharey=True)
+    handles = {}
     for ax, (letter, task) in zip(axes.flat, ((panel_letter(i), t) for i, t in enumerate(shown)), strict=False):
         for method in methods:
             c = curves.get((method, task))
             if c is None:
                 continue
-            mean, low, high = mean_ci(c.success, ci_method, bootstrap_samples=bootstrap_samples)
+            mean, low, high = curve_band(c, ci_method, bootstrap_samples)
             ours = method == "fdrl"  # drawn on top: overlapping curves (e.g. all at 0%) must not hide it
-            ax.plot(c.steps, mean, color=color(method), lw=2.0 if ours else 1.4, zorder=4 if ours else 3,
-                    marker="o" if c.steps.size < 12 else None, ms=3, label=f"{label(method)} (n={len(c.seeds)})")
+            tint = colors.get(method, color(method))
+            handles.setdefault(method, ax.plot(
+                c.steps, mean, color=tint, lw=2.0 if ours else 1.4, zorder=4 if ours else 3,
+                marker="o" if c.steps.size < 12 else None, ms=3, label=f"{method} (n={len(c.seeds)})")[0])
             if np.all(np.isfinite(low)):
-                ax.fill_between(c.steps, np.clip(low, 0, 100), np.clip(high, 0, 100), color=color(method),
+                ax.fill_between(c.steps, np.clip(low, 0, 100), np.clip(high, 0, 100), color=tint,
                                 alpha=0.15, lw=0, zorder=1)
         ax.set_title(f"({letter}) {task}", fontsize=9)
         ax.set_ylim(-3, 103)
@@ -96,15 +143,49 @@ def learning_curves(curves: dict[tuple[str, str], Curves], methods: list[str], t
         ax.set_ylabel("success rate (%)", fontsize=8)
     for ax in list(axes.flat)[len(shown):]:
         ax.axis("off")
-    handles = {}
-    for ax in axes.flat:
-        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
-            handles.setdefault(lab.split(" (n=")[0], h)
     if handles:
-        fig.legend(handles.values(), handles.keys(), loc="lower center", ncol=len(handles), fontsize=8,
-                   frameon=False, bbox_to_anchor=(0.5, -0.02))
+        names = [labels.get(m, label(m)) for m in handles]
+        ncol = len(names) if len(names) <= 5 else 3  # a study's six arms with seed counts: two rows of three
+        fig.legend(list(handles.values()), names, loc="lower center", ncol=ncol, fontsize=8, frameon=False,
+                   bbox_to_anchor=(0.5, -0.02 - 0.05 * (math.ceil(len(names) / ncol) - 1)))
     fig.suptitle(f"Downstream TD3 success (mean over seeds, 95% CI: {ci_method})", fontsize=10)
     fig.tight_layout(rect=(0, 0.04, 1, 0.97))
+    return fig
+
+
+def aggregate_figure(iqm: dict, profiles: dict, labels: dict[str, str] | None = None,
+                     colors: dict[str, str] | None = None) -> Figure:
+    """rliable's two plots across tasks (Agarwal et al. 2021): left, each arm's IQM of its per-seed AUCs with the
+    stratified-bootstrap 95% CI (``metrics.Aggregate``); right, its performance profile, the fraction of (seed,
+    task) AUCs above each threshold with its band (``statistics.Profile``)."""
+    labels, colors = labels or {}, colors or {}
+    arms = list(iqm)
+    fig, (ax_i, ax_p) = plt.subplots(1, 2, figsize=(11, max(2.6, 0.45 * len(arms) + 1.4)),
+                                     gridspec_kw={"width_ratios": [2, 3]})
+    for y, arm in enumerate(arms):
+        a = iqm[arm]
+        tint = colors.get(arm, color(arm))
+        ax_i.plot([a.iqm_low, a.iqm_high], [y, y], color=tint, lw=6, alpha=0.45, solid_capstyle="butt")
+        ax_i.plot([a.iqm], [y], marker="|", ms=14, mew=2, color="k")
+        p = profiles.get(arm)
+        if p is not None:
+            ax_p.plot(p.taus, p.fraction, color=tint, lw=1.6, label=labels.get(arm, arm))
+            ax_p.fill_between(p.taus, p.low, p.high, color=tint, alpha=0.15, lw=0)
+    ax_i.set_yticks(range(len(arms)), [labels.get(a, a) for a in arms], fontsize=7)
+    ax_i.invert_yaxis()
+    ax_i.set_xlim(-2, 102)
+    ax_i.set_xlabel("IQM of per-seed AUC (% success), 95% CI", fontsize=8)
+    ax_i.grid(axis="x", alpha=0.3)
+    ax_p.set_xlim(0, 100)
+    ax_p.set_ylim(-0.02, 1.02)
+    ax_p.set_xlabel("per-seed AUC threshold τ (% success)", fontsize=8)
+    ax_p.set_ylabel("fraction of (seed, task) runs with AUC > τ", fontsize=8)
+    ax_p.grid(alpha=0.3)
+    if arms:
+        ax_p.legend(fontsize=7, loc="best", framealpha=0.85)
+    for ax in (ax_i, ax_p):
+        ax.tick_params(labelsize=7)
+    fig.tight_layout()
     return fig
 
 

@@ -20,7 +20,7 @@ from pathlib import Path
 
 from fdrl.chunks import chunk_config_path, plan, protocol_differences
 from fdrl.config import PRETRAIN_METHODS, Config, deviations, downstream_tasks, load_config
-from fdrl.evaluation import plots, study_questions, tables
+from fdrl.evaluation import study_questions, study_sections, tables
 from fdrl.evaluation.paper import (
     CELL_NOTE,
     HEADER,
@@ -30,8 +30,7 @@ from fdrl.evaluation.paper import (
     read_paper_table,
     tolerance_text,
 )
-from fdrl.evaluation.report import WEIGHT_METHODS
-from fdrl.evaluation.results import load_curves, load_final_fit, load_rounds
+from fdrl.evaluation.results import load_curves, load_final_fit
 from fdrl.io import read_json, write_text
 from fdrl.layout import open_run_dir, pretrain_seeds
 from fdrl.study_arms import STUDY_FILE, Study, arm_config, read_study, study_sha256
@@ -97,7 +96,8 @@ def study_readme(results: Path, paper_table: Path = PAPER_TABLE) -> str:
     manifests = {c.id: read_json(p) for c in chunks if (p := root / "chunks" / f"{c.id}.json").is_file()}
     tasks, rcfg = downstream_tasks(config), config.report
     methods = [a.name for a in study.arms]  # (without arms: run.methods)
-    curves = load_curves(layout, methods, tasks)
+    curves = study_sections.committed_curves(load_curves(layout, methods, tasks),
+                                             study_sections.committed_train_seeds(study, root))
     rows = tables.stability_table(curves, methods, tasks, rcfg, seed=config.run.seed)
     paper = _paper_rows(study, read_paper_table(paper_table))
     comparison_body, differences = comparison(methods, tasks, rows, paper)
@@ -155,31 +155,13 @@ def study_readme(results: Path, paper_table: Path = PAPER_TABLE) -> str:
                                       "Finished (UTC)"], chunk_body)), ""]
 
     figures = root / "figures"
-    lines += ["## Fig. 4 analogue: learning curves", ""]
-    if curves:
-        plots.save_png(plots.learning_curves(curves, methods, tasks, rcfg.ci_method, rcfg.bootstrap_samples),
-                       figures / "learning_curves.png")
-        lines += ["![Learning curves](figures/learning_curves.png)", "",
-                  f"*Success rate vs environment steps: seed mean, shaded 95% CI ({rcfg.ci_method}); "
-                  f"{len(curves)} (method, task) curves.*", ""]
-    else:
-        lines += ["No train chunk committed yet.", ""]
+    names = None if study.has_arms else {m: tables.label(m) for m in methods}
+    lines += study_sections.fig4_lines(curves, methods, tasks, config, figures, names)
+    lines += study_sections.aggregate_lines(curves, methods, tasks, config, figures, names)
+    lines += study_sections.fig5_lines(study, layout, manifests, figures)
+    lines += study_sections.health_lines(study, root, manifests)
 
-    lines += ["## Fig. 5 analogue: aggregation weights", ""]
     seeds = pretrain_seeds(config)
-    weighted = [a.name for m in WEIGHT_METHODS for a in study.arms if a.method == m]
-    every_seed = [load_rounds(layout, m, k) for m in weighted for k in seeds]
-    every_seed = [r for r in every_seed if r.weights is not None]
-    rounds = [r for r in every_seed if r.seed == seeds[0]]
-    if rounds:
-        plots.save_png(plots.weight_heatmap(rounds), figures / "aggregation_weights.png")
-        lines += [tables.markdown_table(tables.weights_cells(tables.weights_table(every_seed))), "",
-                  "![Aggregation weights](figures/aggregation_weights.png)", "",
-                  "*Aggregation weights per round (pretraining seed 0), clients sorted by mean weight; right: "
-                  "effective clients 1/Σw² and the spread of sim_i.*", ""]
-    else:
-        lines += ["No pretraining of " + " or ".join(WEIGHT_METHODS) + " committed yet.", ""]
-
     lines += ["## Representation diagnostics: F_phi against the trivial predictor", ""]
     fits = [f for m in pretrained for k in seeds if (f := load_final_fit(layout, m, k))]
     if fits:
@@ -239,13 +221,7 @@ def _question_lines(study: Study, curves: dict, tasks: list[str]) -> list[str]:
              "`fdrl.evaluation.study_questions` states the rule.", ""]
     if study.power:
         lines += [f"Power (fixed before the run): {study.power}", ""]
-    header, rows = study_questions.aggregate_rows(curves, [a.name for a in study.arms], tasks,
-                                                  rcfg.bootstrap_samples, seed)
-    if rows:
-        lines += ["### Every arm across tasks", "",
-                  "rliable's IQM of the per-seed AUCs over seeds and tasks (stratified bootstrap 95% CI) and the "
-                  "performance profile (the fraction of (seed, task) AUCs above each threshold); only tasks that "
-                  "every arm has enter.", "", tables.markdown_table((header, rows)), ""]
+    lines += ["Every arm across tasks: the section \"Across tasks: IQM and performance profile\" below.", ""]
     for question in study.questions:
         answers = study_questions.question_answers(study, question, curves, tasks, rcfg.stability_window,
                                                    rcfg.std_ddof, rcfg.bootstrap_samples, seed)
