@@ -208,9 +208,12 @@ def fig5_lines(study: Study, layout: RunLayout, manifests: dict[str, dict], figu
 
 
 def health_directory(root: Path, arm: str, has_arms: bool) -> Path:
-    """Where ``fdrl diagnose`` wrote an arm's files: ``diagnose/<arm>/`` (``fdrl.diagnose.study_tree``), or the
-    run-directory ``diagnose/`` of a study without arms (every method in one)."""
-    return root / "diagnose" / arm if has_arms else root / "diagnose"
+    """Where ``fdrl diagnose`` wrote an arm's files: ``diagnose/<arm>/`` (``fdrl.diagnose.study_tree``); in a study
+    without arms (every method in one) the run-directory ``diagnose/``, else the tree's root (where
+    ``fdrl diagnose results/table2 --out results/table2`` put them)."""
+    if has_arms:
+        return root / "diagnose" / arm
+    return root / "diagnose" if (root / "diagnose" / "diagnose.csv").is_file() else root
 
 
 def read_health(root: Path, arm: str, has_arms: bool) -> tuple[list[dict], list[dict]] | None:
@@ -268,7 +271,8 @@ def health_lines(study: Study, root: Path, manifests: dict[str, dict]) -> list[s
     if not pretrained:
         return lines + ["No arm pretrains a representation.", ""]
     found = {arm: rows for arm in pretrained if (rows := read_health(root, arm, study.has_arms)) is not None}
-    where = "`diagnose/<arm>/`" if study.has_arms else "`diagnose/`"
+    writes = "`diagnose/<arm>/`" if study.has_arms else "`diagnose/`"
+    where = "this directory" if not study.has_arms and health_directory(root, "", False) == root else writes
     if found:
         lines += [f"Held out, per (seed, client) of each pretrained arm, read from {where} (`diagnose.md` there: every "
                   "number, per client and seed, and the thresholds' reasons). Scale within 0.5-2x and F_phi beats the "
@@ -284,7 +288,7 @@ def health_lines(study: Study, root: Path, manifests: dict[str, dict]) -> list[s
     waiting = [a for a in pretrained if a not in found and a not in committed]
     if committed:
         lines += ["Not diagnosed yet, pretraining committed: " + ", ".join(f"`{a}`" for a in committed)
-                  + " (`fdrl diagnose <this directory>` writes " + where + ").", ""]
+                  + " (`fdrl diagnose <this directory>` writes " + writes + ").", ""]
     if waiting:
         lines += ["Not diagnosed yet, pretraining not committed: " + ", ".join(f"`{a}`" for a in waiting) + ".", ""]
     free = [a.name for a in study.arms if a.method not in PRETRAIN_METHODS]
