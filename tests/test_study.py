@@ -361,7 +361,7 @@ def test_an_arms_study_runs_exports_under_the_arm_names_and_answers_its_question
     assert "### Does more exploration noise matter?" in readme and "| reach-v3 | `raw-noisy` / `raw-paper` | 2 / 2 |" \
         in readme
     assert "cannot answer at 0.05 (smallest reachable p 0.33)" in readme  # 2 + 2 seeds: 6 splits
-    assert "### Every arm across tasks" in readme and "| `fedavg-mix` | 2 x 1 |" in readme
+    assert "## Across tasks: IQM and performance profile" in readme and "| `fedavg-mix` | 2 x 1 |" in readme
     assert "### Arm `raw-paper` (raw, preset paper)" in readme and "Power (fixed before the run): none" in readme
     assert study_readme(results) == readme  # the same files give the same bytes
     # the same study continues (nothing left); another study file is refused on this tree
