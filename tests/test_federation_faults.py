@@ -248,73 +248,74 @@ def _is_worker(pid: int) -> bool:
     return b"spawn_main" in cmdline
 
 
-def test_a_round_past_its_deadline_excludes_the_group_and_restarts_it():
+def two_groups(small_datasets, tmp_path, workers: int = 2):
+    """The embedded engine's client groups of both clients: one worker process each (one stack here for 1)."""
+    from fdrl.federation.inprocess import _Groups, fresh_states
+
+    config = load_config("smoke", [f"run.tasks={','.join(TASKS)}", "run.torch_threads=1",
+                                   f"federation.embedded_workers={workers}"])
+    layout = RunLayout(run_dir(small_datasets, tmp_path / "run"))
+    members = [Member(0, t) for t in TASKS]
+    return _Groups(config, layout, "fdrl", members, "cpu", fresh_states(config, members, "cpu"))
+
+
+def test_a_round_past_its_deadline_excludes_the_group_and_restarts_it(small_datasets, tmp_path):
     """The timeout logic without wall-clock races: a finished round counts even past its deadline; a pending one
-    (deadline passed) is a timeout; each restarts from ``before``."""
+    (deadline passed) is a timeout; the group restarts from ``before``."""
     from concurrent.futures import Future
 
-    from fdrl.federation.inprocess import _group_result
-
-    member = Member(0, TASKS[0])
-    before = {member: {"w": np.zeros(2)}}
-
-    class Group:
-        members = [member]
-        restarts: list = []
-
-        def restart(self, states) -> None:
-            self.restarts.append(states)
-
-    done: Future = Future()
-    done.set_result(({member: "reply"}, {}, {member: {"w": np.ones(2)}}))
-    past = time.monotonic() - 1.0
-    assert _group_result(Group(), done, past, before, 4.0) == done.result() and Group.restarts == []
-    replies, failures, states = _group_result(Group(), Future(), past, before, 4.0)
-    assert (replies, failures, states) == ({}, {member: "no reply within federation.client_timeout_s=4 s"}, before)
-    assert Group.restarts == [before]
+    groups = two_groups(small_datasets, tmp_path, workers=1)
+    try:
+        (member, _), (pool, _) = groups.members, groups.pools[0]
+        done: Future = Future()
+        done.set_result(({member: "reply"}, {}, {member: {"w": np.ones(2)}}))
+        past = time.monotonic() - 1.0
+        assert groups._result(0, done, past, 4.0) == done.result() and groups.pools[0][0] is pool
+        replies, failures, states = groups._result(0, Future(), past, 4.0)
+        assert (replies, failures) == ({}, dict.fromkeys(groups.members, "no reply within "
+                                                                          "federation.client_timeout_s=4 s"))
+        assert states == groups.before and groups.pools[0][0] is not pool  # restarted from the states before
+    finally:
+        groups.close()
 
 
 @pytest.mark.slow
 def test_a_worker_found_dead_at_submit_time_excludes_its_clients_and_restarts(small_datasets, tmp_path):
-    """A real worker group whose pool noticed its worker's death before the round: the round's future holds the
-    BrokenProcessPool, the client is left out as dead and the group restarts from ``before`` with a fresh worker."""
+    """A real worker whose pool noticed its death before the round: the round's future holds the
+    BrokenProcessPool, its client is left out as dead and its group restarts from ``before`` with a fresh worker."""
     from concurrent.futures.process import BrokenProcessPool
 
-    from fdrl.federation.inprocess import WorkerGroup, _group_result, fresh_states
-
-    config = load_config("smoke", [f"run.tasks={','.join(TASKS)}", "run.torch_threads=1"])
-    layout = RunLayout(run_dir(small_datasets, tmp_path / "run"))
-    member = Member(0, TASKS[0])
-    group = WorkerGroup(config, layout, "fdrl", [member], "cpu", None)
+    groups = two_groups(small_datasets, tmp_path)
     try:
-        group.ready.result()  # started, its data loaded
-        (dead,) = group.executor._processes
-        group.executor.kill()
+        (pool, ready), _ = groups.pools
+        ready.result()  # started, its data loaded
+        (dead,) = pool.processes()
+        pool.kill()
         with pytest.raises(BrokenProcessPool):  # the pool has noticed (a future of it fails: no clock involved)
-            group.executor.submit(os.getpid).result()
-        before = fresh_states(config, [member], "cpu")
-        replies, failures, states = _group_result(group, group.submit_round({}, 2), time.monotonic() + 60, before,
-                                                  4.0)
-        assert (replies, failures, states) == ({}, {member: "its worker process died"}, before)
-        assert group.compiled in (True, False)  # a fresh worker started
-        (fresh,) = group.executor._processes
-        assert fresh != dead and not alive(dead)
+            pool.submit(getattr, "compiled").result()
+        member = Member(0, TASKS[0])
+        replies, failures, states = groups._result(0, groups._submit(0, {}, 2), time.monotonic() + 60, 4.0)
+        assert (replies, failures, states) == ({}, {member: "its worker process died"}, {member: groups.before[member]})
+        fresh, ready = groups.pools[0]
+        assert ready.result() in (True, False)  # a fresh worker started
+        assert fresh.processes()[0].pid != dead.pid and not alive(dead.pid)
     finally:
-        group.close()
+        groups.close()
 
 
-def record_worker_groups(monkeypatch) -> list:
-    """Every ``WorkerGroup`` the embedded engine makes, in order."""
+def record_worker_pools(monkeypatch) -> list:
+    """Every ``WorkerPool`` the embedded engine makes, in order, each with ``members`` (its client group's)."""
     from fdrl.federation import inprocess
 
-    made: list[inprocess.WorkerGroup] = []
-    real_init = inprocess.WorkerGroup.__init__
+    made: list = []
 
-    def record(self, *args, **kwargs):
-        real_init(self, *args, **kwargs)
-        made.append(self)
+    class Recorded(inprocess.WorkerPool):
+        def __init__(self, workers, threads, make, args) -> None:
+            super().__init__(workers, threads, make, args)
+            self.members = args[3]
+            made.append(self)
 
-    monkeypatch.setattr(inprocess.WorkerGroup, "__init__", record)
+    monkeypatch.setattr(inprocess, "WorkerPool", Recorded)
     return made
 
 
@@ -333,7 +334,8 @@ class AfterFirstRound:
 
     def advance(self, name, n=1) -> None:
         if n and not self.pids:
-            pid, = self.made[0].executor._processes
+            (process,) = self.made[0].processes()
+            pid = process.pid
             self.act(pid)
             self.pids.append(pid)
 
@@ -349,16 +351,16 @@ def test_a_stuck_embedded_worker_is_left_out_of_the_round_and_restarted(monkeypa
     from fdrl.federation import inprocess
     from fdrl.pipeline import prepare_run_dir
 
-    progress = AfterFirstRound(record_worker_groups(monkeypatch), lambda pid: os.kill(pid, signal.SIGSTOP))
+    progress = AfterFirstRound(record_worker_pools(monkeypatch), lambda pid: os.kill(pid, signal.SIGSTOP))
     stopped = progress.pids
-    real_result = inprocess._group_result
+    real_result = inprocess._Groups._result
 
-    def patient(group, future, deadline, before, timeout_s):
-        if set(group.executor._processes) != set(stopped):  # a healthy worker: its reply, however late
+    def patient(self, i, future, deadline, timeout_s):
+        if {p.pid for p in self.pools[i][0].processes()} != set(stopped):  # a healthy worker: its reply, however late
             future.exception()
-        return real_result(group, future, deadline, before, timeout_s)
+        return real_result(self, i, future, deadline, timeout_s)
 
-    monkeypatch.setattr(inprocess, "_group_result", patient)
+    monkeypatch.setattr(inprocess._Groups, "_result", patient)
     config = load_config("smoke", [f"run.tasks={','.join(TASKS)}", "run.torch_threads=1", "federation.rounds=3",
                                    "representation.local_epochs=2", "federation.embedded_workers=2",
                                    "federation.client_timeout_s=2"])
@@ -387,15 +389,7 @@ def test_a_sigkilled_embedded_worker_is_left_out_of_one_round_and_restarted(monk
     from fdrl.federation import inprocess
     from fdrl.pipeline import prepare_run_dir
 
-    made = record_worker_groups(monkeypatch)
-    restarted: list[list[str]] = []
-    real_restart = inprocess.WorkerGroup.restart
-
-    def restart(self, states):
-        restarted.append([m.client for m in self.members])
-        real_restart(self, states)
-
-    monkeypatch.setattr(inprocess.WorkerGroup, "restart", restart)
+    made = record_worker_pools(monkeypatch)
 
     def kill(pid: int) -> None:
         os.kill(pid, signal.SIGKILL)
@@ -411,9 +405,9 @@ def test_a_sigkilled_embedded_worker_is_left_out_of_one_round_and_restarted(monk
                                    "federation.embedded_workers=2"])
     layout = prepare_run_dir(config, run_dir(small_datasets, tmp_path / "run"))
     inprocess.run_embedded(config, layout, "fdrl", "cpu", progress)
-    assert len(made) == 2 and [m.client for m in made[0].members] == [TASKS[0]] and killed
+    assert [[m.client for m in pool.members] for pool in made] == [[TASKS[0]], [TASKS[1]], [TASKS[0]]] and killed
     logs = [read_json(layout.rounds("fdrl") / f"round_{r:04d}.json") for r in (1, 2, 3)]
     assert [log["participants"] for log in logs] == [TASKS, [TASKS[1]], TASKS]
     assert logs[1]["excluded"] == {TASKS[0]: "failed: its worker process died"}
     assert all(layout.encoder("fdrl", t).is_file() for t in TASKS)
-    assert restarted == [[TASKS[0]]] and not alive(killed[0])  # a fresh worker served its client in round 3
+    assert not alive(killed[0])  # a fresh worker (the third pool) served its client in round 3

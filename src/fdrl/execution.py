@@ -1,7 +1,7 @@
 """Who runs the pipeline's stages (``fdrl.pipeline``): this machine or Ray, as ``run.executor`` says.
 
 ``local``: the stages in this process, the train stages of several methods at once in worker processes where
-``rl.parallel_methods`` allows (``fdrl.rl.parallel``); ``ray``: each method's pretraining and each method's training
+``rl.parallel_methods`` allows (``train_methods``); ``ray``: each method's pretraining and each method's training
 as one Ray task (``fdrl.ray_executor``). Results are identical for either. The CLI and the study runner call these
 functions; they never print.
 """
@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import FIRST_EXCEPTION, wait
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -22,7 +23,7 @@ from fdrl.pipeline import collect, diagnose, diagnose_is_current, pretrain_stage
 from fdrl.preflight import datasets_collected, validate_run
 from fdrl.progress import NULL_PROGRESS, Progress
 from fdrl.ray_executor import ray_session, run_stages
-from fdrl.rl.parallel import train_methods
+from fdrl.workers import WorkerPool, timed_stage, usable_cores
 
 
 def run_pretraining(config: Config, layout: RunLayout, method: str, progress: Progress = NULL_PROGRESS) -> bool:
@@ -37,7 +38,7 @@ def run_pretraining(config: Config, layout: RunLayout, method: str, progress: Pr
 def run_training(config: Config, layout: RunLayout, methods: Sequence[str],
                  progress: Progress = NULL_PROGRESS) -> list[tuple[str, bool, float]]:
     """Downstream TD3 for every (task, seed) of every method of ``methods``: as Ray tasks (``run.executor =
-    ray``), else several at once where ``rl.parallel_methods`` allows (``fdrl.rl.parallel``); ``(method, did work,
+    ray``), else several at once where ``rl.parallel_methods`` allows (``train_methods``); ``(method, did work,
     wall seconds)`` per method, in order (did work: False if already complete)."""
     for method in methods:
         check_method(method, METHODS, "training")
@@ -45,6 +46,30 @@ def run_training(config: Config, layout: RunLayout, methods: Sequence[str],
         done = {stage: (did, seconds) for stage, did, seconds in _on_ray(config, layout, [], methods, progress)}
         return [(m, *done[f"train/{m}"]) for m in methods]
     return train_methods(train_stage, config, layout, methods, str(resolve_device(config.run.device)), progress)
+
+
+def train_methods(train: Callable[..., bool], config: Config, layout: RunLayout, methods: Sequence[str],
+                  device: str, progress: Progress) -> list[tuple[str, bool, float]]:
+    """``train`` (``pipeline.train_stage``) for every method, one method per worker process (``rl.parallel_methods``;
+    0 = auto: one per usable core, at most one per method, on the CPU; 1: one after another in this process).
+
+    Each method is its own batched trainer with its own checkpoint, seeds and files, so side by side changes no
+    result. Returns ``(method, did work, wall seconds)`` in order. The first failing method's error is raised at
+    once: the other workers are killed, methods not yet started cancelled (a rerun resumes each from its own last
+    checkpoint, written atomically).
+    """
+    wanted = config.rl.parallel_methods or (usable_cores() if device.startswith("cpu") else 1)
+    workers = max(1, min(wanted, len(methods)))
+    with WorkerPool(0 if workers == 1 else workers, config.run.torch_threads or 1, progress=progress) as pool:
+        futures = [pool.submit(timed_stage, train, config, layout, m) for m in methods]
+        done, _ = wait(futures, return_when=FIRST_EXCEPTION)
+        failed = [f for f in futures if f in done and f.exception() is not None]
+        if failed:
+            for future in futures:
+                future.cancel()
+            pool.kill()
+            raise failed[0].exception()
+        return [(m, *f.result()) for m, f in zip(methods, futures, strict=True)]
 
 
 def _on_ray(config: Config, layout: RunLayout, pretrain: Sequence[str], train: Sequence[str],

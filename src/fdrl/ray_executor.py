@@ -13,8 +13,9 @@ the stage's last checkpoint in the run directory (or the storage); an error the 
 would repeat) and stops the run with its one-line message. Results equal the local executor's byte for byte: each
 task is the same deterministic stage on the same files.
 
-Progress calls of the tasks reach the caller's ``Progress`` through a Ray queue (``fdrl.rl.parallel.run_reporting``),
-and so do their TensorBoard scalars where the caller mirrors them (``--track``: W&B).
+Progress calls of the tasks reach the caller's ``Progress`` through a Ray queue (``fdrl.workers.reporting`` and
+``Relay``, as for local worker processes), and so do their TensorBoard scalars where the caller mirrors them
+(``--track``: W&B).
 """
 
 from __future__ import annotations
@@ -23,24 +24,22 @@ import logging
 import os
 import socket
 import tempfile
-import threading
 import uuid
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
-from pathlib import Path
 from typing import Any
 
 from fdrl import live
 from fdrl.config import Config
 from fdrl.errors import ConfigError, FdrlError, TrainingError
-from fdrl.io import write_text
 from fdrl.layout import RunLayout
 from fdrl.pipeline import pretrain_stage, train_stage
 from fdrl.progress import NULL_PROGRESS, Progress
-from fdrl.rl.parallel import TrainStage as StageFn
-from fdrl.rl.parallel import relay_events, run_reporting
 from fdrl.storage import ScratchStage, Storage, open_storage, pull_run, pull_stage, push
-from fdrl.workers import usable_cores
+from fdrl.workers import Relay, reporting, timed_stage, usable_cores
+
+StageFn = Callable[[Config, RunLayout, str, Progress], bool]
+"""``pipeline.pretrain_stage`` or ``train_stage`` (or a test's wrapper of one): one method's stage."""
 
 RAY_MISSING = "run.executor = ray needs Ray: pip install 'fdrl[ray]' (or use --executor local)"
 
@@ -119,14 +118,13 @@ def _ray_environment() -> Iterator[None]:
     simulation engine sets it, which also silences Ray's FutureWarning; unless the user set it. Each task requests
     the GPU it uses (``task_resources``), and a ``run.device = cpu`` task does not touch one."""
     key = "RAY_ACCEL_ENV_VAR_OVERRIDE_ON_ZERO"
-    if key in os.environ:
-        yield
-        return
-    os.environ[key] = "0"
+    ours = key not in os.environ
+    os.environ.setdefault(key, "0")
     try:
         yield
     finally:
-        os.environ.pop(key, None)
+        if ours:
+            os.environ.pop(key, None)
 
 
 def task_resources(config: Config) -> dict[str, float]:
@@ -143,58 +141,28 @@ def task_resources(config: Config) -> dict[str, float]:
     return {"num_cpus": max(1, min(max(1, config.run.torch_threads), most_cpus)), "num_gpus": 1 if wants_gpu else 0}
 
 
-def _on_every_node(fn, *args) -> list[tuple[dict, Any]]:
-    """``(node, fn(*args))`` for every live Ray node with CPUs: a tiny task pinned to each."""
+def check_nodes_read(store: Storage, problem: str, fix: str) -> None:
+    """A one-line ``ConfigError`` (``Ray node ADDRESS {problem} (why); {fix}``) if a Ray node with CPUs cannot read
+    ``store``: a tiny task pinned to each such node reads a token file this process writes there (and removes)."""
     ray = _import_ray()
     from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
 
-    nodes = [n for n in ray.nodes() if n["Alive"] and n["Resources"].get("CPU", 0) > 0]
-    probe = ray.remote(num_cpus=0, max_retries=0)(fn)
-    refs = [probe.options(scheduling_strategy=NodeAffinitySchedulingStrategy(n["NodeID"], soft=False)).remote(*args)
-            for n in nodes]
-    return list(zip(nodes, ray.get(refs), strict=True))
-
-
-def check_shared_run_dir(layout: RunLayout) -> None:
-    """A one-line ``ConfigError`` if a Ray node with CPUs does not see this run directory at the same path: a tiny
-    task on every such node reads a token file that this process writes there (and removes afterwards)."""
-    token = uuid.uuid4().hex
-    probe_file = layout.root / f".ray-probe-{token}"
-    layout.root.mkdir(parents=True, exist_ok=True)
-    write_text(probe_file, token)
-    try:
-        seen = _on_every_node(_reads, str(probe_file))
-    finally:
-        probe_file.unlink()
-    for node, text in seen:
-        if text != token:
-            raise ConfigError(f"Ray node {node['NodeManagerAddress']} does not see the run directory {layout.root}; "
-                              f"put it on a filesystem every node mounts at the same path, or give --storage URI "
-                              f"(s3://bucket/prefix; run.storage)")
-
-
-def check_storage_on_nodes(store: Storage) -> None:
-    """A one-line ``ConfigError`` if a Ray node with CPUs cannot read ``run.storage`` (no credentials there, or a
-    ``file://`` path that is not the same disk): a tiny task on every such node reads a token this process writes."""
     token = uuid.uuid4().hex
     rel = f".ray-probe-{token}"
     store.put_text(rel, token)
     try:
-        seen = _on_every_node(_reads_storage, store.uri, rel)
+        nodes = [n for n in ray.nodes() if n["Alive"] and n["Resources"].get("CPU", 0) > 0]
+        probe = ray.remote(num_cpus=0, max_retries=0)(_reads)
+        seen = ray.get([probe.options(scheduling_strategy=NodeAffinitySchedulingStrategy(n["NodeID"], soft=False))
+                        .remote(store.uri, rel) for n in nodes])
     finally:
         store.delete(rel)
-    for node, text in seen:
+    for node, text in zip(nodes, seen, strict=True):
         if text != token:
-            raise ConfigError(f"Ray node {node['NodeManagerAddress']} cannot read run.storage {store.uri} ({text}); "
-                              f"set the storage's credentials on every node, or use a storage every node reaches "
-                              f"(a file:// path only where every node mounts it), then fix --storage")
+            raise ConfigError(f"Ray node {node['NodeManagerAddress']} {problem} ({text}); {fix}")
 
 
-def _reads(path: str) -> str | None:
-    return Path(path).read_text() if Path(path).is_file() else None
-
-
-def _reads_storage(uri: str, rel: str) -> str:
+def _reads(uri: str, rel: str) -> str:
     """The token file ``rel`` of the storage ``uri`` as this node reads it, else why not."""
     try:
         return Storage(uri).read_text(rel)
@@ -212,7 +180,8 @@ def _stage_task(stage: StageFn, config: Config, layout: RunLayout, method: str, 
     import torch
 
     torch.set_num_threads(threads)
-    return run_reporting(stage, config, layout, method, events, mirror)
+    with reporting(events, mirror) as progress:
+        return timed_stage(progress, stage, config, layout, method)
 
 
 def run_stages(config: Config, layout: RunLayout, pretrain: Sequence[str], train: Sequence[str],
@@ -241,18 +210,22 @@ def run_stages(config: Config, layout: RunLayout, pretrain: Sequence[str], train
     several_nodes = config.run.address or sum(node["Alive"] for node in ray.nodes()) > 1  # (a local Ray: here)
     if store is not None:  # the tasks work in scratch copies of the storage's run directory (fdrl.storage)
         if several_nodes:
-            check_storage_on_nodes(store)
+            check_nodes_read(store, f"cannot read run.storage {store.uri}", "set the storage's credentials on every "
+                             "node, or use a storage every node reaches (a file:// path only where every node mounts "
+                             "it), then fix --storage")
         push(layout, store)
         token = uuid.uuid4().hex[:12]
         stages = {kind: ScratchStage(stage, kind, store.uri, token) for kind, stage in stages.items()}
     elif several_nodes:
-        check_shared_run_dir(layout)
+        layout.root.mkdir(parents=True, exist_ok=True)
+        check_nodes_read(Storage(str(layout.root)), f"does not see the run directory {layout.root}", "put it on a "
+                         "filesystem every node mounts at the same path, or give --storage URI (s3://bucket/prefix; "
+                         "run.storage)")
     resources = task_resources(config)
     threads = config.run.torch_threads or int(resources["num_cpus"])
     mirror = live.mirrored()  # (--track: the tasks relay their TensorBoard scalars to this process's W&B run)
     events = Queue(actor_options={"num_cpus": 0})
-    relay = threading.Thread(target=relay_events, args=(events, progress), daemon=True, name="fdrl-ray-progress-relay")
-    relay.start()
+    relay = Relay(events, progress)
 
     task = ray.remote(max_retries=config.run.task_retries, retry_exceptions=False, **resources)(_stage_task)
 
@@ -281,10 +254,7 @@ def run_stages(config: Config, layout: RunLayout, pretrain: Sequence[str], train
             ray.cancel(ref, force=True)
         if store is not None:  # also what failed or stopped tasks checkpointed, for a rerun with either executor
             pull_run(layout, store, names.values())
-        events.put(None)
-        # every task returned after its last put: wait for the relay to replay them all; after a failure a
-        # worker may have died mid-put, so do not wait long
-        relay.join(timeout=None if clean else 5)
+        relay.stop(clean)  # (every task returned after its last put)
         events.shutdown()
 
 

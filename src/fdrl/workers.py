@@ -1,5 +1,6 @@
-"""Worker processes: how many cores this process may use, and worker pools that die with their parent; what a
-stage costs (CPU time of a process and its finished workers) and where it ran."""
+"""Worker processes of this machine: the cores this process may use, one pool of spawned workers that die with their
+parent (the embedded engine's client groups and the train stages of several methods), the relay of their progress
+calls (the Ray executor's tasks use it too), and what a stage costs (CPU time) and where it ran."""
 
 from __future__ import annotations
 
@@ -7,14 +8,22 @@ import ctypes
 import multiprocessing
 import os
 import platform
+import queue
 import resource
 import signal
 import sys
 import threading
 import time
-from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ProcessPoolExecutor
+from contextlib import contextmanager, suppress
 from pathlib import Path
+from typing import Any
+
+import torch
+
+from fdrl import live
+from fdrl.progress import NULL_PROGRESS, Progress
 
 
 def usable_cores() -> int:
@@ -31,13 +40,9 @@ def cpu_seconds() -> float:
 def machine() -> dict:
     """Where this process runs: cores (all, and usable by it), CPU model, platform."""
     model = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    with suppress(OSError, StopIteration):
+        model = next(line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                     if line.startswith("model name"))
     return {"cpu_count": os.cpu_count(), "usable_cores": usable_cores(), "cpu": model,
             "platform": platform.platform(), "python": platform.python_version()}
 
@@ -70,32 +75,161 @@ def _poll_parent(parent: int, poll_s: float) -> None:
     os._exit(1)
 
 
-class WorkerPool(ProcessPoolExecutor):
-    """A ``ProcessPoolExecutor`` of spawned workers that die with this process and that ``kill`` can SIGKILL.
+class QueueProgress:
+    """A ``Progress`` in a worker: forwards every call to the main process, advances batched per 0.2 s."""
 
-    Each worker arms ``watch_parent`` and reports its pid (through a queue) before ``initializer`` runs;
-    ``kill`` SIGKILLs this process's live children (``multiprocessing.active_children``) among those pids,
-    so a pid reused by an unrelated process after a worker exited is never signalled.
+    def __init__(self, events) -> None:
+        self.events, self.pending, self.last = events, {}, time.monotonic()
+
+    def start(self, name: str, total: int | None) -> None:
+        self.flush()
+        self.events.put(("start", name, total))
+
+    def advance(self, name: str, n: int = 1) -> None:
+        self.pending[name] = self.pending.get(name, 0) + n
+        if time.monotonic() - self.last > 0.2:
+            self.flush()
+
+    def info(self, message: str) -> None:
+        self.flush()
+        self.events.put(("info", message))
+
+    def flush(self) -> None:
+        for name, n in self.pending.items():
+            self.events.put(("advance", name, n))
+        self.pending, self.last = {}, time.monotonic()
+
+
+@contextmanager
+def reporting(events, mirror: bool) -> Iterator[QueueProgress]:
+    """In a worker (of a ``WorkerPool`` or a Ray task): a ``Progress`` that sends every call through ``events``, and
+    with ``mirror`` (the main process's ``live.mirrored()``) every TensorBoard scalar this process logs meanwhile,
+    for the main process's mirrors (e.g. W&B); ``Relay`` replays both there."""
+    progress = QueueProgress(events)
+
+    def send(directory, step: int, scalars: dict[str, float]) -> None:
+        events.put(("scalars", str(directory), step, scalars))
+    if mirror:
+        live.add_mirror(send)
+    try:
+        yield progress
+    finally:
+        progress.flush()
+        if mirror:
+            live.remove_mirror(send)
+
+
+class Relay:
+    """In the main process: a thread replaying the progress calls and scalars that workers send through ``events``
+    (``reporting``) to ``progress`` and this process's mirrors, until ``stop``."""
+
+    def __init__(self, events, progress: Progress) -> None:
+        self.events = events
+        self.thread = threading.Thread(target=self._replay, args=(progress,), daemon=True, name="fdrl-relay")
+        self.thread.start()
+
+    def _replay(self, progress: Progress) -> None:
+        while True:
+            try:
+                event = self.events.get(timeout=1.0)
+            except queue.Empty:
+                continue
+            if event is None:
+                return
+            kind, *args = event
+            if kind == "scalars":
+                live.mirror_scalars(*args)
+            else:
+                getattr(progress, kind)(*args)
+
+    def stop(self, clean: bool) -> None:
+        """After a clean end wait until every event is replayed (however busy the machine); after a failure a worker
+        may have died mid-put, so do not wait long on the queue."""
+        self.events.put(None)
+        self.thread.join(timeout=None if clean else 5)
+
+
+def timed_stage(progress: Progress, stage: Callable[..., bool], config, layout, method: str) -> tuple[bool, float]:
+    """``stage(config, layout, method, progress)`` (a pipeline stage): whether it did work, and its wall seconds."""
+    start = time.perf_counter()
+    return stage(config, layout, method, progress), time.perf_counter() - start
+
+
+class WorkerPool:
+    """``workers`` spawned processes of ``threads`` torch threads each that die with this process (also when it is
+    SIGKILLed); with 0 workers, this process itself.
+
+    ``submit(fn, *args)`` runs ``fn(held, *args)`` in a worker and returns its future (with 0 workers at once, here:
+    its error is raised here). ``held`` is the worker's own ``make(*args)``, made as the worker starts (an embedded
+    client group), or without ``make`` a ``Progress`` whose calls reach ``progress`` (the train stages of several
+    methods). ``kill`` SIGKILLs the started workers: a task running in one ends with it, pending ones stay queued.
     """
 
-    def __init__(self, workers: int, initializer: Callable[..., None] | None = None, initargs: tuple = ()) -> None:
+    def __init__(self, workers: int, threads: int = 1, make: Callable[..., Any] | None = None, args: tuple = (),
+                 progress: Progress = NULL_PROGRESS) -> None:
+        self.executor = self.relay = None
+        if workers == 0:
+            self.held = progress if make is None else make(*args)
+            return
         context = multiprocessing.get_context("spawn")
+        events = context.Queue() if make is None else None
         self.worker_pids: set[int] = set()
         self.pid_reports = context.SimpleQueue()
-        super().__init__(workers, mp_context=context, initializer=_start_worker,
-                         initargs=(os.getpid(), self.pid_reports, initializer, tuple(initargs)))
+        self.executor = ProcessPoolExecutor(workers, mp_context=context, initializer=_start_worker, initargs=(
+            os.getpid(), self.pid_reports, threads, make, tuple(args), events, live.mirrored()))
+        if events is not None:
+            self.relay = Relay(events, progress)
 
-    def kill(self) -> None:
-        """SIGKILL every worker that has started (a task running in it ends with it; pending ones stay queued)."""
+    def submit(self, fn: Callable[..., Any], *args) -> Future:
+        if self.executor is not None:
+            return self.executor.submit(_run, fn, args)
+        future: Future = Future()
+        future.set_result(fn(self.held, *args))
+        return future
+
+    def processes(self) -> list[multiprocessing.process.BaseProcess]:
+        """The live worker processes (each reports its pid as it starts: a reused pid is never taken for one)."""
+        if self.executor is None:
+            return []
         while not self.pid_reports.empty():
             self.worker_pids.add(self.pid_reports.get())
-        for process in multiprocessing.active_children():
-            if process.pid in self.worker_pids:
-                process.kill()
+        return [p for p in multiprocessing.active_children() if p.pid in self.worker_pids]
+
+    def kill(self) -> None:
+        for process in self.processes():
+            process.kill()
+
+    def close(self, clean: bool = True) -> None:
+        """Cancel pending tasks, wait for the workers to end and (``clean``: all of them) for their progress calls."""
+        if self.executor is not None:
+            self.executor.shutdown(wait=True, cancel_futures=True)
+        if self.relay is not None:
+            self.relay.stop(clean)
+
+    def __enter__(self) -> WorkerPool:
+        return self
+
+    def __exit__(self, kind, *_) -> None:
+        self.close(clean=kind is None)
 
 
-def _start_worker(parent: int, pid_reports, initializer: Callable[..., None] | None, initargs: tuple) -> None:
+_HELD: Any = None
+_EVENTS, _MIRROR = None, False
+"""This worker's ``make(*args)``, or its pool's progress queue and whether to relay scalars (``_start_worker``)."""
+
+
+def _start_worker(parent: int, pid_reports, threads: int, make, args: tuple, events, mirror: bool) -> None:
+    global _HELD, _EVENTS, _MIRROR
     watch_parent(parent)
     pid_reports.put(os.getpid())
-    if initializer is not None:
-        initializer(*initargs)
+    torch.set_num_threads(threads)
+    _EVENTS, _MIRROR = events, mirror
+    if make is not None:
+        _HELD = make(*args)
+
+
+def _run(fn: Callable[..., Any], args: tuple):
+    if _EVENTS is None:
+        return fn(_HELD, *args)
+    with reporting(_EVENTS, _MIRROR) as progress:
+        return fn(progress, *args)

@@ -8,19 +8,18 @@ functions (``client.client_round``, ``client.finish_clients``) and server functi
 (``strategies.server_round``) as the Flower app. If the batched step raises, each client is retried alone
 from its state before the round, so one failing client is excluded (and logged) instead of stopping the
 run. With more than one worker (``federation.embedded_workers``; 0, the default, is one per usable core for
-long CPU runs) the members are split over that many worker processes (one stack each), which only pays
-off on otherwise idle cores. There a worker that does not answer within ``federation.client_timeout_s``
-(or dies) is killed, its clients are left out of that round, and it is restarted from their states before
-the round; with one process the round is one batched step that cannot be pre-empted, so no timeout
-applies (a client error still excludes only that client).
+long CPU runs) the members are split over that many worker processes (one stack each, ``_Groups``), which only
+pays off on otherwise idle cores; only there can a client group time out (``federation.client_timeout_s``) or die.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Mapping, Sequence
+from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeout
 from concurrent.futures.process import BrokenProcessPool
+from operator import attrgetter
 
 import numpy as np
 
@@ -107,96 +106,6 @@ class ClientGroup:
         return dict(zip(self.members, fits, strict=True))
 
 
-_GROUP: ClientGroup | None = None
-"""The client group of a worker process (set by ``_init_worker``)."""
-
-
-def _init_worker(threads: int, *args) -> None:
-    global _GROUP
-    import torch
-
-    torch.set_num_threads(threads)
-    _GROUP = ClientGroup(*args)
-
-
-def _worker_compiled() -> bool:
-    return _GROUP.stack.compiled
-
-
-def _worker_round(global_params: dict[str, np.ndarray], round_number: int):
-    return _GROUP.round(global_params, round_number)
-
-
-def _worker_finish(global_params):
-    return _GROUP.finish(global_params)
-
-
-class WorkerGroup:
-    """A ``ClientGroup`` in its own process (one torch thread), for ``federation.embedded_workers`` > 1.
-
-    The worker dies with this process (``WorkerPool``), also when this one is SIGKILLed. A round is
-    submitted once the worker has started and loaded its data, so its timeout counts only the round.
-    """
-
-    def __init__(self, config: Config, layout: RunLayout, method: str, group: Sequence[Member], device: str,
-                 states: Mapping[Member, dict[str, np.ndarray]] | None) -> None:
-        self.args = (config, layout, method, list(group), device)
-        self.members = list(group)
-        self._start(states)
-
-    def _start(self, states: Mapping[Member, dict[str, np.ndarray]] | None) -> None:
-        threads = self.args[0].run.torch_threads or 1
-        self.executor = WorkerPool(1, initializer=_init_worker, initargs=(threads, *self.args, states))
-        self.ready = self.executor.submit(_worker_compiled)  # starts the worker now
-
-    def restart(self, states: Mapping[Member, dict[str, np.ndarray]]) -> None:
-        """Kill the worker (e.g. stuck in a round) and start a fresh one holding ``states``."""
-        self.executor.kill()
-        self.executor.shutdown(wait=True, cancel_futures=True)
-        self._start(states)
-
-    @property
-    def compiled(self) -> bool:
-        return self.ready.result()
-
-    def submit_round(self, global_params, round_number):
-        """The round's future; a worker that died since the last round gives a future holding BrokenProcessPool
-        (whether the pool noticed the death before this submit or after), so the round excludes its clients."""
-        try:
-            self.ready.result()
-            return self.executor.submit(_worker_round, global_params, round_number)
-        except BrokenProcessPool as exc:
-            from concurrent.futures import Future
-
-            dead: Future = Future()
-            dead.set_exception(exc)
-            return dead
-
-    def finish(self, global_params) -> dict[Member, dict]:
-        return self.executor.submit(_worker_finish, global_params).result()
-
-    def close(self) -> None:
-        self.executor.shutdown(wait=True, cancel_futures=True)
-
-
-class _Done:
-    """A finished ``Future`` look-alike, so in-process and worker groups are driven the same way."""
-
-    def __init__(self, value) -> None:
-        self.value = value
-
-    def result(self, timeout: float | None = None):
-        return self.value
-
-
-class LocalGroup(ClientGroup):
-    def submit_round(self, global_params, round_number) -> _Done:
-        return _Done(self.round(global_params, round_number))
-
-    def close(self) -> None:
-        pass
-
-
 def worker_count(config: Config, rows: int, device: str) -> int:
     """Worker processes of a run: ``federation.embedded_workers``, or for 0 (auto) one per usable CPU core.
 
@@ -228,49 +137,69 @@ def fresh_states(config: Config, group: Sequence[Member], device: str) -> dict[M
     return {m: fresh[m.seed] for m in group}
 
 
-def _group_result(group, future, deadline: float, before: Mapping[Member, dict[str, np.ndarray]], timeout_s: float):
-    """A group's (replies, failures, states) for the round; a worker past the deadline or dead is left out."""
-    try:
-        return future.result(timeout=max(0.0, deadline - time.monotonic()))
-    except (FutureTimeout, BrokenProcessPool) as exc:
-        reason = (f"no reply within federation.client_timeout_s={timeout_s:g} s" if isinstance(exc, FutureTimeout)
-                  else "its worker process died")
-        states = {m: before[m] for m in group.members}
-        group.restart(states)
-        return {}, dict.fromkeys(group.members, reason), states
-
-
 class _Groups:
-    """The groups (one stack in this process, or worker processes) that train some members of a run."""
+    """The members of a run in client groups, each one ``ClientGroup`` held by a ``WorkerPool``: one group in this
+    process (a pool of 0 workers), or one worker process per group (one torch thread each), which dies with this
+    process. A round is submitted to a worker once it has started and loaded its data, so its timeout counts only
+    the round; a worker past it, or dead, is killed and restarted from its members' states before the round."""
 
     def __init__(self, config: Config, layout: RunLayout, method: str, group: list[Member], device: str,
                  states: Mapping[Member, dict[str, np.ndarray]]) -> None:
-        self.members = group
+        self.args, self.members = (config, layout, method, device), group
         self.before = dict(states)  # every member's state before the next round (a killed worker restarts from it)
-        parts = split_members(group, worker_count(config, len(group), device))
-        self.kind = LocalGroup if len(parts) == 1 else WorkerGroup
-        self.groups: list = []
+        self.parts = split_members(group, worker_count(config, len(group), device))
+        self.workers = 0 if len(self.parts) == 1 else 1
+        self.pools: list[tuple[WorkerPool, Future]] = []  # each with its future of whether it compiles
         try:
-            for part in parts:
-                self.groups.append(self.kind(config, layout, method, part, device, {m: states[m] for m in part}))
+            for part in self.parts:
+                self.pools.append(self._pool(part))
         except BaseException:
             self.close()
             raise
 
+    def _pool(self, part: list[Member]) -> tuple[WorkerPool, Future]:
+        """A pool holding ``part``'s client group from its states in ``before``, started now."""
+        config, layout, method, device = self.args
+        pool = WorkerPool(self.workers, config.run.torch_threads or 1, ClientGroup,
+                          (config, layout, method, part, device, {m: self.before[m] for m in part}))
+        return pool, pool.submit(attrgetter("compiled"))
+
     def describe(self) -> str:
-        where = ("one batched stack in this process" if self.kind is LocalGroup
-                 else f"{len(self.groups)} worker processes")
-        step = "compiled" if all(g.compiled for g in self.groups) else "eager"
-        return f"{where}, {step} training step"
+        where = "one batched stack in this process" if self.workers == 0 else f"{len(self.pools)} worker processes"
+        return f"{where}, {'compiled' if all(r.result() for _, r in self.pools) else 'eager'} training step"
+
+    def _submit(self, i: int, global_params, round_number: int) -> Future:
+        """Group ``i``'s round; a worker that died since the last round gives a future holding BrokenProcessPool
+        (whether its pool noticed the death before this submit or after), so the round excludes its members."""
+        try:
+            pool, ready = self.pools[i]
+            ready.result()
+            return pool.submit(ClientGroup.round, global_params, round_number)
+        except BrokenProcessPool as exc:
+            dead: Future = Future()
+            dead.set_exception(exc)
+            return dead
+
+    def _result(self, i: int, future: Future, deadline: float, timeout_s: float):
+        """Group ``i``'s (replies, failures, states); a worker past the deadline or dead is left out and restarted."""
+        try:
+            return future.result(timeout=max(0.0, deadline - time.monotonic()))
+        except FutureTimeout:
+            reason = f"no reply within federation.client_timeout_s={timeout_s:g} s"
+        except BrokenProcessPool:
+            reason = "its worker process died"
+        self.pools[i][0].kill()
+        self.pools[i][0].close()
+        self.pools[i] = self._pool(self.parts[i])
+        return {}, dict.fromkeys(self.parts[i], reason), {m: self.before[m] for m in self.parts[i]}
 
     def round(self, global_params, round_number: int, timeout_s: float):
         """Every member's round: replies, failures and new states (also kept as the next round's ``before``)."""
-        futures = [g.submit_round(global_params, round_number) for g in self.groups]
+        futures = [self._submit(i, global_params, round_number) for i in range(len(self.pools))]
         deadline = time.monotonic() + timeout_s
         replies, failures, states = {}, {}, {}
-        for group, future in zip(self.groups, futures, strict=True):
-            group_replies, group_failures, group_states = _group_result(group, future, deadline, self.before,
-                                                                        timeout_s)
+        for i, future in enumerate(futures):
+            group_replies, group_failures, group_states = self._result(i, future, deadline, timeout_s)
             replies |= group_replies
             failures |= group_failures
             states |= group_states
@@ -279,13 +208,13 @@ class _Groups:
 
     def finish(self, global_params) -> dict[Member, dict]:
         fits: dict[Member, dict] = {}
-        for group in self.groups:
-            fits |= group.finish(global_params)
+        for future in [pool.submit(ClientGroup.finish, global_params) for pool, _ in self.pools]:
+            fits |= future.result()
         return fits
 
     def close(self) -> None:
-        for group in self.groups:
-            group.close()
+        for pool, _ in self.pools:
+            pool.close()
 
 
 def run_embedded(config: Config, layout: RunLayout, method: str, device: str = "cpu",
