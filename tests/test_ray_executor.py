@@ -194,10 +194,13 @@ def test_the_flower_engine_inside_a_ray_task_is_refused_in_one_line(ray_cluster,
     assert not (tmp_path / "pretrain").exists()
 
 
-def closed_port() -> int:
+@pytest.fixture
+def closed_port():
+    """A port bound here but never listening, held through the test: connections are refused, and no other process
+    can take the port meanwhile."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]  # closed once the socket is: nothing listens there
+        yield s.getsockname()[1]
 
 
 @pytest.mark.parametrize(("address", "says"), [
@@ -205,9 +208,9 @@ def closed_port() -> int:
     ("head-node", "is not auto or HOST:PORT"),
     ("10.0.0.5:99999", "is not auto or HOST:PORT"),
 ])
-def test_a_bad_address_is_one_line_before_anything_is_written(tmp_path, capsys, address, says):
+def test_a_bad_address_is_one_line_before_anything_is_written(tmp_path, capsys, closed_port, address, says):
     # the port is drawn here, not in the parameter list: pytest-xdist's workers must collect the same test ids
-    address = address.replace("CLOSED", str(closed_port()))
+    address = address.replace("CLOSED", str(closed_port))
     out = tmp_path / "run"
     rc = main(["run", "--preset", "smoke", "--set", "run.tasks=reach-v3", "--out", str(out), "--executor", "ray",
                "--address", address])

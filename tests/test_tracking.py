@@ -45,7 +45,7 @@ def _wandb_records(run_dir: Path) -> list[dict]:
 def test_offline_run_mirrors_every_tensorboard_scalar_and_the_config(tmp_path, executor):
     """``fdrl train --track`` of two methods in two worker processes (``rl.parallel_methods``) or as two Ray tasks
     (``--executor ray``): the workers' scalars reach the main process's W&B run, each under its TensorBoard
-    directory (``fdrl.rl.parallel.run_reporting`` relays them through the progress queue, a Ray queue for Ray)."""
+    directory (``fdrl.workers.reporting`` relays them through the progress queue, a Ray queue for Ray)."""
     pytest.importorskip("wandb")
     if executor == "ray":
         pytest.importorskip("ray")

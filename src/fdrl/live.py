@@ -39,7 +39,7 @@ def log_scalars(directory: Path, step: int, scalars: dict[str, float]) -> None:
 
 
 def mirror_scalars(directory: Path, step: int, scalars: dict[str, float]) -> None:
-    """Send one ``log_scalars`` call to every mirror of this process (``fdrl.rl.parallel`` relays a worker's)."""
+    """Send one ``log_scalars`` call to every mirror of this process (``fdrl.workers.Relay`` replays a worker's)."""
     for mirror in _mirrors:
         mirror(Path(directory), int(step), {tag: float(value) for tag, value in scalars.items()})
 

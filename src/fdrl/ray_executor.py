@@ -5,7 +5,7 @@ training (all its agents: one batched trainer) is one Ray task with a CPU/GPU re
 its pretrain task's result as an argument, so Ray starts it when that pretraining is done and the other methods'
 tasks run meanwhile. The tasks run the pipeline's stages themselves (``fdrl.pipeline.pretrain_stage`` and
 ``train_stage``): on the run directory, which every node must then see at the same path (a shared filesystem,
-checked by ``check_shared_run_dir``), or, with ``run.storage`` set to a pyarrow filesystem URI (``s3://...``), each
+checked by ``check_nodes_read``), or, with ``run.storage`` set to a pyarrow filesystem URI (``s3://...``), each
 in a node-local scratch copy of the run directory's copy on that storage (``fdrl.storage``: the driver uploads the
 run directory first, a task uploads every file as it is written, the driver downloads each finished stage's files
 back). A task whose worker or node dies is retried by Ray (``max_retries = run.task_retries``) and resumes from
@@ -93,7 +93,10 @@ def ray_session(config: Config) -> Iterator[None]:
         yield
         return
     quiet = {"include_dashboard": False, "logging_level": logging.ERROR, "log_to_driver": False}
-    with tempfile.TemporaryDirectory(prefix="fdrl-ray-", dir="/tmp") as tmp, _ray_environment():  # short paths
+    # Ray's coming handling of tasks that request no GPU (CUDA_VISIBLE_DEVICES left alone), as Flower's simulation
+    # engine sets it, which also silences Ray's FutureWarning; each task requests the GPU it uses (task_resources)
+    os.environ.setdefault("RAY_ACCEL_ENV_VAR_OVERRIDE_ON_ZERO", "0")
+    with tempfile.TemporaryDirectory(prefix="fdrl-ray-", dir="/tmp") as tmp:  # (short paths)
         try:
             if config.run.address:
                 del quiet["include_dashboard"]  # (a setting of the cluster, not of a driver)
@@ -110,21 +113,6 @@ def ray_session(config: Config) -> Iterator[None]:
             yield
         finally:
             ray.shutdown()
-
-
-@contextmanager
-def _ray_environment() -> Iterator[None]:
-    """Ray's coming handling of tasks that request no GPU (``CUDA_VISIBLE_DEVICES`` left alone), as the Flower
-    simulation engine sets it, which also silences Ray's FutureWarning; unless the user set it. Each task requests
-    the GPU it uses (``task_resources``), and a ``run.device = cpu`` task does not touch one."""
-    key = "RAY_ACCEL_ENV_VAR_OVERRIDE_ON_ZERO"
-    ours = key not in os.environ
-    os.environ.setdefault(key, "0")
-    try:
-        yield
-    finally:
-        if ours:
-            os.environ.pop(key, None)
 
 
 def task_resources(config: Config) -> dict[str, float]:

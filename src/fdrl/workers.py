@@ -109,6 +109,7 @@ def reporting(events, mirror: bool) -> Iterator[QueueProgress]:
 
     def send(directory, step: int, scalars: dict[str, float]) -> None:
         events.put(("scalars", str(directory), step, scalars))
+
     if mirror:
         live.add_mirror(send)
     try:
