@@ -303,6 +303,40 @@ def test_a_worker_found_dead_at_submit_time_excludes_its_clients_and_restarts(sm
         groups.close()
 
 
+@pytest.mark.slow
+def test_a_worker_dead_before_the_final_fit_is_one_line_error(small_datasets, tmp_path):
+    """A client group's worker that dies before the final dynamics fit (eq 14) stops it with a one-line error naming
+    the group's clients (the other group's fit completes; no wait on a clock)."""
+    from fdrl.federation.client import initial_global
+
+    groups = two_groups(small_datasets, tmp_path)
+    try:
+        (pool, ready), _ = groups.pools
+        ready.result()
+        pool.kill()
+        with pytest.raises(TrainingError) as info:
+            groups.finish({0: initial_global(groups.args[0], "cpu", 0)})
+        assert str(info.value).startswith(f"a worker process died while fitting the final dynamics of fdrl's "
+                                          f"clients {TASKS[0]} (seed 0) (killed from outside") and \
+            "\n" not in str(info.value)
+    finally:
+        groups.close()
+
+
+def test_an_error_making_a_workers_group_is_raised_by_its_tasks_as_itself():
+    """``make`` failing in a worker does not break the pool: each task raises its error (one line), as ``make``
+    does with 0 workers."""
+    from fdrl.workers import WorkerPool
+
+    for workers in (0, 1):
+        with pytest.raises(DataError, match="^no dataset$"), WorkerPool(workers, 1, _no_dataset) as pool:
+            pool.submit(id).result()
+
+
+def _no_dataset():
+    raise DataError("no dataset")
+
+
 def record_worker_pools(monkeypatch) -> list:
     """Every ``WorkerPool`` the embedded engine makes, in order, each with ``members`` (its client group's)."""
     from fdrl.federation import inprocess

@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import shutil
+import signal
 
 import numpy as np
 import pytest
@@ -13,7 +15,7 @@ import torch
 
 from fdrl.config import METHODS, PRETRAIN_METHODS, load_config
 from fdrl.data import load_client_data
-from fdrl.errors import ConfigError, DataError
+from fdrl.errors import ConfigError, DataError, TrainingError
 from fdrl.io import load_tensors
 from fdrl.layout import RunLayout, encoder_seed
 from fdrl.rl import stage
@@ -370,6 +372,24 @@ def test_a_method_failing_in_a_worker_raises_its_one_line_error(tmp_path):
     cfg = _config(100, "run.tasks=reach-v3", "rl.parallel_methods=2")
     with pytest.raises(DataError, match="fdrl pretrain --method fdrl"):
         execution.run_training(cfg, RunLayout(tmp_path), ["raw", "fdrl"])
+
+
+def _killed(config, layout, method, progress) -> bool:
+    """A train stage whose worker process is SIGKILLed (as by the kernel out of memory)."""
+    os.kill(os.getpid(), signal.SIGKILL)
+    return True
+
+
+def test_a_method_worker_that_dies_is_one_line_error_not_a_hang(tmp_path):
+    from fdrl import execution
+    from fdrl.progress import NULL_PROGRESS
+
+    cfg = _config(100, "run.tasks=reach-v3", "rl.parallel_methods=2")
+    with pytest.raises(TrainingError) as info:
+        execution.train_methods(_killed, cfg, RunLayout(tmp_path), ["raw", "local"], "cpu", NULL_PROGRESS)
+    message = str(info.value)
+    assert message.startswith("a worker process died while training raw, local in 2 worker processes") and \
+        "rerun the same command" in message and "\n" not in message, message
 
 
 # ----------------------------------------------------------------------------- replay buffer wrap, episode ends

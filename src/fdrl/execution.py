@@ -11,6 +11,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_EXCEPTION, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -23,7 +24,7 @@ from fdrl.pipeline import collect, diagnose, diagnose_is_current, pretrain_stage
 from fdrl.preflight import datasets_collected, validate_run
 from fdrl.progress import NULL_PROGRESS, Progress
 from fdrl.ray_executor import ray_session, run_stages
-from fdrl.workers import WorkerPool, timed_stage, usable_cores
+from fdrl.workers import WorkerPool, timed_stage, usable_cores, worker_died
 
 
 def run_pretraining(config: Config, layout: RunLayout, method: str, progress: Progress = NULL_PROGRESS) -> bool:
@@ -56,7 +57,7 @@ def train_methods(train: Callable[..., bool], config: Config, layout: RunLayout,
     Each method is its own batched trainer with its own checkpoint, seeds and files, so side by side changes no
     result. Returns ``(method, did work, wall seconds)`` in order. The first failing method's error is raised at
     once: the other workers are killed, methods not yet started cancelled (a rerun resumes each from its own last
-    checkpoint, written atomically).
+    checkpoint, written atomically); a worker that died is a one-line ``TrainingError``.
     """
     wanted = config.rl.parallel_methods or (usable_cores() if device.startswith("cpu") else 1)
     workers = max(1, min(wanted, len(methods)))
@@ -68,7 +69,11 @@ def train_methods(train: Callable[..., bool], config: Config, layout: RunLayout,
             for future in futures:
                 future.cancel()
             pool.kill()
-            raise failed[0].exception()
+            error = failed[0].exception()
+            if isinstance(error, BrokenProcessPool):
+                raise worker_died(f"training {', '.join(methods)} in {workers} worker processes "
+                                  f"(rl.parallel_methods; 1 trains them in this process)") from error
+            raise error
         return [(m, *f.result()) for m, f in zip(methods, futures, strict=True)]
 
 

@@ -23,6 +23,7 @@ from typing import Any
 import torch
 
 from fdrl import live
+from fdrl.errors import TrainingError
 from fdrl.progress import NULL_PROGRESS, Progress
 
 
@@ -150,6 +151,13 @@ class Relay:
         self.thread.join(timeout=None if clean else 5)
 
 
+def worker_died(doing: str) -> TrainingError:
+    """The one-line error of a worker process that died (killed from outside: a signal, or the kernel out of memory)
+    while ``doing``; raise it from the ``BrokenProcessPool``."""
+    return TrainingError(f"a worker process died while {doing} (killed from outside, e.g. by the kernel out of "
+                         f"memory); rerun the same command to resume from the last checkpoint")
+
+
 def timed_stage(progress: Progress, stage: Callable[..., bool], config, layout, method: str) -> tuple[bool, float]:
     """``stage(config, layout, method, progress)`` (a pipeline stage): whether it did work, and its wall seconds."""
     start = time.perf_counter()
@@ -162,8 +170,9 @@ class WorkerPool:
 
     ``submit(fn, *args)`` runs ``fn(held, *args)`` in a worker and returns its future (with 0 workers at once, here:
     its error is raised here). ``held`` is the worker's own ``make(*args)``, made as the worker starts (an embedded
-    client group), or without ``make`` a ``Progress`` whose calls reach ``progress`` (the train stages of several
-    methods). ``kill`` SIGKILLs the started workers: a task running in one ends with it, pending ones stay queued.
+    client group; an error of ``make`` is raised by each task, with 0 workers by the constructor), or without
+    ``make`` a ``Progress`` whose calls reach ``progress`` (the train stages of several methods). ``kill`` SIGKILLs
+    the started workers: a task running in one ends with it, pending ones stay queued.
     """
 
     def __init__(self, workers: int, threads: int = 1, make: Callable[..., Any] | None = None, args: tuple = (),
@@ -226,10 +235,22 @@ def _start_worker(parent: int, pid_reports, threads: int, make, args: tuple, eve
     torch.set_num_threads(threads)
     _EVENTS, _MIRROR = events, mirror
     if make is not None:
-        _HELD = make(*args)
+        try:
+            _HELD = make(*args)
+        except Exception as exc:  # (raised by each task: an error in the initializer would break the pool)
+            _HELD = _Failed(exc)
+
+
+class _Failed:
+    """A worker's ``make(*args)`` that raised ``error``."""
+
+    def __init__(self, error: Exception) -> None:
+        self.error = error
 
 
 def _run(fn: Callable[..., Any], args: tuple):
+    if isinstance(_HELD, _Failed):
+        raise _HELD.error
     if _EVENTS is None:
         return fn(_HELD, *args)
     with reporting(_EVENTS, _MIRROR) as progress:

@@ -36,7 +36,7 @@ from fdrl.io import write_json
 from fdrl.layout import RunLayout, pretrain_seeds
 from fdrl.progress import NULL_PROGRESS, Progress
 from fdrl.representation.step import planned_steps, use_compiled_step
-from fdrl.workers import WorkerPool, usable_cores
+from fdrl.workers import WorkerPool, usable_cores, worker_died
 
 
 def robust_client_round(stack, group: Sequence[Member], data: Sequence[ClientData],
@@ -166,15 +166,25 @@ class _Groups:
 
     def describe(self) -> str:
         where = "one batched stack in this process" if self.workers == 0 else f"{len(self.pools)} worker processes"
-        return f"{where}, {'compiled' if all(r.result() for _, r in self.pools) else 'eager'} training step"
+        compiled = all(self._get(i, ready, "starting") for i, (_, ready) in enumerate(self.pools))
+        return f"{where}, {'compiled' if compiled else 'eager'} training step"
 
-    def _submit(self, i: int, global_params, round_number: int) -> Future:
-        """Group ``i``'s round; a worker that died since the last round gives a future holding BrokenProcessPool
-        (whether its pool noticed the death before this submit or after), so the round excludes its members."""
+    def _get(self, i: int, future: Future, doing: str):
+        """``future``'s result; group ``i``'s worker dead meanwhile is a one-line ``TrainingError``."""
+        try:
+            return future.result()
+        except BrokenProcessPool as exc:
+            clients = ", ".join(f"{m.client} (seed {m.seed})" for m in self.parts[i])
+            raise worker_died(f"{doing} {self.args[2]}'s clients {clients}") from exc
+
+    def _submit(self, i: int, *args, task=ClientGroup.round) -> Future:
+        """Group ``i``'s ``task`` (its round); a worker that died since the last round gives a future holding
+        BrokenProcessPool (whether its pool noticed the death before this submit or after), so the round excludes
+        its members."""
         try:
             pool, ready = self.pools[i]
             ready.result()
-            return pool.submit(ClientGroup.round, global_params, round_number)
+            return pool.submit(task, *args)
         except BrokenProcessPool as exc:
             dead: Future = Future()
             dead.set_exception(exc)
@@ -208,8 +218,9 @@ class _Groups:
 
     def finish(self, global_params) -> dict[Member, dict]:
         fits: dict[Member, dict] = {}
-        for future in [pool.submit(ClientGroup.finish, global_params) for pool, _ in self.pools]:
-            fits |= future.result()
+        futures = [self._submit(i, global_params, task=ClientGroup.finish) for i in range(len(self.pools))]
+        for i, future in enumerate(futures):
+            fits |= self._get(i, future, "fitting the final dynamics of")
         return fits
 
     def close(self) -> None:
