@@ -20,8 +20,6 @@ from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from fdrl import live
 from fdrl.errors import TrainingError
 from fdrl.progress import NULL_PROGRESS, Progress
@@ -232,6 +230,8 @@ def _start_worker(parent: int, pid_reports, threads: int, make, args: tuple, eve
     global _HELD, _EVENTS, _MIRROR
     watch_parent(parent)
     pid_reports.put(os.getpid())
+    import torch  # (here: the environment workers of fdrl.rl.vecenv import this module, not torch)
+
     torch.set_num_threads(threads)
     _EVENTS, _MIRROR = events, mirror
     if make is not None:
