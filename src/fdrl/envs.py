@@ -68,12 +68,14 @@ def all_tasks() -> tuple[str, ...]:
     return task_set("mt50")
 
 
-def check_task(task: str) -> str:
-    """Return ``task`` if it is a MetaWorld v3 task, else a one-line ``ConfigError`` with the nearest valid name."""
+def check_task(task: str, key: str = "") -> str:
+    """Return ``task`` if it is a MetaWorld v3 task, else a one-line ``ConfigError`` (naming the config ``key``
+    when given) with the nearest valid name."""
     if task in PAPER_TASKS or task in all_tasks():  # the paper's seven are checked without importing MetaWorld
         return task
     hint = did_you_mean(task, [*all_tasks(), *TASK_SETS], cutoff=0.5)
-    raise ConfigError(f"unknown task {task!r}{hint}; valid: a MetaWorld v3 task name (e.g. {PAPER_TASKS[0]}) "
+    where = f"{key}: " if key else ""
+    raise ConfigError(f"{where}unknown task {task!r}{hint}; use a MetaWorld v3 task name (e.g. {PAPER_TASKS[0]}) "
                       f"or a set: {', '.join(TASK_SETS)}")
 
 
@@ -84,7 +86,7 @@ def resolve_tasks(names: Sequence[str], key: str = "run.tasks") -> list[str]:
     through two sets that share it) is a one-line ``ConfigError`` naming ``key``, as is an unknown name."""
     tasks: list[str] = []
     for name in names:
-        for task in task_set(name) if name in TASK_SETS else (check_task(name),):
+        for task in task_set(name) if name in TASK_SETS else (check_task(name, key),):
             if task in tasks:
                 raise ConfigError(f"{key} lists {task!r} twice (also through a set: {', '.join(TASK_SETS)}); "
                                   f"list each task once")

@@ -93,7 +93,7 @@ class AgentSlice(gymnasium.Env):
             self.envs[group] = [make_env(*self.specs[group][k], self.episode_steps) for k in self.indices]
         return self.envs[group]
 
-    def open(self, group: str) -> None:
+    def make_group(self, group: str) -> None:
         """Make ``group``'s environments now (else on first use)."""
         self._group(group)
 
@@ -199,7 +199,7 @@ class AgentEnvs:
             self.vec = AsyncVectorEnv(thunks, shared_memory=True, copy=False, context="spawn",
                                       autoreset_mode=AutoresetMode.DISABLED)
         try:
-            self.open("train")
+            self.make_group("train")
         except BaseException:
             self.close()
             raise
@@ -241,10 +241,10 @@ class AgentEnvs:
                             f"{self.slices[i][0]}-{self.slices[i][-1]}) {how} during {what}; the run stops here: "
                             f"rerun the same command to resume from the last checkpoint")
 
-    def open(self, group: str) -> None:
+    def make_group(self, group: str) -> None:
         """Make ``group``'s environments now, in every worker at once (else on first use)."""
         with self._guard(f"making the {group} environments"):
-            self.vec.call("open", group)
+            self.vec.call("make_group", group)
 
     def reset(self, group: str, indices) -> np.ndarray:
         """Reset environments ``indices`` of ``group``: their first observations [len(indices), OBS_DIM]."""
