@@ -120,6 +120,17 @@ def auc_scores(curves: dict[tuple[str, str], Curves], arms: list[str], tasks: li
     return {a: np.stack([seed_auc(curves[(a, t)].success[:runs]) for t in common], axis=1) for a in arms}
 
 
+def interval_cell(value: float, low: float, high: float) -> str:
+    """``value [low, high]`` at one decimal: an IQM or mean of AUC with its bootstrap interval."""
+    return f"{value:.1f} [{low:.1f}, {high:.1f}]"
+
+
+def profile_cells(profile) -> list[str]:
+    """A performance profile's fraction above each threshold with its band, one cell per threshold."""
+    return [f"{f:.2f} [{lo:.2f}, {hi:.2f}]" for f, lo, hi in zip(profile.fraction, profile.low, profile.high,
+                                                                  strict=True)]
+
+
 def aggregate_rows(curves: dict[tuple[str, str], Curves], arms: list[str], tasks: list[str], reps: int,
                    seed: int) -> tuple[list[str], list[list[str]]]:
     """IQM of per-seed AUC across tasks and the performance profile at ``PROFILE_TAUS``, one row per arm."""
@@ -132,8 +143,8 @@ def aggregate_rows(curves: dict[tuple[str, str], Curves], arms: list[str], tasks
     body = []
     for arm in arms:
         i, p = iqm[arm], profile[arm]
-        body.append([f"`{arm}`", f"{i.runs} x {i.tasks}", f"{i.iqm:.1f} [{i.iqm_low:.1f}, {i.iqm_high:.1f}]",
-                     *(f"{f:.2f} [{lo:.2f}, {hi:.2f}]" for f, lo, hi in zip(p.fraction, p.low, p.high, strict=True))])
+        body.append([f"`{arm}`", f"{i.runs} x {i.tasks}", interval_cell(i.iqm, i.iqm_low, i.iqm_high),
+                     *profile_cells(p)])
     return header, body
 
 

@@ -29,7 +29,7 @@ from fdrl.evaluation.metrics import aggregate_across_tasks
 from fdrl.evaluation.report import WEIGHT_METHODS
 from fdrl.evaluation.results import Curves, load_rounds
 from fdrl.evaluation.statistics import performance_profile, seed_auc
-from fdrl.evaluation.study_questions import PROFILE_TAUS
+from fdrl.evaluation.study_questions import PROFILE_TAUS, interval_cell, profile_cells
 from fdrl.io import read_csv, write_text
 from fdrl.layout import RunLayout, pretrain_seeds, rl_seeds
 from fdrl.study_arms import Study
@@ -133,10 +133,6 @@ def arm_scores(curves: dict[tuple[str, str], Curves], arms: list[str], tasks: li
     return scores, left_out
 
 
-def _interval(value: float, low: float, high: float) -> str:
-    return f"{value:.1f} [{low:.1f}, {high:.1f}]"
-
-
 def aggregate_lines(curves: dict[tuple[str, str], Curves], arms: list[str], tasks: list[str], config: Config,
                     figures: Path, names: dict[str, str] | None = None) -> list[str]:
     """IQM and performance profile across the downstream tasks: the table and ``figures/aggregate.png``."""
@@ -155,9 +151,8 @@ def aggregate_lines(curves: dict[tuple[str, str], Curves], arms: list[str], task
     body = []
     for arm in scores:
         i, p = iqm[arm], table[arm]
-        body.append([f"`{arm}`", f"{i.runs} x {i.tasks}", _interval(i.iqm, i.iqm_low, i.iqm_high),
-                     _interval(i.mean, i.mean_low, i.mean_high),
-                     *(f"{f:.2f} [{lo:.2f}, {hi:.2f}]" for f, lo, hi in zip(p.fraction, p.low, p.high, strict=True))])
+        body.append([f"`{arm}`", f"{i.runs} x {i.tasks}", interval_cell(i.iqm, i.iqm_low, i.iqm_high),
+                     interval_cell(i.mean, i.mean_low, i.mean_high), *profile_cells(p)])
     lines += [f"rliable (Agarwal et al. 2021) over the per-seed AUCs (mean success over every checkpoint, %) of "
               f"{', '.join(tasks)}: the interquartile mean and the mean with stratified-bootstrap 95% CIs (seeds "
               f"resampled within each task, {rcfg.bootstrap_samples} resamples, seeded from `run.seed`), and the "
