@@ -9,8 +9,11 @@
    or on (the first round then includes the compile; the table's round time is the median).
 2. Flower vs embedded, same run, same small settings (7 clients, ``--flower-epochs`` epochs, smoke
    data): the start-up of the simulation and the median extra seconds per round.
+3. ``--arms STUDY`` instead: a paper-sized round of each fdrl arm of a study preset (its ``set``) against
+   today's defaults, eager, one thread, ABBA order in one process (issue 28's cost target: <= 1.5x).
 
     python benchmarks/pretrain_speed.py --rounds 3 --setups 1:1:off,1:1:on,1:2:off,1:2:on
+    python benchmarks/pretrain_speed.py --arms screening --rounds 3
     # prints tables; datasets are cached in runs/
 
 Measured 2026-12-14, --rounds 3 --skip-flower, this 2-core box under load 4-5 (two learning checks and
@@ -65,7 +68,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from fdrl.config import TASKS, load_config
+from fdrl.config import TASKS, format_value, load_config
 from fdrl.data import load_client_data
 from fdrl.federation.client import client_round, create_stack, initial_global
 from fdrl.federation.inprocess import run_embedded
@@ -73,6 +76,7 @@ from fdrl.federation.protocol import Member
 from fdrl.pipeline import collect, prepare_run_dir
 from fdrl.progress import NullProgress
 from fdrl.representation.step import use_compiled_step
+from fdrl.study_arms import load_study
 
 
 class Clock(NullProgress):
@@ -117,6 +121,15 @@ def dataset(cache: Path, overrides: list[str]) -> Path:
     return layout.data
 
 
+def timed_rounds(cache: Path, work: Path, overrides: list[str]) -> tuple[Clock, object, object]:
+    """(clock, config, layout) of the embedded fdrl runner with ``overrides`` on the default datasets."""
+    data = dataset(cache / "default", [])
+    config, layout = make_layout(data, work / hashlib.sha256(" ".join(overrides).encode()).hexdigest()[:12], overrides)
+    clock = Clock()
+    run_embedded(config, layout, "fdrl", "cpu", clock)
+    return clock, config, layout
+
+
 def embedded_paper(cache: Path, work: Path, rounds: int, epochs: int, threads: int, workers: int,
                    compile_mode: str, seeds: int = 1) -> dict[str, float]:
     """Time ``rounds`` paper-sized rounds of the embedded runner (``threads`` torch threads, ``workers`` processes,
@@ -125,10 +138,7 @@ def embedded_paper(cache: Path, work: Path, rounds: int, epochs: int, threads: i
     overrides = [f"representation.local_epochs={epochs}", f"federation.rounds={rounds}",
                  f"federation.embedded_workers={workers}", f"run.torch_threads={threads}",
                  f"representation.compile={compile_mode}", f"rl.seeds={seeds}", "federation.pretrain_per_seed=true"]
-    data = dataset(cache / "default", [])
-    config, layout = make_layout(data, work / f"embedded-{threads}-{workers}-{compile_mode}-{seeds}", overrides)
-    clock = Clock()
-    run_embedded(config, layout, "fdrl", "cpu", clock)
+    clock, config, layout = timed_rounds(cache, work, overrides)
     per_round = clock.rounds()
 
     clients = list(config.run.tasks)
@@ -204,6 +214,33 @@ def print_paper_table(paper: dict, rounds: int, epochs: int) -> None:
               f"gap of the last epoch's L_state {loss:.2e}")
 
 
+def arm_rounds(cache: Path, work: Path, study: str, rounds: int, epochs: int) -> list[tuple[str, float, float]]:
+    """(arm, median round s, median round CPU s) of today's defaults and of each fdrl arm of the ``study`` preset
+    (its ``set`` over the defaults), paper-sized (7 clients x ``epochs`` epochs), one thread, eager, in ABBA
+    order (defaults, arms..., arms reversed, defaults) within this process; each arm's median over its rounds of
+    both passes."""
+    torch.set_num_threads(1)
+    arms = {"defaults": []} | {arm.name: [f"{k}={format_value(v)}" for k, v in arm.set]
+                                for arm in load_study(study).arms if arm.method == "fdrl" and not arm.as_written}
+    base = [f"representation.local_epochs={epochs}", f"federation.rounds={rounds}", "run.torch_threads=1",
+            "federation.embedded_workers=1", "representation.compile=off"]
+    order = [*arms, *reversed(arms)]
+    times: dict[str, list[tuple[float, float]]] = {name: [] for name in arms}
+    for visit, name in enumerate(order):
+        clock, _, _ = timed_rounds(cache, work / f"{visit}", [*base, *arms[name]])
+        times[name] += list(zip(clock.rounds(), clock.rounds(clock.cpu), strict=True))
+    return [(name, statistics.median(w for w, _ in t), statistics.median(c for _, c in t)) for name, t in times.items()]
+
+
+def print_arm_table(rows: list[tuple[str, float, float]], study: str, epochs: int) -> None:
+    _, wall0, cpu0 = rows[0]
+    print(f"paper-sized pretraining round (7 clients x {epochs} epochs, 1 thread, eager) of each fdrl arm of the "
+          f"{study} preset against today's defaults, same run, ABBA order")
+    print("| arm | round (s) | round CPU (s) | wall vs defaults | CPU vs defaults |\n|---|---|---|---|---|")
+    for name, wall, cpu in rows:
+        print(f"| {name} | {wall:.2f} | {cpu:.2f} | {wall / wall0:.2f}x | {cpu / cpu0:.2f}x |")
+
+
 def _setup(text: str) -> tuple[int, int, str, int]:
     """THREADS:WORKERS[:COMPILE[:SEEDS]] of ``--setups``."""
     threads, workers, *rest = text.split(":")
@@ -222,7 +259,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cache", type=Path, default=Path("runs/bench-pretrain"), help="collected datasets")
     parser.add_argument("--skip-flower", action="store_true")
     parser.add_argument("--skip-paper", action="store_true", help="only the Flower vs embedded comparison")
+    parser.add_argument("--arms", default="", help="instead: a study preset (e.g. screening); time a round of each of "
+                        "its fdrl arms against today's defaults (issue 28's cost target: at most 1.5x)")
     args = parser.parse_args(argv)
+    if args.arms:
+        with tempfile.TemporaryDirectory(prefix="fdrl-bench-") as tmp:
+            rows = arm_rounds(args.cache, Path(tmp), args.arms, args.rounds, args.epochs)
+        print_arm_table(rows, args.arms, args.epochs)
+        return 0
     with tempfile.TemporaryDirectory(prefix="fdrl-bench-") as tmp:
         setups = [_setup(x) for x in args.setups.split(",")] if not args.skip_paper else []
         paper = {(t, w, c, k): embedded_paper(args.cache, Path(tmp), args.rounds, args.epochs, t, w, c, k)
