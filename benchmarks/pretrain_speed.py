@@ -68,11 +68,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from fdrl.config import TASKS, format_value, load_config
+from fdrl.config import TASKS, Config, format_value, load_config
 from fdrl.data import load_client_data
 from fdrl.federation.client import client_round, create_stack, initial_global
 from fdrl.federation.inprocess import run_embedded
 from fdrl.federation.protocol import Member
+from fdrl.layout import RunLayout
 from fdrl.pipeline import collect, prepare_run_dir
 from fdrl.progress import NullProgress
 from fdrl.representation.step import use_compiled_step
@@ -121,7 +122,7 @@ def dataset(cache: Path, overrides: list[str]) -> Path:
     return layout.data
 
 
-def timed_rounds(cache: Path, work: Path, overrides: list[str]) -> tuple[Clock, object, object]:
+def timed_rounds(cache: Path, work: Path, overrides: list[str]) -> tuple[Clock, Config, RunLayout]:
     """(clock, config, layout) of the embedded fdrl runner with ``overrides`` on the default datasets."""
     data = dataset(cache / "default", [])
     config, layout = make_layout(data, work / hashlib.sha256(" ".join(overrides).encode()).hexdigest()[:12], overrides)
@@ -234,8 +235,8 @@ def arm_rounds(cache: Path, work: Path, study: str, rounds: int, epochs: int) ->
 
 def print_arm_table(rows: list[tuple[str, float, float]], study: str, epochs: int) -> None:
     _, wall0, cpu0 = rows[0]
-    print(f"paper-sized pretraining round (7 clients x {epochs} epochs, 1 thread, eager) of each fdrl arm of the "
-          f"{study} preset against today's defaults, same run, ABBA order")
+    print(f"paper-sized pretraining round ({len(TASKS)} clients x {epochs} epochs, 1 thread, eager) of each fdrl arm "
+          f"of the {study} preset against today's defaults, same run, ABBA order")
     print("| arm | round (s) | round CPU (s) | wall vs defaults | CPU vs defaults |\n|---|---|---|---|---|")
     for name, wall, cpu in rows:
         print(f"| {name} | {wall:.2f} | {cpu:.2f} | {wall / wall0:.2f}x | {cpu / cpu0:.2f}x |")

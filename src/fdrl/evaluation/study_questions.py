@@ -28,6 +28,7 @@ from fdrl.evaluation.statistics import (
     AUC_DIFFERENCE,
     LOG_STD_RATIO,
     PermutationTest,
+    Profile,
     bootstrap_auc_difference,
     bootstrap_log_std_ratio,
     performance_profile,
@@ -125,7 +126,7 @@ def interval_cell(value: float, low: float, high: float) -> str:
     return f"{value:.1f} [{low:.1f}, {high:.1f}]"
 
 
-def profile_cells(profile) -> list[str]:
+def profile_cells(profile: Profile) -> list[str]:
     """A performance profile's fraction above each threshold with its band, one cell per threshold."""
     return [f"{f:.2f} [{lo:.2f}, {hi:.2f}]" for f, lo, hi in zip(profile.fraction, profile.low, profile.high,
                                                                   strict=True)]
