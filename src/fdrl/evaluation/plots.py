@@ -7,21 +7,39 @@ every figure (``METHOD_COLORS``).
 
 from __future__ import annotations
 
+import functools
 import math
 from pathlib import Path
+from types import ModuleType
+from typing import TYPE_CHECKING
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.figure import Figure  # noqa: E402
-from matplotlib.ticker import MaxNLocator, NullFormatter  # noqa: E402
+from fdrl.evaluation.metrics import effective_clients_per_round, mean_ci, similarity_spread, weight_matrix
+from fdrl.evaluation.results import Curves, Rounds
+from fdrl.evaluation.tables import label
+from fdrl.io import atomic_path
 
-from fdrl.evaluation.metrics import effective_clients_per_round, mean_ci, similarity_spread, weight_matrix  # noqa: E402
-from fdrl.evaluation.results import Curves, Rounds  # noqa: E402
-from fdrl.evaluation.tables import label  # noqa: E402
-from fdrl.io import atomic_path  # noqa: E402
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+
+@functools.cache
+def pyplot() -> ModuleType:
+    """matplotlib's pyplot on the Agg backend, imported on the first figure: every worker process imports this
+    module through the pipeline, and matplotlib would add most of a second to each one's start."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot
+
+    return matplotlib.pyplot
+
+
+def _integer_ticks(axis) -> None:
+    from matplotlib.ticker import MaxNLocator
+
+    axis.set_major_locator(MaxNLocator(integer=True))
 
 METHOD_COLORS = {"fdrl": "#d62728", "fedavg": "#1f77b4", "centralized": "#2ca02c", "local": "#ff7f0e",
                  "raw": "#7f7f7f"}
@@ -35,7 +53,7 @@ def color(method: str) -> str:
 def save_png(fig: Figure, path: Path, dpi: int = 110) -> None:
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=dpi, bbox_inches="tight")
-    plt.close(fig)
+    pyplot().close(fig)
 
 
 def _grid(n: int, ncols: int) -> tuple[int, int]:
@@ -56,9 +74,9 @@ def panel_letter(index: int) -> str:
 def client_colors(n: int) -> list:
     """``n`` distinguishable line colours: tab10 up to 10 clients, tab20 up to 20, then evenly spaced on turbo."""
     if n <= 20:
-        palette = plt.get_cmap("tab10" if n <= 10 else "tab20")
+        palette = pyplot().get_cmap("tab10" if n <= 10 else "tab20")
         return [palette(i) for i in range(n)]
-    return [plt.get_cmap("turbo")(x) for x in np.linspace(0.03, 0.97, n)]
+    return [pyplot().get_cmap("turbo")(x) for x in np.linspace(0.03, 0.97, n)]
 
 
 def _legend_columns(n: int) -> int:
@@ -116,7 +134,7 @@ def learning_curves(curves: dict[tuple[str, str], Curves], methods: list[str], t
     shown = [t for t in tasks if any((m, t) in curves for m in methods)] or list(tasks)
     many = len(shown) > 16  # MT50-sized: small multiples, five to a row
     nrows, ncols = _grid(len(shown), 5 if many else 4)
-    fig, axes = plt.subplots(nrows, ncols, figsize=((3.0, 2.4) if many else (3.6, 2.9)) * np.array([ncols, nrows]),
+    fig, axes = pyplot().subplots(nrows, ncols, figsize=((3.0, 2.4) if many else (3.6, 2.9)) * np.array([ncols, nrows]),
                              squeeze=False, sharey=True)
     handles = {}
     for ax, (letter, task) in zip(axes.flat, ((panel_letter(i), t) for i, t in enumerate(shown)), strict=False):
@@ -160,7 +178,7 @@ def aggregate_figure(iqm: dict, profiles: dict, labels: dict[str, str] | None = 
     task) AUCs above each threshold with its band (``statistics.Profile``)."""
     labels, colors = labels or {}, colors or {}
     arms = list(iqm)
-    fig, (ax_i, ax_p) = plt.subplots(1, 2, figsize=(11, max(2.6, 0.45 * len(arms) + 1.4)),
+    fig, (ax_i, ax_p) = pyplot().subplots(1, 2, figsize=(11, max(2.6, 0.45 * len(arms) + 1.4)),
                                      gridspec_kw={"width_ratios": [2, 3]})
     for y, arm in enumerate(arms):
         a = iqm[arm]
@@ -201,7 +219,7 @@ def weight_heatmap(rounds: list[Rounds]) -> Figure:
     clients = max((len(r.clients) for r in rounds), default=7)
     row_height = max(2.9, 0.16 * clients + 1.2) if len(rounds) > 1 else max(0.45 * 7, 0.16 * clients) + 1.6
     label_size = 7 if clients <= 20 else 5
-    fig, axes = plt.subplots(max(len(rounds), 1), 2, figsize=(11, row_height * max(len(rounds), 1)), squeeze=False,
+    fig, axes = pyplot().subplots(max(len(rounds), 1), 2, figsize=(11, row_height * max(len(rounds), 1)), squeeze=False,
                              gridspec_kw={"width_ratios": [3, 2]})
     if not rounds:
         axes[0, 0].text(0.5, 0.5, "no aggregation rounds logged yet", ha="center", va="center")
@@ -221,7 +239,7 @@ def weight_heatmap(rounds: list[Rounds]) -> Figure:
                     ax_w.text(round_number, i, f"{W[i, j]:.2f}", ha="center", va="center", fontsize=6,
                               color="white" if W[i, j] < 0.6 * vmax else "black")
         ax_w.set_xlabel("federated round", fontsize=8)
-        ax_w.xaxis.set_major_locator(MaxNLocator(integer=True))
+        _integer_ticks(ax_w.xaxis)
         ax_w.set_title(f"{rounds_title(r)}: aggregation weights W (uniform = {1 / n:.3f})", fontsize=9)
         ax_w.tick_params(labelsize=7)
         fig.colorbar(image, ax=ax_w, fraction=0.04, pad=0.02).ax.tick_params(labelsize=7)
@@ -230,7 +248,7 @@ def weight_heatmap(rounds: list[Rounds]) -> Figure:
         ax_n.axhline(n, color="k", lw=0.8, ls=":", label=f"N = {n} (uniform)")
         ax_n.set_ylim(0, n + 0.5)
         ax_n.set_xlabel("federated round", fontsize=8)
-        ax_n.xaxis.set_major_locator(MaxNLocator(integer=True))
+        _integer_ticks(ax_n.xaxis)
         ax_n.set_ylabel("effective clients", fontsize=8)
         ax_n.tick_params(labelsize=7)
         ax_n.grid(alpha=0.3)
@@ -253,7 +271,7 @@ def pretraining_losses(rounds: Rounds) -> Figure:
     round's local epochs). Log scale where a term is positive and spans over a decade (the terms differ by orders)."""
     terms = sorted({t for per_client in rounds.losses.values() for t in per_client})
     nrows, ncols = _grid(max(len(terms), 1), 4)
-    fig, axes = plt.subplots(nrows, ncols, figsize=(3.4 * ncols, 2.6 * nrows), squeeze=False)
+    fig, axes = pyplot().subplots(nrows, ncols, figsize=(3.4 * ncols, 2.6 * nrows), squeeze=False)
     clients = list(rounds.losses)
     palette = client_colors(len(clients))
     for ax, term in zip(axes.flat, terms, strict=False):
@@ -267,8 +285,8 @@ def pretraining_losses(rounds: Rounds) -> Figure:
         finite = np.concatenate([v[np.isfinite(v)] for v in values]) if values else np.array([])
         if finite.size and finite.min() > 0 and finite.max() > 10 * finite.min():
             ax.set_yscale("log")
-            ax.yaxis.set_minor_formatter(NullFormatter())
-        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+            ax.yaxis.set_minor_formatter(pyplot().NullFormatter())
+        _integer_ticks(ax.xaxis)
         ax.set_title(term, fontsize=9)
         ax.set_xlabel("federated round", fontsize=8)
         ax.tick_params(which="both", labelsize=7)
@@ -300,7 +318,7 @@ def representation_diagnostics(rounds: list[Rounds]) -> Figure:
     """F_phi's held-out diagnostics per client over rounds: one row per pretraining seed of one method, one column
     per diagnostic, the dotted line at the trivial predictor (ratio 1) and at chance (accuracy 0.5)."""
     rounds = [r for r in rounds if r.diagnostics] or rounds[:1]
-    fig, axes = plt.subplots(max(len(rounds), 1), len(DIAGNOSTIC_PANELS), figsize=(10, 2.8 * max(len(rounds), 1)),
+    fig, axes = pyplot().subplots(max(len(rounds), 1), len(DIAGNOSTIC_PANELS), figsize=(10, 2.8 * max(len(rounds), 1)),
                              squeeze=False)
     for row, r in zip(axes, rounds, strict=False):
         palette = client_colors(len(r.diagnostics))
@@ -312,7 +330,7 @@ def representation_diagnostics(rounds: list[Rounds]) -> Figure:
             ax.axhline(reference, color="k", lw=0.8, ls=":")
             ax.set_title(f"{rounds_title(r)}: {title}", fontsize=8)
             ax.set_xlabel("federated round", fontsize=8)
-            ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+            _integer_ticks(ax.xaxis)
             ax.tick_params(labelsize=7)
             ax.grid(alpha=0.3)
     if not any(r.diagnostics for r in rounds):
