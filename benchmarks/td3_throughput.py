@@ -26,7 +26,8 @@ updates that leave the actor alone, so env workers step while this process updat
 ``--update-paths``: ``today`` (each agent's numpy generator draws its indices and noise on the host, then
 ``BatchedTD3.update``), ``device-sampling`` (the draws on the device, ``rl.device_sampling``, then the same update),
 ``compile`` and ``cudagraph`` (``rl.update_graph``, with device draws inside the graph), ``sale`` (the sale method's
-whole update, host draws) and ``sale-encoder`` (its extra encoder step alone, on the same host-drawn minibatch),
+whole update, host draws), ``sale-encoder`` (its extra encoder step alone, on the same host-drawn minibatch) and
+``sale-compile`` (sale's whole update under ``rl.update_graph = compile``, device draws),
 ``frozen`` (a pretrained method's update: TD3 reading frozen encoders, theta^0 at the representation section's
 sizes, Algorithm 2), ``decoupled`` (``rl.encoder_training = decoupled``: the same agents' whole update, host draws)
 and ``decoupled-encoder`` (its extra encoder step alone: one Adam step on eq 1-8 of the minibatch and its replay
@@ -185,8 +186,8 @@ def time_loop(trainer, steps: int, overlap: bool) -> Sample:
 
 # ---------------------------------------------------------------------- --updates-only: the update's paths
 
-UPDATE_PATHS = ("today", "device-sampling", "compile", "cudagraph", "sale", "sale-encoder", "frozen", "decoupled",
-                "decoupled-encoder")
+UPDATE_PATHS = ("today", "device-sampling", "compile", "cudagraph", "sale", "sale-encoder", "sale-compile", "frozen",
+                "decoupled", "decoupled-encoder")
 HOST_DRAWN = ("today", "sale", "sale-encoder", "frozen", "decoupled", "decoupled-encoder")
 """The paths whose indices and noise each agent's numpy generator draws on the host."""
 
@@ -204,7 +205,7 @@ def updater(agents: int, path: str, device: str = "cpu", precision: str = "fp32"
     from fdrl.rl.sampling import agent_keys, draws
     from fdrl.rl.td3 import BatchedTD3
 
-    graph = path if path in ("compile", "cudagraph") else "off"
+    graph = path.removeprefix("sale-") if path.removeprefix("sale-") in ("compile", "cudagraph") else "off"
     config = load_config(None, [f"rl.precision={precision}", f"rl.update_graph={graph}", *SIZES[size][0]])
     cfg, seeds = config.rl, list(range(agents))
     B, decoupled = cfg.batch_size, path.startswith("decoupled")
@@ -239,7 +240,7 @@ def updater(agents: int, path: str, device: str = "cpu", precision: str = "fp32"
             indices, noise = draws(keys, counter, size_t, B, 4, cfg.target_noise)
             td3.update(buffer.sample(indices), noise)
     else:
-        step = GraphedUpdate(td3, buffer, path, True, seeds)
+        step = GraphedUpdate(td3, buffer, graph, True, seeds)
     return step
 
 
