@@ -205,7 +205,8 @@ def updater(agents: int, path: str, device: str = "cpu", precision: str = "fp32"
     from fdrl.rl.sampling import agent_keys, draws
     from fdrl.rl.td3 import BatchedTD3
 
-    graph = path.removeprefix("sale-") if path.removeprefix("sale-") in ("compile", "cudagraph") else "off"
+    mode = path.removeprefix("sale-")  # sale-compile: sale's update under rl.update_graph = compile
+    graph = mode if mode in ("compile", "cudagraph") else "off"
     config = load_config(None, [f"rl.precision={precision}", f"rl.update_graph={graph}", *SIZES[size][0]])
     cfg, seeds = config.rl, list(range(agents))
     B, decoupled = cfg.batch_size, path.startswith("decoupled")

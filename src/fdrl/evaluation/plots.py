@@ -37,9 +37,7 @@ def pyplot() -> ModuleType:
 
 
 def _integer_ticks(axis) -> None:
-    from matplotlib.ticker import MaxNLocator
-
-    axis.set_major_locator(MaxNLocator(integer=True))
+    axis.set_major_locator(pyplot().MaxNLocator(integer=True))
 
 METHOD_COLORS = {"fdrl": "#d62728", "fedavg": "#1f77b4", "centralized": "#2ca02c", "local": "#ff7f0e",
                  "raw": "#7f7f7f"}
@@ -135,7 +133,7 @@ def learning_curves(curves: dict[tuple[str, str], Curves], methods: list[str], t
     many = len(shown) > 16  # MT50-sized: small multiples, five to a row
     nrows, ncols = _grid(len(shown), 5 if many else 4)
     fig, axes = pyplot().subplots(nrows, ncols, figsize=((3.0, 2.4) if many else (3.6, 2.9)) * np.array([ncols, nrows]),
-                             squeeze=False, sharey=True)
+                                  squeeze=False, sharey=True)
     handles = {}
     for ax, (letter, task) in zip(axes.flat, ((panel_letter(i), t) for i, t in enumerate(shown)), strict=False):
         for method in methods:
@@ -179,7 +177,7 @@ def aggregate_figure(iqm: dict, profiles: dict, labels: dict[str, str] | None = 
     labels, colors = labels or {}, colors or {}
     arms = list(iqm)
     fig, (ax_i, ax_p) = pyplot().subplots(1, 2, figsize=(11, max(2.6, 0.45 * len(arms) + 1.4)),
-                                     gridspec_kw={"width_ratios": [2, 3]})
+                                          gridspec_kw={"width_ratios": [2, 3]})
     for y, arm in enumerate(arms):
         a = iqm[arm]
         tint = colors.get(arm, color(arm))
@@ -220,7 +218,7 @@ def weight_heatmap(rounds: list[Rounds]) -> Figure:
     row_height = max(2.9, 0.16 * clients + 1.2) if len(rounds) > 1 else max(0.45 * 7, 0.16 * clients) + 1.6
     label_size = 7 if clients <= 20 else 5
     fig, axes = pyplot().subplots(max(len(rounds), 1), 2, figsize=(11, row_height * max(len(rounds), 1)), squeeze=False,
-                             gridspec_kw={"width_ratios": [3, 2]})
+                                  gridspec_kw={"width_ratios": [3, 2]})
     if not rounds:
         axes[0, 0].text(0.5, 0.5, "no aggregation rounds logged yet", ha="center", va="center")
         for ax in axes.flat:
@@ -319,7 +317,7 @@ def representation_diagnostics(rounds: list[Rounds]) -> Figure:
     per diagnostic, the dotted line at the trivial predictor (ratio 1) and at chance (accuracy 0.5)."""
     rounds = [r for r in rounds if r.diagnostics] or rounds[:1]
     fig, axes = pyplot().subplots(max(len(rounds), 1), len(DIAGNOSTIC_PANELS), figsize=(10, 2.8 * max(len(rounds), 1)),
-                             squeeze=False)
+                                  squeeze=False)
     for row, r in zip(axes, rounds, strict=False):
         palette = client_colors(len(r.diagnostics))
         for ax, (key, title, reference) in zip(row, DIAGNOSTIC_PANELS, strict=True):
